@@ -16,6 +16,7 @@ from rigd.identify.output import plant_yaml
 from rigd.identify.plant import PlantFit, ThirdOrderModel, fit_plant, run_plant_experiment
 from rigd.identify.session import Session
 from rigd.identify.signals import best_fit_pct, multisine
+from rigd.stability import analyse, failures
 
 TRUE = ThirdOrderModel(0.2921, 0.02056, 0.000085, 0.03468, 0.1468, -0.002041)
 
@@ -134,3 +135,23 @@ def test_fit_through_the_friction_block_recovers_the_study_poles(cfg: Config) ->
     assert fit.fit_validation_pct >= 99.0
     assert fit.pole_intervals is not None and fit.dc_interval is not None
     assert fit.dc_interval.low < fit.model.b2 / fit.model.a3 < fit.dc_interval.high
+    # The slow pole (tau 227 s) and the DC gain from this 241 s record: within 20 %.
+    assert got[2] == pytest.approx(want[2], rel=0.20)
+    assert fit.model.b2 / fit.model.a3 == pytest.approx(TRUE.b2 / TRUE.a3, rel=0.20)
+    # `rigd check stability` gives the same verdict on the fitted model as on the true one:
+    # the same failures (none), one RHP closed-loop pole per linear loop, the same Popov pattern.
+    fitted = dataclasses.replace(
+        cfg, sim=dataclasses.replace(cfg.sim, identified=fit.model.canonical(True))
+    )
+    verdicts = []
+    for c in (cfg, fitted):
+        rep = analyse(c)
+        verdicts.append(
+            (
+                failures(rep),
+                [[len(loop.rhp_poles) for loop in x.loops] for x in rep.controllers],
+                [[p.inside for p in x.popov] for x in rep.controllers],
+            )
+        )
+    assert verdicts[0] == verdicts[1]
+    assert verdicts[0][1] == [[1], [1], [1, 1], [1, 1]]

@@ -24,7 +24,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from hal.sim.identified import IdentifiedPlantParams
-from rigd.analysis import StepMeasures, step_measures
+from rigd.analysis import StepMeasures, position_resolution_mm, step_measures
 from rigd.config import Config, PlantKind
 from rigd.controllers import PositionController, make_controller
 from rigd.identify.linear import (
@@ -514,24 +514,61 @@ def _choose(results: list[OrderResult]) -> OrderResult:
 # -- the model's step against the plant's own (sim) -------------------------------------------
 
 
+# The acceptance's tolerance on IAE and on overshoot (issue 17): the model's within 20 % of the
+# plant's.
+STEP_TOLERANCE = 0.2
+# How far the plant's own step target is nudged to see how well-conditioned its overshoot is: a
+# thousandth of the step (0.1 mm of 100), far below any model error.
+NUDGE_FRACTION = 1e-3
+
+
 @dataclass(frozen=True)
 class StepComparison:
+    """One law's step on the plant and on the model, and the plant's own overshoot when only
+    the target moves by ±``NUDGE_FRACTION`` of the step (the plant against itself)."""
+
     controller: str
     plant: StepMeasures
     model: StepMeasures
+    plant_nudged: tuple[StepMeasures, ...] = ()
 
     @property
     def iae_error_pct(self) -> float:
         return 100.0 * (self.model.iae_mm_s - self.plant.iae_mm_s) / self.plant.iae_mm_s
 
+    @property
+    def overshoot_error_pct(self) -> float | None:
+        """The model's overshoot relative to the plant's; None when the plant has none."""
+        p = self.plant.overshoot_pct
+        return 100.0 * (self.model.overshoot_pct - p) / p if p > 0.0 else None
+
+    def iae_within(self) -> bool:
+        return abs(self.iae_error_pct) <= 100.0 * STEP_TOLERANCE
+
+    def overshoot_within(self) -> bool:
+        p, m = self.plant.overshoot_pct, self.model.overshoot_pct
+        return abs(m - p) <= STEP_TOLERANCE * p if p > 0.0 else m == 0.0
+
+    def plant_overshoot_range_pct(self) -> tuple[float, float]:
+        """The plant's overshoot over the shipped and the nudged targets (min, max)."""
+        os = [m.overshoot_pct for m in (self.plant, *self.plant_nudged)]
+        return min(os), max(os)
+
 
 def step_check(
-    cfg: Config, params: IdentifiedPlantParams, plant_kind: PlantKind, controllers: list[str]
+    cfg: Config,
+    params: IdentifiedPlantParams,
+    plant_kind: PlantKind,
+    controllers: list[str],
+    nudge: bool = True,
 ) -> list[StepComparison]:
     """The docs/model.md §5 step (``identify.plant.check_*``) on the sim plant and on the model.
 
     Both run the same law with the plant's gains through ``run_closed_loop`` at the config's
-    rate; the model as the ``identified`` plant (its friction block as written: off).
+    rate; the model as the ``identified`` plant (its friction block as written: off). With
+    ``nudge`` the plant also runs to the target moved by ±``NUDGE_FRACTION`` of the step: a
+    pneumatic piston's overshoot of a fraction of a millimetre is where stick-slip leaves it,
+    and the spread shows what precision the plant itself gives that figure.
     """
     from rigd.backends import make_sim_backend
     from rigd.runner import run_closed_loop
@@ -539,20 +576,27 @@ def step_check(
     ex = cfg.identify.plant
     gains = cfg.controllers_for(plant_kind)
     model_cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, identified=params))
+    step = ex.check_to_mm - ex.check_from_mm
+    targets = [ex.check_to_mm]
+    if nudge:
+        targets += [ex.check_to_mm - NUDGE_FRACTION * step, ex.check_to_mm + NUDGE_FRACTION * step]
+
+    def run(c: Config, kind: PlantKind, name: str, target: float) -> StepMeasures:
+        backend = make_sim_backend(c, kind)
+        backend.plant.reset(ex.check_from_mm)
+        law = make_controller(name, gains, cfg.friction, cfg.rig.position.mm_per_v)
+        with backend:
+            trace = run_closed_loop(
+                backend, law, Step(ex.check_from_mm, target), ex.check_duration_s, cfg.rig
+            )
+        y = trace["position_mm"]
+        return step_measures(
+            trace["t_s"], y, target, ex.check_from_mm, resolution_mm=position_resolution_mm(y)
+        )
+
     out = []
     for name in controllers:
-        measures = []
-        for c, kind in ((cfg, plant_kind), (model_cfg, "identified")):
-            backend = make_sim_backend(c, kind)
-            backend.plant.reset(ex.check_from_mm)
-            law = make_controller(name, gains, cfg.friction, cfg.rig.position.mm_per_v)
-            with backend:
-                trace = run_closed_loop(
-                    backend, law, Step(ex.check_from_mm, ex.check_to_mm), ex.check_duration_s,
-                    cfg.rig,
-                )  # fmt: skip
-            measures.append(
-                step_measures(trace["t_s"], trace["position_mm"], ex.check_to_mm, ex.check_from_mm)
-            )
-        out.append(StepComparison(name, measures[0], measures[1]))
+        plant = [run(cfg, plant_kind, name, t) for t in targets]
+        model = run(model_cfg, "identified", name, ex.check_to_mm)
+        out.append(StepComparison(name, plant[0], model, tuple(plant[1:])))
     return out

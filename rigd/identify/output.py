@@ -10,8 +10,15 @@ import yaml
 
 from hal.physics import FrictionParams
 from hal.sim.identified import IdentifiedPlantParams
+from rigd.analysis import StepMeasures
 from rigd.config import Config
-from rigd.identify.closedloop import ClosedLoopFit, ClosedLoopRecord, StepComparison
+from rigd.identify.closedloop import (
+    NUDGE_FRACTION,
+    STEP_TOLERANCE,
+    ClosedLoopFit,
+    ClosedLoopRecord,
+    StepComparison,
+)
 from rigd.identify.friction import FrictionExperiment, FrictionFit
 from rigd.identify.linear import Interval, LinearModel
 from rigd.identify.plant import PlantExperiment, PlantFit, format_poles
@@ -230,14 +237,35 @@ def closed_loop_report(rec: ClosedLoopRecord, fit: ClosedLoopFit) -> str:
 
 
 def step_report(rows: list[StepComparison], from_mm: float, to_mm: float) -> str:
+    """IAE and overshoot, plant against model, with the overshoot in mm and sensor steps and the
+    plant's own overshoot when only its target moves (how precise that figure is at all)."""
+    nudge = NUDGE_FRACTION * abs(to_mm - from_mm)
     lines = [
         f"step {from_mm:g} -> {to_mm:g} mm, the sim plant against the model (same law and gains):",
         f"  {'controller':<10} {'IAE plant':>10} {'IAE model':>10} {'error':>7} "
-        f"{'%OS plant':>9} {'%OS model':>9}",
+        f"{'%OS plant':>9} {'%OS model':>9} {'error':>6} {'OS mm plant':>13} {'OS mm model':>13}"
+        f"  plant %OS, target ±{nudge:.2g} mm",
     ]
     for r in rows:
+        ose = r.overshoot_error_pct
+        lo, hi = r.plant_overshoot_range_pct()
+        spread = f"{lo:.3f} .. {hi:.3f}" if r.plant_nudged else "-"
         lines.append(
             f"  {r.controller:<10} {r.plant.iae_mm_s:10.3f} {r.model.iae_mm_s:10.3f} "
-            f"{r.iae_error_pct:+6.1f}% {r.plant.overshoot_pct:9.3f} {r.model.overshoot_pct:9.3f}"
+            f"{r.iae_error_pct:+6.1f}% {r.plant.overshoot_pct:9.3f} {r.model.overshoot_pct:9.3f} "
+            f"{f'{ose:+.0f}%' if ose is not None else '-':>6} {_os_mm(r.plant):>13} "
+            f"{_os_mm(r.model):>13}  {spread}"
         )
+    tol = 100 * STEP_TOLERANCE
+    lines.append(
+        f"  within {tol:g} %: IAE {sum(r.iae_within() for r in rows)} of {len(rows)}, "
+        f"overshoot {sum(r.overshoot_within() for r in rows)} of {len(rows)}; OS mm: the "
+        "overshoot in mm (in position-sensor steps)"
+    )
     return "\n".join(lines)
+
+
+def _os_mm(m: StepMeasures) -> str:
+    res = m.resolution_mm
+    steps = f" ({m.overshoot_mm / res:.1f})" if res else ""
+    return f"{m.overshoot_mm:.3f}{steps}"

@@ -560,13 +560,12 @@ def step_check(
     params: IdentifiedPlantParams,
     plant_kind: PlantKind,
     controllers: list[str],
-    nudge: bool = True,
 ) -> list[StepComparison]:
     """The docs/model.md §5 step (``identify.plant.check_*``) on the sim plant and on the model.
 
     Both run the same law with the plant's gains through ``run_closed_loop`` at the config's
-    rate; the model as the ``identified`` plant (its friction block as written: off). With
-    ``nudge`` the plant also runs to the target moved by ±``NUDGE_FRACTION`` of the step: a
+    rate; the model as the ``identified`` plant (its friction block as written: off). The
+    plant also runs to the target moved by ±``NUDGE_FRACTION`` of the step: a
     pneumatic piston's overshoot of a fraction of a millimetre is where stick-slip leaves it,
     and the spread shows what precision the plant itself gives that figure.
     """
@@ -577,9 +576,7 @@ def step_check(
     gains = cfg.controllers_for(plant_kind)
     model_cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, identified=params))
     step = ex.check_to_mm - ex.check_from_mm
-    targets = [ex.check_to_mm]
-    if nudge:
-        targets += [ex.check_to_mm - NUDGE_FRACTION * step, ex.check_to_mm + NUDGE_FRACTION * step]
+    targets = [ex.check_to_mm + k * NUDGE_FRACTION * step for k in (0, -1, 1)]
 
     def run(c: Config, kind: PlantKind, name: str, target: float) -> StepMeasures:
         backend = make_sim_backend(c, kind)

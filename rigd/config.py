@@ -6,7 +6,7 @@ import dataclasses
 import difflib
 import hashlib
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, get_type_hints
@@ -29,12 +29,21 @@ __all__ = [
     "ConfigDefault",
     "ConfigError",
     "ConfigIssue",
+    "ConfigSource",
     "PlantKind",
     "SimConfig",
+    "apply_overrides",
+    "config_with",
     "default_config_path",
     "load_config",
     "missing_hardware_keys",
 ]
+
+# What ``load_config`` takes: one config directory or file, or several laid one over the other.
+ConfigSource = Path | str | Sequence[Path | str] | None
+
+# The ``file`` of a ConfigIssue about a value given in code or on the command line (an override).
+OVERRIDE_SOURCE = "override"
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -218,28 +227,187 @@ def _section_file(root: Path, name: str) -> Path:
     return root / f"{name}.yaml" if root.is_dir() else root
 
 
-def load_config(path: Path | str | None = None, *, for_rig: bool = False) -> Config:
+def _required_sections() -> list[str]:
+    return [
+        f.name
+        for f in dataclasses.fields(Config)
+        if f.name in _SECTIONS
+        and f.default is dataclasses.MISSING
+        and f.default_factory is dataclasses.MISSING
+    ]
+
+
+def _as_paths(source: ConfigSource) -> list[Path]:
+    if source is None:
+        return []
+    if isinstance(source, str | os.PathLike):
+        return [Path(source)]
+    return [Path(p) for p in source]
+
+
+def _lay_over(
+    base: dict[str, Any], top: Mapping[str, Any], where: str, prefix: str, given: dict[str, str]
+) -> None:
+    """Lay ``top`` over ``base`` key by key: a mapping over a mapping is merged, anything else
+    (a scalar, a list, a mapping over a scalar) replaces. ``given`` records which file gave
+    each key laid over (dotted key -> file), for the error messages."""
+    for k, v in top.items():
+        key = f"{prefix}.{k}" if prefix else str(k)
+        old = base.get(k)
+        if isinstance(v, Mapping) and isinstance(old, Mapping):
+            merged = dict(old)
+            _lay_over(merged, v, where, key, given)
+            base[k] = merged
+        else:
+            base[k] = _plain(v)
+            for g in [g for g in given if g.startswith(key + ".")]:
+                del given[g]
+            given[key] = where
+
+
+def _plain(v: Any) -> Any:
+    """A copy of parsed YAML with every mapping a dict (so later layers can merge into it)."""
+    if isinstance(v, Mapping):
+        return {str(k): _plain(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_plain(x) for x in v]
+    return v
+
+
+def apply_overrides(
+    sections: dict[str, Any], overrides: Mapping[str, Any], where: str = OVERRIDE_SOURCE
+) -> tuple[dict[str, Any], dict[str, str], list[ConfigIssue]]:
+    """``sections`` (the raw YAML tree) with each dotted key of ``overrides`` set
+    (``"controllers.by_plant.pneumatic.pid.kp": 40``); mappings on the way are created where
+    absent. Returns the new tree, the keys set (-> ``where``), and an issue for a key that
+    cannot be set (it goes through a value that is not a mapping)."""
+    tree = _plain(sections)
+    given: dict[str, str] = {}
+    issues: list[ConfigIssue] = []
+    for dotted, value in overrides.items():
+        parts = str(dotted).split(".")
+        if not all(parts):
+            issues.append(
+                ConfigIssue(where, str(dotted), "a dotted key (section.key.subkey)", "empty part")
+            )
+            continue
+        node = tree
+        for i, part in enumerate(parts[:-1]):
+            nxt = node.get(part)
+            if nxt is None:
+                nxt = node[part] = {}
+            elif not isinstance(nxt, dict):
+                at = ".".join(parts[: i + 1])
+                issues.append(
+                    ConfigIssue(
+                        where,
+                        str(dotted),
+                        f"a key inside a mapping ({at} holds no keys)",
+                        f"{at} = {describe(nxt)}",
+                    )
+                )
+                break
+            node = nxt
+        else:
+            _lay_over(node, {parts[-1]: value}, where, ".".join(parts[:-1]), given)
+    return tree, given, issues
+
+
+def _given_by(key: str, given: Mapping[str, str]) -> str | None:
+    """The file (or "override") that gave ``key`` or the nearest key above it, if a layer
+    over the base did."""
+    k = key
+    while k:
+        if k in given:
+            return given[k]
+        cut = max(k.rfind("."), k.rfind("["))
+        k = k[:cut] if cut > 0 else ""
+    return None
+
+
+def load_config(
+    path_or_paths: ConfigSource = None,
+    *,
+    overrides: Mapping[str, Any] | None = None,
+    for_rig: bool = False,
+    where: str = OVERRIDE_SOURCE,
+) -> Config:
     """Load and validate; raises :class:`ConfigError` listing every problem found.
+
+    ``path_or_paths``: a config directory or file, or several: each later one is laid over the
+    ones before it key by key (mappings merged, a scalar or a list replaced). A first path that
+    is a file without every required section is an overlay too, laid over
+    :func:`default_config_path`. ``overrides``: dotted keys set last (``"friction.fs_n": 30``),
+    validated like the files' keys (errors name ``where``, by default ``override``, as the file).
 
     ``for_rig``: the config will drive the real rig, so every key of :data:`RIG_HARDWARE_KEYS`
     left to its default is an error too (see :func:`missing_hardware_keys`)."""
-    root = Path(path) if path is not None else default_config_path()
+    paths = _as_paths(path_or_paths) or [default_config_path()]
+    root = paths[0]
     sections, sources, digest, issues = read_sections(root)
+    layers: list[tuple[Path, dict[str, Any], str]] = []
+    if (
+        root.is_file()
+        and not issues
+        and any(n not in sections for n in _required_sections())
+        and root != default_config_path()
+    ):
+        # A partial file first: an overlay (``rigd run --config tuned.yaml``) on the default.
+        layers.append((root, sections, digest))
+        root = default_config_path()
+        sections, sources, digest, issues = read_sections(root)
+    for top in paths[1:]:
+        top_sections, _, top_digest, top_issues = read_sections(top)
+        issues.extend(top_issues)
+        layers.append((top, top_sections, top_digest))
     if any(i.key.startswith(("(", "line ")) for i in issues):
         # A file that could not be read or parsed: its sections are unknown, so checking
         # for missing ones would only add false errors.
         raise ConfigError(issues)
+    given: dict[str, str] = {}
+    if layers or overrides:
+        sections = _plain(sections)
+        h = hashlib.sha256(digest.encode())
+        for top, top_sections, top_digest in layers:
+            for name in top_sections:
+                sources.setdefault(name, top)
+            _lay_over(sections, top_sections, str(top), "", given)
+            h.update(b"\0" + top_digest.encode())
+        if overrides:
+            sections, set_keys, bad = apply_overrides(sections, overrides, where)
+            issues.extend(bad)
+            for g in [g for g in given if any(g == k or g.startswith(k + ".") for k in set_keys)]:
+                del given[g]
+            given.update(set_keys)
+            h.update(b"\0" + repr(sorted((str(k), repr(v)) for k, v in overrides.items())).encode())
+        digest = h.hexdigest()
+    return _validate(sections, sources, root, digest, issues, given, for_rig)
+
+
+def _validate(
+    sections: Mapping[str, Any],
+    sources: Mapping[str, Path],
+    root: Path,
+    digest: str,
+    issues: list[ConfigIssue],
+    given: Mapping[str, str],
+    for_rig: bool,
+    keep_defaults: Sequence[ConfigDefault] = (),
+) -> Config:
+    """Build and check every section of the raw tree ``sections``; an issue about a key a layer
+    over the base gave (``given``: key -> file) names that layer's file."""
+    issues = list(issues)
     hints = {f.name: f for f in dataclasses.fields(Config)}
     section_types = get_type_hints(Config)
     values: dict[str, Any] = {}
-    defaults: list[ConfigDefault] = []
+    defaults: list[ConfigDefault] = list(keep_defaults)
     for name in sections:
         if name not in _SECTIONS:
             close = difflib.get_close_matches(name, _SECTIONS, n=1, cutoff=0.6)
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             issues.append(
                 ConfigIssue(
-                    str(sources[name]),
+                    given.get(name, str(sources.get(name, root))),
                     name,
                     f"one of the sections {_SECTIONS}{hint}",
                     "unknown section",
@@ -264,20 +432,68 @@ def load_config(path: Path | str | None = None, *, for_rig: bool = False) -> Con
             continue
         builder = Builder(str(sources[name]))
         obj = builder.build(section_types[name], sections[name], name)
-        issues.extend(builder.issues)
+        issues.extend(
+            dataclasses.replace(i, file=by) if (by := _given_by(i.key, given)) else i
+            for i in builder.issues
+        )
         defaults.extend(builder.defaults)
         if obj is not None:
             values[name] = obj
     if issues:
         raise ConfigError(issues)
-    cfg = Config(**values, sources=sources, digest=digest, defaults=tuple(defaults))
+    cfg = Config(**values, sources=dict(sources), digest=digest, defaults=tuple(defaults))
     daq_file = str(sources.get("daq", _section_file(root, "daq")))
-    issues = [ConfigIssue(daq_file, f"daq.{k}", e, f) for k, e, f in cfg.daq.check_rig(cfg.rig)]
+    issues = [
+        ConfigIssue(_given_by(f"daq.{k}", given) or daq_file, f"daq.{k}", e, f)
+        for k, e, f in cfg.daq.check_rig(cfg.rig)
+    ]
     if for_rig:
         issues.extend(missing_hardware_keys(cfg))
     if issues:
         raise ConfigError(issues)
     return cfg
+
+
+def config_tree(value: Any) -> Any:
+    """A loaded config (or any section of it) back as the raw YAML tree it validates from."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {
+            f.name: config_tree(getattr(value, f.name))
+            for f in dataclasses.fields(value)
+            if f.name not in ("sources", "digest", "defaults")
+        }
+    if isinstance(value, Mapping):
+        return {str(k): config_tree(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [config_tree(v) for v in value]
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def config_with(
+    source: Config | ConfigSource,
+    overrides: Mapping[str, Any] | None,
+    *,
+    where: str = OVERRIDE_SOURCE,
+) -> Config:
+    """The config of ``source`` (a loaded Config, or what :func:`load_config` takes) with the
+    dotted-key ``overrides`` set and validated as a file's keys are (errors name ``where``:
+    ``override``, or the file the values came from).
+
+    A Config is not re-read from its files: its own values (changes made in code, as
+    ``with_loop_rate``, included) are the base, so it works in a worker process too."""
+    if not isinstance(source, Config):
+        return load_config(source, overrides=overrides, where=where)
+    if not overrides:
+        return source
+    tree, given, issues = apply_overrides(config_tree(source), overrides, where)
+    h = hashlib.sha256(source.digest.encode())
+    h.update(b"\0" + repr(sorted((str(k), repr(v)) for k, v in overrides.items())).encode())
+    files = list(source.sources.values())
+    root = Path(files[0]).parent if files else Path(".")
+    kept = [d for d in source.defaults if _given_by(d.key, given) is None]
+    return _validate(tree, source.sources, root, h.hexdigest(), issues, given, False, kept)
 
 
 def missing_hardware_keys(cfg: Config) -> list[ConfigIssue]:

@@ -14,13 +14,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from rigd.analysis import StepMeasures, improvements
-from rigd.backends import make_sim_backend
 from rigd.config import Config, ControllersConfig, PlantKind
-from rigd.controllers import CONTROLLER_NAMES, make_controller
-from rigd.fastpath import run_offline
+from rigd.controllers import CONTROLLER_NAMES
 from rigd.profiles import Step
 from rigd.report import Run, StepInfo, run_from_trace
 from rigd.runner import Trace
+from rigd.trials import simulate_profile
 
 NAMES = CONTROLLER_NAMES  # pid, pid+fss, tnpid, tnpid+fss: the study's column order
 
@@ -69,13 +68,7 @@ def simulate_step(
     meta: dict[str, Any],
 ) -> tuple[Trace, Run]:
     """One closed-loop step on the simulated rig, measured as ``rigd report`` measures it."""
-    backend = make_sim_backend(cfg, kind)
-    backend.plant.reset(from_mm)
-    ctrl = make_controller(name, gains, cfg.friction, cfg.rig.position.mm_per_v)
-    try:
-        trace = run_offline(backend, ctrl, Step(from_mm, target_mm), duration_s, cfg.rig)
-    finally:
-        backend.close()
+    trace = simulate_profile(cfg, kind, name, gains, from_mm, Step(from_mm, target_mm), duration_s)
     step = StepInfo(0.0, from_mm, target_mm, "metadata")
     return trace, run_from_trace(trace, name, step, {"controller": name, **meta})
 

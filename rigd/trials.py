@@ -1,0 +1,476 @@
+"""One trial of a study: a controller with some parameters on a simulated plant, run over a set of
+reference profiles and measured into one flat row (``rigd sweep``, ``rigd tune``, ``rigd.sweep``).
+
+Everything here is plain frozen data and module-level functions, so a trial pickles into a worker
+process (joblib's loky, a Dask worker) and gives the same row there as here: the simulation runs
+in virtual time, and the only randomness, the sensor noise, is seeded from the trial.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+
+from rigd.analysis import position_resolution_mm, step_measures, tracking_measures
+from rigd.config import Config, ConfigSource, PlantKind, config_with, load_config
+from rigd.schema import FrozenMap
+
+if TYPE_CHECKING:
+    from hal.rig import FollowingErrorLimits
+    from rigd.controllers.params import ControllersConfig
+    from rigd.profiles import Profile
+    from rigd.runner import Trace
+
+__all__ = [
+    "AGGREGATE_MEASURES",
+    "PERTURBATION_KEYS",
+    "REFERENCE_MEASURES",
+    "Reference",
+    "Trial",
+    "default_references",
+    "evaluate",
+    "parse_reference",
+    "plant_key",
+    "simulate_profile",
+    "trial_config",
+]
+
+# The plant perturbations of a robustness study, by what they change (docs/studies.md): any
+# dotted config key may be perturbed, these are the ones the study's question names.
+PERTURBATION_KEYS: Mapping[str, str] = FrozenMap(
+    {
+        "sim.pneumatic.moving_mass_kg": "moving mass (kg)",
+        "sim.pneumatic.supply_kpa": "supply pressure (kPa gauge)",
+        "friction.fc_n": "Coulomb friction (N)",
+        "friction.fs_n": "static friction (N)",
+        "friction.fv_n_s_per_mm": "viscous friction (N·s/mm)",
+        "sim.pneumatic.overlap": "valve dead band (spool overlap, fraction of travel)",
+        "sim.sensors.position_noise_v": "position sensor noise (V std)",
+    }
+)
+
+# The columns every row has, whatever the references (None where a measure does not exist).
+AGGREGATE_MEASURES = (
+    "iae_mm_s",  # sum over the references
+    "itae_mm_s2",  # sum over the references
+    "overshoot_pct",  # max over the steps
+    "settling_time_s",  # max over the steps; None if any step did not settle
+    "sse_mm",  # max over the steps
+    "valve_saturation",  # share of all ticks with the valve at a clamp
+    "max_abs_error_mm",  # max |setpoint - position| over every tick
+    "following_margin_mm",  # least room under the following-error limit (< 0: beyond it)
+    "following_error_tripped",  # the loop's following-error check faulted the run
+    "fault",  # the first fault (or divergence) of any reference, as text; None: none
+)
+
+
+@dataclass(frozen=True)
+class Reference:
+    """A step (``size_mm`` from ``start_mm``, applied at t = 0) or a sine (centre ``start_mm``,
+    ``amplitude_mm``, ``frequency_hz``), run for ``duration_s``."""
+
+    kind: Literal["step", "sine"]
+    start_mm: float
+    duration_s: float
+    size_mm: float = 0.0
+    amplitude_mm: float = 0.0
+    frequency_hz: float = 0.0
+
+    @classmethod
+    def step(cls, start_mm: float, size_mm: float, duration_s: float) -> Reference:
+        return cls("step", float(start_mm), float(duration_s), size_mm=float(size_mm))
+
+    @classmethod
+    def sine(
+        cls, centre_mm: float, amplitude_mm: float, frequency_hz: float, duration_s: float
+    ) -> Reference:
+        return cls(
+            "sine",
+            float(centre_mm),
+            float(duration_s),
+            amplitude_mm=float(amplitude_mm),
+            frequency_hz=float(frequency_hz),
+        )
+
+    def __post_init__(self) -> None:
+        values = (self.start_mm, self.duration_s, self.size_mm, self.amplitude_mm)
+        if not all(math.isfinite(v) for v in (*values, self.frequency_hz)):
+            raise ValueError(f"{self}: every number must be finite")
+        if self.duration_s <= 0.0:
+            raise ValueError(f"{self.spec}: the duration must be > 0 s")
+        if self.kind == "step" and self.size_mm == 0.0:
+            raise ValueError(f"{self.spec}: a step of size 0 has no measures")
+        if self.kind == "sine" and not (self.frequency_hz > 0.0 and self.amplitude_mm > 0.0):
+            raise ValueError(f"{self.spec}: a sine needs an amplitude and a frequency > 0")
+        if self.kind not in ("step", "sine"):
+            raise ValueError(f"unknown reference kind {self.kind!r}: step or sine")
+
+    @property
+    def spec(self) -> str:
+        """The short form :func:`parse_reference` reads (``step:0:100:10``)."""
+        if self.kind == "step":
+            nums: tuple[float, ...] = (self.start_mm, self.size_mm, self.duration_s)
+        else:
+            nums = (self.start_mm, self.amplitude_mm, self.frequency_hz, self.duration_s)
+        return ":".join([self.kind, *(f"{v:g}" for v in nums)])
+
+    def span_mm(self) -> tuple[float, float]:
+        """The lowest and highest setpoint."""
+        if self.kind == "step":
+            end = self.start_mm + self.size_mm
+            return min(self.start_mm, end), max(self.start_mm, end)
+        return self.start_mm - self.amplitude_mm, self.start_mm + self.amplitude_mm
+
+    def profile(self) -> Profile:
+        from rigd.profiles import Sine, Step
+
+        if self.kind == "step":
+            return Step(self.start_mm, self.start_mm + self.size_mm)
+        return Sine(self.start_mm, self.amplitude_mm, self.frequency_hz)
+
+
+_FORMS = {"step": "step:START:SIZE:DURATION", "sine": "sine:CENTRE:AMPLITUDE:FREQ_HZ:DURATION"}
+
+
+def parse_reference(text: str) -> Reference:
+    """``step:START_MM:SIZE_MM:DURATION_S`` or ``sine:CENTRE_MM:AMPLITUDE_MM:FREQ_HZ:DURATION_S``;
+    raises ValueError naming the expected form."""
+    kind, _, rest = text.strip().partition(":")
+    form = _FORMS.get(kind)
+    if form is None:
+        raise ValueError(f"reference {text!r}: expected {_FORMS['step']} or {_FORMS['sine']}")
+    parts = rest.split(":")
+    try:
+        nums = [float(p) for p in parts]
+    except ValueError:
+        nums = []
+    if len(nums) != form.count(":"):
+        raise ValueError(f"reference {text!r}: expected {form} (numbers; mm, Hz, s)")
+    return Reference.step(*nums) if kind == "step" else Reference.sine(*nums)
+
+
+def default_references() -> tuple[Reference, ...]:
+    """Steps of several sizes, up and down, from several start positions (docs/studies.md)."""
+    return (
+        Reference.step(0.0, 100.0, 8.0),
+        Reference.step(100.0, 50.0, 6.0),
+        Reference.step(150.0, -100.0, 8.0),
+        Reference.step(200.0, 10.0, 4.0),
+    )
+
+
+def _frozen(m: Mapping[str, Any] | None) -> FrozenMap[str, Any]:
+    return m if isinstance(m, FrozenMap) else FrozenMap(dict(m or {}))
+
+
+@dataclass(frozen=True)
+class Trial:
+    """One evaluation: ``controller`` with the dotted config keys of ``params`` set, on
+    ``plant`` ("identified", "pneumatic", or a plant file written by ``rigd identify plant``,
+    whose ``sim`` section is laid over the config and run on the identified plant), perturbed
+    by ``perturb`` (dotted keys too), over ``references``. ``seed`` seeds the sensor noise
+    (reference i runs with ``sim.sensors.seed = seed + i``); ``rate_hz``: the loop rate
+    (None: the config's)."""
+
+    controller: str
+    params: Mapping[str, Any] = field(default_factory=FrozenMap)
+    plant: str = "pneumatic"
+    references: tuple[Reference, ...] = field(default_factory=default_references)
+    perturb: Mapping[str, float] = field(default_factory=FrozenMap)
+    seed: int = 0
+    rate_hz: float | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "params", _frozen(self.params))
+        object.__setattr__(self, "perturb", _frozen(self.perturb))
+        object.__setattr__(self, "references", tuple(self.references))
+        both = set(self.params) & set(self.perturb)
+        if both:
+            raise ValueError(f"keys both a parameter and a perturbation: {sorted(both)}")
+        if not self.references:
+            raise ValueError("a trial needs at least one reference")
+        if self.seed < 0:
+            raise ValueError(f"the seed must be >= 0, got {self.seed}")
+
+    @property
+    def plant_kind(self) -> PlantKind:
+        return "pneumatic" if self.plant == "pneumatic" else "identified"
+
+
+def plant_key(cfg: Config, plant: str, key: str) -> str:
+    """Where ``key`` takes effect on ``plant``: a ``controllers.<subsection>.<k>`` key whose
+    subsection ``controllers.by_plant.<plant>`` replaces goes there (the shipped pneumatic PID
+    gains are such a subsection); any other key is itself."""
+    parts = key.split(".")
+    if len(parts) >= 3 and parts[0] == "controllers" and parts[1] != "by_plant":
+        over = cfg.controllers.by_plant.get(plant)
+        if over is not None and getattr(over, parts[1], None) is not None:
+            return ".".join(["controllers", "by_plant", plant, *parts[1:]])
+    return key
+
+
+def _plant_file_sim(path: str) -> dict[str, Any]:
+    """The ``sim`` section of a plant file (what ``rigd identify plant --out`` writes)."""
+    import yaml
+
+    from rigd.schema import ConfigError, ConfigIssue
+
+    try:
+        data = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        issue = ConfigIssue(path, "(file)", "a readable plant file", str(exc))
+        raise ConfigError([issue]) from None
+    except yaml.YAMLError as exc:
+        raise ConfigError([ConfigIssue(path, "(file)", "valid YAML", str(exc))]) from None
+    if not isinstance(data, Mapping) or not isinstance(data.get("sim"), Mapping):
+        found = "no sim section" if isinstance(data, Mapping) else "not a mapping"
+        raise ConfigError(
+            [ConfigIssue(path, "sim", "a sim section (rigd identify plant --out)", found)]
+        )
+    return dict(data["sim"])
+
+
+def trial_config(base: Config, trial: Trial) -> Config:
+    """``base`` with the trial's plant file, parameters and perturbations applied."""
+    cfg = base
+    if trial.plant not in ("identified", "pneumatic"):
+        cfg = config_with(cfg, {"sim": _plant_file_sim(trial.plant)}, where=trial.plant)
+    kind = trial.plant_kind
+    overrides = {plant_key(cfg, kind, k): v for k, v in trial.params.items()}
+    overrides.update({plant_key(cfg, kind, k): v for k, v in trial.perturb.items()})
+    cfg = config_with(cfg, overrides)
+    if trial.rate_hz is not None:
+        cfg = cfg.with_loop_rate(trial.rate_hz)
+    return cfg
+
+
+def simulate_profile(
+    cfg: Config,
+    kind: PlantKind,
+    name: str,
+    gains: ControllersConfig,
+    start_mm: float,
+    profile: Profile,
+    duration_s: float,
+) -> Trace:
+    """One offline closed loop on the simulated ``kind`` plant, from rest at ``start_mm``
+    (compiled when numba is installed, :func:`rigd.fastpath.run_offline`)."""
+    from rigd.backends import make_sim_backend
+    from rigd.controllers import make_controller
+    from rigd.fastpath import run_offline
+
+    backend = make_sim_backend(cfg, kind)
+    backend.plant.reset(start_mm)
+    ctrl = make_controller(name, gains, cfg.friction, cfg.rig.position.mm_per_v)
+    try:
+        return run_offline(backend, ctrl, profile, duration_s, cfg.rig)
+    finally:
+        backend.close()
+
+
+def _following_margin_mm(
+    r: np.ndarray, y: np.ndarray, dt_s: float, limits: FollowingErrorLimits | None
+) -> float | None:
+    """The least room left under the following-error limit over the run (static allowance plus
+    the setpoint's travel in the window, rigd.loop.safety.FollowingError's rule); negative: the
+    error was beyond it (a fault once it stays there ``ticks`` ticks). None: no check."""
+    if limits is None or r.size == 0:
+        return None
+    # The setpoint's travel starts from where the piston was: a step at t = 0 is travel.
+    travel_cum = np.cumsum(np.abs(np.diff(r, prepend=y[0])))
+    n = max(1, round(limits.window_s / dt_s))
+    before = np.concatenate([np.zeros(min(n, r.size)), travel_cum[:-n]])[: r.size]
+    return float(np.min(limits.static_mm + travel_cum - before - np.abs(r - y)))
+
+
+# The columns of each reference, ``ref{i}.<measure>`` (None where a measure does not exist).
+REFERENCE_MEASURES: Mapping[str, tuple[str, ...]] = FrozenMap(
+    {
+        "step": (
+            "iae_mm_s",
+            "itae_mm_s2",
+            "rise_time_s",
+            "overshoot_pct",
+            "settling_time_s",
+            "final_mm",
+            "sse_mm",
+            "valve_saturation",
+            "max_abs_error_mm",
+            "following_margin_mm",
+            "ticks",
+            "fault",
+        ),
+        "sine": (
+            "iae_mm_s",
+            "itae_mm_s2",
+            "rmse_mm",
+            "valve_saturation",
+            "max_abs_error_mm",
+            "following_margin_mm",
+            "ticks",
+            "fault",
+        ),
+    }
+)
+
+
+def _measure(
+    ref: Reference,
+    trace: Trace,
+    vmin: float,
+    vmax: float,
+    limits: FollowingErrorLimits | None,
+) -> dict[str, Any]:
+    """The measures of one reference over the ticks it was active (a fault ends them: from
+    then on the loop holds the null with no setpoint)."""
+    r = np.asarray(trace["setpoint_mm"], dtype=float)
+    active = np.isfinite(r)
+    r = r[active]
+    t = np.asarray(trace["t_s"], dtype=float)[active]
+    y = np.asarray(trace["position_mm"], dtype=float)[active]
+    v = np.asarray(trace["valve_v"], dtype=float)[active]
+    out: dict[str, Any] = {"ticks": int(r.size)}
+    if r.size < 2:
+        return out
+    abs_e = np.abs(r - y)
+    eps = 1e-9 * max(1.0, abs(vmin), abs(vmax))
+    out.update(
+        iae_mm_s=float(np.trapezoid(abs_e, t)),
+        itae_mm_s2=float(np.trapezoid(t * abs_e, t)),
+        valve_saturation=float(np.mean((v <= vmin + eps) | (v >= vmax - eps))),
+        max_abs_error_mm=float(np.max(abs_e)),
+        following_margin_mm=_following_margin_mm(r, y, trace.dt_s, limits),
+    )
+    res = position_resolution_mm(y)
+    if ref.kind == "step":
+        m = step_measures(t, y, ref.start_mm + ref.size_mm, ref.start_mm, r, resolution_mm=res)
+        out.update(
+            rise_time_s=m.rise_time_s,
+            overshoot_pct=m.overshoot_pct,
+            settling_time_s=m.settling_time_s,
+            final_mm=m.final_mm,
+            sse_mm=m.sse_mm,
+        )
+    else:
+        out.update(rmse_mm=tracking_measures(t, r, y, resolution_mm=res).rmse_mm)
+    return out
+
+
+def _combine(
+    ms: Sequence[Mapping[str, Any]],
+    key: str,
+    how: Callable[[list[float]], float],
+) -> float | None:
+    """``how`` (sum, max, min) of ``key`` over ``ms``; None if there is none or any is None
+    (a step that did not settle, a run that diverged)."""
+    vals = [m.get(key) for m in ms]
+    if not vals or any(v is None for v in vals):
+        return None
+    return float(how([float(v) for v in vals if v is not None]))
+
+
+def _mean_by(weights: Sequence[int]) -> Callable[[list[float]], float]:
+    """The mean weighted by ``weights`` (each reference's share by its ticks)."""
+    return lambda xs: sum(x * w for x, w in zip(xs, weights, strict=True)) / sum(weights)
+
+
+def _check_span(cfg: Config, ref: Reference) -> None:
+    lo, hi = ref.span_mm()
+    if lo < 0.0 or hi > cfg.rig.stroke_mm:
+        raise ValueError(
+            f"reference {ref.spec} spans {lo:g}..{hi:g} mm, outside the stroke "
+            f"[0, {cfg.rig.stroke_mm:g}] mm (rig.stroke_mm)"
+        )
+
+
+def _checks(cfg: Config, controller: str, gains_for: str) -> dict[str, Any]:
+    """The stability checks of the ``checks`` section for this trial's gains, on the identified
+    model (``rigd check stability``), as row columns."""
+    from rigd.stability import analyse, failures
+
+    report = analyse(cfg, [controller], gains_for)
+    (c,) = report.controllers
+    fails = failures(report)
+    pms = [lp.margins.phase_margin_deg for lp in c.loops if lp.margins.phase_margin_deg is not None]
+    gms = [lp.margins.gain_margin_db for lp in c.loops if lp.margins.gain_margin_db is not None]
+    return {
+        "checks.pass": not fails,
+        "checks.failures": "; ".join(fails) if fails else None,
+        "checks.rhp_poles": max(len(lp.rhp_poles) for lp in c.loops),
+        "checks.max_pole_real": max(max(p.real for p in lp.poles) for lp in c.loops),
+        "checks.phase_margin_deg": min(pms, key=abs) if pms else None,
+        "checks.gain_margin_db": min(gms) if gms else None,
+        "checks.popov_inside": all(p.inside for p in c.popov) if c.popov else None,
+    }
+
+
+def evaluate(
+    config_source: Config | ConfigSource, trial: Trial, *, checks: bool = False
+) -> dict[str, Any]:
+    """Run ``trial`` and measure it: one flat row (docs/studies.md lists its columns).
+
+    ``config_source`` is a loaded Config (it pickles) or what :func:`rigd.config.load_config`
+    takes. Raises ConfigError for parameters the config refuses, ValueError for a reference
+    outside the stroke or a plant that does not suit the loop rate; a run that faults or
+    diverges is a row with ``fault`` set, not an exception. ``checks``: add the stability
+    checks' verdicts (``checks.*`` columns)."""
+    base = config_source if isinstance(config_source, Config) else load_config(config_source)
+    cfg = trial_config(base, trial)
+    kind = trial.plant_kind
+    gains = cfg.controllers_for(kind)
+    row: dict[str, Any] = {
+        "controller": trial.controller,
+        "plant": trial.plant,
+        **dict(trial.params),
+        **dict(trial.perturb),
+        "seed": trial.seed,
+        "rate_hz": cfg.rig.loop_rate_hz,
+        "references": " ".join(r.spec for r in trial.references),
+    }
+    valve = cfg.rig.valve
+    limits = cfg.rig.following_error.for_plant(kind)
+    per: list[dict[str, Any]] = []
+    faults: list[str] = []
+    for i, ref in enumerate(trial.references):
+        _check_span(cfg, ref)
+        sensors = dataclasses.replace(cfg.sim.sensors, seed=trial.seed + i)
+        run_cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
+        try:
+            trace = simulate_profile(
+                run_cfg, kind, trial.controller, gains, ref.start_mm, ref.profile(), ref.duration_s
+            )
+            m = _measure(ref, trace, valve.min_v, valve.max_v, limits)
+            fault = trace.meta.get("fault")
+        except FloatingPointError as exc:
+            m, fault = {}, f"diverged: {exc}"
+        m["fault"] = fault
+        if fault:
+            faults.append(f"ref{i}: {fault}")
+        m = {k: m.get(k) for k in REFERENCE_MEASURES[ref.kind]}
+        per.append(m)
+        row.update({f"ref{i}.{k}": v for k, v in m.items()})
+    steps = [m for m, ref in zip(per, trial.references, strict=True) if ref.kind == "step"]
+    n_ticks = [m["ticks"] or 0 for m in per]
+    row.update(
+        {
+            "iae_mm_s": _combine(per, "iae_mm_s", sum),
+            "itae_mm_s2": _combine(per, "itae_mm_s2", sum),
+            "overshoot_pct": _combine(steps, "overshoot_pct", max),
+            "settling_time_s": _combine(steps, "settling_time_s", max),
+            "sse_mm": _combine(steps, "sse_mm", max),
+            "valve_saturation": _combine(per, "valve_saturation", _mean_by(n_ticks)),
+            "max_abs_error_mm": _combine(per, "max_abs_error_mm", max),
+            "following_margin_mm": _combine(per, "following_margin_mm", min),
+            "following_error_tripped": any("following error" in f for f in faults),
+            "fault": "; ".join(faults) if faults else None,
+        }
+    )
+    if checks:
+        row.update(_checks(cfg, trial.controller, kind))
+    return row

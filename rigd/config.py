@@ -130,7 +130,9 @@ RIG_HARDWARE_KEYS: tuple[str, ...] = (
     "daq.limit_switches",
 )
 
-_SHIPPED = Path(__file__).resolve().parent.parent / "config"
+# The config/ shipped with rigd: package data (rigd/shipped_config, in the checkout a link to the
+# repository's config/), so a wheel install has its defaults too.
+_SHIPPED = Path(__file__).resolve().parent / "shipped_config"
 
 
 def default_config_path() -> Path:
@@ -154,14 +156,14 @@ def _config_files(path: Path) -> list[Path]:
         return files
     if path.is_file():
         return [path]
-    if path == _SHIPPED:  # the last resort of default_config_path(), absent from a wheel install
+    if path == _SHIPPED:  # the last resort of default_config_path(): a broken install
         raise ConfigError(
             [
                 ConfigIssue(
                     "(no config)",
                     "(file)",
-                    "--config PATH, $RIGD_CONFIG or /etc/rigd/*.yaml (an installed rigd ships "
-                    "no config/; copy the checkout's config/ to /etc/rigd)",
+                    "--config PATH, $RIGD_CONFIG or /etc/rigd/*.yaml (this rigd's own "
+                    f"shipped config, {_SHIPPED}, is missing: reinstall it)",
                     "none of them",
                 )
             ]

@@ -33,6 +33,7 @@ __all__ = [
     "REFERENCE_MEASURES",
     "Reference",
     "Trial",
+    "check_trial",
     "default_references",
     "evaluate",
     "parse_reference",
@@ -380,13 +381,25 @@ def _mean_by(weights: Sequence[int]) -> Callable[[list[float]], float]:
     return lambda xs: sum(x * w for x, w in zip(xs, weights, strict=True)) / sum(weights)
 
 
-def _check_span(cfg: Config, ref: Reference) -> None:
-    lo, hi = ref.span_mm()
-    if lo < 0.0 or hi > cfg.rig.stroke_mm:
+def check_trial(base: Config, trial: Trial) -> Config:
+    """The trial's config (:func:`trial_config`), after checking that it can run: raises
+    ConfigError for a value the config refuses, ValueError for an unknown controller or a
+    reference outside the stroke."""
+    from rigd.controllers import CONTROLLER_NAMES
+
+    if trial.controller not in CONTROLLER_NAMES:
         raise ValueError(
-            f"reference {ref.spec} spans {lo:g}..{hi:g} mm, outside the stroke "
-            f"[0, {cfg.rig.stroke_mm:g}] mm (rig.stroke_mm)"
+            f"unknown controller {trial.controller!r}: one of {', '.join(CONTROLLER_NAMES)}"
         )
+    cfg = trial_config(base, trial)
+    for ref in trial.references:
+        lo, hi = ref.span_mm()
+        if lo < 0.0 or hi > cfg.rig.stroke_mm:
+            raise ValueError(
+                f"reference {ref.spec} spans {lo:g}..{hi:g} mm, outside the stroke "
+                f"[0, {cfg.rig.stroke_mm:g}] mm (rig.stroke_mm)"
+            )
+    return cfg
 
 
 def _checks(cfg: Config, controller: str, gains_for: str) -> dict[str, Any]:
@@ -421,7 +434,7 @@ def evaluate(
     diverges is a row with ``fault`` set, not an exception. ``checks``: add the stability
     checks' verdicts (``checks.*`` columns)."""
     base = config_source if isinstance(config_source, Config) else load_config(config_source)
-    cfg = trial_config(base, trial)
+    cfg = check_trial(base, trial)
     kind = trial.plant_kind
     gains = cfg.controllers_for(kind)
     row: dict[str, Any] = {
@@ -438,7 +451,6 @@ def evaluate(
     per: list[dict[str, Any]] = []
     faults: list[str] = []
     for i, ref in enumerate(trial.references):
-        _check_span(cfg, ref)
         sensors = dataclasses.replace(cfg.sim.sensors, seed=trial.seed + i)
         run_cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
         try:

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterable
-from typing import Any, TypeVar
+from typing import TypeVar
 
 __all__ = ["SCHEDULER_ENV", "describe_executor", "map_trials"]
 

@@ -19,6 +19,7 @@ R = TypeVar("R")
 # Dask's own variable for the scheduler's address: set, it sends every map to that cluster.
 SCHEDULER_ENV = "DASK_SCHEDULER_ADDRESS"
 
+
 def _missing(what: str, exc: ImportError) -> ImportError:
     return ImportError(
         f"{what} needs the study extra: pip install 'rigd[study]' (or -e '.[study]'): {exc}"

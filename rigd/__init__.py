@@ -1,3 +1,39 @@
-"""rigd: real-time controller daemon for a servo-pneumatic positioning rig."""
+"""rigd: real-time controller daemon for a servo-pneumatic positioning rig.
+
+``rigd.simulate`` and ``rigd.sweep`` (docs/studies.md) are loaded on first use: the daemon's
+processes and the client verbs import this package and must not pay for numpy, yaml or the
+study code.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
 
 __version__ = "0.1.0"
+
+# Name -> the module that defines it, imported when the name is first asked for.
+_LAZY = {
+    "simulate": "rigd.api",
+    "sweep": "rigd.api",
+    "Simulation": "rigd.api",
+    "SweepResult": "rigd.sweeps",
+    "Trial": "rigd.trials",
+    "Reference": "rigd.trials",
+    "evaluate": "rigd.trials",
+}
+
+__all__ = ["__version__", *_LAZY]
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'rigd' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted([*globals(), *_LAZY])

@@ -138,6 +138,11 @@ def recording_place(
     return RecordingPlace(None, source, f"recording is off: {why}", True, off_reason=why)
 
 
+def config_text(path: Path | tuple[Path, ...]) -> str:
+    """The config's path, or its layers joined with " + " (status, logs)."""
+    return str(path) if isinstance(path, Path) else " + ".join(str(p) for p in path)
+
+
 class StartError(Exception):
     """The daemon cannot start (no driver, socket in use); the message is one line."""
 
@@ -149,7 +154,7 @@ class StartError(Exception):
 class RunOptions:
     """What ``rigd run`` was asked for."""
 
-    config_path: Path
+    config_path: Path | tuple[Path, ...]  # several: laid one over the other (rigd.config)
     sim: bool = False
     socket_path: Path | None = None
     controller: str | None = None
@@ -269,7 +274,7 @@ class Daemon:
             "pid": os.getpid(),
             "backend": f"sim:{self.plant_kind}" if opts.sim else "hardware",
             "time_scale": opts.time_scale,
-            "config": str(opts.config_path),
+            "config": config_text(opts.config_path),
             "socket": str(self.socket_path),
             "state_dir": None,
         }

@@ -38,6 +38,7 @@ __all__ = [
     "evaluate",
     "parse_reference",
     "plant_key",
+    "run_trial",
     "simulate_profile",
     "trial_config",
 ]
@@ -433,6 +434,13 @@ def evaluate(
     outside the stroke or a plant that does not suit the loop rate; a run that faults or
     diverges is a row with ``fault`` set, not an exception. ``checks``: add the stability
     checks' verdicts (``checks.*`` columns)."""
+    return run_trial(config_source, trial, checks=checks)[0]
+
+
+def run_trial(
+    config_source: Config | ConfigSource, trial: Trial, *, checks: bool = False
+) -> tuple[dict[str, Any], list[Trace | None]]:
+    """:func:`evaluate`, with the trace of each reference too (None: it diverged)."""
     base = config_source if isinstance(config_source, Config) else load_config(config_source)
     cfg = check_trial(base, trial)
     kind = trial.plant_kind
@@ -450,6 +458,7 @@ def evaluate(
     limits = cfg.rig.following_error.for_plant(kind)
     per: list[dict[str, Any]] = []
     faults: list[str] = []
+    traces: list[Trace | None] = []
     for i, ref in enumerate(trial.references):
         sensors = dataclasses.replace(cfg.sim.sensors, seed=trial.seed + i)
         run_cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
@@ -459,8 +468,10 @@ def evaluate(
             )
             m = _measure(ref, trace, valve.min_v, valve.max_v, limits)
             fault = trace.meta.get("fault")
+            traces.append(trace)
         except FloatingPointError as exc:
             m, fault = {}, f"diverged: {exc}"
+            traces.append(None)
         m["fault"] = fault
         if fault:
             faults.append(f"ref{i}: {fault}")
@@ -485,4 +496,4 @@ def evaluate(
     )
     if checks:
         row.update(_checks(cfg, trial.controller, kind))
-    return row
+    return row, traces

@@ -4,11 +4,14 @@ effect, bad ones get the same file/key/expected/found errors as a file's, naming
 from __future__ import annotations
 
 import pickle
+import tomllib
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
 import rigd.config
+from rigd.cli import app
 from rigd.config import Config, ConfigError, config_with, load_config
 from tests.conftest import CONFIG_DIR
 
@@ -153,7 +156,38 @@ def test_config_with_a_loaded_config_keeps_its_values_and_pickles(cfg: Config) -
     ]
 
 
-def test_the_shipped_config_is_found_beside_the_package() -> None:
+def test_the_shipped_config_is_package_data() -> None:
+    # rigd/shipped_config is the repository's config/ (a link), and pyproject ships its files
+    # with the package, so a wheel install has the defaults (docs/studies.md).
     shipped = rigd.config._SHIPPED
-    assert (shipped / "controllers.yaml").is_file()
+    assert shipped.parent == Path(rigd.config.__file__).resolve().parent
+    assert shipped.resolve() == CONFIG_DIR.resolve()
     assert load_config(shipped) == load_config(CONFIG_DIR)
+    pyproject = tomllib.loads((CONFIG_DIR.parent / "pyproject.toml").read_text())
+    globs = pyproject["tool"]["setuptools"]["package-data"]["rigd"]
+    packaged = {p.name for g in globs for p in shipped.parent.glob(g)}
+    assert {p.name for p in CONFIG_DIR.glob("*.yaml")} <= packaged
+
+
+def test_the_verbs_take_repeated_config_and_a_lone_overlay(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("RIGD_CONFIG", str(CONFIG_DIR))
+    tuned = tmp_path / "tuned.yaml"
+    tuned.write_text("controllers:\n  pid: {kp: 12.5}\n")
+    runner = CliRunner()
+    args = ["simulate", "--controller", "pid", "--duration", "0.2"]
+    for config in (["--config", str(tuned)], ["-c", str(CONFIG_DIR), "-c", str(tuned)]):
+        result = runner.invoke(app, [*args, *config])
+        assert result.exit_code == 0, result.output
+        assert "PID gains: kp 12.5, ki 0.1925, kd 0.35 (from controllers)" in result.output
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("friction:\n  fs_n: -1\n")
+    result = runner.invoke(
+        app, ["check", "config", str(CONFIG_DIR), "-c", str(tuned), "-c", str(bad)]
+    )
+    assert result.exit_code == 2
+    assert f"{CONFIG_DIR} + {tuned} + {bad}: 1 error" in result.output
+    assert f"{bad}: friction.fs_n: expected a number >= 0.0 (N), found -1" in result.output
+    result = runner.invoke(app, ["check", "config", "-c", str(tuned)])
+    assert result.exit_code == 0 and f"{tuned}: ok" in result.output

@@ -4,10 +4,16 @@ LocalCluster gives identical tables."""
 
 from __future__ import annotations
 
+import csv
 import pickle
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
+from rigd.cli import app
 from rigd.config import Config, ConfigError
 from rigd.parallel import map_trials
 from rigd.sweeps import (
@@ -18,6 +24,7 @@ from rigd.sweeps import (
     run_sweep,
 )
 from rigd.trials import parse_reference
+from tests.conftest import CONFIG_DIR
 
 SHORT = (parse_reference("step:0:40:1.5"), parse_reference("step:100:-20:1"))
 
@@ -144,3 +151,124 @@ def test_the_same_sweep_serially_on_loky_and_on_a_dask_cluster_gives_the_same_ta
     assert dask.executor.startswith("dask cluster at tcp://")
     assert dask.rows == serial.rows
     assert done[-1] == len(trials)
+
+
+def test_rigd_sweep_writes_one_row_per_trial(tmp_path: Path) -> None:
+    out = tmp_path / "t.csv"
+    result = CliRunner().invoke(
+        app,
+        [
+            "sweep",
+            "--grid",
+            "controllers.pid.kp=40,60",
+            "--perturb",
+            "friction.fs_n=uniform:30:40",
+            "--sample",
+            "2",
+            "--seed",
+            "3",
+            "--controller",
+            "pid",
+            "--ref",
+            "step:0:40:1",
+            "--workers",
+            "1",
+            "--out",
+            str(out),
+            "--config",
+            str(CONFIG_DIR),
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    assert "4 trial(s) on serial (this process)" in result.output
+    assert f"table: {out} (4 rows x " in result.output
+    assert "best pid on pneumatic: trial " in result.output
+    with out.open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["controllers.pid.kp"] for r in rows] == ["40", "40", "60", "60"]
+    assert [r["seed"] for r in rows] == ["3", "4", "3", "4"]
+    assert all(30.0 <= float(r["friction.fs_n"]) <= 40.0 for r in rows)
+    assert all(float(r["iae_mm_s"]) > 0.0 and r["fault"] == "" for r in rows)
+    assert rows[0]["references"] == "step:0:40:1"
+
+
+def test_rigd_sweep_writes_parquet(tmp_path: Path, cfg: Config) -> None:
+    pq = pytest.importorskip("pyarrow.parquet")
+    out = tmp_path / "t.parquet"
+    args = ["sweep", "--controller", "tnpid", "--grid", "controllers.tnpid.f=1.5,1.8"]
+    args += ["--ref", "step:0:30:1", "--plant", "identified", "--workers", "1", "--checks"]
+    result = CliRunner().invoke(app, [*args, "--out", str(out), "--config", str(CONFIG_DIR)])
+    assert result.exit_code == 0, result.output
+    table = pq.read_table(out).to_pylist()
+    want = run_sweep(
+        cfg,
+        build_trials(
+            controllers=["tnpid"],
+            plants=["identified"],
+            grid={"controllers.tnpid.f": [1.5, 1.8]},
+            references=(parse_reference("step:0:30:1"),),
+        ),
+        workers=1,
+        checks=True,
+    )
+    assert table == want.rows
+    assert table[0]["checks.pass"] is True
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--grid", "controllers.pid.kp"], "expected KEY=V1,V2"),
+        (["--grid", "controllers.pid.kp=uniform:1:2"], "needs --sample N"),
+        (["--ref", "step:0:100"], "expected step:START:SIZE:DURATION"),
+        (["--ref", "step:300:100:1"], "outside the stroke"),
+        (["--controller", "pidd"], "unknown controller"),
+        (["--grid", "controllers.pid.kp=10,-5"], "override: controllers.by_plant.pneumatic.pid.kp"),
+        (["--list", "/nonexistent/sets.yaml"], "No such file"),
+    ],
+)
+def test_rigd_sweep_refuses_bad_input_before_it_runs(
+    tmp_path: Path, args: list[str], message: str
+) -> None:
+    out = tmp_path / "t.csv"
+    result = CliRunner().invoke(
+        app, ["sweep", *args, "--out", str(out), "--workers", "1", "--config", str(CONFIG_DIR)]
+    )
+    assert result.exit_code == 2, result.output
+    assert message in result.output
+    assert not out.exists()
+
+
+def test_the_python_api_is_lazy_and_gives_dataframes(tmp_path: Path) -> None:
+    pytest.importorskip("pandas")
+    code = (
+        "import sys, rigd; "
+        "print(sorted(m for m in ('numpy', 'yaml', 'rigd.api') if m in sys.modules))"
+    )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert done.stdout.strip() == "[]"
+    import rigd
+
+    sim = rigd.simulate("pid", ["step:0:40:1", "sine:150:10:1:1"], config=CONFIG_DIR)
+    frame = sim.to_dataframe()
+    assert len(frame) == 2 * 1001 and set(frame["ref"]) == {0, 1}
+    assert sim.row["iae_mm_s"] == pytest.approx(sim.row["ref0.iae_mm_s"] + sim.row["ref1.iae_mm_s"])
+    sets = tmp_path / "sets.yaml"
+    sets.write_text(
+        "- {controllers.pid.kp: 40.0}\n- {controllers.pid.kp: 60.0, controllers.pid.kd: 4.0}\n"
+    )
+    from rigd.sweeps import read_sets
+
+    result = rigd.sweep(
+        "pid",
+        sets=read_sets(sets),
+        perturb={"sim.pneumatic.supply_kpa": "500,600"},
+        references="step:0:40:1",
+        workers=1,
+        config=CONFIG_DIR,
+    )
+    df = result.to_dataframe()
+    assert list(df["controllers.pid.kp"]) == [40.0, 40.0, 60.0, 60.0]
+    assert list(df["sim.pneumatic.supply_kpa"]) == [500, 600, 500, 600]
+    assert df["controllers.pid.kd"].isna().tolist() == [True, True, False, False]
+    assert list(df.columns) == result.columns

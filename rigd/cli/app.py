@@ -7,7 +7,7 @@ import inspect
 import math
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Literal, NoReturn
 
@@ -56,11 +56,13 @@ check_app = typer.Typer(help="Validate the config and the controllers.", no_args
 app.add_typer(check_app, name="check")
 
 ConfigOption = Annotated[
-    Path | None,
+    list[Path] | None,
     typer.Option(
         "--config",
         "-c",
-        help="Config directory or file (default: $RIGD_CONFIG, /etc/rigd, the shipped config/).",
+        help="Config directory or file (default: $RIGD_CONFIG, /etc/rigd, the shipped config/). "
+        "Repeat to lay files over it, later ones key by key; a lone file without every section "
+        "(a tuned overlay) is laid over the default.",
         show_default=False,
     ),
 ]
@@ -124,14 +126,14 @@ def exit_config_errors(exc: ConfigError, heading: str) -> NoReturn:
     raise typer.Exit(EXIT_USAGE) from None
 
 
-def load_or_exit(path: Path | None, *, for_rig: bool = False) -> Config:
+def load_or_exit(path: Path | Sequence[Path] | None, *, for_rig: bool = False) -> Config:
     """Load the config; on errors print every one (file, key, expected, found) and exit 2.
     ``for_rig``: it will drive the real rig, so every key describing the hardware must be given
     (:func:`rigd.config.missing_hardware_keys`)."""
     from rigd.config import ConfigError, load_config
 
     try:
-        return load_config(path, for_rig=for_rig)
+        return load_config(path or None, for_rig=for_rig)
     except ConfigError as exc:
         n = len(exc.issues)
         exit_config_errors(exc, f"rigd: config has {n} error{'s' if n != 1 else ''}:")

@@ -22,7 +22,13 @@ def check_config(
         Path | None, typer.Argument(help="Config directory or file.", show_default=False)
     ] = None,
     config: Annotated[
-        Path | None, typer.Option("--config", "-c", help="Same as PATH.", show_default=False)
+        list[Path] | None,
+        typer.Option(
+            "--config",
+            "-c",
+            help="Same as PATH; repeat to lay files over it (later ones win, key by key).",
+            show_default=False,
+        ),
     ] = None,
     target: Annotated[
         Literal["sim", "rig"],
@@ -51,10 +57,11 @@ def check_config(
     """Validate the config: every error with its file, key, expected and found value."""
     from rigd.config import ConfigError, default_config_path, load_config
 
-    where = path or config or default_config_path()
+    paths = [*([path] if path is not None else []), *(config or [])] or [default_config_path()]
+    where = " + ".join(str(p) for p in paths)
     rig = target == "rig"
     try:
-        cfg = load_config(where, for_rig=rig)
+        cfg = load_config(paths, for_rig=rig)
     except ConfigError as exc:
         if as_json:
             issues = [dataclasses.asdict(i) for i in exc.issues]
@@ -63,7 +70,7 @@ def check_config(
             raise typer.Exit(EXIT_USAGE) from None
         if show_defaults and rig:  # the defaults are what the rig check refused: list them too
             with contextlib.suppress(ConfigError):
-                _print_defaults(load_config(where))
+                _print_defaults(load_config(paths))
         n = len(exc.issues)
         heading = f"{where}: {n} error{'s' if n != 1 else ''}"
         exit_config_errors(exc, heading + (" (checked for the real rig)" if rig else ""))

@@ -115,7 +115,7 @@ def run(
         fail(f"--time-scale must be > 0, got {time_scale:g}", EXIT_USAGE)
     if time_scale != 1.0 and not sim:
         fail("--time-scale is for the simulated rig only (add --sim)", EXIT_USAGE)
-    path = config or default_config_path()
+    path = tuple(config) if config else (default_config_path(),)
     # Every config error, exit 2, before anything starts; on the rig, every hardware key given.
     cfg = load_or_exit(path, for_rig=not sim)
     # The gains this run uses, checked on the identified model, before anything starts.

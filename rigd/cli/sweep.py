@@ -1,0 +1,201 @@
+"""``rigd sweep``: a grid, a list or a Monte-Carlo sample of trials into one table."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+from rigd.cli.app import (
+    EXIT_USAGE,
+    ConfigOption,
+    app,
+    complete_from,
+    exit_config_errors,
+    fail,
+    load_or_exit,
+)
+from rigd.cli.simulate import parse_controllers
+from rigd.controllers import CONTROLLER_NAMES
+
+if TYPE_CHECKING:
+    from rigd.sweeps import SweepResult
+
+
+@app.command()
+def sweep(
+    grid: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--grid",
+            help="KEY=V1,V2,... a grid axis of a dotted config key (controllers.pid.kp=10,20,40; "
+            "linspace:A:B:N, logspace:A:B:N), or KEY=uniform:A:B | normal:MEAN:STD | "
+            "loguniform:A:B drawn --sample times. Repeatable: the grid is the product.",
+        ),
+    ] = None,
+    perturb: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--perturb",
+            help="KEY=SPEC as --grid, a plant perturbation (sim.pneumatic.moving_mass_kg, "
+            "sim.pneumatic.supply_kpa, friction.fs_n, sim.pneumatic.overlap, "
+            "sim.sensors.position_noise_v, ...). Repeatable.",
+        ),
+    ] = None,
+    sets: Annotated[
+        Path | None,
+        typer.Option(
+            "--list",
+            help="Parameter sets from a file: YAML (a list of mappings of dotted keys) or CSV "
+            "(a header of dotted keys); each set is combined with the grid.",
+        ),
+    ] = None,
+    sample: Annotated[
+        int | None,
+        typer.Option("--sample", help="Monte-Carlo draws of the distribution keys.", min=1),
+    ] = None,
+    seed: Annotated[
+        int,
+        typer.Option("--seed", help="Seeds the draws; draw i's sensor noise is seed + i.", min=0),
+    ] = 0,
+    controller: Annotated[
+        str,
+        typer.Option(
+            "--controller",
+            help="Controller name, comma list, or all.",
+            autocompletion=complete_from(*CONTROLLER_NAMES, lists=True),
+        ),
+    ] = "all",
+    plant: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--plant",
+            help="identified, pneumatic (default), or a plant file from 'rigd identify plant "
+            "--out' (run on the identified plant). Repeatable.",
+        ),
+    ] = None,
+    ref: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--ref",
+            help="A reference: step:START:SIZE:DURATION or sine:CENTRE:AMPLITUDE:FREQ_HZ:DURATION "
+            "(mm, Hz, s). Repeatable (default: docs/studies.md's four steps).",
+        ),
+    ] = None,
+    rate: Annotated[
+        float | None, typer.Option("--rate", help="Loop rate in Hz (default: the rig config).")
+    ] = None,
+    checks: Annotated[
+        bool,
+        typer.Option(
+            "--checks", help="Add the stability checks' verdicts (checks.* columns) to each row."
+        ),
+    ] = False,
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers", help="Local worker processes (default: every core; 1: this process)."
+        ),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler",
+            help="A Dask scheduler's address (tcp://host:8786); default $DASK_SCHEDULER_ADDRESS.",
+        ),
+    ] = None,
+    out: Annotated[
+        Path,
+        typer.Option(
+            "--out", help="The table: Parquet, or CSV for a .csv name or without pyarrow."
+        ),
+    ] = Path("sweep.parquet"),
+    config: ConfigOption = None,
+) -> None:
+    """Evaluate many trials on the simulated rig into one table, a row per trial.
+
+    Each trial runs a controller with some config keys set (the grid, the list, the sample) on a
+    plant with some perturbed, over the references, and its row holds the keys, the seed, and
+    every measure: per reference (ref0.iae_mm_s, ...) and over all of them (iae_mm_s, itae_mm_s2,
+    overshoot_pct, settling_time_s, sse_mm, valve_saturation, max_abs_error_mm,
+    following_margin_mm, fault). Trials run on every local core by default, or on a Dask cluster
+    (--scheduler); the table is the same either way. docs/studies.md has worked examples.
+    """
+    from rigd.config import ConfigError
+    from rigd.sweeps import build_trials, parse_assignment, read_sets, run_sweep
+    from rigd.trials import parse_reference
+
+    cfg = load_or_exit(config)
+    names = parse_controllers(controller)
+    try:
+        grid_specs = dict(parse_assignment(g) for g in grid or [])
+        pert_specs = dict(parse_assignment(p) for p in perturb or [])
+        refs = [parse_reference(r) for r in ref or []]
+        listed = read_sets(sets) if sets is not None else None
+        trials = build_trials(
+            controllers=names,
+            plants=plant or ["pneumatic"],
+            grid=grid_specs,
+            perturb=pert_specs,
+            sets=listed,
+            sample=sample,
+            seed=seed,
+            references=refs or None,
+            rate_hz=rate,
+        )
+    except (ValueError, OSError) as exc:
+        fail(str(exc), EXIT_USAGE)
+    if not trials:
+        fail("no trials: an empty --list", EXIT_USAGE)
+    t0 = time.perf_counter()
+    try:
+        result = run_sweep(cfg, trials, workers=workers, scheduler=scheduler, checks=checks)
+    except ConfigError as exc:
+        n = len(exc.issues)
+        exit_config_errors(exc, f"rigd: the sweep's values give {n} config error(s):")
+    except ValueError as exc:
+        fail(str(exc), EXIT_USAGE)
+    except ImportError as exc:
+        fail(f"{exc} (or run serially: --workers 1)", EXIT_USAGE)
+    try:
+        written = result.write(out)
+    except OSError as exc:
+        fail(f"--out {out}: {exc}", EXIT_USAGE)
+    typer.echo(
+        f"{len(trials)} trial(s) on {result.executor} in {time.perf_counter() - t0:.1f} s; "
+        f"table: {written} ({len(result.rows)} rows x {len(result.columns)} columns)"
+    )
+    typer.echo(summary(result))
+
+
+def _num(v: Any, digits: int = 2) -> str:
+    return "-" if v is None else f"{v:.{digits}f}"
+
+
+def summary(result: SweepResult) -> str:
+    """The lowest-IAE trial of each controller and plant, with its keys and main measures."""
+    best: dict[tuple[str, str], dict[str, Any]] = {}
+    faults = 0
+    for row in result.rows:
+        faults += row["fault"] is not None
+        key = (row["controller"], row["plant"])
+        iae = row["iae_mm_s"]
+        if iae is not None and row["fault"] is None:
+            old = best.get(key)
+            if old is None or iae < old["iae_mm_s"]:
+                best[key] = row
+    lines = [f"trials with a fault: {faults}" if faults else "no trial faulted"]
+    for (name, plant), row in best.items():
+        trial = result.trials[row["trial"]]
+        keys = {**trial.params, **trial.perturb}
+        shown = ", ".join(
+            f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in keys.items()
+        )
+        lines.append(
+            f"best {name} on {plant}: trial {row['trial']}, IAE {_num(row['iae_mm_s'])} mm·s, "
+            f"%OS {_num(row['overshoot_pct'])}, T_S {_num(row['settling_time_s'], 3)} s"
+            + (f" ({shown})" if shown else "")
+        )
+    return "\n".join(lines)

@@ -395,9 +395,11 @@ def _validate(
     given: Mapping[str, str],
     for_rig: bool,
     keep_defaults: Sequence[ConfigDefault] = (),
+    base: Config | None = None,
 ) -> Config:
     """Build and check every section of the raw tree ``sections``; an issue about a key a layer
-    over the base gave (``given``: key -> file) names that layer's file."""
+    over the base gave (``given``: key -> file) names that layer's file. ``base``: a Config
+    whose sections stand for those ``sections`` does not hold (they are not built again)."""
     issues = list(issues)
     hints = {f.name: f for f in dataclasses.fields(Config)}
     section_types = get_type_hints(Config)
@@ -417,6 +419,9 @@ def _validate(
             )
     for name in _SECTIONS:
         f = hints[name]
+        if name not in sections and base is not None:
+            values[name] = getattr(base, name)
+            continue
         if name not in sections:
             if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                 issues.append(
@@ -489,13 +494,19 @@ def config_with(
         return load_config(source, overrides=overrides, where=where)
     if not overrides:
         return source
-    tree, given, issues = apply_overrides(config_tree(source), overrides, where)
+    # Only the sections an override touches are built again (a trial sets a few keys, and
+    # building the whole config would cost more than a short trial).
+    touched = {str(k).split(".", 1)[0] for k in overrides}
+    tree = {n: config_tree(getattr(source, n)) for n in _SECTIONS if n in touched}
+    tree, given, issues = apply_overrides(tree, overrides, where)
     h = hashlib.sha256(source.digest.encode())
     h.update(b"\0" + repr(sorted((str(k), repr(v)) for k, v in overrides.items())).encode())
     files = list(source.sources.values())
     root = Path(files[0]).parent if files else Path(".")
     kept = [d for d in source.defaults if _given_by(d.key, given) is None]
-    return _validate(tree, source.sources, root, h.hexdigest(), issues, given, False, kept)
+    return _validate(
+        tree, source.sources, root, h.hexdigest(), issues, given, False, kept, base=source
+    )
 
 
 def missing_hardware_keys(cfg: Config) -> list[ConfigIssue]:

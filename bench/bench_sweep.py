@@ -1,7 +1,7 @@
 """Issue 13 (sweeps): where a sweep's trials run, and what it costs.
 
-1. A fixed sweep (the four controllers x two PID gains x two moving masses on the pneumatic
-   plant, over docs/studies.md's four default steps) serially and on 2 local loky workers,
+1. A fixed sweep (the four controllers x three PID gains x three moving masses on the pneumatic
+   plant, over docs/studies.md's four default steps; --quick: two gains, one mass) serially and on 2 local loky workers,
    interleaved rounds in one process; the first loky round is shown apart (it starts the
    workers and loads the compiled kernel in each).
 2. The same sweep on a 2-worker Dask ``LocalCluster`` (processes, one thread each).
@@ -30,8 +30,8 @@ def fixed_sweep(quick: bool) -> list[Trial]:
     return build_trials(
         controllers=list(CONTROLLER_NAMES),
         plants=["pneumatic"],
-        grid={"controllers.pid.kp": [40.0, 60.0]},
-        perturb={"sim.pneumatic.moving_mass_kg": [2.0, 3.0] if not quick else [2.0]},
+        grid={"controllers.pid.kp": [40.0, 60.0] if quick else [40.0, 60.0, 80.0]},
+        perturb={"sim.pneumatic.moving_mass_kg": [2.0] if quick else [1.5, 2.0, 3.0]},
         references=default_references(),
     )
 

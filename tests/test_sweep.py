@@ -15,7 +15,7 @@ from typer.testing import CliRunner
 
 from rigd.cli import app
 from rigd.config import Config, ConfigError
-from rigd.parallel import map_trials
+from rigd.parallel import describe_executor, map_trials
 from rigd.sweeps import (
     Distribution,
     build_trials,
@@ -113,6 +113,17 @@ def test_a_bad_value_anywhere_in_the_sweep_is_refused_before_any_runs(cfg: Confi
         "override: controllers.by_plant.pneumatic.pid.kp: expected a number >= 0.0 (V/V), "
         "found -2.0",
     ]
+
+
+def test_the_scheduler_comes_from_the_argument_or_dasks_variable(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.delenv("DASK_SCHEDULER_ADDRESS", raising=False)
+    assert describe_executor(workers=1) == "serial (this process)"
+    assert describe_executor(workers=3) == "3 local worker process(es) (joblib/loky)"
+    monkeypatch.setenv("DASK_SCHEDULER_ADDRESS", "tcp://10.0.0.5:8786")
+    assert describe_executor(workers=1) == "dask cluster at tcp://10.0.0.5:8786"
+    assert describe_executor(scheduler="tcp://h:1") == "dask cluster at tcp://h:1"
 
 
 def test_map_trials_keeps_the_order_and_reports_progress() -> None:

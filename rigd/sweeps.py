@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from rigd.config import Config, ConfigSource, load_config
-from rigd.trials import Reference, Trial, default_references, evaluate
+from rigd.trials import Reference, Trial, default_references, evaluate, plant_config
 
 if TYPE_CHECKING:
     import pandas
@@ -29,6 +29,7 @@ __all__ = [
     "check_trials",
     "parse_assignment",
     "parse_spec",
+    "plant_bases",
     "read_sets",
     "run_sweep",
     "write_table",
@@ -226,10 +227,12 @@ def build_trials(
     return trials
 
 
-def _row(cfg: Config, checks: bool, indexed: tuple[int, Trial]) -> dict[str, Any]:
-    """One trial's row with its index first (module level: it is sent to worker processes)."""
+def _row(bases: Mapping[str, Config], checks: bool, indexed: tuple[int, Trial]) -> dict[str, Any]:
+    """One trial's row with its index first (module level: it is sent to worker processes).
+    ``bases``: the config of each plant, plant files already read (a worker on another
+    machine has none of the files)."""
     i, trial = indexed
-    return {"trial": i, **evaluate(cfg, trial, checks=checks)}
+    return {"trial": i, **evaluate(bases[trial.plant], trial, checks=checks, plant_loaded=True)}
 
 
 @dataclass
@@ -302,16 +305,23 @@ def write_table(
     return path
 
 
-def check_trials(cfg: Config, trials: Sequence[Trial]) -> None:
+def plant_bases(cfg: Config, trials: Sequence[Trial]) -> dict[str, Config]:
+    """The config of each plant of ``trials`` (:func:`rigd.trials.plant_config`)."""
+    return {p: plant_config(cfg, p) for p in dict.fromkeys(t.plant for t in trials)}
+
+
+def check_trials(cfg: Config, trials: Sequence[Trial]) -> dict[str, Config]:
     """Raise one ConfigError with every distinct issue of every trial's config (or the first
-    ValueError: an unknown controller, a reference outside the stroke)."""
+    ValueError: an unknown controller, a reference outside the stroke); else return
+    :func:`plant_bases`."""
     from rigd.config import ConfigError
     from rigd.trials import check_trial
 
+    bases = plant_bases(cfg, trials)
     issues: dict[Any, None] = {}
     for i, trial in enumerate(trials):
         try:
-            check_trial(cfg, trial)
+            check_trial(bases[trial.plant], trial, plant_loaded=True)
         except ConfigError as exc:
             for issue in exc.issues:
                 issues.setdefault(issue, None)
@@ -319,6 +329,7 @@ def check_trials(cfg: Config, trials: Sequence[Trial]) -> None:
             raise ValueError(f"trial {i}: {exc}") from None
     if issues:
         raise ConfigError(list(issues))
+    return bases
 
 
 def run_sweep(
@@ -336,9 +347,9 @@ def run_sweep(
     from rigd.parallel import describe_executor, map_trials
 
     cfg = config_source if isinstance(config_source, Config) else load_config(config_source)
-    check_trials(cfg, trials)
+    bases = check_trials(cfg, trials)
     t0 = time.perf_counter()
-    fn = functools.partial(_row, cfg, checks)
+    fn = functools.partial(_row, bases, checks)
     indexed = list(enumerate(trials))
     rows = map_trials(fn, indexed, workers=workers, scheduler=scheduler, progress=progress)
     return SweepResult(

@@ -37,6 +37,7 @@ __all__ = [
     "default_references",
     "evaluate",
     "parse_reference",
+    "plant_config",
     "plant_key",
     "run_trial",
     "simulate_profile",
@@ -238,11 +239,19 @@ def _plant_file_sim(path: str) -> dict[str, Any]:
     return dict(data["sim"])
 
 
-def trial_config(base: Config, trial: Trial) -> Config:
-    """``base`` with the trial's plant file, parameters and perturbations applied."""
-    cfg = base
-    if trial.plant not in ("identified", "pneumatic"):
-        cfg = config_with(cfg, {"sim": _plant_file_sim(trial.plant)}, where=trial.plant)
+def plant_config(base: Config, plant: str) -> Config:
+    """``base`` with the ``sim`` section of the plant file ``plant`` laid over it (errors name
+    the file); ``base`` itself for ``identified`` and ``pneumatic``."""
+    if plant in ("identified", "pneumatic"):
+        return base
+    return config_with(base, {"sim": _plant_file_sim(plant)}, where=plant)
+
+
+def trial_config(base: Config, trial: Trial, *, plant_loaded: bool = False) -> Config:
+    """``base`` with the trial's plant file, parameters and perturbations applied.
+    ``plant_loaded``: ``base`` is already :func:`plant_config` of the trial's plant (a worker
+    on another machine need not have the plant file)."""
+    cfg = base if plant_loaded else plant_config(base, trial.plant)
     kind = trial.plant_kind
     overrides = {plant_key(cfg, kind, k): v for k, v in trial.params.items()}
     overrides.update({plant_key(cfg, kind, k): v for k, v in trial.perturb.items()})
@@ -382,7 +391,7 @@ def _mean_by(weights: Sequence[int]) -> Callable[[list[float]], float]:
     return lambda xs: sum(x * w for x, w in zip(xs, weights, strict=True)) / sum(weights)
 
 
-def check_trial(base: Config, trial: Trial) -> Config:
+def check_trial(base: Config, trial: Trial, *, plant_loaded: bool = False) -> Config:
     """The trial's config (:func:`trial_config`), after checking that it can run: raises
     ConfigError for a value the config refuses, ValueError for an unknown controller or a
     reference outside the stroke."""
@@ -392,7 +401,7 @@ def check_trial(base: Config, trial: Trial) -> Config:
         raise ValueError(
             f"unknown controller {trial.controller!r}: one of {', '.join(CONTROLLER_NAMES)}"
         )
-    cfg = trial_config(base, trial)
+    cfg = trial_config(base, trial, plant_loaded=plant_loaded)
     for ref in trial.references:
         lo, hi = ref.span_mm()
         if lo < 0.0 or hi > cfg.rig.stroke_mm:
@@ -425,7 +434,11 @@ def _checks(cfg: Config, controller: str, gains_for: str) -> dict[str, Any]:
 
 
 def evaluate(
-    config_source: Config | ConfigSource, trial: Trial, *, checks: bool = False
+    config_source: Config | ConfigSource,
+    trial: Trial,
+    *,
+    checks: bool = False,
+    plant_loaded: bool = False,
 ) -> dict[str, Any]:
     """Run ``trial`` and measure it: one flat row (docs/studies.md lists its columns).
 
@@ -433,16 +446,21 @@ def evaluate(
     takes. Raises ConfigError for parameters the config refuses, ValueError for a reference
     outside the stroke or a plant that does not suit the loop rate; a run that faults or
     diverges is a row with ``fault`` set, not an exception. ``checks``: add the stability
-    checks' verdicts (``checks.*`` columns)."""
-    return run_trial(config_source, trial, checks=checks)[0]
+    checks' verdicts (``checks.*`` columns). ``plant_loaded``: the config already holds the
+    trial's plant file (:func:`plant_config`)."""
+    return run_trial(config_source, trial, checks=checks, plant_loaded=plant_loaded)[0]
 
 
 def run_trial(
-    config_source: Config | ConfigSource, trial: Trial, *, checks: bool = False
+    config_source: Config | ConfigSource,
+    trial: Trial,
+    *,
+    checks: bool = False,
+    plant_loaded: bool = False,
 ) -> tuple[dict[str, Any], list[Trace | None]]:
     """:func:`evaluate`, with the trace of each reference too (None: it diverged)."""
     base = config_source if isinstance(config_source, Config) else load_config(config_source)
-    cfg = check_trial(base, trial)
+    cfg = check_trial(base, trial, plant_loaded=plant_loaded)
     kind = trial.plant_kind
     gains = cfg.controllers_for(kind)
     row: dict[str, Any] = {

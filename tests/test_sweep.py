@@ -11,6 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 from typer.testing import CliRunner
 
 from rigd.cli import app
@@ -18,9 +19,11 @@ from rigd.config import Config, ConfigError
 from rigd.parallel import describe_executor, map_trials
 from rigd.sweeps import (
     Distribution,
+    _row,
     build_trials,
     parse_assignment,
     parse_spec,
+    plant_bases,
     run_sweep,
 )
 from rigd.trials import parse_reference
@@ -283,3 +286,17 @@ def test_the_python_api_is_lazy_and_gives_dataframes(tmp_path: Path) -> None:
     assert list(df["sim.pneumatic.supply_kpa"]) == [500, 600, 500, 600]
     assert df["controllers.pid.kd"].isna().tolist() == [True, True, False, False]
     assert list(df.columns) == result.columns
+
+
+def test_a_plant_file_is_read_once_here_not_by_the_workers(cfg: Config, tmp_path: Path) -> None:
+    sim = yaml.safe_load((CONFIG_DIR / "sim.yaml").read_text())["sim"]
+    sim["identified"]["c"] = [1.5 * v for v in sim["identified"]["c"]]
+    plant = tmp_path / "sim-identified.yaml"
+    plant.write_text(yaml.safe_dump({"sim": sim}))
+    trials = build_trials(controllers=["pid"], plants=[str(plant), "identified"], references=SHORT)
+    result = run_sweep(cfg, trials, workers=1)
+    assert [r["plant"] for r in result.rows] == [str(plant), "identified"]
+    assert result.rows[0]["iae_mm_s"] != result.rows[1]["iae_mm_s"]
+    bases = plant_bases(cfg, trials)
+    plant.unlink()  # what a worker on another machine sees
+    assert _row(bases, False, (0, trials[0])) == result.rows[0]

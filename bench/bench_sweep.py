@@ -1,9 +1,9 @@
 """Issue 13 (sweeps): where a sweep's trials run, and what it costs.
 
 1. A fixed sweep (the four controllers x three PID gains x three moving masses on the pneumatic
-   plant, over docs/studies.md's four default steps; --quick: two gains, one mass) serially and on 2 local loky workers,
-   interleaved rounds in one process; the first loky round is shown apart (it starts the
-   workers and loads the compiled kernel in each).
+   plant, over docs/studies.md's four default steps; --quick: two gains, one mass) serially and
+   on 2 local loky workers, interleaved rounds in one process; the first loky round is shown
+   apart (it starts the workers and loads the compiled kernel in each).
 2. The same sweep on a 2-worker Dask ``LocalCluster`` (processes, one thread each).
 3. Overhead per trial: near-empty trials (one 10 ms step, the simulation itself about a
    millisecond), serially, on loky and on the LocalCluster; (wall - serial wall) / trials.

@@ -255,10 +255,9 @@ def trial_config(base: Config, trial: Trial, *, plant_loaded: bool = False) -> C
     kind = trial.plant_kind
     overrides = {plant_key(cfg, kind, k): v for k, v in trial.params.items()}
     overrides.update({plant_key(cfg, kind, k): v for k, v in trial.perturb.items()})
-    cfg = config_with(cfg, overrides)
-    if trial.rate_hz is not None:
-        cfg = cfg.with_loop_rate(trial.rate_hz)
-    return cfg
+    if trial.rate_hz is not None:  # checked against rig.loop_rate_hz's bounds like the rest
+        overrides["rig.loop_rate_hz"] = trial.rate_hz
+    return config_with(cfg, overrides)
 
 
 def simulate_profile(

@@ -89,6 +89,8 @@ def test_evaluate_gives_one_flat_row_on_the_pneumatic_plant(cfg: Config) -> None
     assert row["controller"] == "tnpid+fss" and row["plant"] == "pneumatic"
     assert row["controllers.tnpid.f"] == 1.8 and row["sim.pneumatic.moving_mass_kg"] == 3.0
     assert row["seed"] == 4 and row["rate_hz"] == cfg.rig.loop_rate_hz
+    slow = evaluate(cfg, Trial("tnpid+fss", {}, "pneumatic", (STEP,), rate_hz=500.0))
+    assert slow["rate_hz"] == 500.0 and slow["ref0.ticks"] == 1501
     assert row["references"] == "step:0:50:3 sine:150:20:0.5:2"
     for key in AGGREGATE_MEASURES:
         assert key in row
@@ -150,6 +152,9 @@ def test_bad_trials_are_refused_with_the_config_error(cfg: Config) -> None:
     assert [str(i) for i in info.value.issues] == [
         "override: controllers.pid.kp: expected a number >= 0.0 (V/V), found -1.0"
     ]
+    with pytest.raises(ConfigError) as info:
+        evaluate(cfg, Trial("pid", {}, "identified", (STEP,), rate_hz=-5.0))
+    assert str(info.value.issues[0]).startswith("override: rig.loop_rate_hz: expected a number >")
     with pytest.raises(ValueError, match="outside the stroke"):
         evaluate(cfg, Trial("pid", {}, "identified", (parse_reference("step:300:50:1"),)))
 

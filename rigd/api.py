@@ -12,7 +12,14 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
 from rigd.config import Config, ConfigSource, load_config
-from rigd.sweeps import Distribution, SweepResult, build_trials, parse_spec, run_sweep
+from rigd.sweeps import (
+    Distribution,
+    SweepResult,
+    build_trials,
+    import_pandas,
+    parse_spec,
+    run_sweep,
+)
 from rigd.trials import Reference, Trial, parse_reference, run_trial
 
 if TYPE_CHECKING:
@@ -46,7 +53,7 @@ class Simulation:
 
     def to_dataframe(self) -> pandas.DataFrame:
         """Every tick of every reference (``ref`` is the reference's index), pandas."""
-        import pandas as pd
+        pd = import_pandas()
 
         frames = [
             pd.DataFrame(t.columns).assign(ref=i, controller=t.controller)

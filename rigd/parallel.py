@@ -30,14 +30,18 @@ def _address(scheduler: str | None) -> str | None:
     return scheduler or os.environ.get(SCHEDULER_ENV) or None
 
 
-def describe_executor(workers: int | None = None, scheduler: str | None = None) -> str:
-    """Where :func:`map_trials` with these arguments runs, in words (for a report's header)."""
+def describe_executor(
+    workers: int | None = None, scheduler: str | None = None, items: int | None = None
+) -> str:
+    """Where :func:`map_trials` with these arguments (and ``items`` items) runs, in words."""
     address = _address(scheduler)
     if address:
         return f"dask cluster at {address}"
-    if workers == 1:
+    if workers == 1 or (items is not None and items <= 1):
         return "serial (this process)"
     n = workers if workers and workers > 0 else os.cpu_count() or 1
+    if items is not None:
+        n = min(n, items)
     return f"{n} local worker process(es) (joblib/loky)"
 
 

@@ -252,18 +252,21 @@ class SweepResult:
 
     def to_dataframe(self) -> pandas.DataFrame:
         """The table as a pandas DataFrame (pandas is imported here, on first use)."""
-        try:
-            import pandas as pd
-        except ImportError as exc:
-            raise ImportError(
-                f"to_dataframe needs pandas: pip install 'rigd[study]': {exc}"
-            ) from None
-        return pd.DataFrame(self.rows, columns=self.columns)
+        return import_pandas().DataFrame(self.rows, columns=self.columns)
 
     def write(self, path: Path) -> Path:
         """Write the table (Parquet, or CSV for a ``.csv`` path or without pyarrow); returns
         the path written."""
         return write_table(self.rows, path, self.columns)
+
+
+def import_pandas() -> Any:
+    """pandas, or an ImportError that says which extra brings it."""
+    try:
+        import pandas
+    except ImportError as exc:
+        raise ImportError(f"a DataFrame needs pandas: pip install 'rigd[study]': {exc}") from None
+    return pandas
 
 
 def table_columns(rows: Sequence[Mapping[str, Any]]) -> list[str]:
@@ -356,6 +359,6 @@ def run_sweep(
         rows,
         list(trials),
         time.perf_counter() - t0,
-        describe_executor(workers, scheduler),
+        describe_executor(workers, scheduler, len(trials)),
         cfg.digest,
     )

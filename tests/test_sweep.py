@@ -124,6 +124,8 @@ def test_the_scheduler_comes_from_the_argument_or_dasks_variable(
     monkeypatch.delenv("DASK_SCHEDULER_ADDRESS", raising=False)
     assert describe_executor(workers=1) == "serial (this process)"
     assert describe_executor(workers=3) == "3 local worker process(es) (joblib/loky)"
+    assert describe_executor(workers=3, items=2) == "2 local worker process(es) (joblib/loky)"
+    assert describe_executor(items=1) == "serial (this process)"  # as map_trials runs it
     monkeypatch.setenv("DASK_SCHEDULER_ADDRESS", "tcp://10.0.0.5:8786")
     assert describe_executor(workers=1) == "dask cluster at tcp://10.0.0.5:8786"
     assert describe_executor(scheduler="tcp://h:1") == "dask cluster at tcp://h:1"

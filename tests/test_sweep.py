@@ -24,6 +24,7 @@ from rigd.sweeps import (
     parse_assignment,
     parse_spec,
     plant_bases,
+    read_sets,
     run_sweep,
 )
 from rigd.trials import parse_reference
@@ -273,8 +274,6 @@ def test_the_python_api_is_lazy_and_gives_dataframes(tmp_path: Path) -> None:
     sets.write_text(
         "- {controllers.pid.kp: 40.0}\n- {controllers.pid.kp: 60.0, controllers.pid.kd: 4.0}\n"
     )
-    from rigd.sweeps import read_sets
-
     result = rigd.sweep(
         "pid",
         sets=read_sets(sets),
@@ -302,3 +301,20 @@ def test_a_plant_file_is_read_once_here_not_by_the_workers(cfg: Config, tmp_path
     bases = plant_bases(cfg, trials)
     plant.unlink()  # what a worker on another machine sees
     assert _row(bases, False, (0, trials[0])) == result.rows[0]
+
+
+def test_parameter_sets_read_from_csv_and_yaml(tmp_path: Path) -> None:
+    sets = tmp_path / "sets.csv"
+    sets.write_text("controllers.pid.kp,controllers.options.anti_windup\n40,clamping\n60,\n")
+    assert read_sets(sets) == [
+        {"controllers.pid.kp": 40, "controllers.options.anti_windup": "clamping"},
+        {"controllers.pid.kp": 60},
+    ]
+    bad = tmp_path / "sets.yaml"
+    bad.write_text("controllers.pid.kp: 40\n")
+    with pytest.raises(ValueError, match="expected a YAML list of mappings"):
+        read_sets(bad)
+    empty = tmp_path / "empty.csv"
+    empty.write_text("controllers.pid.kp\n")
+    with pytest.raises(ValueError, match="one row per set"):
+        read_sets(empty)

@@ -7,6 +7,7 @@ them, so neither the daemon's processes nor the client verbs load them.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable, Iterable
 from typing import TypeVar
@@ -115,9 +116,21 @@ def _map_dask(
     # A client per map, closed after it: a cluster may go away between two maps (a
     # LocalCluster closed, a scheduler restarted), and a kept client would try to reconnect.
     with Client(address, set_as_default=False) as client:
-        # pure=False: equal items are still separate trials (their rows are wanted twice).
-        futures = client.map(fn, todo, pure=False)
+        # Consecutive items in chunks, about four per worker thread: a task costs the scheduler
+        # milliseconds, as much as a short trial, and four a thread still balance the load.
+        threads = sum(client.nthreads().values()) or 1
+        size = max(1, len(todo) // (4 * threads))
+        chunks = [todo[i : i + size] for i in range(0, len(todo), size)]
+        # pure=False: equal chunks are still separate trials (their rows are wanted twice).
+        futures = client.map(functools.partial(_run_chunk, fn), chunks, pure=False)
         if progress is not None:
-            for k, _ in enumerate(as_completed(futures, loop=client.loop), 1):
-                progress(k, len(todo))
-        return list(client.gather(futures))
+            sizes = {f.key: len(c) for f, c in zip(futures, chunks, strict=True)}
+            done = 0
+            for f in as_completed(futures, loop=client.loop):
+                done += sizes[f.key]
+                progress(done, len(todo))
+        return [r for part in client.gather(futures) for r in part]
+
+
+def _run_chunk(fn: Callable[[T], R], items: list[T]) -> list[R]:
+    return [fn(x) for x in items]

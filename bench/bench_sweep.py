@@ -1,12 +1,12 @@
 """Issue 13 (sweeps): where a sweep's trials run, and what it costs.
 
 1. A fixed sweep (the four controllers x three PID gains x three moving masses on the pneumatic
-   plant, over docs/studies.md's four default steps; --quick: two gains, one mass) serially and
-   on 2 local loky workers, interleaved rounds in one process; the first loky round is shown
-   apart (it starts the workers and loads the compiled kernel in each).
-2. The same sweep on a 2-worker Dask ``LocalCluster`` (processes, one thread each).
-3. Overhead per trial: near-empty trials (one 10 ms step, the simulation itself about a
-   millisecond), serially, on loky and on the LocalCluster; (wall - serial wall) / trials.
+   plant, over docs/studies.md's four default steps; --quick: two gains, one mass) serially, on
+   2 local loky workers and on a 2-worker Dask ``LocalCluster`` (processes, one thread each),
+   in interleaved rounds in one process; the first map of each parallel executor is shown
+   apart (it starts the loky workers and loads the compiled kernel in every worker).
+2. Overhead per trial: near-empty trials (one 10 ms step, the simulation itself about a
+   millisecond) on the same three, interleaved; (wall - serial wall) / trials.
 
 Wall time (a parallel map is about wall time), so on a shared machine the ratios move with the
 load; every row says how many rounds it is the median of. Figures only.
@@ -59,79 +59,65 @@ def overhead_per_trial_ms(wall_s: float, serial_s: float, n: int) -> float:
     return 1e3 * (wall_s - serial_s) / n
 
 
-def bench_local(cfg: Config, trials: list[Trial], rounds: int) -> tuple[str, float]:
-    first = wall(lambda: run_sweep(cfg, trials, workers=2))  # starts the loky workers
-    times: dict[str, list[float]] = {"serial": [], "2 loky workers": []}
+def interleaved(runs: dict[str, Callable[[], object]], rounds: int) -> dict[str, list[float]]:
+    """Wall time of each run, ``rounds`` times, the order turned each round (so a change of
+    the machine's load meets every executor alike)."""
+    times: dict[str, list[float]] = {label: [] for label in runs}
+    order = list(runs.items())
     for r in range(rounds):
-        order = [("serial", 1), ("2 loky workers", 2)]
-        for label, workers in order if r % 2 == 0 else order[::-1]:
-            times[label].append(wall(lambda w=workers: run_sweep(cfg, trials, workers=w)))
-    serial = median(times["serial"])
-    rows = [
-        (label, len(v), median(v), min(v), serial / median(v), len(trials) / median(v))
-        for label, v in times.items()
-    ]
-    rows.append(
-        ("2 loky workers, first round", 1, first, first, serial / first, len(trials) / first)
-    )
-    title = (
-        f"1. a fixed sweep of {len(trials)} trials ({trials[0].references[0].spec} and 3 more "
-        "steps, pneumatic plant), wall time, interleaved rounds"
-    )
-    head = ("executor", "rounds", "s median", "s best", "speed-up", "trials/s")
-    return table(title, head, rows), serial
+        for label, run in order if r % 2 == 0 else order[::-1]:
+            times[label].append(wall(run))
+    return times
 
 
-def bench_dask(
-    cfg: Config, trials: list[Trial], empty: list[Trial], serial_s: float, rounds: int
-) -> str:
+def bench_executors(cfg: Config, trials: list[Trial], empty: list[Trial], rounds: int) -> str:
     try:
         from distributed import LocalCluster
     except ImportError as exc:
         raise BenchUnavailable(f"needs the study extra (pip install -e '.[study]'): {exc}") from exc
-    empty_serial = [wall(lambda: run_sweep(cfg, empty, workers=1)) for _ in range(rounds)]
-    run_sweep(cfg, empty, workers=2)  # the loky workers up
-    empty_loky = [wall(lambda: run_sweep(cfg, empty, workers=2)) for _ in range(rounds)]
     with LocalCluster(
         n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None
     ) as cluster:
         address = cluster.scheduler_address
-        first = wall(lambda: run_sweep(cfg, trials, scheduler=address))
-        dask = [wall(lambda: run_sweep(cfg, trials, scheduler=address)) for _ in range(rounds)]
-        empty_dask = [wall(lambda: run_sweep(cfg, empty, scheduler=address)) for _ in range(rounds)]
-    n = len(trials)
-    rows = [
-        ("2-worker LocalCluster", rounds, median(dask), min(dask), serial_s / median(dask)),
-        ("2-worker LocalCluster, first round", 1, first, first, serial_s / first),
+        # The first map of each: the loky workers start, every worker loads the kernel.
+        first = {
+            "2 loky workers": wall(lambda: run_sweep(cfg, trials, workers=2)),
+            "2-worker LocalCluster": wall(lambda: run_sweep(cfg, trials, scheduler=address)),
+        }
+
+        def runs(items: list[Trial]) -> dict[str, Callable[[], object]]:
+            return {
+                "serial": lambda: run_sweep(cfg, items, workers=1),
+                "2 loky workers": lambda: run_sweep(cfg, items, workers=2),
+                "2-worker LocalCluster": lambda: run_sweep(cfg, items, scheduler=address),
+            }
+
+        full = interleaved(runs(trials), rounds)
+        light = interleaved(runs(empty), rounds)
+    n, m = len(trials), len(empty)
+    serial = median(full["serial"])
+    rows: list[tuple[object, ...]] = [
+        (label, len(v), median(v), min(v), serial / median(v), n / median(v))
+        for label, v in full.items()
     ]
-    part2 = table(
-        f"2. the same {n} trials on a Dask LocalCluster (2 processes, 1 thread each), wall time",
-        ("executor", "rounds", "s median", "s best", "speed-up over serial"),
+    rows += [(f"{label}, first map", 1, t, t, serial / t, n / t) for label, t in first.items()]
+    part1 = table(
+        f"1. a fixed sweep of {n} trials ({trials[0].references[0].spec} and 3 more steps, "
+        "pneumatic plant), wall time, the three executors in interleaved rounds",
+        ("executor", "rounds", "s median", "s best", "speed-up", "trials/s"),
         rows,
     )
-    es = median(empty_serial)
-    m = len(empty)
+    es = median(light["serial"])
     rows3 = [
-        ("serial", rounds, 1e3 * es / m, 0.0),
-        (
-            "2 loky workers",
-            rounds,
-            1e3 * median(empty_loky) / m,
-            overhead_per_trial_ms(median(empty_loky), es, m),
-        ),
-        (
-            "2-worker LocalCluster",
-            rounds,
-            1e3 * median(empty_dask) / m,
-            overhead_per_trial_ms(median(empty_dask), es, m),
-        ),
+        (label, len(v), 1e3 * median(v) / m, overhead_per_trial_ms(median(v), es, m))
+        for label, v in light.items()
     ]
-    part3 = table(
-        f"3. overhead per trial: {m} near-empty trials (step:0:1:0.01), wall time per trial",
+    part2 = table(
+        f"2. overhead per trial: {m} near-empty trials (step:0:1:0.01), interleaved rounds",
         ("executor", "rounds", "ms/trial", "ms/trial over serial"),
         rows3,
     )
-    return part2 + "\n\n" + part3
+    return part1 + "\n\n" + part2
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -147,17 +133,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                           capture_output=True, text=True, check=False).stdout.strip()  # fmt: skip
     print(f"measured on commit {head or '?'}")
     trials = fixed_sweep(quick)
-    rounds = 2 if quick else 4
     run_sweep(cfg, trials[:1], workers=1)  # the compiled kernel loaded here first
     print()
-    text, serial = bench_local(cfg, trials, rounds)
-    print(text)
-    sys.stdout.flush()
-    print()
-    try:
-        print(bench_dask(cfg, trials, empty_trials(40 if quick else 100), serial, rounds))
-    except BenchUnavailable as exc:
-        print(f"(sections 2-3 skipped: {exc})")
+    empty = empty_trials(40 if quick else 100)
+    print(bench_executors(cfg, trials, empty, rounds=2 if quick else 5))
     return 0
 
 

@@ -5,6 +5,7 @@ LocalCluster gives identical tables."""
 from __future__ import annotations
 
 import csv
+import json
 import pickle
 import subprocess
 import sys
@@ -207,6 +208,27 @@ def test_rigd_sweep_writes_one_row_per_trial(tmp_path: Path) -> None:
     assert all(30.0 <= float(r["friction.fs_n"]) <= 40.0 for r in rows)
     assert all(float(r["iae_mm_s"]) > 0.0 and r["fault"] == "" for r in rows)
     assert rows[0]["references"] == "step:0:40:1"
+
+
+def test_rigd_sweep_json_summary(tmp_path: Path) -> None:
+    out = tmp_path / "t.csv"
+    args = ["sweep", "--controller", "pid,tnpid", "--grid", "controllers.pid.kp=40,60"]
+    args += ["--ref", "step:0:40:1", "--workers", "1", "--json", "--out", str(out)]
+    result = CliRunner().invoke(app, [*args, "--config", str(CONFIG_DIR)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output)
+    assert (doc["trials"], doc["rows"], doc["faults"]) == (4, 4, 0)
+    assert doc["table"] == str(out) and doc["executor"] == "serial (this process)"
+    assert doc["columns"][:3] == ["trial", "controller", "plant"]
+    best = {b["controller"]: b for b in doc["best"]}
+    assert set(best) == {"pid", "tnpid"} and best["pid"]["plant"] == "pneumatic"
+    with out.open() as fh:
+        rows = list(csv.DictReader(fh))
+    pid = [r for r in rows if r["controller"] == "pid"]
+    lowest = min(pid, key=lambda r: float(r["iae_mm_s"]))
+    assert best["pid"]["trial"] == int(lowest["trial"])
+    assert best["pid"]["keys"] == {"controllers.pid.kp": int(lowest["controllers.pid.kp"])}
+    assert best["pid"]["iae_mm_s"] == pytest.approx(float(lowest["iae_mm_s"]))
 
 
 def test_rigd_sweep_writes_parquet(tmp_path: Path, cfg: Config) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -112,6 +113,9 @@ def sweep(
             "--out", help="The table: Parquet, or CSV for a .csv name or without pyarrow."
         ),
     ] = Path("sweep.parquet"),
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the summary as one JSON object (docs/json.md).")
+    ] = False,
     config: ConfigOption = None,
 ) -> None:
     """Evaluate many trials on the simulated rig into one table, a row per trial.
@@ -163,33 +167,73 @@ def sweep(
         written = result.write(out)
     except OSError as exc:
         fail(f"--out {out}: {exc}", EXIT_USAGE)
+    wall_s = time.perf_counter() - t0
+    if as_json:
+        import json
+
+        doc = {
+            "trials": len(trials),
+            "executor": result.executor,
+            "wall_s": wall_s,
+            "table": str(written),
+            "rows": len(result.rows),
+            "columns": result.columns,
+            "faults": sum(r["fault"] is not None for r in result.rows),
+            "best": [
+                {
+                    "trial": row["trial"],
+                    **{k: _finite(row[k]) for k in BEST_COLUMNS},
+                    "keys": {k: _finite(v) for k, v in keys.items()},
+                }
+                for row, keys in best_rows(result)
+            ],
+        }
+        typer.echo(json.dumps(doc, indent=2, default=str))
+        return
     typer.echo(
-        f"{len(trials)} trial(s) on {result.executor} in {time.perf_counter() - t0:.1f} s; "
+        f"{len(trials)} trial(s) on {result.executor} in {wall_s:.1f} s; "
         f"table: {written} ({len(result.rows)} rows x {len(result.columns)} columns)"
     )
     typer.echo(summary(result))
+
+
+# What the summary shows of each controller's best trial (and ``--json``'s ``best``).
+BEST_COLUMNS = ("controller", "plant", "iae_mm_s", "overshoot_pct", "settling_time_s")
+
+
+def _finite(v: Any) -> Any:
+    """JSON has no NaN or infinity: null for them (docs/json.md)."""
+    return None if isinstance(v, float) and not math.isfinite(v) else v
 
 
 def _num(v: Any, digits: int = 2) -> str:
     return "-" if v is None else f"{v:.{digits}f}"
 
 
-def summary(result: SweepResult) -> str:
-    """The lowest-IAE trial of each controller and plant, with its keys and main measures."""
+def best_rows(result: SweepResult) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    """The lowest-IAE trial without a fault of each controller and plant, with the keys its
+    trial set (parameters and perturbations)."""
     best: dict[tuple[str, str], dict[str, Any]] = {}
-    faults = 0
     for row in result.rows:
-        faults += row["fault"] is not None
         key = (row["controller"], row["plant"])
         iae = row["iae_mm_s"]
         if iae is not None and row["fault"] is None:
             old = best.get(key)
             if old is None or iae < old["iae_mm_s"]:
                 best[key] = row
-    lines = [f"trials with a fault: {faults}" if faults else "no trial faulted"]
-    for (name, plant), row in best.items():
+    out = []
+    for row in best.values():
         trial = result.trials[row["trial"]]
-        keys = {**trial.params, **trial.perturb}
+        out.append((row, {**trial.params, **trial.perturb}))
+    return out
+
+
+def summary(result: SweepResult) -> str:
+    """The lowest-IAE trial of each controller and plant, with its keys and main measures."""
+    faults = sum(row["fault"] is not None for row in result.rows)
+    lines = [f"trials with a fault: {faults}" if faults else "no trial faulted"]
+    for row, keys in best_rows(result):
+        name, plant = row["controller"], row["plant"]
         shown = ", ".join(
             f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}" for k, v in keys.items()
         )

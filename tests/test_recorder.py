@@ -17,6 +17,8 @@ from hal.base import Sample
 from rigd.backends import make_sim_backend
 from rigd.config import Config
 from rigd.controllers import CONTROLLER_NAMES, make_controller
+from rigd.loop.rows import STRIDE, RowProducer, RowRing
+from rigd.loop.shm import END_STOP
 from rigd.recorder import (
     CSV_NAME,
     META_NAME,
@@ -353,3 +355,43 @@ def test_two_runs_in_the_same_millisecond_get_two_folders(tmp_path: Path) -> Non
     a = make_run_folder(tmp_path, "pid", now)
     b = make_run_folder(tmp_path, "pid", now)
     assert a.name == "20261214T010203.456Z_pid" and b.name == "20261214T010203.456Z_pid-2"
+
+
+def test_a_stop_marker_waiting_for_room_is_written_at_shutdown(cfg: Config) -> None:
+    # The writer lags: the ring is full when the loop stops, so the stop marker waits. At
+    # shutdown it is tried again while the writer drains: the run ends "stop", not "shutdown".
+    ring = RowRing(4)
+    producer = RowProducer(ring)
+    loop = FakeLoop(cfg, "pid")
+    for _ in range(4):
+        loop.step()
+        producer.push(loop)
+    loop.state = "idle"
+    loop.step()
+    producer.push(loop)  # the stop tick's row has no room either: dropped, marker pending
+    assert ring.head - ring.tail == 4 and not producer.flush_pending()
+
+    def drain() -> None:
+        threading.Event().wait(0.05)
+        ring.release(ring.head)
+
+    threading.Thread(target=drain).start()
+    producer.shutdown(wait_s=5.0)
+    assert producer.flush_pending() and ring.head - ring.tail == 1
+    k = ((ring.head - 1) % ring.capacity) * STRIDE
+    assert ring.buf[k] == -1.0 and ring.buf[k + 1] == END_STOP
+
+
+def test_shutdown_does_not_wait_past_its_bound_without_a_writer(cfg: Config) -> None:
+    ring = RowRing(2)
+    producer = RowProducer(ring)
+    loop = FakeLoop(cfg, "pid")
+    for _ in range(3):
+        loop.step()
+        producer.push(loop)
+    loop.state = "idle"
+    loop.step()
+    producer.push(loop)
+    producer.shutdown(wait_s=0.0)
+    assert not producer.flush_pending()  # still waiting, nothing overwritten
+    assert ring.head - ring.tail == 2 and ring.buf[0] != -1.0

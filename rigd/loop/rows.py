@@ -14,6 +14,7 @@ its run in order, after the run's last row.
 from __future__ import annotations
 
 import math
+import time
 from array import array
 from typing import Any
 
@@ -120,14 +121,11 @@ class RowProducer:
 
     def push(self, loop: Any) -> None:
         state = loop.state
-        pending = self._pending
-        if pending is not None:
-            if not self._marker(*pending):
-                if self.manual or state == "active":
-                    self.ring.counters[self.ring.i_dropped] += 1
-                    self.seg_dropped += 1
-                return
-            self._pending = None
+        if self._pending is not None and not self.flush_pending():
+            if self.manual or state == "active":
+                self.ring.counters[self.ring.i_dropped] += 1
+                self.seg_dropped += 1
+            return
         want = self.manual or state == "active"
         if want and not self.open:
             self._begin()
@@ -137,10 +135,23 @@ class RowProducer:
         if not want:  # the tick that left active (stop, fault) is the run's last row
             self._end(END_FAULT if state == "fault" else END_STOP)
 
-    def shutdown(self) -> None:
-        """The loop stops: end the open run (its marker, if the ring has room)."""
+    def shutdown(self, wait_s: float = 0.5) -> None:
+        """The loop stops (the valve is already at its null): end the open run. An end marker
+        still waiting for room (a stop or fault while the writer lagged) is tried again for up
+        to ``wait_s`` while the writer drains, so the run ends with its own reason rather than
+        "shutdown"."""
+        deadline = time.monotonic() + wait_s
+        while not self.flush_pending() and time.monotonic() < deadline:
+            time.sleep(0.001)
         if self.open:
             self._end(END_SHUTDOWN)
+
+    def flush_pending(self) -> bool:
+        """Write a waiting end marker if it fits now; True when none is left waiting."""
+        pending = self._pending
+        if pending is not None and self._marker(*pending):
+            self._pending = None
+        return self._pending is None
 
     def _begin(self) -> None:
         self.segment += 1

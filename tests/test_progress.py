@@ -1,0 +1,117 @@
+"""rigd.progress: a bar on a terminal's stderr, nothing at all otherwise; stdout left alone."""
+
+from __future__ import annotations
+
+import os
+import pty
+import select
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+from rigd.progress import Bar, progress_bar
+
+# Strings rich draws: the bar's glyph and the "M/N" column.
+BAR_GLYPH = "━"
+
+
+def run_with_pty_stderr(
+    args: list[str], *, stdout_tty: bool = False, timeout_s: float = 120.0
+) -> tuple[str, str, int]:
+    """Run ``args`` with stderr (and ``stdout_tty``: stdout too) on a pseudo-terminal.
+
+    Returns what the terminal received, what stdout's pipe received, and the exit code.
+    """
+    master, slave = pty.openpty()
+    env = {**os.environ, "TERM": "xterm", "COLUMNS": "100"}
+    env.pop("FORCE_COLOR", None)
+    env.pop("NO_COLOR", None)
+    proc = subprocess.Popen(
+        args,
+        stdin=subprocess.DEVNULL,
+        stdout=slave if stdout_tty else subprocess.PIPE,
+        stderr=slave,
+        env=env,
+    )
+    os.close(slave)
+    seen = b""
+    while True:
+        ready, _, _ = select.select([master], [], [], timeout_s)
+        if not ready:
+            proc.kill()
+            break
+        try:
+            chunk = os.read(master, 65536)
+        except OSError:  # EIO: every writer closed the terminal
+            break
+        if not chunk:
+            break
+        seen += chunk
+    out = proc.stdout.read() if proc.stdout is not None else b""
+    code = proc.wait(timeout=timeout_s)
+    os.close(master)
+    return seen.decode("utf-8", "replace"), out.decode(), code
+
+
+SNIPPET = textwrap.dedent(
+    """
+    import typer
+    from rigd.progress import progress_bar
+    with progress_bar(3, "work") as bar:
+        for i in range(3):
+            typer.echo(f"line {i}")
+            typer.echo(f"note {i}", err=True)
+            bar()
+    typer.echo("end")
+    """
+)
+
+
+def test_silent_when_stderr_is_not_a_terminal(capfd: pytest.CaptureFixture[str]) -> None:
+    with progress_bar(10, "work") as bar:
+        assert not bar.enabled
+        bar()
+        bar(3)
+        bar.update(5, total=20, description="other")
+        bar.report(7, 20)
+    out, err = capfd.readouterr()
+    assert (out, err) == ("", "")
+
+
+def test_disabled_explicitly_is_a_no_op() -> None:
+    bar = Bar()
+    assert not bar.enabled
+    bar(2)
+    bar.update(1, total=2)
+
+
+def test_subprocess_with_piped_stderr_prints_only_its_lines() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-c", SNIPPET], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 0
+    assert proc.stdout == "line 0\nline 1\nline 2\nend\n"
+    assert proc.stderr == "note 0\nnote 1\nnote 2\n"
+
+
+def test_bar_drawn_on_a_terminal_and_stdout_untouched() -> None:
+    seen, out, code = run_with_pty_stderr([sys.executable, "-c", SNIPPET])
+    assert code == 0
+    assert BAR_GLYPH in seen
+    assert "work" in seen and "3/3" in seen
+    # stdout is a pipe: the lines stay on stdout, clean, nothing of the bar in them.
+    assert out == "line 0\nline 1\nline 2\nend\n"
+    # stderr lines printed while the bar is drawn come out on their own line above it.
+    for i in range(3):
+        assert f"\r\x1b[2Knote {i}\r\n" in seen
+
+
+def test_stdout_on_the_same_terminal_goes_above_the_bar() -> None:
+    seen, _, code = run_with_pty_stderr([sys.executable, "-c", SNIPPET], stdout_tty=True)
+    assert code == 0
+    assert BAR_GLYPH in seen
+    for i in range(3):
+        assert f"\r\x1b[2Kline {i}\r\n" in seen
+    assert seen.rstrip().endswith("end")

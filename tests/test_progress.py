@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import os
 import pty
 import select
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 import pytest
 
@@ -115,3 +117,22 @@ def test_stdout_on_the_same_terminal_goes_above_the_bar() -> None:
     for i in range(3):
         assert f"\r\x1b[2Kline {i}\r\n" in seen
     assert seen.rstrip().endswith("end")
+
+
+def test_simulate_draws_a_bar_on_a_terminal_and_keeps_stdout_clean(tmp_path: Path) -> None:
+    # The bar on the terminal (stderr), the JSON report alone on stdout's pipe.
+    args = [sys.executable, "-m", "rigd", "simulate", "--controller", "pid,tnpid"]
+    seen, out, code = run_with_pty_stderr([*args, "--duration", "0.5", "--json"])
+    assert code == 0, seen
+    assert BAR_GLYPH in seen and "simulate tnpid (0.5 s)" in seen and "2/2" in seen
+    doc = json.loads(out)
+    assert [r["controller"] for r in doc["runs"]] == ["pid", "tnpid"]
+    # Not a terminal: not a byte on stderr.
+    proc = subprocess.run(
+        [*args, "--duration", "0.5", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0 and proc.stderr == ""
+    assert "wall time: pid" in proc.stdout and (tmp_path / "tnpid.csv").exists()

@@ -14,6 +14,7 @@ from typing import Any
 import pytest
 from test_daemon import DEADLINE_S, DaemonProcess, cli
 from test_loop import ask, make_loop
+from test_progress import BAR_GLYPH, run_with_pty_stderr
 from test_recorder import expected_row
 from typer.testing import CliRunner
 
@@ -280,6 +281,31 @@ def test_record_and_the_step_experiment_on_the_sim(tmp_path: Path) -> None:
         )
         assert code == 0, out
         assert "RMSE mm" in out and "\ntnpid " in out
+
+        # --json, its stderr on a terminal: the document alone on stdout, a bar on the terminal.
+        seen, out, code = run_with_pty_stderr(
+            [sys.executable, "-m", "rigd", "experiment", "sine", "10", "1", "--centre", "100",
+             "--cycles", "2", "--controller", "pid", "--json", "--socket", str(d.socket)],
+            timeout_s=DEADLINE_S,
+        )  # fmt: skip
+        assert code == 0, (seen, out)
+        assert BAR_GLYPH in seen and "1/1" in seen
+        doc = json.loads(out)
+        assert doc["schema"] == "rigd.report/1"
+        assert doc["provenance"]["command"] == "rigd experiment sine"
+        assert doc["experiment"] == {
+            "kind": "sine", "centre_mm": 100.0, "amplitude_mm": 10.0, "freq_hz": 1.0,
+            "cycles": 2, "controllers": ["pid"], "approach": "pid",
+        }  # fmt: skip
+        (recorded,) = doc["recordings"]
+        meta, cols = read_recording(Path(recorded["path"]))
+        assert recorded["rows"] == meta["rows_written"] == len(cols["t_s"])
+        assert meta["experiment"] == "sine" and recorded["controller"] == "pid"
+        (run,) = doc["runs"]
+        assert run["kind"] == "tracking" and run["controller"] == "pid"
+        rmse = doc["measures"][run["id"]]["rmse_mm"]
+        assert isinstance(rmse, float) and 0 < rmse < 10
+        assert doc["loop"]["state"] == "active" and doc["loop"]["controller"] == "pid"
 
         # Ctrl-C in the middle of a step: the recording is closed, the loop left as it was.
         exp = subprocess.Popen(

@@ -11,9 +11,9 @@ from __future__ import annotations
 import contextlib
 import json
 import math
-import sys
 import time
 from collections import deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
@@ -25,6 +25,7 @@ from rigd.cli.daemon import SocketOption, _socket, ask
 from rigd.cli.simulate import parse_controllers
 from rigd.client import Client, DaemonUnreachableError
 from rigd.controllers import CONTROLLER_NAMES
+from rigd.progress import Bar, progress_bar
 
 if TYPE_CHECKING:
     from rigd.report import Run as MeasuredRun
@@ -90,7 +91,7 @@ def record(
 
 
 class Session:
-    """One connection to the daemon, with the waits an experiment needs and a progress line."""
+    """One connection to the daemon, with the waits an experiment needs and a progress bar."""
 
     def __init__(self, socket: Path | None) -> None:
         self._unreachable = DaemonUnreachableError
@@ -99,8 +100,8 @@ class Session:
             self.client.connect()
         except DaemonUnreachableError as exc:
             fail(str(exc), EXIT_UNREACHABLE)
-        self.tty = sys.stdout.isatty()
-        self._last_print = 0.0
+        self.bar = Bar()  # drawn while the runs go (run_bar)
+        self.quiet = False  # --json: stdout is for the document only
         self._last_t = math.nan
         self._last_t_wall = time.monotonic()
 
@@ -108,10 +109,8 @@ class Session:
         try:
             r = self.client.request(verb, **args)
         except self._unreachable as exc:
-            self.newline()
             fail(str(exc), EXIT_UNREACHABLE)
         if not r.get("ok"):
-            self.newline()
             fail(f"{verb}: {' '.join(str(r.get('error', 'refused')).split())}", EXIT_REFUSED)
         return r
 
@@ -120,20 +119,17 @@ class Session:
         daemon time, so a loop that no longer ticks would otherwise be waited for forever)."""
         s: dict[str, Any] = self.ask("status")["status"]
         if s["state"] == "fault":
-            self.newline()
             reason = (s.get("fault") or {}).get("reason")
             fail(f"the daemon faulted ({reason}); experiment aborted", EXIT_REFUSED)
         now = time.monotonic()
         if s["t_s"] != self._last_t:
             self._last_t, self._last_t_wall = s["t_s"], now
         elif now - self._last_t_wall > STALL_S:
-            self.newline()
             fail(f"the daemon's loop has not ticked for {STALL_S:g} s", EXIT_REFUSED)
         return s
 
     def abort(self) -> None:
         """Ctrl-C: end the recording (the run keeps what it has), leave the loop as it is."""
-        self.newline()
         # A fresh connection: the interrupted request may have left half a line on the old one.
         s: dict[str, Any] = {}
         with contextlib.suppress(Exception), Client(self.client.path) as client:
@@ -147,18 +143,22 @@ class Session:
         raise typer.Exit(130)
 
     def progress(self, text: str) -> None:
-        """One rewritten line on a terminal; a line a second otherwise."""
-        if self.tty:
-            sys.stdout.write("\r\x1b[2K" + text)
-            sys.stdout.flush()
-        elif time.monotonic() - self._last_print >= 1.0:
-            self._last_print = time.monotonic()
+        """What the experiment is doing, beside its bar (nothing when stderr is no terminal)."""
+        self.bar.update(description=text)
+
+    def echo(self, text: str) -> None:
+        if not self.quiet:
             typer.echo(text)
 
-    def newline(self) -> None:
-        if self.tty:
-            sys.stdout.write("\n")
-            sys.stdout.flush()
+    @contextlib.contextmanager
+    def run_bar(self, n_runs: int) -> Iterator[None]:
+        """A bar of the ``n_runs`` recorded runs while the block runs."""
+        with progress_bar(n_runs, "experiment") as bar:
+            self.bar = bar
+            try:
+                yield
+            finally:
+                self.bar = Bar()
 
     def wait_still(
         self, what: str, window_s: float, threshold_mm: float, timeout_s: float
@@ -180,7 +180,6 @@ class Session:
             if not s.get("moving") and covered and span < threshold_mm:
                 return s
             if t - t_first > timeout_s:
-                self.newline()
                 fail(
                     f"{what}: the piston did not come to rest within {timeout_s:g} s "
                     f"(moved {span:.3f} mm in the last {window_s:g} s)",
@@ -266,28 +265,62 @@ def _finish_run(sess: Session, name: str, controller: str) -> Run:
     run = Run(
         name, controller, Path(closed["path"]), closed["rows_written"], closed["rows_dropped"]
     )
-    sess.newline()
-    typer.echo(f"{name}: {run.rows} rows, {run.dropped} dropped -> {run.path}")
+    sess.bar()
+    sess.echo(f"{name}: {run.rows} rows, {run.dropped} dropped -> {run.path}")
     return run
 
 
-def measure_runs(runs: list[Run]) -> list[MeasuredRun]:
+def measure_runs(runs: list[Run], notes: list[str] | None = None) -> list[MeasuredRun]:
     """The experiment's run folders measured by ``rigd report``'s own code (one definition of
     every measure: the sine's window, the step's start), labelled as the report labels them."""
     from rigd.recorder import CSV_NAME, META_NAME
     from rigd.report import RunError, label_runs, load_run
 
     measured: list[MeasuredRun] = []
-    notes: list[str] = []
+    notes = [] if notes is None else notes
     for run in runs:
         try:
             measured.extend(load_run(run.path / CSV_NAME, run.path / META_NAME, notes))
         except RunError as exc:
             fail(str(exc), EXIT_REFUSED)
     label_runs(measured)
+    return measured
+
+
+def print_results(
+    sess: Session, runs: list[Run], as_json: bool, experiment: dict[str, Any]
+) -> None:
+    """The comparison: the tables, or with ``--json`` the report document (docs/json.md)."""
+    from rigd.report import group_tables, report_dict
+
+    notes: list[str] = []
+    measured = measure_runs(runs, notes)
+    if as_json:
+        s = sess.ask("status")["status"]
+        doc = report_dict(
+            measured,
+            None,
+            notes,
+            {"command": f"rigd experiment {experiment['kind']}", "socket": str(sess.client.path)},
+        )
+        doc["experiment"] = experiment
+        doc["recordings"] = [
+            {
+                "name": r.name,
+                "controller": r.controller,
+                "path": str(r.path),
+                "rows": r.rows,
+                "dropped": r.dropped,
+            }
+            for r in runs
+        ]
+        doc["loop"] = {k: s.get(k) for k in ("state", "controller", "setpoint_mm")}
+        typer.echo(json.dumps(doc, indent=2))
+        return
     for note in notes:
         typer.echo(f"note: {note}")
-    return measured
+    typer.echo("")
+    typer.echo(group_tables(measured, None, []))
 
 
 SettleOptions = tuple[float, float, float]
@@ -311,6 +344,10 @@ SettleTimeoutOption = Annotated[
 ]
 ApproachOption = Annotated[
     str, typer.Option("--approach-with", help="Controller that takes the piston to the start.")
+]
+JsonOption = Annotated[
+    bool,
+    typer.Option("--json", help="Print the report document (rigd.report/1) only (docs/json.md)."),
 ]
 
 
@@ -364,6 +401,7 @@ def step(
     still_mm: StillMmOption = 0.05,
     settle_timeout: SettleTimeoutOption = 120.0,
     approach: ApproachOption = "pid",
+    as_json: JsonOption = False,
     socket: SocketOption = None,
 ) -> None:
     """Step response of each controller on the running rig (or sim), recorded and compared.
@@ -379,24 +417,32 @@ def step(
         fail("--hold must be > 0 s", EXIT_USAGE)
     settle = _settle_options(still_window, still_mm, settle_timeout)
     sess = Session(socket)
+    sess.quiet = as_json
     s = sess.status()
     start_mm = _start_position(s, from_mm)
     if start_mm == mm:
         fail(f"the step starts and ends at {mm:g} mm; give --from", EXIT_USAGE)
-    typer.echo(
+    sess.echo(
         f"step {start_mm:g} -> {mm:g} mm, hold {hold:g} s, {', '.join(names)}"
         + (f", {repeat} runs each" if repeat > 1 else "")
     )
     runs: list[Run] = []
     try:
-        _step_runs(sess, names, repeat, approach, start_mm, mm, hold, settle, runs)
+        with sess.run_bar(len(names) * repeat):
+            _step_runs(sess, names, repeat, approach, start_mm, mm, hold, settle, runs)
     except KeyboardInterrupt:
         sess.abort()
-    typer.echo("")
-    from rigd.report import group_tables
-
-    typer.echo(group_tables(measure_runs(runs), None, []))
-    typer.echo(f"\nloop left active at {mm:g} mm with {runs[-1].controller} (rigd stop to idle)")
+    experiment = {
+        "kind": "step",
+        "from_mm": start_mm,
+        "to_mm": mm,
+        "hold_s": hold,
+        "repeat": repeat,
+        "controllers": names,
+        "approach": approach,
+    }
+    print_results(sess, runs, as_json, experiment)
+    sess.echo(f"\nloop left active at {mm:g} mm with {runs[-1].controller} (rigd stop to idle)")
 
 
 @experiment_app.command()
@@ -412,6 +458,7 @@ def sine(
     still_mm: StillMmOption = 0.05,
     settle_timeout: SettleTimeoutOption = 120.0,
     approach: ApproachOption = "pid",
+    as_json: JsonOption = False,
     socket: SocketOption = None,
 ) -> None:
     """Sine tracking of each controller: RMSE and MTE (docs/model.md §5), recorded and compared.
@@ -425,10 +472,11 @@ def sine(
         fail("the amplitude and the frequency must be > 0", EXIT_USAGE)
     settle = _settle_options(still_window, still_mm, settle_timeout)
     sess = Session(socket)
+    sess.quiet = as_json
     s = sess.status()
     centre_mm = _start_position(s, centre)
     duration = cycles / freq_hz
-    typer.echo(
+    sess.echo(
         f"sine {centre_mm:g} ± {amplitude_mm:g} mm at {freq_hz:g} Hz, {cycles} cycles "
         f"({duration:g} s), {', '.join(names)}"
     )
@@ -440,22 +488,21 @@ def sine(
     }
     runs: list[Run] = []
     try:
-        for name in names:
-            _prepare(sess, name, approach, centre_mm, settle, name)
-            _record(
-                sess,
-                True,
-                f"sine {amplitude_mm:g} mm {freq_hz:g} Hz {name}",
-                experiment="sine",
-                sine=sine_args,
-            )
-            sess.ask("sine", **sine_args)
-            t0 = float(sess.status()["t_s"])
-            sess.wait_until(f"{name}: sine", t0 + duration, centre_mm)
-            runs.append(_finish_run(sess, name, name))
+        with sess.run_bar(len(names)):
+            for name in names:
+                _prepare(sess, name, approach, centre_mm, settle, name)
+                _record(
+                    sess,
+                    True,
+                    f"sine {amplitude_mm:g} mm {freq_hz:g} Hz {name}",
+                    experiment="sine",
+                    sine=sine_args,
+                )
+                sess.ask("sine", **sine_args)
+                t0 = float(sess.status()["t_s"])
+                sess.wait_until(f"{name}: sine", t0 + duration, centre_mm)
+                runs.append(_finish_run(sess, name, name))
     except KeyboardInterrupt:
         sess.abort()
-    from rigd.report import group_tables
-
-    typer.echo("")
-    typer.echo(group_tables(measure_runs(runs), None, []))
+    experiment = {"kind": "sine", **sine_args, "controllers": names, "approach": approach}
+    print_results(sess, runs, as_json, experiment)

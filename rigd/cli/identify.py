@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -21,10 +22,12 @@ from rigd.cli.app import (
     with_rate_or_exit,
     writable_dir_or_exit,
 )
+from rigd.cli.jsondoc import echo_json, plain
 
 if TYPE_CHECKING:
     from rigd.config import Config
     from rigd.controllers import PositionController
+    from rigd.identify.session import Progress
 
 identify_app = typer.Typer(
     help="Identify friction and the plant model (docs/model.md §6), on the sim or the rig.",
@@ -46,6 +49,12 @@ PlantOption = Annotated[
 RateOption = Annotated[
     float | None,
     typer.Option("--rate", help="Loop rate in Hz with --sim (default: the rig config)."),
+]
+JsonOption = Annotated[
+    bool,
+    typer.Option(
+        "--json", help="One JSON document on stdout: the result and the YAML (docs/json.md)."
+    ),
 ]
 PlotOption = Annotated[
     Path | None,
@@ -104,30 +113,81 @@ def _backend(cfg: Config, sim: bool) -> Backend:
     return backend
 
 
+@contextmanager
+def _progress(title: str) -> Iterator[Progress]:
+    """The experiment's "run k of n" on a progress bar (stderr, a terminal only), drawn by
+    rigd.progress in place of the identification's own rewritten line."""
+    from rigd.identify.session import Progress
+    from rigd.progress import Bar, progress_bar
+
+    class BarProgress(Progress):
+        def __init__(self, bar: Bar) -> None:
+            super().__init__(enabled=bar.enabled)
+            self.bar = bar
+
+        def show(self, k: int, n: int, text: str) -> None:
+            self.bar.update(k - 1, total=n, description=f"{title}: {text}")
+
+        def done(self) -> None:
+            pass  # the bar goes when the block ends
+
+    with progress_bar(None, title) as bar:
+        yield BarProgress(bar)
+
+
 def _first_line(exc: Exception, default: str) -> str:
     text = str(exc).strip()
     return text.splitlines()[0] if text else default
 
 
+class Output:
+    """Text lines for the terminal, or (``--json``) nothing but one document at the end."""
+
+    def __init__(self, as_json: bool, verb: str, source: str) -> None:
+        self.as_json = as_json
+        self.doc: dict[str, Any] = {"verb": verb, "source": source}
+
+    def say(self, text: str = "", nl: bool = True) -> None:
+        if not self.as_json:
+            typer.echo(text, nl=nl)
+
+    def finish(
+        self, yaml_text: str | None, out: Path | None, what: str, refused: str = "", see: str = ""
+    ) -> None:
+        """The YAML to ``out`` (else printed, or in the document), then the document; exit 1
+        with ``refused`` (a result not fit to write; ``see``: where the text report says why)."""
+        self.doc.update(ok=not refused, problem=refused or None, yaml=yaml_text, out=None)
+        if refused:
+            if self.as_json:
+                echo_json(self.doc)
+                raise typer.Exit(EXIT_REFUSED)
+            fail(f"{refused} ({see})" if see else refused, EXIT_REFUSED)
+        assert yaml_text is not None
+        if out is not None:
+            try:
+                out.write_text(yaml_text, encoding="utf-8")
+            except OSError as exc:  # checked before the run, but the disk may still fill or vanish
+                # The result is not lost: it is printed instead.
+                problem = f"could not write {out}: {exc.strerror or exc}"
+                if self.as_json:
+                    self.doc.update(ok=False, problem=problem)
+                    echo_json(self.doc)
+                    raise typer.Exit(EXIT_REFUSED) from None
+                typer.echo("")
+                typer.echo(yaml_text, nl=False)
+                fail(f"{problem}; the {what} is printed above", EXIT_REFUSED)
+            self.doc["out"] = str(out)
+        if self.as_json:
+            echo_json(self.doc)
+        elif out is None:
+            typer.echo("")
+            typer.echo(yaml_text, nl=False)
+        else:
+            typer.echo(f"wrote the {what} to {out}")
+
+
 def _source(cfg: Config, sim: bool) -> str:
     return f"{cfg.sim.plant} sim at {cfg.rig.loop_rate_hz:g} Hz" if sim else "the rig"
-
-
-def _emit(text: str, out: Path | None, what: str) -> None:
-    if out is None:
-        typer.echo("")
-        typer.echo(text, nl=False)
-        return
-    try:
-        out.write_text(text, encoding="utf-8")
-    except OSError as exc:  # checked before the run, but the disk may still fill or vanish
-        typer.echo("")
-        typer.echo(text, nl=False)  # the result is not lost: it is printed instead
-        fail(
-            f"could not write {out}: {exc.strerror or exc}; the {what} is printed above",
-            EXIT_REFUSED,
-        )
-    typer.echo(f"wrote the {what} to {out}")
 
 
 @identify_app.command("friction")
@@ -138,6 +198,7 @@ def friction(
     plant: PlantOption = None,
     rate: RateOption = None,
     plot: PlotOption = None,
+    as_json: JsonOption = False,
 ) -> None:
     """Constant-voltage sliding runs and breakaway ramps in the safety window; fit Fc, Fs, vs, Fv.
 
@@ -145,7 +206,7 @@ def friction(
     """
     from rigd.identify.friction import Areas, fit_friction, run_friction_experiment
     from rigd.identify.output import friction_report, friction_yaml
-    from rigd.identify.session import IdentifyError, Progress, Session
+    from rigd.identify.session import IdentifyError, Session
 
     cfg = _prepare(load_or_exit(config, for_rig=not sim), sim, plant, rate, out)
     ident = cfg.identify
@@ -166,21 +227,29 @@ def friction(
     if not backend.has_pressure:
         fail("this backend reads no chamber pressures; friction identification needs them", 1)
     volts = ", ".join(f"{v:g}" for v in ident.friction.voltages_v)
-    typer.echo(
+    output = Output(as_json, "identify friction", _source(cfg, sim))
+    output.say(
         f"friction identification on {_source(cfg, sim)}: window [{ident.window_min_mm:g}, "
         f"{ident.window_max_mm:g}] mm, |u| {volts} V, "
         f"{ident.friction.ramps_per_direction} ramp(s) per direction"
     )
     session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
     try:
-        with backend:
-            exp = run_friction_experiment(session, ident, areas, Progress())
+        with backend, _progress("friction") as progress:
+            exp = run_friction_experiment(session, ident, areas, progress)
         fit = fit_friction(exp, ident)
     except DriverNotFoundError as exc:
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     except (IdentifyError, BackendError) as exc:
         fail(f"friction identification stopped, valve at null: {exc}", EXIT_REFUSED)
-    typer.echo(friction_report(exp, fit, cfg.friction))
+    output.say(friction_report(exp, fit, cfg.friction))
+    output.doc["result"] = {
+        "fit": plain(fit),
+        "written": plain(fit.params(cfg.friction)),
+        "runs": plain(exp.runs),
+        "breakaways": plain(exp.breakaways),
+        "positions_seen_mm": plain([exp.min_position_mm, exp.max_position_mm]),
+    }
     if plot is not None:
 
         def draw() -> None:
@@ -188,21 +257,24 @@ def friction(
 
             friction_plot(exp, fit, plot, fit.vs_to_write(cfg.friction.vs_mm_s))
 
-        _plot(draw, plot)
-    _emit(friction_yaml(fit, cfg.friction, _source(cfg, sim)), out, "friction section")
+        _plot(draw, plot, output)
+    output.finish(friction_yaml(fit, cfg.friction, _source(cfg, sim)), out, "friction section")
 
 
-def _plot(draw: Callable[[], None], path: Path) -> None:
+def _plot(draw: Callable[[], None], path: Path, output: Output) -> None:
     from rigd.identify.plots import PlotUnavailable, drawn
 
+    output.doc["figure"] = None
     try:
         problems = drawn(draw)
     except PlotUnavailable as exc:
         typer.echo(f"rigd: no figure: {exc}", err=True)
+        output.doc["figure_problems"] = [str(exc)]
         return
     for line in problems:
-        typer.echo(f"warning: figure: {line}")
-    typer.echo(f"figure: {path}")
+        output.say(f"warning: figure: {line}")
+    output.say(f"figure: {path}")
+    output.doc.update(figure=str(path), figure_problems=list(problems))
 
 
 ModeOption = Annotated[
@@ -224,6 +296,7 @@ def plant_cmd(
     rate: RateOption = None,
     plot: PlotOption = None,
     mode: ModeOption = None,
+    as_json: JsonOption = False,
 ) -> None:
     """Identify the plant: closed loop (held by a law, excited, indirect PEM) or open loop.
 
@@ -233,13 +306,21 @@ def plant_cmd(
     chosen = mode or cfg.identify.plant.mode
     if chosen not in ("closed_loop", "open_loop"):
         fail(f"--mode must be closed_loop or open_loop, got {chosen!r}", EXIT_USAGE)
+    output = Output(as_json, "identify plant", _source(cfg, sim))
+    output.doc["mode"] = chosen
     if chosen == "open_loop":
-        _plant_open_loop(cfg, sim, out, plot)
+        _plant_open_loop(cfg, sim, out, plot, output)
     else:
-        _plant_closed_loop(cfg, sim, out, plot)
+        _plant_closed_loop(cfg, sim, out, plot, output)
 
 
-def _plant_closed_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | None) -> None:
+# Per-tick arrays and covariances: in the figures, too long for the document.
+_LONG = frozenset({"cov", "y_sim_v", "y_meas_v", "excitation_v", "auto", "cross"})
+
+
+def _plant_closed_loop(
+    cfg: Config, sim: bool, out: Path | None, plot: Path | None, output: Output
+) -> None:
     from rigd.controllers import make_controller
     from rigd.identify.closedloop import (
         Design,
@@ -249,7 +330,7 @@ def _plant_closed_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | No
         step_check,
     )
     from rigd.identify.output import closed_loop_report, sim_yaml, step_report
-    from rigd.identify.session import IdentifyError, Progress, Session
+    from rigd.identify.session import IdentifyError, Session
 
     ident = cfg.identify
     ex = ident.plant
@@ -264,7 +345,7 @@ def _plant_closed_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | No
     what = (
         f"peak {ex.amplitude_mm:g} mm" if ex.inject == "setpoint" else f"peak {ex.amplitude_v:g} V"
     )
-    typer.echo(
+    output.say(
         f"plant identification on {_source(cfg, sim)}: closed loop, {ex.controller} "
         f"(gains for {kind}) holds the piston; a {ex.bandwidth_step_mm:g} mm step measures the "
         f"loop's bandwidth, then a {ex.signal} ({what}) on the {ex.inject}, 2 x "
@@ -272,13 +353,14 @@ def _plant_closed_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | No
     )
 
     def announce(d: Design) -> None:
-        typer.echo(d.text(rig.stroke_mm))
+        output.say(d.text(rig.stroke_mm))
+        output.doc["design"] = plain(d)
 
     session = Session(backend, ident, rig.valve.polarity, rig.position.mm_per_v)
     try:
-        with backend:
-            rec = design_and_run(session, ident, make_law(), rig.stroke_mm, announce, Progress())
-        typer.echo(f"fitting orders {', '.join(str(n) for n in ex.orders)} ...")
+        with backend, _progress("plant") as progress:
+            rec = design_and_run(session, ident, make_law(), rig.stroke_mm, announce, progress)
+        output.say(f"fitting orders {', '.join(str(n) for n in ex.orders)} ...")
         fit = fit_closed_loop(
             rec, make_law, ex.orders, ex.fit_period_s, law_u_range(session), rig.position.mm_per_v
         )
@@ -286,14 +368,25 @@ def _plant_closed_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | No
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     except (IdentifyError, BackendError) as exc:
         fail(f"plant identification stopped, valve at null: {exc}", EXIT_REFUSED)
-    typer.echo(closed_loop_report(rec, fit))
+    output.say(closed_loop_report(rec, fit))
     # Friction is in the data the model was fitted to: the written model has no friction block.
     params = fit.model.params(friction_feedback=False)
+    output.doc["result"] = {
+        "chosen_order": fit.chosen.order,
+        "period_s": fit.period_s,
+        "setpoint_fit_pct": fit.setpoint_fit_pct,
+        "warnings": list(fit.warnings),
+        "orders": plain(fit.results, _LONG),
+        "written": plain(params),
+    }
     if sim:
         from rigd.controllers import CONTROLLER_NAMES
 
         rows = step_check(cfg, params, cfg.sim.plant, list(CONTROLLER_NAMES))
-        typer.echo(step_report(rows, ex.check_from_mm, ex.check_to_mm))
+        output.say(step_report(rows, ex.check_from_mm, ex.check_to_mm))
+        output.doc["result"]["step_check"] = [
+            {**plain(r), "iae_error_pct": plain(r.iae_error_pct)} for r in rows
+        ]
     if plot is not None:
 
         def draw() -> None:
@@ -301,26 +394,29 @@ def _plant_closed_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | No
 
             residual_plot(fit, plot)
 
-        _plot(draw, plot)
+        _plot(draw, plot, output)
     if list(params.validate()):
-        fail("the fitted model is unstable; not writing it (see the report above)", EXIT_REFUSED)
+        refused = "the fitted model is unstable; not writing it"
+        output.finish(None, out, "sim section", refused, "see the report above")
     head = (
         "# The simulated rig; sim.identified written by `rigd identify plant` (closed loop,\n"
         f"# order {fit.chosen.order} in controllable canonical form, best fit "
         f"{fit.chosen.fit_validation_pct:.2f} % on the validation record).\n"
     )
-    _emit(sim_yaml(params, cfg, head), out, "sim section")
+    output.finish(sim_yaml(params, cfg, head), out, "sim section")
 
 
-def _plant_open_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | None) -> None:
+def _plant_open_loop(
+    cfg: Config, sim: bool, out: Path | None, plot: Path | None, output: Output
+) -> None:
     from rigd.identify.output import plant_report, plant_yaml
     from rigd.identify.plant import fit_plant, run_plant_experiment, simulate_identified
-    from rigd.identify.session import IdentifyError, Progress, Session
+    from rigd.identify.session import IdentifyError, Session
 
     ident = cfg.identify
     ex = ident.plant
     backend = _backend(cfg, sim)
-    typer.echo(
+    output.say(
         f"plant identification on {_source(cfg, sim)}: multi-sine {ex.sines} x "
         f"{ex.f_min_hz:g}-{ex.f_max_hz:g} Hz, peak {ex.amplitude_v:g} V, 2 x {ex.duration_s:g} s "
         f"(estimation, validation), open loop; record {ex.pre_roll_s + 2 * ex.duration_s:g} s"
@@ -328,8 +424,8 @@ def _plant_open_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | None
     session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
     rig = cfg.rig
     try:
-        with backend:
-            exp = run_plant_experiment(session, ident, Progress())
+        with backend, _progress("plant") as progress:
+            exp = run_plant_experiment(session, ident, progress)
         fit = fit_plant(
             exp,
             ident,
@@ -344,7 +440,13 @@ def _plant_open_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | None
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     except (IdentifyError, BackendError) as exc:
         fail(f"plant identification stopped, valve at null: {exc}", EXIT_REFUSED)
-    typer.echo(plant_report(exp, fit))
+    output.say(plant_report(exp, fit))
+    output.doc["result"] = {
+        **plain(fit, _LONG),
+        "poles": plain(fit.model.poles()),
+        "positions_seen_mm": plain([exp.min_position_mm, exp.max_position_mm]),
+        "complete": exp.complete,
+    }
     if plot is not None:
 
         def draw() -> None:
@@ -361,9 +463,10 @@ def _plant_open_loop(cfg: Config, sim: bool, out: Path | None, plot: Path | None
             )
             plant_plot(exp, fit, sim_mm, plot)
 
-        _plot(draw, plot)
+        _plot(draw, plot, output)
     unusable = list(fit.model.canonical().validate())
     if unusable:
         # The identified plant refuses such a model; a file that does not load helps no one.
-        fail("the fitted model is unstable; not writing it (see the warnings above)", EXIT_REFUSED)
-    _emit(plant_yaml(fit, cfg), out, "sim section")
+        refused = "the fitted model is unstable; not writing it"
+        output.finish(None, out, "sim section", refused, "see the warnings above")
+    output.finish(plant_yaml(fit, cfg), out, "sim section")

@@ -96,6 +96,7 @@ def simulate(
     if rate is not None:
         cfg = with_rate_or_exit(cfg, rate)
     from rigd.analysis import StepMeasures
+    from rigd.progress import progress_bar
     from rigd.report import Run, label_runs, report_dict
     from rigd.study import compare_study, simulate_step
 
@@ -141,20 +142,25 @@ def simulate(
     }
     runs: list[Run] = []
     wall = {}
-    for name in names:
-        t0 = time.perf_counter()
-        try:
-            trace, run = simulate_step(cfg, kind, name, gains, from_mm, target, duration, base_meta)
-        except ValueError as exc:  # plant parameters that do not suit this loop rate
-            fail(str(exc), EXIT_USAGE)
-        except FloatingPointError as exc:
-            fail(f"{name}: the simulation diverged: {exc}", 1)
-        wall[name] = time.perf_counter() - t0
-        if out is not None:
-            run.csv, run.meta_path = out / f"{name}.csv", out / f"{name}.json"
-            trace.write_csv(run.csv)
-            run.meta_path.write_text(json.dumps(run.meta, indent=2) + "\n")
-        runs.append(run)
+    with progress_bar(len(names), "simulate") as bar:
+        for name in names:
+            bar.update(description=f"simulate {name} ({duration:g} s)")
+            t0 = time.perf_counter()
+            try:
+                trace, run = simulate_step(
+                    cfg, kind, name, gains, from_mm, target, duration, base_meta
+                )
+            except ValueError as exc:  # plant parameters that do not suit this loop rate
+                fail(str(exc), EXIT_USAGE)
+            except FloatingPointError as exc:
+                fail(f"{name}: the simulation diverged: {exc}", 1)
+            wall[name] = time.perf_counter() - t0
+            if out is not None:
+                run.csv, run.meta_path = out / f"{name}.csv", out / f"{name}.json"
+                trace.write_csv(run.csv)
+                run.meta_path.write_text(json.dumps(run.meta, indent=2) + "\n")
+            runs.append(run)
+            bar()
     label_runs(runs)
     if as_json:
         provenance = {

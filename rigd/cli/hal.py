@@ -5,16 +5,17 @@ hardware-timed mode itself; ``rigd hal safe``: the valve to null from a fresh pr
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import time
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Annotated, Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 
 from hal.base import BackendError, DriverNotFoundError, Sample
 from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, ConfigOption, app, fail, load_or_exit
+from rigd.cli.jsondoc import echo_json
 
 if TYPE_CHECKING:
     from hal.nidaq.backend import NidaqBackend
@@ -62,27 +63,40 @@ def _pulse(backend: NidaqBackend, cfg: Config, direction: int, sample: Sample) -
 class Report:
     """What a check found: text lines, the same facts for ``--json``, and the problems."""
 
-    def __init__(self, as_json: bool) -> None:
+    def __init__(self, as_json: bool, check: str) -> None:
         self.as_json = as_json
-        self.doc: dict[str, Any] = {}
+        self.doc: dict[str, Any] = {"check": check}
         self.problems: list[str] = []
 
     def say(self, line: str) -> None:
         if not self.as_json:
             typer.echo(line)
 
-    def finish(self, what: str) -> None:
+    def refuse(self, message: str) -> NoReturn:
+        """The check cannot go on (no driver, no device): one line on stderr, exit 1; with
+        ``--json`` the document so far with ``ok: false`` and the message among its problems."""
+        if not self.as_json:
+            fail(message, EXIT_REFUSED)
+        self.problems.append(message)
+        self._print()
+        raise typer.Exit(EXIT_REFUSED)
+
+    def finish(self) -> None:
+        """The report (text, or the document); exit 1 if there were problems."""
+        self._print()
+        if self.problems:
+            raise typer.Exit(EXIT_REFUSED)
+
+    def _print(self) -> None:
         self.doc["problems"] = self.problems
         self.doc["ok"] = not self.problems
         if self.as_json:
-            typer.echo(json.dumps(self.doc, indent=2))
+            echo_json(self.doc)
         else:
             for p in self.problems:
                 typer.echo(f"problem: {p}", err=True)
             if not self.problems:
-                typer.echo(f"{what}: ok")
-        if self.problems:
-            raise typer.Exit(EXIT_REFUSED)
+                typer.echo(f"{self.doc['check']}: ok")
 
 
 def _device(cfg: Config, report: Report) -> tuple[SystemInfo, DeviceInfo]:
@@ -93,9 +107,9 @@ def _device(cfg: Config, report: Report) -> tuple[SystemInfo, DeviceInfo]:
     try:
         info = system_info()
     except DriverNotFoundError as exc:
-        fail(_no_driver(exc), EXIT_REFUSED)
+        report.refuse(_no_driver(exc))
     except BackendError as exc:
-        fail(str(exc), EXIT_REFUSED)
+        report.refuse(str(exc))
     report.say(f"NI-DAQmx driver {info.driver_version}")
     for d in info.devices:
         report.say(f"  device {d.name}: {d.product_type} (serial {d.serial_number:#x})")
@@ -104,7 +118,7 @@ def _device(cfg: Config, report: Report) -> tuple[SystemInfo, DeviceInfo]:
     dev = info.device(daq.device)
     if dev is None:
         names = ", ".join(d.name for d in info.devices) or "none"
-        fail(f"device {daq.device!r} (daq.device) not found; devices: {names}", EXIT_REFUSED)
+        report.refuse(f"device {daq.device!r} (daq.device) not found; devices: {names}")
     if dev.product_type.lower() != daq.product.lower():
         known = "PCI-6221", "PCI-6221 (37-pin)"
         hint = (
@@ -147,18 +161,35 @@ def check(
     # nidaqmx is imported only by the hardware verbs (it is slow to import).
     from hal.nidaq.backend import NidaqBackend, software_paced
 
-    cfg = load_or_exit(config, for_rig=True)
     if clocked and allow_motion:
         fail("--clocked keeps the valve at null: run --allow-motion separately", EXIT_USAGE)
-    report = Report(as_json)
+    report = Report(as_json, "hal check --clocked" if clocked else "hal check")
+    cfg = _config(config, report)
     _device(cfg, report)
     if clocked:
         _clocked(cfg, report)
-        report.finish("hal check --clocked")
+        report.finish()
         return
     backend = NidaqBackend(software_paced(cfg.daq), cfg.rig)
-    _with_open(backend, report.problems, lambda: _readings(backend, cfg, report, allow_motion))
-    report.finish("hal check")
+    _with_open(backend, report, lambda: _readings(backend, cfg, report, allow_motion))
+    report.finish()
+
+
+def _config(path: Path | None, report: Report) -> Config:
+    """The config, complete for the rig; else every error and exit 2 (``--json``: as
+    ``rigd check config --json`` lists them, under ``issues``)."""
+    if not report.as_json:
+        return load_or_exit(path, for_rig=True)
+    from rigd.config import ConfigError, load_config
+
+    try:
+        return load_config(path, for_rig=True)
+    except ConfigError as exc:
+        n = len(exc.issues)
+        report.doc["issues"] = [dataclasses.asdict(i) for i in exc.issues]
+        report.doc.update(ok=False, problems=[f"config has {n} error{'s' if n != 1 else ''}"])
+        echo_json(report.doc)
+        raise typer.Exit(EXIT_USAGE) from None
 
 
 def _readings(backend: NidaqBackend, cfg: Config, report: Report, allow_motion: bool) -> None:
@@ -207,16 +238,16 @@ def _readings(backend: NidaqBackend, cfg: Config, report: Report, allow_motion: 
                 report.say("  " + line)
 
 
-def _with_open(backend: NidaqBackend, problems: list[str], body: Callable[[], None]) -> None:
+def _with_open(backend: NidaqBackend, report: Report, body: Callable[[], None]) -> None:
     """``body`` with the backend open: a driver error ends it as a problem, a missing driver
-    exits; the backend is closed (the valve at null) whatever happens."""
+    refuses; the backend is closed (the valve at null) whatever happens."""
     try:
         backend.open()
         body()
     except BackendError as exc:
-        problems.append(str(exc))
+        report.problems.append(str(exc))
     except DriverNotFoundError as exc:
-        fail(_no_driver(exc), EXIT_REFUSED)
+        report.refuse(_no_driver(exc))
     finally:
         backend.close()
 
@@ -249,7 +280,7 @@ def _clocked(cfg: Config, report: Report) -> None:
             doc["fallback"] = describe(exc)
             problems.append(f"the on-demand fallback failed: {describe(exc)}")
 
-    _with_open(backend, problems, run)
+    _with_open(backend, report, run)
     _read_back(cfg, report)  # after close: the AI converter is free, the AO holds its value
 
 

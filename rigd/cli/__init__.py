@@ -6,6 +6,7 @@ from rigd.cli import (  # noqa: F401 - registers the verbs
     check,
     daemon,
     experiment,
+    export,
     hal,
     identify,
     metrics,

@@ -47,6 +47,7 @@ __all__ = [
     "CSV_NAME",
     "DEFAULT_STATE_DIR",
     "META_NAME",
+    "NON_FINITE_CSV",
     "RECORD_COLUMNS",
     "Recorder",
     "RecorderConfig",
@@ -67,6 +68,16 @@ _INT_COLUMNS = frozenset({"tick", "controller", "state"})
 _LINE_FORMAT = ",".join("%d" if c in _INT_COLUMNS else "%r" for c in RECORD_COLUMNS) + "\n"
 _KEEP_RUNS = 64  # runs whose status the recorder keeps (wait_run, status)
 _HEADER = (",".join(RECORD_COLUMNS) + "\n").encode()
+# How a CSV of rigd's spells numbers that are not finite: MATLAB's readtable guesses a column's
+# type from its first rows, which are NaN in a recording that starts idle, and takes Python's
+# "nan" for text. Python, numpy and pandas read these spellings too.
+NON_FINITE_CSV = {"nan": "NaN", "inf": "Inf", "-inf": "-Inf"}
+
+
+def spell_non_finite(text: str) -> str:
+    """CSV text of repr'd floats with NaN and Inf spelt as in :data:`NON_FINITE_CSV` (no other
+    token of such a line holds the letters "nan" or "inf")."""
+    return text.replace("nan", "NaN").replace("inf", "Inf")
 
 
 def resolve_state_dir(
@@ -503,7 +514,7 @@ class Recorder:
         if not f.pending or f.error is not None:
             f.pending.clear()
             return
-        data = "".join(f.pending).encode()
+        data = spell_non_finite("".join(f.pending)).encode()
         lines = len(f.pending)
         f.pending.clear()
         try:

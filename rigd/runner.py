@@ -37,14 +37,18 @@ class Trace:
         return len(self.columns["t_s"])
 
     def write_csv(self, path: Path) -> None:
+        """Floats exactly (repr), NaN and Inf spelt as the recorder spells them."""
+        from rigd.recorder import NON_FINITE_CSV
+
         path.parent.mkdir(parents=True, exist_ok=True)
         names = list(self.columns)
         cols = [self.columns[n] for n in names]
+        spell = NON_FINITE_CSV.get
         with path.open("w", newline="") as fh:
             w = csv.writer(fh)
             w.writerow(names)
             for row in zip(*cols, strict=True):
-                w.writerow([repr(float(v)) for v in row])
+                w.writerow([spell(r, r) for r in map(repr, map(float, row))])
 
     @classmethod
     def read_csv(cls, path: Path, controller: str | None = None) -> Trace:

@@ -609,6 +609,8 @@ class Recorder:
         os.replace(tmp, f.meta_path)  # atomic: the sidecar is always whole
 
     def _base_meta(self) -> dict[str, Any]:
+        from rigd.provenance import provenance
+
         cfg = self._config
         return {
             "rigd_version": __version__,
@@ -623,6 +625,8 @@ class Recorder:
             "config": _jsonable({f.name: getattr(cfg, f.name) for f in dataclasses.fields(cfg)}),
             "columns": list(RECORD_COLUMNS),
             "csv": CSV_NAME,
+            # Versions, NI driver, git commit: found once per process, here in the supervisor.
+            "provenance": provenance(cfg.digest),
         }
 
 

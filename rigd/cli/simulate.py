@@ -140,6 +140,10 @@ def simulate(
             "dead_band_v": dead_band_v,
         },
     }
+    if out is not None:  # the sidecars say where they came from
+        from rigd.provenance import provenance as run_provenance
+
+        base_meta["provenance"] = run_provenance(cfg.digest)
     runs: list[Run] = []
     wall = {}
     with progress_bar(len(names), "simulate") as bar:

@@ -98,10 +98,12 @@ def simulate(
     from rigd.analysis import StepMeasures
     from rigd.progress import progress_bar
     from rigd.report import Run, label_runs, report_dict
-    from rigd.study import compare_study, simulate_step
+    from rigd.study import STUDY_RUNS, compare_study, simulate_step
 
     if study:
-        typer.echo(compare_study(cfg, duration), nl=False)
+        with progress_bar(STUDY_RUNS, "compare-study") as bar:
+            text = compare_study(cfg, duration, bar)
+        typer.echo(text, nl=False)
         return
     kind: PlantChoice = plant or "identified"
     if not (math.isfinite(step) and math.isfinite(from_mm)):

@@ -65,25 +65,33 @@ def report(
         fail(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}", EXIT_USAGE)
     if resolution_mm is not None and not resolution_mm > 0:
         fail(f"--resolution-mm must be > 0, got {resolution_mm:g}", EXIT_USAGE)
+    from rigd.progress import progress_bar
+
     notes: list[str] = []
-    try:
-        loaded = load_runs(runs, notes, resolution_mm)
-    except RunError as exc:
-        fail(str(exc), EXIT_USAGE)
-    labels = sorted({r.label for r in loaded if r.step is not None})
-    if baseline is not None and baseline not in labels:
-        fail(
-            f"--baseline {baseline!r} is not one of the step runs: {', '.join(labels) or 'none'}",
-            EXIT_USAGE,
-        )
     written: list[Path] = []
-    if plot is not None:
+    # Two steps on a bar (a state directory of many runs, and the figures, take a while).
+    with progress_bar(1 + (plot is not None), "report: reading the runs") as bar:
         try:
-            written = plot_runs(loaded, plot, fmt, dpi)
-        except PlotUnavailableError as exc:
+            loaded = load_runs(runs, notes, resolution_mm)
+        except RunError as exc:
             fail(str(exc), EXIT_USAGE)
-        except OSError as exc:
-            fail(f"--plot {plot}: {exc}", EXIT_USAGE)
+        bar()
+        labels = sorted({r.label for r in loaded if r.step is not None})
+        if baseline is not None and baseline not in labels:
+            fail(
+                f"--baseline {baseline!r} is not one of the step runs: "
+                f"{', '.join(labels) or 'none'}",
+                EXIT_USAGE,
+            )
+        if plot is not None:
+            bar.update(description=f"report: drawing the figures of {len(loaded)} runs")
+            try:
+                written = plot_runs(loaded, plot, fmt, dpi)
+            except PlotUnavailableError as exc:
+                fail(str(exc), EXIT_USAGE)
+            except OSError as exc:
+                fail(f"--plot {plot}: {exc}", EXIT_USAGE)
+            bar()
     if as_json:
         doc = report_dict(
             loaded,

@@ -109,7 +109,7 @@ def _run_name(csv: Path) -> str:
 def load_tables(paths: Sequence[Path]) -> list[Table]:
     """Every run the RUN arguments name (as ``rigd report`` finds them: a CSV, a folder of CSVs,
     a recorder run folder, a folder of run folders), read whole."""
-    from rigd.report import RunError, find_runs
+    from rigd.report import RunError, find_runs, read_meta
     from rigd.runner import Trace
 
     tables = []
@@ -123,28 +123,16 @@ def load_tables(paths: Sequence[Path]) -> list[Table]:
                 trace = Trace.read_csv(csv)
             except (OSError, ValueError) as exc:
                 raise ExportError(f"{csv}: {exc}") from None
-            meta: dict[str, Any] = {}
-            if meta_path is not None:
-                meta = _read_meta(meta_path)
+            try:
+                meta = read_meta(meta_path)
+            except RunError as exc:
+                raise ExportError(str(exc)) from None
             columns = {
                 c: (v.astype(np.int64) if c in INT_COLUMNS and np.isfinite(v).all() else v)
                 for c, v in trace.columns.items()
             }
             tables.append(Table(_run_name(csv), csv, columns, meta, meta_path))
     return tables
-
-
-def _read_meta(path: Path) -> dict[str, Any]:
-    import yaml
-
-    try:
-        text = path.read_text(encoding="utf-8")
-        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
-    except (OSError, ValueError, yaml.YAMLError) as exc:
-        raise ExportError(f"{path}: unreadable metadata: {exc}") from None
-    if not isinstance(data, dict):
-        raise ExportError(f"{path}: metadata must be a mapping, found {type(data).__name__}")
-    return data
 
 
 def require(fmt: str) -> None:

@@ -166,7 +166,7 @@ def find_runs(path: Path) -> list[tuple[Path, Path | None]]:
     return out
 
 
-def _read_meta(path: Path | None) -> dict[str, Any]:
+def read_meta(path: Path | None) -> dict[str, Any]:
     if path is None:
         return {}
     try:
@@ -370,7 +370,7 @@ def load_run(
 
     ``resolution_mm`` overrides the sensor step otherwise read off the recorded positions.
     """
-    meta = _read_meta(meta_path)
+    meta = read_meta(meta_path)
     try:
         trace = Trace.read_csv(csv)
     except (OSError, ValueError) as exc:
@@ -458,7 +458,7 @@ def run_from_trace(
 
 
 def _is_experiment(meta_path: Path | None) -> bool:
-    return meta_path is not None and bool(_read_meta(meta_path).get("experiment"))
+    return meta_path is not None and bool(read_meta(meta_path).get("experiment"))
 
 
 def group_runs(runs: Sequence[Run]) -> dict[str, list[Run]]:

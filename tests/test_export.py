@@ -205,6 +205,11 @@ def test_bad_inputs_are_one_line(tmp_path: Path) -> None:
     assert res.exit_code == 2 and res.stderr.startswith(f"rigd: {tmp_path / 'a.csv'}: ")
     res = runner.invoke(app, ["export", str(tmp_path), "--format", "xls"])
     assert res.exit_code == 2
+    (tmp_path / "a.csv").write_text("t_s,position_mm\n0.0,1.0\n")
+    (tmp_path / "a.json").write_text("{not json")
+    res = runner.invoke(app, ["export", str(tmp_path / "a.csv"), "--format", "mat"])
+    assert res.exit_code == 2 and "a.json: unreadable metadata" in res.stderr
+    assert not (tmp_path / "a.mat").exists()
 
 
 def test_beside_the_csv_by_default(recording: Path, tmp_path: Path) -> None:

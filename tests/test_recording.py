@@ -306,6 +306,20 @@ def test_record_and_the_step_experiment_on_the_sim(tmp_path: Path) -> None:
         rmse = doc["measures"][run["id"]]["rmse_mm"]
         assert isinstance(rmse, float) and 0 < rmse < 10
         assert doc["loop"]["state"] == "active" and doc["loop"]["controller"] == "pid"
+        code, out = cli(
+            d, "experiment", "step", "60", "--from", "40", "--hold", "1", "--controller", "tnpid",
+            "--json",
+        )  # fmt: skip
+        assert code == 0, out
+        doc = json.loads(out)
+        assert doc["experiment"] == {
+            "kind": "step", "from_mm": 40.0, "to_mm": 60.0, "hold_s": 1.0, "repeat": 1,
+            "controllers": ["tnpid"], "approach": "pid",
+        }  # fmt: skip
+        (run,) = doc["runs"]
+        assert run["step"]["from_mm"] == 40.0 and run["step"]["to_mm"] == 60.0
+        assert doc["measures"][run["id"]]["target_mm"] == 60.0
+        assert doc["loop"] == {"state": "active", "controller": "tnpid", "setpoint_mm": 60.0}
 
         # Ctrl-C in the middle of a step: the recording is closed, the loop left as it was.
         exp = subprocess.Popen(

@@ -45,7 +45,7 @@ def export(
     """Each run's columns with their units and its metadata in one file per run.
 
     A run is named after its recorder run folder, else its CSV. parquet, h5 and tdms need the
-    export extra (pip install 'rigd[export]'); docs/recording.md, "Exports".
+    export extra (pyarrow, h5py, npTDMS); docs/recording.md, "Exports".
     """
     from rigd.export import ExportError, ExportUnavailableError, load_tables, require, target, write
     from rigd.progress import progress_bar

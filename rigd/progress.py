@@ -26,6 +26,9 @@ from typing import IO, TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from rich.progress import Progress, TaskID
 
+# The bar being drawn (at most one: a terminal has one live display); nested bars join it.
+_live: list[Progress] = []
+
 
 class Bar:
     """One bar. Calling it advances it; every method does nothing when the bar is not drawn."""
@@ -81,7 +84,18 @@ def progress_bar(
     total: float | None, description: str, *, enabled: bool | None = None
 ) -> Iterator[Bar]:
     """A bar of ``total`` steps (``None``: unknown, a pulsing bar) labelled ``description``,
-    removed when the block ends. ``enabled`` overrides the terminal test (``False``: silent)."""
+    removed when the block ends. ``enabled`` overrides the terminal test (``False``: silent).
+    Inside another bar's block it is one more line under that bar (a sweep's point, say)."""
+    if _live:  # one display at a time on a terminal: nested bars share it
+        outer = _live[-1]
+        task = outer.add_task(description, total=total)
+        outer.refresh()  # drawn now, however short it lives
+        try:
+            yield Bar(outer, task)
+        finally:
+            outer.refresh()  # its last state, before it goes
+            outer.remove_task(task)
+        return
     if not (stderr_is_terminal() if enabled is None else enabled):
         yield Bar()
         return
@@ -128,9 +142,11 @@ def progress_bar(
         if stderr_is_terminal(sys.stdout):
             sys.stdout = Proxy(progress.console, sys.stdout)
         sys.stderr = Proxy(progress.console, sys.stderr)
+        _live.append(progress)
         try:
             yield Bar(progress, progress.add_task(description, total=total))
         finally:
+            _live.remove(progress)
             for proxy in (sys.stdout, sys.stderr):
                 if isinstance(proxy, Proxy):
                     proxy.flush()

@@ -32,7 +32,8 @@ def test_friction_json_with_a_bar_on_the_terminal(conf: Path) -> None:
          "--json", "--config", str(conf)]
     )  # fmt: skip
     assert code == 0, (seen, out)
-    assert BAR_GLYPH in seen and "friction: u = " in seen  # the run k of n, on stderr
+    # The run k of n on stderr: 8 voltages each way and 3 ramps each way, 22 runs.
+    assert BAR_GLYPH in seen and "friction: " in seen and "/22" in seen
     doc = json.loads(out)  # the whole of stdout is the document
     assert doc["verb"] == "identify friction" and doc["ok"] is True and doc["problem"] is None
     assert doc["source"] == "pneumatic sim at 500 Hz" and doc["out"] is None

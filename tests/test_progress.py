@@ -71,6 +71,28 @@ SNIPPET = textwrap.dedent(
 )
 
 
+NESTED = textwrap.dedent(
+    """
+    from rigd.progress import progress_bar
+    with progress_bar(2, "sweep") as outer:
+        for p in range(2):
+            with progress_bar(3, f"point {p}") as inner:
+                assert inner.enabled
+                for _ in range(3):
+                    inner()
+            outer()
+    print("done")
+    """
+)
+
+
+def test_a_bar_inside_a_bar_is_a_second_line_of_the_same_display() -> None:
+    seen, out, code = run_with_pty_stderr([sys.executable, "-c", NESTED])
+    assert code == 0, seen  # no rich LiveError: one display for both
+    assert "sweep" in seen and "point 0" in seen and "point 1" in seen and "3/3" in seen
+    assert out == "done\n"
+
+
 def test_silent_when_stderr_is_not_a_terminal(capfd: pytest.CaptureFixture[str]) -> None:
     with progress_bar(10, "work") as bar:
         assert not bar.enabled

@@ -327,7 +327,8 @@ def test_record_and_the_step_experiment_on_the_sim(tmp_path: Path) -> None:
              "--hold", "500", "--controller", "pid", "--socket", str(d.socket)],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         )  # fmt: skip
-        d.wait_for("the step recording", lambda s: s["recording"]["requested"])
+        # In the middle: recording, and the setpoint stepped (record on comes just before it).
+        d.wait_for("the step", lambda s: s["recording"]["requested"] and s["setpoint_mm"] == 100.0)
         exp.send_signal(signal.SIGINT)
         out, _ = exp.communicate(timeout=DEADLINE_S)
         assert exp.returncode == 130 and "aborted; recording stopped" in out, out

@@ -309,6 +309,10 @@ def test_disk_full_stops_recording_with_an_error_and_whole_lines(
     loop.run(rec, 500)
     while rec.status()["error"] is None:
         loop.run(rec, 10)  # the loop keeps ticking while the writer fails
+        # This loop is in-process: give the writer thread the GIL, else on a loaded machine it
+        # drained too little before its first failing write, the ring filled, and the stop
+        # marker below found no room (a ring-full run ends as "shutdown", not "stop").
+        threading.Event().wait(0.001)
     status = rec.status()
     assert "No space left on device" in status["error"] and str(f.csv_path) in status["error"]
     # While the run is still open (not only in meta.json after it closes): written and lost.

@@ -311,6 +311,10 @@ def test_disk_full_stops_recording_with_an_error_and_whole_lines(
     loop.run(rec, 500)
     while rec.status()["error"] is None:
         loop.run(rec, 10)  # the loop keeps ticking while the writer fails
+        # This loop is in-process: give the writer thread the GIL, else on a loaded machine it
+        # drains too little and the ring fills (the stop marker then waits for room until
+        # shutdown: test_a_stop_marker_waiting_for_room_is_written_at_shutdown).
+        threading.Event().wait(0.001)
     status = rec.status()
     assert "No space left on device" in status["error"] and str(f.csv_path) in status["error"]
     # While the run is still open (not only in meta.json after it closes): written and lost.

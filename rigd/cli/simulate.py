@@ -96,11 +96,14 @@ def simulate(
     if rate is not None:
         cfg = with_rate_or_exit(cfg, rate)
     from rigd.analysis import StepMeasures
+    from rigd.progress import progress_bar
     from rigd.report import Run, label_runs, report_dict
-    from rigd.study import compare_study, simulate_step
+    from rigd.study import STUDY_RUNS, compare_study, simulate_step
 
     if study:
-        typer.echo(compare_study(cfg, duration), nl=False)
+        with progress_bar(STUDY_RUNS, "compare-study") as bar:
+            text = compare_study(cfg, duration, bar)
+        typer.echo(text, nl=False)
         return
     kind: PlantChoice = plant or "identified"
     if not (math.isfinite(step) and math.isfinite(from_mm)):
@@ -139,22 +142,31 @@ def simulate(
             "dead_band_v": dead_band_v,
         },
     }
+    if out is not None:  # the sidecars say where they came from
+        from rigd.provenance import provenance as run_provenance
+
+        base_meta["provenance"] = run_provenance(cfg.digest)
     runs: list[Run] = []
     wall = {}
-    for name in names:
-        t0 = time.perf_counter()
-        try:
-            trace, run = simulate_step(cfg, kind, name, gains, from_mm, target, duration, base_meta)
-        except ValueError as exc:  # plant parameters that do not suit this loop rate
-            fail(str(exc), EXIT_USAGE)
-        except FloatingPointError as exc:
-            fail(f"{name}: the simulation diverged: {exc}", 1)
-        wall[name] = time.perf_counter() - t0
-        if out is not None:
-            run.csv, run.meta_path = out / f"{name}.csv", out / f"{name}.json"
-            trace.write_csv(run.csv)
-            run.meta_path.write_text(json.dumps(run.meta, indent=2) + "\n")
-        runs.append(run)
+    with progress_bar(len(names), "simulate") as bar:
+        for name in names:
+            bar.update(description=f"simulate {name} ({duration:g} s)")
+            t0 = time.perf_counter()
+            try:
+                trace, run = simulate_step(
+                    cfg, kind, name, gains, from_mm, target, duration, base_meta
+                )
+            except ValueError as exc:  # plant parameters that do not suit this loop rate
+                fail(str(exc), EXIT_USAGE)
+            except FloatingPointError as exc:
+                fail(f"{name}: the simulation diverged: {exc}", 1)
+            wall[name] = time.perf_counter() - t0
+            if out is not None:
+                run.csv, run.meta_path = out / f"{name}.csv", out / f"{name}.json"
+                trace.write_csv(run.csv)
+                run.meta_path.write_text(json.dumps(run.meta, indent=2) + "\n")
+            runs.append(run)
+            bar()
     label_runs(runs)
     if as_json:
         provenance = {

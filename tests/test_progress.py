@@ -180,3 +180,13 @@ def test_report_shows_its_steps_on_the_bar(tmp_path: Path) -> None:
     assert code == 0, seen
     assert BAR_GLYPH in seen and "report: reading the runs" in seen and "1/1" in seen
     assert "Steady state" in out and "\x1b" not in out
+
+
+def test_sweep_counts_its_trials_on_the_bar(tmp_path: Path) -> None:
+    args = [sys.executable, "-m", "rigd", "sweep", "--controller", "pid", "--workers", "1"]
+    args += ["--grid", "controllers.pid.kp=40,60", "--ref", "step:0:20:0.3", "--plant"]
+    args += ["identified", "--out", str(tmp_path / "t.csv")]
+    seen, out, code = run_with_pty_stderr(args)
+    assert code == 0, seen
+    assert BAR_GLYPH in seen and "sweep" in seen and "2/2" in seen
+    assert "2 trial(s) on serial" in out

@@ -153,9 +153,19 @@ def sweep(
         fail(str(exc), EXIT_USAGE)
     if not trials:
         fail("no trials: an empty --list", EXIT_USAGE)
+    from rigd.progress import progress_bar
+
     t0 = time.perf_counter()
     try:
-        result = run_sweep(cfg, trials, workers=workers, scheduler=scheduler, checks=checks)
+        with progress_bar(len(trials), "sweep") as bar:
+            result = run_sweep(
+                cfg,
+                trials,
+                workers=workers,
+                scheduler=scheduler,
+                checks=checks,
+                progress=bar.report,
+            )
     except ConfigError as exc:
         n = len(exc.issues)
         exit_config_errors(exc, f"rigd: the sweep's values give {n} config error(s):")

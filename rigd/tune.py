@@ -468,3 +468,391 @@ def tty_progress(label: str) -> Callable[[int, int], None]:
 def storage_url(study_file: Path | None) -> str | None:
     """The optuna RDB URL of a ``--study-file`` (None: in memory)."""
     return None if study_file is None else f"sqlite:///{Path(study_file).resolve()}"
+
+
+# -- the rigd objective ------------------------------------------------------------------------
+
+# The measures an objective may weight, each per reference, then averaged over the references
+# that have it (docs/model.md §5). IAE and ITAE are divided by the step size (a sine's
+# amplitude), so a 10 mm step counts as much as a 100 mm one; a step that did not settle counts
+# its whole duration as T_S.
+OBJECTIVE_MEASURES: Mapping[str, str] = {
+    "iae": "IAE / |step| (s)",
+    "itae": "ITAE / |step| (s²)",
+    "overshoot": "%OS",
+    "settling": "T_S, 2 % (s; not settled: the run's duration)",
+    "sse": "SSE (mm)",
+    "saturation": "share of ticks with the valve at a clamp",
+}
+
+
+@dataclass(frozen=True)
+class ObjectiveSpec:
+    """A weighted sum of :data:`OBJECTIVE_MEASURES` (``iae`` alone: IAE with weight 1)."""
+
+    weights: tuple[tuple[str, float], ...]
+
+    @property
+    def text(self) -> str:
+        if len(self.weights) == 1 and self.weights[0][1] == 1.0:
+            return self.weights[0][0]
+        return ",".join(f"{k}={w:g}" for k, w in self.weights)
+
+    def value(self, row: Mapping[str, Any], references: Sequence[Any]) -> float:
+        """The objective of an evaluated row (inf when a reference faulted or diverged)."""
+        total = 0.0
+        for name, w in self.weights:
+            vals = [
+                v
+                for i, ref in enumerate(references)
+                if (v := reference_measure(row, i, ref, name)) is not _ABSENT
+            ]
+            if any(v is None for v in vals):
+                return math.inf
+            if vals:
+                total += w * sum(float(v) for v in vals) / len(vals)  # type: ignore[arg-type]
+        return total
+
+
+_ABSENT: Any = object()
+
+
+def reference_measure(row: Mapping[str, Any], i: int, ref: Any, name: str) -> Any:
+    """Measure ``name`` of reference ``i`` in ``row``: a number, None (it failed: a fault, a
+    divergence) or :data:`_ABSENT` (this kind of reference has no such measure)."""
+    p = f"ref{i}."
+    if row.get(p + "fault"):
+        return None
+    scale = abs(ref.size_mm) if ref.kind == "step" else ref.amplitude_mm
+    if name in ("iae", "itae"):
+        v = row.get(p + ("iae_mm_s" if name == "iae" else "itae_mm_s2"))
+        return None if v is None else v / scale
+    if name == "saturation":
+        return row.get(p + "valve_saturation")
+    if ref.kind != "step":
+        return _ABSENT
+    if name == "overshoot":
+        return row.get(p + "overshoot_pct") or 0.0
+    if name == "settling":
+        v = row.get(p + "settling_time_s")
+        return ref.duration_s if v is None else v
+    return row.get(p + "sse_mm")
+
+
+def parse_objective(text: str) -> ObjectiveSpec:
+    """``iae``, ``itae``, or ``NAME=WEIGHT,...`` over :data:`OBJECTIVE_MEASURES`."""
+    names = ", ".join(OBJECTIVE_MEASURES)
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    if not parts:
+        raise ParamError(f"--objective is empty; give iae, itae or NAME=WEIGHT,... of {names}")
+    weights: list[tuple[str, float]] = []
+    for part in parts:
+        name, eq, w = part.partition("=")
+        name = name.strip()
+        if name not in OBJECTIVE_MEASURES:
+            raise ParamError(f"--objective {text}: unknown measure {name!r}; choose from {names}")
+        weight = _number(w, f"the weight of {name}", text) if eq else 1.0
+        if weight < 0.0:
+            raise ParamError(f"--objective {text}: a weight must be >= 0, got {weight:g}")
+        if name in dict(weights):
+            raise ParamError(f"--objective {text}: {name} is given twice")
+        weights.append((name, weight))
+    if not any(w > 0 for _, w in weights):
+        raise ParamError(f"--objective {text}: at least one weight must be > 0")
+    return ObjectiveSpec(tuple(weights))
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """What a tuned result must satisfy (each ``None``: not constrained). A faulted or diverged
+    reference (the following-error check included) always makes a trial infeasible."""
+
+    max_overshoot_pct: float | None = 5.0
+    max_saturation: float | None = None
+    checks: bool = True  # the ``checks`` section's stability checks (rigd check stability)
+
+    def of(self, row: Mapping[str, Any], n_refs: int) -> dict[str, float]:
+        """Constraint values, each feasible at <= 0 (violations in the measure's own units)."""
+        c = {"fault": float(sum(1 for i in range(n_refs) if row.get(f"ref{i}.fault")))}
+        if self.max_overshoot_pct is not None:
+            os_ = row.get("overshoot_pct")
+            c["overshoot"] = (os_ or 0.0) - self.max_overshoot_pct if not c["fault"] else 1.0
+        if self.max_saturation is not None:
+            sat = row.get("valve_saturation")
+            c["saturation"] = 1.0 if sat is None else sat - self.max_saturation
+        if self.checks:
+            c["checks"] = 0.0 if row.get("checks.pass") else 1.0
+        return c
+
+    def describe(self) -> str:
+        parts = ["no fault or following error"]
+        if self.max_overshoot_pct is not None:
+            parts.append(f"%OS <= {self.max_overshoot_pct:g} on every step")
+        if self.max_saturation is not None:
+            parts.append(f"valve at a clamp <= {100 * self.max_saturation:g} % of ticks")
+        if self.checks:
+            parts.append("the checks section's stability checks pass")
+        return "; ".join(parts)
+
+
+def default_tuning_references() -> tuple[Any, ...]:
+    """Steps of several sizes, up and down, from several start positions, 10 s each."""
+    from rigd.trials import Reference
+
+    return (
+        Reference.step(0.0, 30.48, 10.0),
+        Reference.step(0.0, 100.0, 10.0),
+        Reference.step(200.0, -50.0, 10.0),
+        Reference.step(100.0, 10.0, 10.0),
+        Reference.step(250.0, -150.0, 10.0),
+    )
+
+
+def default_holdout_references() -> tuple[Any, ...]:
+    """Steps the tuning does not see: other sizes and start positions, and a slow sine."""
+    from rigd.trials import Reference
+
+    return (
+        Reference.step(50.0, 60.0, 10.0),
+        Reference.step(280.0, -200.0, 10.0),
+        Reference.step(150.0, 5.0, 10.0),
+        Reference.step(120.0, 30.48, 10.0),
+        Reference.sine(150.0, 40.0, 0.2, 10.0),
+    )
+
+
+@dataclass(frozen=True)
+class TrialObjective:
+    """One trial's evaluation for :func:`optimise`: picklable (a loaded Config and plain
+    data), so it runs the same in a loky or Dask worker as here."""
+
+    cfg: Any  # rigd.config.Config
+    controller: str
+    plant: str
+    references: tuple[Any, ...]
+    objective: ObjectiveSpec
+    constraints: Constraints
+    rate_hz: float | None = None
+
+    def row(self, params: Mapping[str, Any], checks: bool | None = None) -> dict[str, Any]:
+        from rigd.trials import Trial, evaluate
+
+        trial = Trial(self.controller, params, self.plant, self.references, rate_hz=self.rate_hz)
+        return evaluate(self.cfg, trial, checks=self.constraints.checks if checks is None else checks)
+
+    def __call__(self, params: dict[str, Any]) -> Outcome:
+        from rigd.schema import ConfigError
+
+        try:
+            row = self.row(params)
+        except ConfigError as exc:  # values the config refuses together (fs_n < fc_n, ...)
+            msg = "; ".join(str(i) for i in exc.issues)
+            return Outcome(math.inf, {"config": 1.0}, {"rigd.error": msg})
+        value = self.objective.value(row, self.references)
+        keep = {k: v for k, v in row.items() if k not in params and _jsonable(v)}
+        return Outcome(value, self.constraints.of(row, len(self.references)), {"rigd.row": keep})
+
+
+def _jsonable(v: Any) -> bool:
+    return v is None or isinstance(v, bool | int | float | str)
+
+
+def check_space(cfg: Any, space: Sequence[Param], plant: str) -> None:
+    """Each end of each range, and each choice, must be a value the config accepts at that key
+    (its bounds and types): raises :class:`ParamError` with the config's own message."""
+    from rigd.config import config_with
+    from rigd.schema import ConfigError
+    from rigd.trials import plant_key
+
+    kind = "pneumatic" if plant == "pneumatic" else "identified"
+    for p in space:
+        for v in p.values():
+            try:
+                config_with(cfg, {plant_key(cfg, kind, p.key): v}, where=f"--param {p.spec()}")
+            except ConfigError as exc:
+                raise ParamError(
+                    f"--param {p.spec()}: {v!r} is refused: "
+                    + "; ".join(f"{i.key}: expected {i.expected}, found {i.found}" for i in exc.issues)
+                ) from None
+
+
+def current_values(cfg: Any, space: Sequence[Param], plant: str) -> dict[str, Any]:
+    """The config's values of the tuned keys on ``plant`` (the baseline a tuning starts from)."""
+    kind = "pneumatic" if plant == "pneumatic" else "identified"
+    ctrl = cfg.controllers_for(kind)
+    return {p.key: getattr(getattr(ctrl, p.section), p.name) for p in space}
+
+
+@dataclass(frozen=True)
+class TuneSpec:
+    """Everything that defines a tuning (and must match to continue one from its study file)."""
+
+    controller: str
+    plant: str
+    space: tuple[Param, ...]
+    references: tuple[Any, ...]
+    holdout: tuple[Any, ...]
+    objective: ObjectiveSpec
+    constraints: Constraints
+    sampler: SamplerName
+    trials: int
+    batch: int
+    seed: int
+    rate_hz: float | None = None
+
+    def identity(self) -> dict[str, Any]:
+        """What the study file records (the budget may grow on resume; the rest may not)."""
+        c = self.constraints
+        return {
+            "controller": self.controller,
+            "plant": self.plant,
+            "references": [r.spec for r in self.references],
+            "objective": self.objective.text,
+            "constraints": [c.max_overshoot_pct, c.max_saturation, c.checks],
+            "rate_hz": self.rate_hz,
+        }
+
+    def objective_fn(self, cfg: Any, references: Sequence[Any] | None = None) -> TrialObjective:
+        refs = tuple(self.references if references is None else references)
+        return TrialObjective(
+            cfg, self.controller, self.plant, refs, self.objective, self.constraints, self.rate_hz
+        )
+
+
+@dataclass
+class Evaluated:
+    """One parameter set measured on one reference set (with the stability checks)."""
+
+    params: dict[str, Any]
+    objective: float
+    feasible: bool
+    constraints: dict[str, float]
+    row: dict[str, Any]
+
+
+@dataclass
+class TuneResult:
+    """What :func:`tune` gives: the study, the best feasible parameters (None: no trial was
+    feasible), and the config's values (``baseline``) and the tuned ones measured on the
+    tuning references and the held-out ones."""
+
+    spec: TuneSpec
+    study: Any  # optuna.Study
+    best: dict[str, Any] | None
+    baseline: dict[str, Any]
+    before: dict[str, Evaluated]  # "tuning", "holdout" -> the baseline measured
+    after: dict[str, Evaluated]  # the same for the best (empty if none)
+    ran: int = 0
+    resumed_from: int = 0
+    interrupted: int = 0
+    wall_s: float = 0.0
+    executor: str = "serial (this process)"
+
+    def trials_frame(self) -> list[dict[str, Any]]:
+        """One dict per finished trial: number, batch, parameters, objective, feasibility,
+        constraint values and the measures of the tuning references."""
+        out = []
+        for t in counted_trials(self.study):
+            row: dict[str, Any] = {
+                "trial": t.number,
+                "batch": t.user_attrs.get("rigd.batch"),
+                **t.params,
+                "objective": t.user_attrs.get("rigd.objective"),
+                "feasible": t.user_attrs.get("rigd.feasible"),
+            }
+            row.update(
+                {f"constraint.{k}": v for k, v in t.user_attrs.get("rigd.constraints", {}).items()}
+            )
+            row.update(t.user_attrs.get("rigd.row", {}))
+            out.append(row)
+        return out
+
+    def to_dataframe(self) -> Any:
+        """The trials as a pandas DataFrame (pandas is in the ``study`` extra)."""
+        try:
+            import pandas as pd
+        except ImportError as exc:
+            raise ImportError(f"to_dataframe needs pandas: pip install 'rigd[study]': {exc}") from None
+        return pd.DataFrame(self.trials_frame())
+
+
+def evaluate_set(
+    spec: TuneSpec, cfg: Any, params: Mapping[str, Any], references: Sequence[Any]
+) -> Evaluated:
+    """``params`` on ``references``, with the stability checks whatever the constraints say."""
+    fn = spec.objective_fn(cfg, references)
+    row = fn.row(params, checks=True)
+    constraints = spec.constraints.of(row, len(references))
+    value = spec.objective.value(row, references)
+    ok = math.isfinite(value) and all(v <= 0 for v in constraints.values())
+    return Evaluated(dict(params), value, ok, constraints, row)
+
+
+def tune(
+    spec: TuneSpec,
+    cfg: Any = None,
+    *,
+    study_file: Path | None = None,
+    study_name: str = "rigd-tune",
+    workers: int | None = 1,
+    scheduler: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> TuneResult:
+    """Run (or continue, from ``study_file``) the tuning ``spec`` describes on ``cfg`` (a
+    loaded Config; None: the default config), then measure the baseline and the best feasible
+    parameters on the tuning and the held-out references."""
+    import functools
+    import time
+
+    from rigd.config import Config, load_config
+    from rigd.parallel import describe_executor, map_trials
+
+    if not isinstance(cfg, Config):
+        cfg = load_config(cfg)
+    check_space(cfg, spec.space, spec.plant)
+    for ref in (*spec.references, *spec.holdout):
+        lo, hi = ref.span_mm()
+        if lo < 0.0 or hi > cfg.rig.stroke_mm:
+            raise ParamError(
+                f"reference {ref.spec} spans {lo:g}..{hi:g} mm, outside the stroke "
+                f"[0, {cfg.rig.stroke_mm:g}] mm (rig.stroke_mm)"
+            )
+    mapper = functools.partial(map_trials, workers=workers, scheduler=scheduler)
+    t0 = time.perf_counter()
+    run = optimise(
+        spec.space,
+        spec.objective_fn(cfg),
+        sampler=spec.sampler,
+        trials=spec.trials,
+        batch=spec.batch,
+        seed=spec.seed,
+        storage=storage_url(study_file),
+        study_name=study_name,
+        identity=spec.identity(),
+        mapper=mapper,
+        progress=progress,
+    )
+    wall = time.perf_counter() - t0
+    best_t = best_trial(run.study)
+    baseline = current_values(cfg, spec.space, spec.plant)
+    sets = {"tuning": spec.references, "holdout": spec.holdout}
+    before = {k: evaluate_set(spec, cfg, baseline, refs) for k, refs in sets.items() if refs}
+    best = dict(best_t.params) if best_t is not None else None
+    after = (
+        {k: evaluate_set(spec, cfg, best, refs) for k, refs in sets.items() if refs}
+        if best is not None
+        else {}
+    )
+    return TuneResult(
+        spec,
+        run.study,
+        best,
+        baseline,
+        before,
+        after,
+        ran=run.ran,
+        resumed_from=run.resumed_from,
+        interrupted=run.interrupted,
+        wall_s=wall,
+        executor=describe_executor(workers, scheduler),
+    )

@@ -12,6 +12,7 @@ from rigd.cli import (  # noqa: F401 - registers the verbs
     report,
     simulate,
     stability,
+    tune,
 )
 from rigd.cli.app import app, reflow_help
 

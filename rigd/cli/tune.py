@@ -1,0 +1,277 @@
+"""``rigd tune``: optimise a controller's parameters on a simulated plant (docs/tuning.md)."""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from rigd.cli.app import (
+    EXIT_USAGE,
+    app,
+    complete_from,
+    exit_config_errors,
+    fail,
+    writable_dir_or_exit,
+)
+from rigd.controllers import CONTROLLER_NAMES
+
+SAMPLER_NAMES = ("ga", "cmaes", "tpe", "random")
+
+
+@app.command()
+def tune(
+    param: Annotated[
+        list[str],
+        typer.Option(
+            "--param",
+            "-p",
+            help="A tuned key and its range: KEY=LOW:HIGH, KEY=log:LOW:HIGH or KEY=A|B|C, KEY "
+            "under controllers.pid, .tnpid, .options or .fss (repeat for each).",
+            show_default=False,
+        ),
+    ],
+    controller: Annotated[
+        str,
+        typer.Option(
+            "--controller", help="The controller tuned.", autocompletion=complete_from(*CONTROLLER_NAMES)
+        ),
+    ] = "tnpid+fss",
+    plant: Annotated[
+        str,
+        typer.Option(
+            "--plant",
+            help="identified, pneumatic, or a plant file written by rigd identify plant.",
+        ),
+    ] = "identified",
+    reference: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--reference",
+            "-r",
+            help="A tuning reference, step:START:SIZE:DURATION or "
+            "sine:CENTRE:AMPLITUDE:FREQ_HZ:DURATION (mm, s; repeat; default: five steps).",
+            show_default=False,
+        ),
+    ] = None,
+    holdout: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--holdout",
+            help="A held-out reference, measured before and after but never tuned on (repeat; "
+            "default: four other steps and a sine; 'none': no held-out set).",
+            show_default=False,
+        ),
+    ] = None,
+    objective: Annotated[
+        str,
+        typer.Option(
+            "--objective",
+            help="iae, itae, or a weighted sum NAME=W,... of iae, itae, overshoot, settling, "
+            "sse, saturation (each per reference, averaged; IAE and ITAE per mm of step).",
+        ),
+    ] = "iae",
+    max_overshoot: Annotated[
+        float | None,
+        typer.Option("--max-overshoot", help="Constraint: %OS of every step at most this."),
+    ] = 5.0,
+    no_overshoot_limit: Annotated[
+        bool, typer.Option("--no-overshoot-limit", help="Drop the %OS constraint.")
+    ] = False,
+    max_saturation: Annotated[
+        float | None,
+        typer.Option(
+            "--max-saturation",
+            help="Constraint: share of ticks (0-1) with the valve at a clamp at most this.",
+        ),
+    ] = None,
+    checks: Annotated[
+        bool,
+        typer.Option(
+            "--checks/--no-checks",
+            help="Constraint: the checks section's stability checks pass (rigd check stability).",
+        ),
+    ] = True,
+    sampler: Annotated[
+        str,
+        typer.Option(
+            "--sampler",
+            help="ga (optuna's NSGA-II), cmaes, tpe or random (docs/tuning.md compares them).",
+            autocompletion=complete_from(*SAMPLER_NAMES),
+        ),
+    ] = "ga",
+    trials: Annotated[int, typer.Option("--trials", help="Budget: trials in all.", min=1)] = 200,
+    batch: Annotated[
+        int,
+        typer.Option(
+            "--batch", help="Trials per batch, evaluated in parallel (the GA's population).", min=2
+        ),
+    ] = 16,
+    seed: Annotated[int, typer.Option("--seed", help="The study's seed.", min=0)] = 0,
+    study_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--study-file",
+            help="SQLite file keeping the study; run again with it to continue (default: none).",
+        ),
+    ] = None,
+    study_name: Annotated[
+        str, typer.Option("--study-name", help="The study's name in the study file.")
+    ] = "rigd-tune",
+    workers: Annotated[
+        int | None,
+        typer.Option(
+            "--workers", help="Local worker processes (default: every core; 1: this process)."
+        ),
+    ] = None,
+    scheduler: Annotated[
+        str | None,
+        typer.Option(
+            "--scheduler",
+            help="A Dask scheduler address (default: $DASK_SCHEDULER_ADDRESS, else local).",
+        ),
+    ] = None,
+    rate: Annotated[
+        float | None, typer.Option("--rate", help="Loop rate in Hz (default: the config's).")
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Report directory: tuned.yaml (the overlay), report.md, summary.json, "
+            "trials.csv, responses.png, convergence.png.",
+        ),
+    ] = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the summary as JSON (schema rigd.tune/1).")
+    ] = False,
+    config: Annotated[
+        list[Path] | None,
+        typer.Option(
+            "--config",
+            "-c",
+            help="Config directory or file; repeat to lay files over it (default: $RIGD_CONFIG, "
+            "/etc/rigd, the shipped config/).",
+            show_default=False,
+        ),
+    ] = None,
+) -> None:
+    """Tune a controller's parameters on a simulated plant and write the result as an overlay.
+
+    Each trial runs the controller with one parameter set over the tuning references (steps of
+    several sizes from several start positions by default) and scores it by the objective; the
+    constraints (no fault, %OS, valve saturation, the stability checks) decide which trials may
+    win. The study is seeded (same seed, same result, whatever the workers) and, with
+    --study-file, kept in SQLite: the same command continues it. The best feasible parameters
+    and the config's own are then measured on the tuning and the held-out references; --out
+    writes the report and tuned.yaml, which rigd run --config tuned.yaml takes.
+    """
+    import json
+
+    from rigd.config import ConfigError, load_config
+    from rigd.trials import parse_reference
+    from rigd.tune import (
+        Constraints,
+        ParamError,
+        StudyFileError,
+        TuneSpec,
+        default_holdout_references,
+        default_tuning_references,
+        parse_objective,
+        parse_space,
+        tune as run_tune,
+    )
+
+    if controller not in CONTROLLER_NAMES:
+        fail(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLER_NAMES)}", 2)
+    if sampler not in SAMPLER_NAMES:
+        fail(f"--sampler must be one of {', '.join(SAMPLER_NAMES)}, got {sampler!r}", EXIT_USAGE)
+    if plant not in ("identified", "pneumatic") and not Path(plant).is_file():
+        fail(f"--plant {plant}: not identified, pneumatic or a plant file", EXIT_USAGE)
+    if max_saturation is not None and not 0.0 <= max_saturation <= 1.0:
+        fail(f"--max-saturation must be a share in [0, 1], got {max_saturation:g}", EXIT_USAGE)
+    try:
+        space = parse_space(param)
+        goal = parse_objective(objective)
+        refs = tuple(parse_reference(r) for r in reference) if reference else None
+        held = (
+            ()
+            if holdout == ["none"]
+            else tuple(parse_reference(r) for r in holdout)
+            if holdout
+            else None
+        )
+    except ValueError as exc:  # ParamError is one
+        fail(str(exc), EXIT_USAGE)
+    try:
+        cfg = load_config(config or None)
+    except ConfigError as exc:
+        n = len(exc.issues)
+        exit_config_errors(exc, f"rigd: config has {n} error{'s' if n != 1 else ''}:")
+    if rate is not None:
+        from rigd.cli.app import with_rate_or_exit
+
+        cfg = with_rate_or_exit(cfg, rate)
+    spec = TuneSpec(
+        controller,
+        plant,
+        space,
+        refs if refs is not None else default_tuning_references(),
+        held if held is not None else default_holdout_references(),
+        goal,
+        Constraints(
+            None if no_overshoot_limit else max_overshoot, max_saturation, checks
+        ),
+        sampler,  # type: ignore[arg-type]
+        trials,
+        batch,
+        seed,
+        rate,
+    )
+    if out is not None:
+        writable_dir_or_exit(out, "--out")
+    if study_file is not None:
+        writable_dir_or_exit(study_file.resolve().parent, "--study-file")
+    try:
+        from rigd.progress import progress_bar
+    except ImportError:  # rigd.progress is not on this branch yet: a line per batch on a tty
+        progress_bar = None
+    command = "rigd tune " + shlex.join(sys.argv[1:][1:] if sys.argv[1:2] == ["tune"] else sys.argv[1:])
+    try:
+        if progress_bar is not None:
+            with progress_bar(trials, f"tune {controller} on {plant}") as bar:
+                result = run_tune(
+                    spec, cfg, study_file=study_file, study_name=study_name, workers=workers,
+                    scheduler=scheduler, progress=bar.report,
+                )
+        else:
+            from rigd.tune import tty_progress
+
+            result = run_tune(
+                spec, cfg, study_file=study_file, study_name=study_name, workers=workers,
+                scheduler=scheduler, progress=tty_progress(f"tune {controller} on {plant}"),
+            )
+    except (ParamError, StudyFileError) as exc:
+        fail(str(exc), EXIT_USAGE)
+    except ConfigError as exc:
+        exit_config_errors(exc, "rigd: the plant file or a parameter is refused:")
+    from rigd.tune_report import report_markdown, source_commit, summary, write_report
+
+    if out is not None:
+        write_report(result, cfg, out, command)
+    if as_json:
+        typer.echo(json.dumps(summary(result, command, source_commit()), indent=2))
+    else:
+        typer.echo(report_markdown(result, command, source_commit()), nl=False)
+        typer.echo(
+            f"{result.ran} trials run ({result.resumed_from} done before"
+            + (f", {result.interrupted} left unfinished by a stopped run" if result.interrupted else "")
+            + f") in {result.wall_s:.1f} s on {result.executor}"
+            + (f"; report and tuned.yaml in {out}" if out is not None and result.best else "")
+            + (f"; report in {out}" if out is not None and not result.best else "")
+        )
+    if result.best is None:
+        raise typer.Exit(1)

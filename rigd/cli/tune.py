@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import shlex
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -37,7 +35,9 @@ def tune(
     controller: Annotated[
         str,
         typer.Option(
-            "--controller", help="The controller tuned.", autocompletion=complete_from(*CONTROLLER_NAMES)
+            "--controller",
+            help="The controller tuned.",
+            autocompletion=complete_from(*CONTROLLER_NAMES),
         ),
     ] = "tnpid+fss",
     plant: Annotated[
@@ -173,7 +173,7 @@ def tune(
 
     from rigd.config import ConfigError, load_config
     from rigd.trials import parse_reference
-    from rigd.tune import (
+    from rigd.tuning import (
         Constraints,
         ParamError,
         StudyFileError,
@@ -182,7 +182,7 @@ def tune(
         default_tuning_references,
         parse_objective,
         parse_space,
-        tune as run_tune,
+        run_tuning,
     )
 
     if controller not in CONTROLLER_NAMES:
@@ -222,9 +222,7 @@ def tune(
         refs if refs is not None else default_tuning_references(),
         held if held is not None else default_holdout_references(),
         goal,
-        Constraints(
-            None if no_overshoot_limit else max_overshoot, max_saturation, checks
-        ),
+        Constraints(None if no_overshoot_limit else max_overshoot, max_saturation, checks),
         sampler,  # type: ignore[arg-type]
         trials,
         batch,
@@ -239,26 +237,36 @@ def tune(
         from rigd.progress import progress_bar
     except ImportError:  # rigd.progress is not on this branch yet: a line per batch on a tty
         progress_bar = None
-    command = "rigd tune " + shlex.join(sys.argv[1:][1:] if sys.argv[1:2] == ["tune"] else sys.argv[1:])
+    command = spec.command(config or ())
     try:
         if progress_bar is not None:
             with progress_bar(trials, f"tune {controller} on {plant}") as bar:
-                result = run_tune(
-                    spec, cfg, study_file=study_file, study_name=study_name, workers=workers,
-                    scheduler=scheduler, progress=bar.report,
+                result = run_tuning(
+                    spec,
+                    cfg,
+                    study_file=study_file,
+                    study_name=study_name,
+                    workers=workers,
+                    scheduler=scheduler,
+                    progress=bar.report,
                 )
         else:
-            from rigd.tune import tty_progress
+            from rigd.tuning import tty_progress
 
-            result = run_tune(
-                spec, cfg, study_file=study_file, study_name=study_name, workers=workers,
-                scheduler=scheduler, progress=tty_progress(f"tune {controller} on {plant}"),
+            result = run_tuning(
+                spec,
+                cfg,
+                study_file=study_file,
+                study_name=study_name,
+                workers=workers,
+                scheduler=scheduler,
+                progress=tty_progress(f"tune {controller} on {plant}"),
             )
     except (ParamError, StudyFileError) as exc:
         fail(str(exc), EXIT_USAGE)
     except ConfigError as exc:
         exit_config_errors(exc, "rigd: the plant file or a parameter is refused:")
-    from rigd.tune_report import report_markdown, source_commit, summary, write_report
+    from rigd.tuning_report import report_markdown, source_commit, summary, write_report
 
     if out is not None:
         write_report(result, cfg, out, command)
@@ -268,7 +276,11 @@ def tune(
         typer.echo(report_markdown(result, command, source_commit()), nl=False)
         typer.echo(
             f"{result.ran} trials run ({result.resumed_from} done before"
-            + (f", {result.interrupted} left unfinished by a stopped run" if result.interrupted else "")
+            + (
+                f", {result.interrupted} left unfinished by a stopped run"
+                if result.interrupted
+                else ""
+            )
             + f") in {result.wall_s:.1f} s on {result.executor}"
             + (f"; report and tuned.yaml in {out}" if out is not None and result.best else "")
             + (f"; report in {out}" if out is not None and not result.best else "")

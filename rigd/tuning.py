@@ -142,9 +142,10 @@ def parse_param(text: str) -> Param:
         )
     _field_of(key, text)
     if "|" in spec:
-        choices = tuple(_choice(c.strip()) for c in spec.split("|"))
-        if len(choices) < 2 or any(c == "" for c in choices):
+        raw = [c.strip() for c in spec.split("|")]
+        if len(raw) < 2 or not all(raw):
             raise ParamError(f"--param {text}: a choice needs two or more non-empty values")
+        choices = tuple(_choice(c) for c in raw)
         if len(set(map(repr, choices))) != len(choices):
             raise ParamError(f"--param {text}: a value is given twice")
         return Param(key, "choice", choices=choices)
@@ -153,9 +154,7 @@ def parse_param(text: str) -> Param:
         kind, spec = "log", spec[4:]
     lo_text, colon, hi_text = spec.partition(":")
     if not colon or ":" in hi_text:
-        raise ParamError(
-            f"--param {text}: expected LOW:HIGH after '=' (or log:LOW:HIGH, or A|B|C)"
-        )
+        raise ParamError(f"--param {text}: expected LOW:HIGH after '=' (or log:LOW:HIGH, or A|B|C)")
     low, high = _number(lo_text, "LOW", text), _number(hi_text, "HIGH", text)
     if not low < high:
         raise ParamError(f"--param {text}: LOW must be below HIGH, got {low:g} and {high:g}")
@@ -300,7 +299,7 @@ def _quiet_optuna() -> None:
 
 
 def open_study(
-    storage: str | None, study_name: str, identity: Mapping[str, Any]
+    storage: Any, study_name: str, identity: Mapping[str, Any]
 ) -> tuple[optuna.Study, int]:
     """Create or load the study; refuse a study file made by another tuning. Returns the study
     and how many trials a killed run asked but never told (still RUNNING in the storage)."""
@@ -349,7 +348,7 @@ def optimise(
     trials: int,
     batch: int,
     seed: int,
-    storage: str | None = None,
+    storage: Any = None,
     study_name: str = "rigd-tune",
     identity: Mapping[str, Any] | None = None,
     mapper: Mapper = serial_map,
@@ -358,9 +357,9 @@ def optimise(
     """Run the study up to ``trials`` trials in all, ``batch`` at a time.
 
     ``evaluate`` maps a parameter dict to an :class:`Outcome`; it must pickle for a parallel
-    ``mapper``. ``storage`` (an optuna RDB URL, ``sqlite:///x.db``) keeps the study: calling
-    again with the same settings continues it. ``identity`` adds what else must match on resume
-    (the objective, the plant, the references).
+    ``mapper``. ``storage`` (:func:`open_storage`, or any optuna storage or URL) keeps the
+    study: calling again with the same settings continues it. ``identity`` adds what else must
+    match on resume (the objective, the plant, the references).
 
     Batch k holds the trials numbered k·batch to (k+1)·batch − 1: all asked (each with a sampler
     seeded by :func:`trial_seed`), then evaluated together, then told in order. Trials a killed
@@ -407,14 +406,17 @@ def optimise(
         outcomes = mapper(evaluate, [dict(t.params) for t in members])
         for frozen, out in zip(members, outcomes, strict=True):
             t = Trial(study, frozen._trial_id)
+            # One attribute (one write to the storage) per trial: see trial_info.
             t.set_user_attr(
-                "rigd.objective", out.objective if math.isfinite(out.objective) else None
+                "rigd",
+                {
+                    "objective": out.objective if math.isfinite(out.objective) else None,
+                    "feasible": out.feasible,
+                    "constraints": dict(out.constraints),
+                    "batch": k,
+                    **out.attrs,
+                },
             )
-            t.set_user_attr("rigd.constraints", dict(out.constraints))
-            t.set_user_attr("rigd.feasible", out.feasible)
-            t.set_user_attr("rigd.batch", k)
-            for key, v in out.attrs.items():
-                t.set_user_attr(key, v)
             if sampler in ("ga", "tpe"):
                 for key, v in out.constraints.items():
                     if f"constraints:{key}" not in frozen.system_attrs:  # told before a kill
@@ -423,6 +425,13 @@ def optimise(
         if progress is not None:
             progress(min(complete(), trials), trials)
     return StudyRun(study, complete() - start, start, pending)
+
+
+def trial_info(t: optuna.trial.FrozenTrial) -> dict[str, Any]:
+    """What rigd keeps with a finished trial: ``objective`` (None: not finite), ``feasible``,
+    ``constraints``, ``batch`` and the evaluation's ``row`` of measures (or its ``error``)."""
+    info: dict[str, Any] = t.user_attrs.get("rigd", {})
+    return info
 
 
 def counted_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
@@ -434,12 +443,11 @@ def counted_trials(study: optuna.Study) -> list[optuna.trial.FrozenTrial]:
 
 def best_trial(study: optuna.Study) -> optuna.trial.FrozenTrial | None:
     """The feasible trial with the lowest objective (ties: the earliest), None if none is."""
-    best = None
+    best, best_obj = None, math.inf
     for t in counted_trials(study):
-        obj = t.user_attrs.get("rigd.objective")
-        if t.user_attrs.get("rigd.feasible") and obj is not None:
-            if best is None or obj < best.user_attrs["rigd.objective"]:
-                best = t
+        obj = trial_info(t).get("objective")
+        if trial_info(t).get("feasible") and obj is not None and (best is None or obj < best_obj):
+            best, best_obj = t, obj
     return best
 
 
@@ -448,8 +456,8 @@ def convergence(study: optuna.Study) -> list[tuple[int, float | None]]:
     out: list[tuple[int, float | None]] = []
     best: float | None = None
     for k, t in enumerate(counted_trials(study)):
-        obj = t.user_attrs.get("rigd.objective")
-        if t.user_attrs.get("rigd.feasible") and obj is not None and (best is None or obj < best):
+        obj = trial_info(t).get("objective")
+        if trial_info(t).get("feasible") and obj is not None and (best is None or obj < best):
             best = obj
         out.append((k, best))
     return out
@@ -465,9 +473,30 @@ def tty_progress(label: str) -> Callable[[int, int], None]:
     return report
 
 
-def storage_url(study_file: Path | None) -> str | None:
-    """The optuna RDB URL of a ``--study-file`` (None: in memory)."""
-    return None if study_file is None else f"sqlite:///{Path(study_file).resolve()}"
+def open_storage(study_file: Path | str | None) -> Any:
+    """The optuna RDB storage of a ``--study-file`` (None: in memory).
+
+    SQLite in WAL mode with ``synchronous=NORMAL``: each write is still atomic and survives a
+    killed process (what resuming needs), but is not flushed to the disk one by one; the
+    default (a flush per write, and optuna writes several per trial) took half the time of a
+    tuning with trials of a few tenths of a second. A power cut may lose the last trials told:
+    they are asked again on resume."""
+    if study_file is None:
+        return None
+    import optuna
+    from sqlalchemy import event
+
+    storage = optuna.storages.RDBStorage(f"sqlite:///{Path(study_file).resolve()}")
+
+    def pragmas(conn: Any, _record: Any) -> None:
+        cur = conn.cursor()
+        cur.execute("PRAGMA journal_mode=WAL")
+        cur.execute("PRAGMA synchronous=NORMAL")
+        cur.close()
+
+    event.listen(storage.engine, "connect", pragmas)
+    storage.engine.dispose()  # the connections opened so far did not run them
+    return storage
 
 
 # -- the rigd objective ------------------------------------------------------------------------
@@ -510,7 +539,7 @@ class ObjectiveSpec:
             if any(v is None for v in vals):
                 return math.inf
             if vals:
-                total += w * sum(float(v) for v in vals) / len(vals)  # type: ignore[arg-type]
+                total += w * sum(float(v) for v in vals) / len(vals)
         return total
 
 
@@ -638,7 +667,9 @@ class TrialObjective:
         from rigd.trials import Trial, evaluate
 
         trial = Trial(self.controller, params, self.plant, self.references, rate_hz=self.rate_hz)
-        return evaluate(self.cfg, trial, checks=self.constraints.checks if checks is None else checks)
+        return evaluate(
+            self.cfg, trial, checks=self.constraints.checks if checks is None else checks
+        )
 
     def __call__(self, params: dict[str, Any]) -> Outcome:
         from rigd.schema import ConfigError
@@ -647,10 +678,10 @@ class TrialObjective:
             row = self.row(params)
         except ConfigError as exc:  # values the config refuses together (fs_n < fc_n, ...)
             msg = "; ".join(str(i) for i in exc.issues)
-            return Outcome(math.inf, {"config": 1.0}, {"rigd.error": msg})
+            return Outcome(math.inf, {"config": 1.0}, {"error": msg})
         value = self.objective.value(row, self.references)
         keep = {k: v for k, v in row.items() if k not in params and _jsonable(v)}
-        return Outcome(value, self.constraints.of(row, len(self.references)), {"rigd.row": keep})
+        return Outcome(value, self.constraints.of(row, len(self.references)), {"row": keep})
 
 
 def _jsonable(v: Any) -> bool:
@@ -672,7 +703,9 @@ def check_space(cfg: Any, space: Sequence[Param], plant: str) -> None:
             except ConfigError as exc:
                 raise ParamError(
                     f"--param {p.spec()}: {v!r} is refused: "
-                    + "; ".join(f"{i.key}: expected {i.expected}, found {i.found}" for i in exc.issues)
+                    + "; ".join(
+                        f"{i.key}: expected {i.expected}, found {i.found}" for i in exc.issues
+                    )
                 ) from None
 
 
@@ -711,6 +744,36 @@ class TuneSpec:
             "constraints": [c.max_overshoot_pct, c.max_saturation, c.checks],
             "rate_hz": self.rate_hz,
         }
+
+    def command(self, config: Sequence[Path | str] = ()) -> str:
+        """The ``rigd tune`` command line that makes this tuning (without --out, --workers:
+        they change where it runs and what is written, not the result)."""
+        import shlex
+
+        c = self.constraints
+        args = ["rigd", "tune", "--controller", self.controller, "--plant", self.plant]
+        for p in self.space:
+            args += ["--param", p.spec()]
+        for r in self.references:
+            args += ["--reference", r.spec]
+        for r in self.holdout or ("none",):
+            args += ["--holdout", r if isinstance(r, str) else r.spec]
+        args += ["--objective", self.objective.text]
+        if c.max_overshoot_pct is None:
+            args.append("--no-overshoot-limit")
+        else:
+            args += ["--max-overshoot", f"{c.max_overshoot_pct:g}"]
+        if c.max_saturation is not None:
+            args += ["--max-saturation", f"{c.max_saturation:g}"]
+        if not c.checks:
+            args.append("--no-checks")
+        args += ["--sampler", self.sampler, "--trials", str(self.trials)]
+        args += ["--batch", str(self.batch), "--seed", str(self.seed)]
+        if self.rate_hz is not None:
+            args += ["--rate", f"{self.rate_hz:g}"]
+        for path in config:
+            args += ["--config", str(path)]
+        return shlex.join(args)
 
     def objective_fn(self, cfg: Any, references: Sequence[Any] | None = None) -> TrialObjective:
         refs = tuple(self.references if references is None else references)
@@ -755,15 +818,15 @@ class TuneResult:
         for t in counted_trials(self.study):
             row: dict[str, Any] = {
                 "trial": t.number,
-                "batch": t.user_attrs.get("rigd.batch"),
+                "batch": trial_info(t).get("batch"),
                 **t.params,
-                "objective": t.user_attrs.get("rigd.objective"),
-                "feasible": t.user_attrs.get("rigd.feasible"),
+                "objective": trial_info(t).get("objective"),
+                "feasible": trial_info(t).get("feasible"),
             }
             row.update(
-                {f"constraint.{k}": v for k, v in t.user_attrs.get("rigd.constraints", {}).items()}
+                {f"constraint.{k}": v for k, v in trial_info(t).get("constraints", {}).items()}
             )
-            row.update(t.user_attrs.get("rigd.row", {}))
+            row.update(trial_info(t).get("row", {}))
             out.append(row)
         return out
 
@@ -772,7 +835,9 @@ class TuneResult:
         try:
             import pandas as pd
         except ImportError as exc:
-            raise ImportError(f"to_dataframe needs pandas: pip install 'rigd[study]': {exc}") from None
+            raise ImportError(
+                f"to_dataframe needs pandas: pip install 'rigd[study]': {exc}"
+            ) from None
         return pd.DataFrame(self.trials_frame())
 
 
@@ -788,7 +853,7 @@ def evaluate_set(
     return Evaluated(dict(params), value, ok, constraints, row)
 
 
-def tune(
+def run_tuning(
     spec: TuneSpec,
     cfg: Any = None,
     *,
@@ -826,7 +891,7 @@ def tune(
         trials=spec.trials,
         batch=spec.batch,
         seed=spec.seed,
-        storage=storage_url(study_file),
+        storage=open_storage(study_file),
         study_name=study_name,
         identity=spec.identity(),
         mapper=mapper,
@@ -855,4 +920,68 @@ def tune(
         interrupted=run.interrupted,
         wall_s=wall,
         executor=describe_executor(workers, scheduler),
+    )
+
+
+def tune(
+    params: Sequence[str] | Mapping[str, str],
+    *,
+    controller: str = "tnpid+fss",
+    plant: str = "identified",
+    references: Sequence[str | Any] | None = None,
+    holdout: Sequence[str | Any] | None = None,
+    objective: str = "iae",
+    max_overshoot_pct: float | None = 5.0,
+    max_saturation: float | None = None,
+    checks: bool = True,
+    sampler: SamplerName = "ga",
+    trials: int = 200,
+    batch: int = 16,
+    seed: int = 0,
+    rate_hz: float | None = None,
+    config: Any = None,
+    study_file: Path | str | None = None,
+    study_name: str = "rigd-tune",
+    workers: int | None = 1,
+    scheduler: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> TuneResult:
+    """``rigd tune`` from Python: the same study, the same result (docs/tuning.md).
+
+    ``params``: ``["controllers.pid.kp=log:5:100", ...]`` or ``{"controllers.pid.kp":
+    "log:5:100"}``; ``references`` / ``holdout``: ``"step:0:100:10"`` strings or
+    :class:`rigd.trials.Reference` (None: the defaults; ``holdout=()``: none); ``config``: a
+    loaded Config or what :func:`rigd.config.load_config` takes. ``.to_dataframe()`` of the
+    result has one row per trial; ``rigd.tuning_report.write_report`` writes the report."""
+    from rigd.config import Config, load_config
+    from rigd.trials import parse_reference
+
+    texts = [f"{k}={v}" for k, v in params.items()] if isinstance(params, Mapping) else params
+
+    def refs(xs: Sequence[str | Any]) -> tuple[Any, ...]:
+        return tuple(parse_reference(x) if isinstance(x, str) else x for x in xs)
+
+    spec = TuneSpec(
+        controller,
+        plant,
+        parse_space(list(texts)),
+        refs(references) if references is not None else default_tuning_references(),
+        refs(holdout) if holdout is not None else default_holdout_references(),
+        parse_objective(objective),
+        Constraints(max_overshoot_pct, max_saturation, checks),
+        sampler,
+        trials,
+        batch,
+        seed,
+        rate_hz,
+    )
+    cfg = config if isinstance(config, Config) else load_config(config)
+    return run_tuning(
+        spec,
+        cfg,
+        study_file=None if study_file is None else Path(study_file),
+        study_name=study_name,
+        workers=workers,
+        scheduler=scheduler,
+        progress=progress,
     )

@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from rigd.tune import Evaluated, TuneResult, TuneSpec, convergence
+from rigd.tuning import Evaluated, TuneResult, TuneSpec, convergence
 
 SUMMARY_SCHEMA = "rigd.tune/1"
 SETS = {"tuning": "tuning references", "holdout": "held-out references"}
@@ -90,7 +90,9 @@ def overlay_text(result: TuneResult, cfg: Any, command: str, commit: str) -> str
             f"{ho_a.objective:.5g} (the config's values: {ho_b.objective:.5g})."
         )
     if spec.plant not in ("identified", "pneumatic"):
-        lines.append(f"# Tuned on the plant file {spec.plant}: run it with that plant's sim section.")
+        lines.append(
+            f"# Tuned on the plant file {spec.plant}: run it with that plant's sim section."
+        )
     lines.append(
         "# Use: rigd run --config THIS_FILE (laid over the default config), rigd simulate "
         "--config THIS_FILE, rigd check config THIS_FILE."
@@ -137,9 +139,7 @@ def set_table(spec: TuneSpec, which: str, before: Evaluated, after: Evaluated | 
         return b if after is None else f"{b} → {_cell(after.row, key, digits, i)}"
 
     for i, ref in enumerate(refs):
-        lines.append(
-            f"| {ref.spec} | " + " | ".join(pair(k, d, i) for _, k, d in _COLUMNS) + " |"
-        )
+        lines.append(f"| {ref.spec} | " + " | ".join(pair(k, d, i) for _, k, d in _COLUMNS) + " |")
     lines.append(
         "| all (IAE: sum; %OS, T_S, SSE: worst step; valve: share of ticks) | "
         + " | ".join(pair(k, d, None) for _, k, d in _COLUMNS)
@@ -261,6 +261,7 @@ def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
             "interrupted": result.interrupted,
             "wall_s": result.wall_s,
             "executor": result.executor,
+            "fastpath": _fastpath(),
             "baseline": result.baseline,
             "best": result.best,
             "before": {k: _evaluated(v) for k, v in result.before.items()},
@@ -268,6 +269,12 @@ def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
             "convergence": [b for _, b in convergence(result.study)],
         }
     )
+
+
+def _fastpath() -> bool:
+    from rigd.fastpath import available
+
+    return available()
 
 
 def write_trials_csv(result: TuneResult, path: Path) -> None:
@@ -288,9 +295,11 @@ def write_trials_csv(result: TuneResult, path: Path) -> None:
 def _traces(spec: TuneSpec, cfg: Any, params: Mapping[str, Any], refs: Sequence[Any]) -> list[Any]:
     from rigd.trials import Trial, simulate_profile, trial_config
 
-    out = []
+    out: list[Any] = []
     for ref in refs:
-        tcfg = trial_config(cfg, Trial(spec.controller, params, spec.plant, (ref,), rate_hz=spec.rate_hz))
+        tcfg = trial_config(
+            cfg, Trial(spec.controller, params, spec.plant, (ref,), rate_hz=spec.rate_hz)
+        )
         kind = "pneumatic" if spec.plant == "pneumatic" else "identified"
         try:
             out.append(
@@ -359,24 +368,33 @@ def plot_responses(result: TuneResult, cfg: Any, path: Path, commit: str) -> Pat
 def plot_convergence(result: TuneResult, path: Path, commit: str) -> Path:
     """Every trial's objective (feasible dots, infeasible crosses) and the best feasible so far."""
     from rigd.report import _pyplot
-    from rigd.tune import counted_trials
+    from rigd.tuning import counted_trials, trial_info
 
     plt = _pyplot()
     spec = result.spec
     fig, ax = plt.subplots(figsize=(8, 4.2))
-    xs_f, ys_f, xs_i, ys_i = [], [], [], []
+    xs_f: list[int] = []
+    xs_i: list[int] = []
+    ys_f: list[float] = []
+    ys_i: list[float] = []
     for k, t in enumerate(counted_trials(result.study)):
-        obj = t.user_attrs.get("rigd.objective")
+        obj = trial_info(t).get("objective")
         if obj is None:
             continue
-        (xs_f if t.user_attrs.get("rigd.feasible") else xs_i).append(k)
-        (ys_f if t.user_attrs.get("rigd.feasible") else ys_i).append(obj)
+        (xs_f if trial_info(t).get("feasible") else xs_i).append(k)
+        (ys_f if trial_info(t).get("feasible") else ys_i).append(obj)
     ax.scatter(xs_f, ys_f, s=9, color="C0", alpha=0.6, label="trial (feasible)")
     ax.scatter(xs_i, ys_i, s=12, color="0.6", marker="x", alpha=0.6, label="trial (infeasible)")
     conv = [(k, b) for k, b in convergence(result.study) if b is not None]
     if conv:
-        ax.step([k for k, _ in conv], [b for _, b in conv], where="post", color="C3", lw=1.6,
-                label="best feasible so far")
+        ax.step(
+            [k for k, _ in conv],
+            [b for _, b in conv],
+            where="post",
+            color="C3",
+            lw=1.6,
+            label="best feasible so far",
+        )
     base = result.before["tuning"].objective
     if math.isfinite(base):
         ax.axhline(base, color="k", ls=(0, (3, 2)), lw=1.0, label="config's values")

@@ -1,0 +1,161 @@
+"""rigd tune on the simulated plants with a tiny budget: reproducible on any number of workers,
+constraints met by the answer, the overlay round trip, the report, the CLI end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from rigd.cli import app
+from rigd.config import Config, load_config
+from rigd.tuning import TuneResult, trial_info, tune
+from rigd.tuning_report import write_report
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+
+# Short references: the pneumatic plant settles a step in well under a second.
+REFS = ["step:0:30:1", "step:150:-20:1"]
+HOLDOUT = ["step:60:10:1"]
+PARAMS = ["controllers.pid.kp=log:20:80", "controllers.pid.kd=2:8"]
+
+
+def small(cfg: Config, **kw: Any) -> TuneResult:
+    args: dict[str, Any] = dict(
+        controller="pid",
+        plant="pneumatic",
+        references=REFS,
+        holdout=HOLDOUT,
+        trials=8,
+        batch=4,
+        seed=7,
+        config=cfg,
+    )
+    args.update(kw)
+    return tune(PARAMS, **args)
+
+
+def test_reproducible_on_one_and_two_workers_and_the_answer_is_feasible(cfg: Config) -> None:
+    one = small(cfg, workers=1)
+    two = small(cfg, workers=2)  # loky processes
+    assert [t.params for t in one.study.trials] == [t.params for t in two.study.trials]
+    assert [t.value for t in one.study.trials] == [t.value for t in two.study.trials]
+    assert one.best == two.best and one.best is not None
+    assert set(one.best) == {"controllers.pid.kp", "controllers.pid.kd"}
+    # The answer meets the constraints on the tuning references, and is the best that does.
+    after = one.after["tuning"]
+    assert after.feasible
+    assert after.row["overshoot_pct"] <= 5.0 and after.row["fault"] is None
+    assert after.row["checks.pass"] is True
+    feasible = [trial_info(t)["objective"] for t in one.study.trials if trial_info(t)["feasible"]]
+    assert after.objective == pytest.approx(min(feasible))
+    # The baseline is the shipped pneumatic gains, measured the same way.
+    assert one.baseline == {
+        "controllers.pid.kp": cfg.controllers_for("pneumatic").pid.kp,
+        "controllers.pid.kd": cfg.controllers_for("pneumatic").pid.kd,
+    }
+    assert set(one.before) == set(one.after) == {"tuning", "holdout"}
+    df = one.to_dataframe()
+    assert len(df) == 8 and {"controllers.pid.kp", "objective", "feasible", "iae_mm_s"} <= set(
+        df.columns
+    )
+
+
+def test_a_tight_constraint_excludes_what_it_should(cfg: Config) -> None:
+    # No overshoot above 0 % and at most 1 % of ticks at the clamp: most trials fail it.
+    res = small(cfg, workers=1, max_overshoot_pct=0.0, max_saturation=0.01, trials=4)
+    for t in res.study.trials:
+        info = trial_info(t)
+        row = info["row"]
+        ok = row["overshoot_pct"] <= 0.0 and row["valve_saturation"] <= 0.01
+        assert info["feasible"] == (ok and row["fault"] is None and row["checks.pass"])
+    if res.best is None:
+        assert res.after == {}
+    else:
+        assert res.after["tuning"].row["valve_saturation"] <= 0.01
+
+
+def test_the_overlay_round_trips(cfg: Config, tmp_path: Path, monkeypatch: Any) -> None:
+    res = small(cfg, workers=1)
+    assert res.best is not None
+    written = write_report(res, cfg, tmp_path, "rigd tune (test)", plots=False)
+    overlay = written["overlay"]
+    text = overlay.read_text()
+    assert text.startswith("# Tuned by rigd tune: pid on the pneumatic plant")
+    assert "# Command: rigd tune (test)" in text
+    assert "seed 7, budget 8 trials in batches of 4; objective iae" in text
+    assert "rigd commit " in text
+    # Laid over the shipped config, it gives the tuned values on that plant and leaves the
+    # rest of the subsection (ki) and the other plant as they were.
+    tuned = load_config([CONFIG_DIR, overlay])
+    pid = tuned.controllers_for("pneumatic").pid
+    assert pid.kp == res.best["controllers.pid.kp"] and pid.kd == res.best["controllers.pid.kd"]
+    assert pid.ki == cfg.controllers_for("pneumatic").pid.ki
+    for sub in ("pid", "tnpid", "options", "fss"):
+        ident = getattr(tuned.controllers_for("identified"), sub)
+        assert ident == getattr(cfg.controllers_for("identified"), sub)
+    # `rigd check config --config tuned.yaml`: the overlay alone, laid over the default config.
+    monkeypatch.setenv("RIGD_CONFIG", str(CONFIG_DIR))
+    out = CliRunner().invoke(app, ["check", "config", "--config", str(overlay)])
+    assert out.exit_code == 0, out.output
+    data = yaml.safe_load(text)
+    assert set(data["controllers"]["by_plant"]["pneumatic"]["pid"]) == {"kp", "ki", "kd"}
+    summary = json.loads(written["summary"].read_text())
+    assert summary["schema"] == "rigd.tune/1" and summary["best"] == res.best
+    assert len(summary["convergence"]) == 8
+    assert "| step:60:10:1 |" in written["report"].read_text()
+    assert written["trials"].read_text().count("\n") == 9  # header + 8 trials
+
+
+def test_cli_end_to_end_and_resume(tmp_path: Path, monkeypatch: Any) -> None:
+    monkeypatch.setenv("RIGD_CONFIG", str(CONFIG_DIR))
+    args = ["tune", "--controller", "pid", "--plant", "pneumatic", "--trials", "4"]
+    args += ["--batch", "2", "--workers", "1", "--study-file", str(tmp_path / "s.db")]
+    for p in PARAMS:
+        args += ["--param", p]
+    for r in REFS:
+        args += ["--reference", r]
+    args += ["--holdout", "none", "--out", str(tmp_path / "rep"), "--json"]
+    first = CliRunner().invoke(app, args)
+    assert first.exit_code == 0, first.output
+    doc = json.loads(first.output)
+    assert (doc["ran"], doc["resumed_from"], doc["holdout"]) == (4, 0, [])
+    assert doc["command"].startswith("rigd tune --controller pid --plant pneumatic")
+    for name in ("tuned.yaml", "report.md", "summary.json", "trials.csv"):
+        assert (tmp_path / "rep" / name).is_file()
+    # The same command with a larger budget continues the study.
+    more = [a if a != "4" else "6" for a in args]
+    again = CliRunner().invoke(app, more)
+    assert again.exit_code == 0, again.output
+    doc2 = json.loads(again.output)
+    assert (doc2["ran"], doc2["resumed_from"]) == (2, 4)
+    # The command the report names makes the same tuning.
+    replay = CliRunner().invoke(app, [*doc["command"].split()[1:], "--workers", "1", "--json"])
+    assert replay.exit_code == 0, replay.output
+    assert json.loads(replay.output)["best"] == doc["best"]
+    # Another seed on the same study file is refused, naming the difference.
+    other = CliRunner().invoke(app, [*args, "--seed", "3"])
+    assert other.exit_code == 2
+    assert "seed: 0 there, 3 here" in other.output
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--param", "controllers.pid.kp=80:20"], "LOW must be below HIGH"),
+        (["--param", "controllers.pid.kp=-5:20"], "is refused"),
+        (["--param", "controllers.pid.kp=5:20", "--objective", "fast"], "unknown measure"),
+        (["--param", "controllers.pid.kp=5:20", "--reference", "step:0:400:1"], "outside"),
+        (["--param", "controllers.pid.kp=5:20", "--plant", "nowhere.yaml"], "not identified"),
+        (["--param", "controllers.pid.kp=5:20", "--sampler", "annealing"], "--sampler must"),
+    ],
+)
+def test_cli_usage_errors(extra: list[str], message: str, monkeypatch: Any) -> None:
+    monkeypatch.setenv("RIGD_CONFIG", str(CONFIG_DIR))
+    res = CliRunner().invoke(app, ["tune", "--trials", "2", "--batch", "2", *extra])
+    assert res.exit_code == 2, res.output
+    assert message in res.output

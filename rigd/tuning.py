@@ -985,3 +985,54 @@ def tune(
         scheduler=scheduler,
         progress=progress,
     )
+
+
+def compare_samplers(
+    spec: TuneSpec,
+    cfg: Any,
+    samplers: Sequence[SamplerName],
+    seeds: Sequence[int],
+    *,
+    workers: int | None = 1,
+    scheduler: str | None = None,
+    progress: Callable[[int, int], None] | None = None,
+) -> list[dict[str, Any]]:
+    """Each sampler with each seed on the same budget, objective, constraints and references
+    (studies in memory): one row per run with the best feasible objective on the tuning and
+    the held-out references, the trial that first came within 1 % of that run's best, the
+    share of feasible trials and the wall time."""
+    import dataclasses as dc
+
+    rows = []
+    runs = [(s, seed) for s in samplers for seed in seeds]
+    for k, (s, seed) in enumerate(runs):
+        res = run_tuning(
+            dc.replace(spec, sampler=s, seed=seed), cfg, workers=workers, scheduler=scheduler
+        )
+        conv = [b for _, b in convergence(res.study)]
+        final = conv[-1] if conv else None
+        reached = (
+            next(i for i, b in enumerate(conv) if b is not None and b <= final * 1.01 + 1e-12)
+            if final is not None
+            else None
+        )
+        infos = [trial_info(t) for t in counted_trials(res.study)]
+        rows.append(
+            {
+                "sampler": s,
+                "seed": seed,
+                "best_tuning": final,
+                "best_holdout": res.after["holdout"].objective if "holdout" in res.after else None,
+                "holdout_feasible": res.after["holdout"].feasible
+                if "holdout" in res.after
+                else None,
+                "baseline_tuning": res.before["tuning"].objective,
+                "trial_within_1pct": reached,
+                "feasible_share": sum(1 for i in infos if i.get("feasible")) / max(1, len(infos)),
+                "wall_s": res.wall_s,
+                "best": res.best,
+            }
+        )
+        if progress is not None:
+            progress(k + 1, len(runs))
+    return rows

@@ -448,3 +448,43 @@ def write_report(
         except PlotUnavailableError:
             pass
     return written
+
+
+def compare_markdown(rows: Sequence[Mapping[str, Any]], spec: TuneSpec) -> str:
+    """The sampler comparison: per sampler, the best feasible objective of each seed, their
+    median, the held-out objective of each run's answer, when it got there, feasible share."""
+    import statistics
+
+    def f(v: Any, d: int = 4) -> str:
+        return "—" if v is None else f"{v:.{d}g}"
+
+    lines = [
+        f"Same budget for each: {spec.trials} trials in batches of {spec.batch}; objective "
+        f"{spec.objective.text}; constraints: {spec.constraints.describe()}; {spec.controller} "
+        f"on the {spec.plant} plant; the config's values score {f(rows[0]['baseline_tuning'])}.",
+        "",
+        "| sampler | best objective per seed (tuning) | median | held-out objective per seed "
+        "| trial reaching its best (±1 %) | feasible trials | wall s per run |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    by: dict[str, list[Mapping[str, Any]]] = {}
+    for r in rows:
+        by.setdefault(r["sampler"], []).append(r)
+    for s, rs in by.items():
+        best = [r["best_tuning"] for r in rs]
+        finite = [b for b in best if b is not None]
+        med = statistics.median(finite) if len(finite) == len(best) and finite else None
+        lines.append(
+            f"| {s} | "
+            + ", ".join(f(b) for b in best)
+            + f" | {f(med)} | "
+            + ", ".join(f(r["best_holdout"]) for r in rs)
+            + " | "
+            + ", ".join(
+                "—" if r["trial_within_1pct"] is None else str(r["trial_within_1pct"]) for r in rs
+            )
+            + " | "
+            + ", ".join(f"{100 * r['feasible_share']:.0f} %" for r in rs)
+            + f" | {statistics.mean(r['wall_s'] for r in rs):.1f} |"
+        )
+    return "\n".join(lines) + "\n"

@@ -148,6 +148,17 @@ def tune(
     as_json: Annotated[
         bool, typer.Option("--json", help="Print the summary as JSON (schema rigd.tune/1).")
     ] = False,
+    compare: Annotated[
+        str | None,
+        typer.Option(
+            "--compare",
+            help="Compare samplers instead (comma list, e.g. ga,cmaes,tpe,random): each runs "
+            "the same budget with each of --seeds; prints the table (docs/tuning.md).",
+        ),
+    ] = None,
+    seeds: Annotated[
+        str, typer.Option("--seeds", help="With --compare: the seeds, comma-separated.")
+    ] = "0,1,2",
     config: Annotated[
         list[Path] | None,
         typer.Option(
@@ -238,6 +249,9 @@ def tune(
     except ImportError:  # rigd.progress is not on this branch yet: a line per batch on a tty
         progress_bar = None
     command = spec.command(config or ())
+    if compare is not None:
+        _compare(spec, cfg, compare, seeds, workers, scheduler, out, as_json, command)
+        return
     try:
         if progress_bar is not None:
             with progress_bar(trials, f"tune {controller} on {plant}") as bar:
@@ -287,3 +301,57 @@ def tune(
         )
     if result.best is None:
         raise typer.Exit(1)
+
+
+def _compare(
+    spec: object,
+    cfg: object,
+    compare: str,
+    seeds: str,
+    workers: int | None,
+    scheduler: str | None,
+    out: Path | None,
+    as_json: bool,
+    command: str,
+) -> None:
+    import json
+
+    from rigd.tuning import TuneSpec, compare_samplers
+    from rigd.tuning_report import compare_markdown, source_commit
+
+    assert isinstance(spec, TuneSpec)
+    names = [s.strip() for s in compare.split(",") if s.strip()]
+    bad = [s for s in names if s not in SAMPLER_NAMES]
+    if bad or not names:
+        fail(f"--compare: choose from {', '.join(SAMPLER_NAMES)}, got {compare!r}", EXIT_USAGE)
+    try:
+        seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    except ValueError:
+        fail(f"--seeds must be integers separated by commas, got {seeds!r}", EXIT_USAGE)
+    if not seed_list or any(s < 0 for s in seed_list):
+        fail(f"--seeds must be integers >= 0, got {seeds!r}", EXIT_USAGE)
+    from rigd.tuning import tty_progress
+
+    rows = compare_samplers(
+        spec,
+        cfg,
+        names,  # type: ignore[arg-type]
+        seed_list,
+        workers=workers,
+        scheduler=scheduler,
+        progress=tty_progress("compare: runs"),
+    )
+    commit = source_commit()
+    full = command.replace(" --sampler " + spec.sampler, "").replace(f" --seed {spec.seed}", "")
+    full += f" --compare {','.join(names)} --seeds {','.join(map(str, seed_list))}"
+    table = compare_markdown(rows, spec)
+    doc = {"schema": "rigd.tune.compare/1", "command": full, "commit": commit, "runs": rows}
+    if out is not None:
+        (out / "compare.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        (out / "compare.md").write_text(
+            f"Command: `{full}`  \nrigd commit `{commit}`\n\n{table}", encoding="utf-8"
+        )
+    if as_json:
+        typer.echo(json.dumps(doc, indent=2))
+    else:
+        typer.echo(f"{full}\nrigd commit {commit}\n\n{table}", nl=False)

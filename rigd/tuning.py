@@ -810,6 +810,8 @@ class TuneResult:
     interrupted: int = 0
     wall_s: float = 0.0
     executor: str = "serial (this process)"
+    # The pneumatic plant only: pneumatic_behaviours before and after ("before", "after").
+    behaviours: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def trials_frame(self) -> list[dict[str, Any]]:
         """One dict per finished trial: number, batch, parameters, objective, feasibility,
@@ -851,6 +853,47 @@ def evaluate_set(
     value = spec.objective.value(row, references)
     ok = math.isfinite(value) and all(v <= 0 for v in constraints.values())
     return Evaluated(dict(params), value, ok, constraints, row)
+
+
+# -- the pneumatic plant's known behaviours (docs/tuning.md) -----------------------------------
+
+HOLD_S = 70.0  # the 0 -> 100 mm step, held 60 s after its first 10 s
+RAMP = (0.0, 270.0, 20.0)  # from, to (mm), speed (mm/s): a slow move
+
+
+def pneumatic_behaviours(cfg: Any, controller: str, params: Mapping[str, Any]) -> dict[str, Any]:
+    """What docs/tuning.md measures for the pneumatic plant's gains beyond a step's transient:
+    the long hold after a 0 -> 100 mm step (SSE over the last 5 %, drift = |mean of the last
+    10 s - mean of the 10 s before|, peak-to-peak from 10 s on) and a slow 0 -> 270 mm ramp at
+    20 mm/s (share of its ticks with the valve at a clamp, the largest tracking error)."""
+    import numpy as np
+
+    from rigd.profiles import Ramp, Step
+    from rigd.trials import Trial, simulate_profile, trial_config
+
+    tcfg = trial_config(cfg, Trial(controller, params, "pneumatic", rate_hz=None))
+    gains = tcfg.controllers_for("pneumatic")
+    hold = simulate_profile(tcfg, "pneumatic", controller, gains, 0.0, Step(0.0, 100.0), HOLD_S)
+    t, y = hold["t_s"], hold["position_mm"]
+    n = len(t)
+    last10, before10 = y[t > HOLD_S - 10.0], y[(t > HOLD_S - 20.0) & (t <= HOLD_S - 10.0)]
+    held = y[t >= 10.0]
+    lo, hi, speed = RAMP
+    ramp_s = (hi - lo) / speed
+    move: Any = Ramp(lo, hi, ramp_s)  # a timed profile; the offline loop only samples it
+    ramp = simulate_profile(tcfg, "pneumatic", controller, gains, lo, move, ramp_s + 2.0)
+    moving = ramp["t_s"] <= ramp_s
+    v = ramp["valve_v"][moving]
+    valve = tcfg.rig.valve
+    e = np.abs(ramp["setpoint_mm"][moving] - ramp["position_mm"][moving])
+    return {
+        "hold_sse_mm": float(abs(100.0 - np.mean(y[int(0.95 * n) :]))),
+        "hold_drift_mm": float(abs(np.mean(last10) - np.mean(before10))),
+        "hold_p2p_mm": float(np.max(held) - np.min(held)),
+        "ramp_saturation": float(np.mean((v <= valve.min_v) | (v >= valve.max_v))),
+        "ramp_max_error_mm": float(np.max(e)),
+        "fault": hold.meta.get("fault") or ramp.meta.get("fault"),
+    }
 
 
 def run_tuning(
@@ -908,6 +951,11 @@ def run_tuning(
         if best is not None
         else {}
     )
+    behaviours: dict[str, dict[str, Any]] = {}
+    if spec.plant == "pneumatic":
+        behaviours["before"] = pneumatic_behaviours(cfg, spec.controller, baseline)
+        if best is not None:
+            behaviours["after"] = pneumatic_behaviours(cfg, spec.controller, best)
     return TuneResult(
         spec,
         run.study,
@@ -920,6 +968,7 @@ def run_tuning(
         interrupted=run.interrupted,
         wall_s=wall,
         executor=describe_executor(workers, scheduler),
+        behaviours=behaviours,
     )
 
 

@@ -203,12 +203,48 @@ def report_markdown(result: TuneResult, command: str, commit: str) -> str:
             set_table(spec, which, result.before[which], result.after.get(which)),
             "",
         ]
+    if result.behaviours:
+        out += [
+            "## Known behaviours of the pneumatic plant (docs/tuning.md)",
+            "",
+            behaviours_table(result.behaviours),
+            "",
+        ]
     out += ["## Stability checks (on the identified model)", ""]
     out.append(f"- the config's values: {stability_text(result.before['tuning'])}")
     if "tuning" in result.after:
         out.append(f"- tuned: {stability_text(result.after['tuning'])}")
     out.append("")
     return "\n".join(out)
+
+
+BEHAVIOURS = (
+    ("hold SSE mm", "hold_sse_mm", 3),
+    ("hold drift mm", "hold_drift_mm", 3),
+    ("hold peak-to-peak mm", "hold_p2p_mm", 3),
+    ("ramp: valve at clamp %", "ramp_saturation", 3),
+    ("ramp: max error mm", "ramp_max_error_mm", 3),
+)
+
+
+def behaviours_table(b: Mapping[str, Mapping[str, Any]]) -> str:
+    """The 0 -> 100 mm step held 60 s and the 0 -> 270 mm ramp at 20 mm/s, before -> after."""
+    lines = [
+        "| " + " | ".join(c for c, _, _ in BEHAVIOURS) + " | fault |",
+        "|---" * (len(BEHAVIOURS) + 1) + "|",
+    ]
+
+    def cell(which: str, key: str, d: int) -> str:
+        v = b[which][key]
+        return f"{100 * v if key == 'ramp_saturation' else v:.{d}g}"
+
+    cells = []
+    for _, key, d in BEHAVIOURS:
+        c = cell("before", key, d)
+        cells.append(c if "after" not in b else f"{c} → {cell('after', key, d)}")
+    faults = [b[w].get("fault") or "none" for w in ("before", "after") if w in b]
+    lines.append("| " + " | ".join(cells) + " | " + " → ".join(faults) + " |")
+    return "\n".join(lines)
 
 
 # -- JSON -----------------------------------------------------------------------------------
@@ -262,6 +298,7 @@ def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
             "wall_s": result.wall_s,
             "executor": result.executor,
             "fastpath": _fastpath(),
+            "behaviours": result.behaviours,
             "baseline": result.baseline,
             "best": result.best,
             "before": {k: _evaluated(v) for k, v in result.before.items()},
@@ -418,14 +455,21 @@ def plot_convergence(result: TuneResult, path: Path, commit: str) -> Path:
 
 
 def write_report(
-    result: TuneResult, cfg: Any, out_dir: Path, command: str, *, plots: bool = True
+    result: TuneResult,
+    cfg: Any,
+    out_dir: Path,
+    command: str,
+    *,
+    plots: bool = True,
+    commit: str | None = None,
 ) -> dict[str, Path]:
     """Write the report directory: ``tuned.yaml`` (when a trial was feasible), ``report.md``,
     ``summary.json``, ``trials.csv`` and, with matplotlib, ``responses.png`` and
-    ``convergence.png``. Returns what was written by name."""
+    ``convergence.png``. Returns what was written by name. ``commit``: of the code that ran
+    the study (default: the checkout's now)."""
     from rigd.report import PlotUnavailableError
 
-    commit = source_commit()
+    commit = commit or source_commit()
     out_dir.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
     if result.best is not None:

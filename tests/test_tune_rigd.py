@@ -13,7 +13,7 @@ from typer.testing import CliRunner
 
 from rigd.cli import app
 from rigd.config import Config, load_config
-from rigd.tuning import TuneResult, trial_info, tune
+from rigd.tuning import TuneResult, pneumatic_behaviours, trial_info, tune
 from rigd.tuning_report import write_report
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
@@ -59,6 +59,11 @@ def test_reproducible_on_one_and_two_workers_and_the_answer_is_feasible(cfg: Con
         "controllers.pid.kd": cfg.controllers_for("pneumatic").pid.kd,
     }
     assert set(one.before) == set(one.after) == {"tuning", "holdout"}
+    # On the pneumatic plant the long hold and the slow ramp of docs/tuning.md, both ways.
+    assert set(one.behaviours) == {"before", "after"}
+    assert one.behaviours["before"] == pneumatic_behaviours(cfg, "pid", {})
+    assert one.behaviours["after"] == pneumatic_behaviours(cfg, "pid", one.best)
+    assert 0.0 <= one.behaviours["after"]["ramp_saturation"] <= 1.0
     df = one.to_dataframe()
     assert len(df) == 8 and {"controllers.pid.kp", "objective", "feasible", "iae_mm_s"} <= set(
         df.columns

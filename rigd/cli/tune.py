@@ -249,8 +249,11 @@ def tune(
     except ImportError:  # rigd.progress is not on this branch yet: a line per batch on a tty
         progress_bar = None
     command = spec.command(config or ())
+    from rigd.tuning_report import report_markdown, source_commit, summary, write_report
+
+    commit = source_commit()  # of the code this run loads, before anything can change it
     if compare is not None:
-        _compare(spec, cfg, compare, seeds, workers, scheduler, out, as_json, command)
+        _compare(spec, cfg, compare, seeds, workers, scheduler, out, as_json, command, commit)
         return
     try:
         if progress_bar is not None:
@@ -280,14 +283,12 @@ def tune(
         fail(str(exc), EXIT_USAGE)
     except ConfigError as exc:
         exit_config_errors(exc, "rigd: the plant file or a parameter is refused:")
-    from rigd.tuning_report import report_markdown, source_commit, summary, write_report
-
     if out is not None:
-        write_report(result, cfg, out, command)
+        write_report(result, cfg, out, command, commit=commit)
     if as_json:
-        typer.echo(json.dumps(summary(result, command, source_commit()), indent=2))
+        typer.echo(json.dumps(summary(result, command, commit), indent=2))
     else:
-        typer.echo(report_markdown(result, command, source_commit()), nl=False)
+        typer.echo(report_markdown(result, command, commit), nl=False)
         typer.echo(
             f"{result.ran} trials run ({result.resumed_from} done before"
             + (
@@ -313,11 +314,12 @@ def _compare(
     out: Path | None,
     as_json: bool,
     command: str,
+    commit: str,
 ) -> None:
     import json
 
     from rigd.tuning import TuneSpec, compare_samplers
-    from rigd.tuning_report import compare_markdown, source_commit
+    from rigd.tuning_report import compare_markdown
 
     assert isinstance(spec, TuneSpec)
     names = [s.strip() for s in compare.split(",") if s.strip()]
@@ -341,7 +343,6 @@ def _compare(
         scheduler=scheduler,
         progress=tty_progress("compare: runs"),
     )
-    commit = source_commit()
     full = command.replace(" --sampler " + spec.sampler, "").replace(f" --seed {spec.seed}", "")
     full += f" --compare {','.join(names)} --seeds {','.join(map(str, seed_list))}"
     table = compare_markdown(rows, spec)

@@ -1,8 +1,8 @@
 """rigd: real-time controller daemon for a servo-pneumatic positioning rig.
 
-``rigd.simulate`` and ``rigd.sweep`` (docs/studies.md) are loaded on first use: the daemon's
-processes and the client verbs import this package and must not pay for numpy, yaml or the
-study code.
+``rigd.simulate``, ``rigd.sweep`` (docs/studies.md) and ``rigd.tune`` (docs/tuning.md) are
+loaded on first use: the daemon's processes and the client verbs import this package and must not
+pay for numpy, yaml or the study code.
 """
 
 from __future__ import annotations
@@ -21,6 +21,8 @@ _LAZY = {
     "Trial": "rigd.trials",
     "Reference": "rigd.trials",
     "evaluate": "rigd.trials",
+    "tune": "rigd.tuning",
+    "TuneResult": "rigd.tuning",
 }
 
 __all__ = ["__version__", *_LAZY]

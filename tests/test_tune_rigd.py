@@ -11,9 +11,10 @@ import pytest
 import yaml
 from typer.testing import CliRunner
 
+import rigd
 from rigd.cli import app
 from rigd.config import Config, load_config
-from rigd.tuning import TuneResult, pneumatic_behaviours, trial_info, tune
+from rigd.tuning import TuneResult, pneumatic_behaviours, trial_info
 from rigd.tuning_report import write_report
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
@@ -36,7 +37,7 @@ def small(cfg: Config, **kw: Any) -> TuneResult:
         config=cfg,
     )
     args.update(kw)
-    return tune(PARAMS, **args)
+    return rigd.tune(PARAMS, **args)
 
 
 def test_reproducible_on_one_and_two_workers_and_the_answer_is_feasible(cfg: Config) -> None:

@@ -9,10 +9,12 @@ import typer
 
 from rigd.cli.app import (
     EXIT_USAGE,
+    ConfigOption,
     app,
     complete_from,
     exit_config_errors,
     fail,
+    load_or_exit,
     writable_dir_or_exit,
 )
 from rigd.controllers import CONTROLLER_NAMES
@@ -159,16 +161,7 @@ def tune(
     seeds: Annotated[
         str, typer.Option("--seeds", help="With --compare: the seeds, comma-separated.")
     ] = "0,1,2",
-    config: Annotated[
-        list[Path] | None,
-        typer.Option(
-            "--config",
-            "-c",
-            help="Config directory or file; repeat to lay files over it (default: $RIGD_CONFIG, "
-            "/etc/rigd, the shipped config/).",
-            show_default=False,
-        ),
-    ] = None,
+    config: ConfigOption = None,
 ) -> None:
     """Tune a controller's parameters on a simulated plant and write the result as an overlay.
 
@@ -182,7 +175,7 @@ def tune(
     """
     import json
 
-    from rigd.config import ConfigError, load_config
+    from rigd.config import ConfigError
     from rigd.trials import parse_reference
     from rigd.tuning import (
         Constraints,
@@ -217,11 +210,7 @@ def tune(
         )
     except ValueError as exc:  # ParamError is one
         fail(str(exc), EXIT_USAGE)
-    try:
-        cfg = load_config(config or None)
-    except ConfigError as exc:
-        n = len(exc.issues)
-        exit_config_errors(exc, f"rigd: config has {n} error{'s' if n != 1 else ''}:")
+    cfg = load_or_exit(config)
     if rate is not None:
         from rigd.cli.app import with_rate_or_exit
 

@@ -315,7 +315,9 @@ def open_study(
         sampler=optuna.samplers.RandomSampler(seed=0),  # replaced for every trial asked
     )
     stored = study.user_attrs.get("rigd.identity")
-    want = {k: _plain(v) for k, v in identity.items()}
+    from rigd.config import config_tree
+
+    want = {k: config_tree(v) for k, v in identity.items()}
     if stored is None:
         if study.trials:
             raise StudyFileError(f"study {study_name!r} has trials but was not made by rigd tune")
@@ -329,15 +331,6 @@ def open_study(
         )
     pending = sum(1 for t in study.get_trials(deepcopy=False) if t.state == TrialState.RUNNING)
     return study, pending
-
-
-def _plain(v: Any) -> Any:
-    """JSON-able form of an identity value (what the study stores)."""
-    if isinstance(v, Mapping):
-        return {str(k): _plain(x) for k, x in v.items()}
-    if isinstance(v, list | tuple):
-        return [_plain(x) for x in v]
-    return v
 
 
 def optimise(

@@ -67,6 +67,21 @@ ConfigOption = Annotated[
     ),
 ]
 
+# Where a study's trials run (rigd.parallel.map_trials): rigd sweep, rigd tune.
+WorkersOption = Annotated[
+    int | None,
+    typer.Option(
+        "--workers", help="Local worker processes (default: every core; 1: this process)."
+    ),
+]
+SchedulerOption = Annotated[
+    str | None,
+    typer.Option(
+        "--scheduler",
+        help="A Dask scheduler's address (tcp://host:8786); default $DASK_SCHEDULER_ADDRESS.",
+    ),
+]
+
 
 def fail(message: str, code: int) -> NoReturn:
     typer.echo(f"rigd: {message}", err=True)

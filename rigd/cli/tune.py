@@ -10,6 +10,8 @@ import typer
 from rigd.cli.app import (
     EXIT_USAGE,
     ConfigOption,
+    SchedulerOption,
+    WorkersOption,
     app,
     complete_from,
     exit_config_errors,
@@ -123,19 +125,8 @@ def tune(
     study_name: Annotated[
         str, typer.Option("--study-name", help="The study's name in the study file.")
     ] = "rigd-tune",
-    workers: Annotated[
-        int | None,
-        typer.Option(
-            "--workers", help="Local worker processes (default: every core; 1: this process)."
-        ),
-    ] = None,
-    scheduler: Annotated[
-        str | None,
-        typer.Option(
-            "--scheduler",
-            help="A Dask scheduler address (default: $DASK_SCHEDULER_ADDRESS, else local).",
-        ),
-    ] = None,
+    workers: WorkersOption = None,
+    scheduler: SchedulerOption = None,
     rate: Annotated[
         float | None, typer.Option("--rate", help="Loop rate in Hz (default: the config's).")
     ] = None,

@@ -1069,6 +1069,7 @@ def compare_samplers(
                 if "holdout" in res.after
                 else None,
                 "baseline_tuning": res.before["tuning"].objective,
+                "baseline_feasible": res.before["tuning"].feasible,
                 "trial_within_1pct": reached,
                 "feasible_share": sum(1 for i in infos if i.get("feasible")) / max(1, len(infos)),
                 "wall_s": res.wall_s,

@@ -505,7 +505,9 @@ def compare_markdown(rows: Sequence[Mapping[str, Any]], spec: TuneSpec) -> str:
     lines = [
         f"Same budget for each: {spec.trials} trials in batches of {spec.batch}; objective "
         f"{spec.objective.text}; constraints: {spec.constraints.describe()}; {spec.controller} "
-        f"on the {spec.plant} plant; the config's values score {f(rows[0]['baseline_tuning'])}.",
+        f"on the {spec.plant} plant; the config's values score {f(rows[0]['baseline_tuning'])}"
+        + ("" if rows[0].get("baseline_feasible", True) else " but do not meet the constraints")
+        + ".",
         "",
         "| sampler | best objective per seed (tuning) | median | held-out objective per seed "
         "| trial reaching its best (±1 %) | feasible trials | wall s per run |",

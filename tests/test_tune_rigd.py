@@ -165,3 +165,23 @@ def test_cli_usage_errors(extra: list[str], message: str, monkeypatch: Any) -> N
     res = CliRunner().invoke(app, ["tune", "--trials", "2", "--batch", "2", *extra])
     assert res.exit_code == 2, res.output
     assert message in res.output
+
+
+def test_cli_compare_runs_each_sampler_with_each_seed(tmp_path: Path, monkeypatch: Any) -> None:
+    monkeypatch.setenv("RIGD_CONFIG", str(CONFIG_DIR))
+    args = ["tune", "--controller", "pid", "--plant", "pneumatic", "--trials", "4", "--batch"]
+    args += ["2", "--workers", "1", "--reference", REFS[0], "--holdout", HOLDOUT[0]]
+    args += [*(a for p in PARAMS for a in ("--param", p)), "--compare", "ga,random"]
+    args += ["--seeds", "0,1", "--out", str(tmp_path), "--json"]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 0, res.output
+    doc = json.loads(res.output)
+    assert [(r["sampler"], r["seed"]) for r in doc["runs"]] == [
+        ("ga", 0), ("ga", 1), ("random", 0), ("random", 1)
+    ]  # fmt: skip
+    assert all(r["best_tuning"] is not None and r["baseline_feasible"] for r in doc["runs"])
+    assert doc["command"].endswith("--compare ga,random --seeds 0,1")
+    table = (tmp_path / "compare.md").read_text()
+    assert "| ga | " in table and "| random | " in table
+    bad = CliRunner().invoke(app, [*args[:-1], "--compare", "ga,hill"])
+    assert bad.exit_code == 2 and "--compare: choose from" in bad.output

@@ -170,7 +170,9 @@ def stability_text(ev: Evaluated) -> str:
     parts.append("gain margin " + ("inf" if gm is None else f"{gm:.1f} dB"))
     pop = r.get("checks.popov_inside")
     if pop is not None:
-        parts.append("every Popov sector (K(0) and K(e_max)) " + ("holds" if pop else "does not"))
+        parts.append(
+            "Popov sectors at K(0) and K(e_max): " + ("all hold" if pop else "not all hold")
+        )
     return "; ".join(parts)
 
 

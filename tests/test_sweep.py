@@ -5,6 +5,7 @@ LocalCluster gives identical tables."""
 from __future__ import annotations
 
 import csv
+import json
 import pickle
 import subprocess
 import sys
@@ -24,6 +25,7 @@ from rigd.sweeps import (
     parse_assignment,
     parse_spec,
     plant_bases,
+    read_sets,
     run_sweep,
 )
 from rigd.trials import parse_reference
@@ -124,6 +126,8 @@ def test_the_scheduler_comes_from_the_argument_or_dasks_variable(
     monkeypatch.delenv("DASK_SCHEDULER_ADDRESS", raising=False)
     assert describe_executor(workers=1) == "serial (this process)"
     assert describe_executor(workers=3) == "3 local worker process(es) (joblib/loky)"
+    assert describe_executor(workers=3, items=2) == "2 local worker process(es) (joblib/loky)"
+    assert describe_executor(items=1) == "serial (this process)"  # as map_trials runs it
     monkeypatch.setenv("DASK_SCHEDULER_ADDRESS", "tcp://10.0.0.5:8786")
     assert describe_executor(workers=1) == "dask cluster at tcp://10.0.0.5:8786"
     assert describe_executor(scheduler="tcp://h:1") == "dask cluster at tcp://h:1"
@@ -206,6 +210,27 @@ def test_rigd_sweep_writes_one_row_per_trial(tmp_path: Path) -> None:
     assert rows[0]["references"] == "step:0:40:1"
 
 
+def test_rigd_sweep_json_summary(tmp_path: Path) -> None:
+    out = tmp_path / "t.csv"
+    args = ["sweep", "--controller", "pid,tnpid", "--grid", "controllers.pid.kp=40,60"]
+    args += ["--ref", "step:0:40:1", "--workers", "1", "--json", "--out", str(out)]
+    result = CliRunner().invoke(app, [*args, "--config", str(CONFIG_DIR)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.output)
+    assert (doc["trials"], doc["rows"], doc["faults"]) == (4, 4, 0)
+    assert doc["table"] == str(out) and doc["executor"] == "serial (this process)"
+    assert doc["columns"][:3] == ["trial", "controller", "plant"]
+    best = {b["controller"]: b for b in doc["best"]}
+    assert set(best) == {"pid", "tnpid"} and best["pid"]["plant"] == "pneumatic"
+    with out.open() as fh:
+        rows = list(csv.DictReader(fh))
+    pid = [r for r in rows if r["controller"] == "pid"]
+    lowest = min(pid, key=lambda r: float(r["iae_mm_s"]))
+    assert best["pid"]["trial"] == int(lowest["trial"])
+    assert best["pid"]["keys"] == {"controllers.pid.kp": int(lowest["controllers.pid.kp"])}
+    assert best["pid"]["iae_mm_s"] == pytest.approx(float(lowest["iae_mm_s"]))
+
+
 def test_rigd_sweep_writes_parquet(tmp_path: Path, cfg: Config) -> None:
     pq = pytest.importorskip("pyarrow.parquet")
     out = tmp_path / "t.parquet"
@@ -271,8 +296,6 @@ def test_the_python_api_is_lazy_and_gives_dataframes(tmp_path: Path) -> None:
     sets.write_text(
         "- {controllers.pid.kp: 40.0}\n- {controllers.pid.kp: 60.0, controllers.pid.kd: 4.0}\n"
     )
-    from rigd.sweeps import read_sets
-
     result = rigd.sweep(
         "pid",
         sets=read_sets(sets),
@@ -300,3 +323,20 @@ def test_a_plant_file_is_read_once_here_not_by_the_workers(cfg: Config, tmp_path
     bases = plant_bases(cfg, trials)
     plant.unlink()  # what a worker on another machine sees
     assert _row(bases, False, (0, trials[0])) == result.rows[0]
+
+
+def test_parameter_sets_read_from_csv_and_yaml(tmp_path: Path) -> None:
+    sets = tmp_path / "sets.csv"
+    sets.write_text("controllers.pid.kp,controllers.options.anti_windup\n40,clamping\n60,\n")
+    assert read_sets(sets) == [
+        {"controllers.pid.kp": 40, "controllers.options.anti_windup": "clamping"},
+        {"controllers.pid.kp": 60},
+    ]
+    bad = tmp_path / "sets.yaml"
+    bad.write_text("controllers.pid.kp: 40\n")
+    with pytest.raises(ValueError, match="expected a YAML list of mappings"):
+        read_sets(bad)
+    empty = tmp_path / "empty.csv"
+    empty.write_text("controllers.pid.kp\n")
+    with pytest.raises(ValueError, match="one row per set"):
+        read_sets(empty)

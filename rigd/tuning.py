@@ -655,13 +655,19 @@ class TrialObjective:
     objective: ObjectiveSpec
     constraints: Constraints
     rate_hz: float | None = None
+    # ``cfg`` already holds the plant file's sim section (rigd.trials.plant_config): a worker
+    # on another machine need not have the file.
+    plant_loaded: bool = False
 
     def row(self, params: Mapping[str, Any], checks: bool | None = None) -> dict[str, Any]:
         from rigd.trials import Trial, evaluate
 
         trial = Trial(self.controller, params, self.plant, self.references, rate_hz=self.rate_hz)
         return evaluate(
-            self.cfg, trial, checks=self.constraints.checks if checks is None else checks
+            self.cfg,
+            trial,
+            checks=self.constraints.checks if checks is None else checks,
+            plant_loaded=self.plant_loaded,
         )
 
     def __call__(self, params: dict[str, Any]) -> Outcome:
@@ -768,10 +774,19 @@ class TuneSpec:
             args += ["--config", str(path)]
         return shlex.join(args)
 
-    def objective_fn(self, cfg: Any, references: Sequence[Any] | None = None) -> TrialObjective:
+    def objective_fn(
+        self, cfg: Any, references: Sequence[Any] | None = None, *, plant_loaded: bool = False
+    ) -> TrialObjective:
         refs = tuple(self.references if references is None else references)
         return TrialObjective(
-            cfg, self.controller, self.plant, refs, self.objective, self.constraints, self.rate_hz
+            cfg,
+            self.controller,
+            self.plant,
+            refs,
+            self.objective,
+            self.constraints,
+            self.rate_hz,
+            plant_loaded,
         )
 
 
@@ -839,8 +854,9 @@ class TuneResult:
 def evaluate_set(
     spec: TuneSpec, cfg: Any, params: Mapping[str, Any], references: Sequence[Any]
 ) -> Evaluated:
-    """``params`` on ``references``, with the stability checks whatever the constraints say."""
-    fn = spec.objective_fn(cfg, references)
+    """``params`` on ``references``, with the stability checks whatever the constraints say.
+    ``cfg``: the config with the plant file's sim section laid over it (plant_config)."""
+    fn = spec.objective_fn(cfg, references, plant_loaded=True)
     row = fn.row(params, checks=True)
     constraints = spec.constraints.of(row, len(references))
     value = spec.objective.value(row, references)
@@ -918,11 +934,14 @@ def run_tuning(
                 f"reference {ref.spec} spans {lo:g}..{hi:g} mm, outside the stroke "
                 f"[0, {cfg.rig.stroke_mm:g}] mm (rig.stroke_mm)"
             )
+    from rigd.trials import plant_config
+
+    pcfg = plant_config(cfg, spec.plant)  # the plant file read once, here
     mapper = functools.partial(map_trials, workers=workers, scheduler=scheduler)
     t0 = time.perf_counter()
     run = optimise(
         spec.space,
-        spec.objective_fn(cfg),
+        spec.objective_fn(pcfg, plant_loaded=True),
         sampler=spec.sampler,
         trials=spec.trials,
         batch=spec.batch,
@@ -937,10 +956,10 @@ def run_tuning(
     best_t = best_trial(run.study)
     baseline = current_values(cfg, spec.space, spec.plant)
     sets = {"tuning": spec.references, "holdout": spec.holdout}
-    before = {k: evaluate_set(spec, cfg, baseline, refs) for k, refs in sets.items() if refs}
+    before = {k: evaluate_set(spec, pcfg, baseline, refs) for k, refs in sets.items() if refs}
     best = dict(best_t.params) if best_t is not None else None
     after = (
-        {k: evaluate_set(spec, cfg, best, refs) for k, refs in sets.items() if refs}
+        {k: evaluate_set(spec, pcfg, best, refs) for k, refs in sets.items() if refs}
         if best is not None
         else {}
     )

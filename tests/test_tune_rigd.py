@@ -185,3 +185,25 @@ def test_cli_compare_runs_each_sampler_with_each_seed(tmp_path: Path, monkeypatc
     assert "| ga | " in table and "| random | " in table
     bad = CliRunner().invoke(app, [*args[:-1], "--compare", "ga,hill"])
     assert bad.exit_code == 2 and "--compare: choose from" in bad.output
+
+
+def test_a_plant_file_is_read_once_by_the_tuner(cfg: Config, tmp_path: Path) -> None:
+    sim = yaml.safe_load((CONFIG_DIR / "sim.yaml").read_text())["sim"]
+    sim["identified"]["c"] = [1.5 * v for v in sim["identified"]["c"]]
+    plant = tmp_path / "sim-identified.yaml"
+    plant.write_text(yaml.safe_dump({"sim": sim}))
+    kw: dict[str, Any] = dict(
+        controller="pid", references=["step:0:30:2"], holdout=(), trials=2, batch=2, seed=0
+    )
+    kw.update(config=cfg, max_overshoot_pct=None, workers=1)
+    on_file = rigd.tune(["controllers.pid.kp=log:2:20"], plant=str(plant), **kw)
+    on_model = rigd.tune(["controllers.pid.kp=log:2:20"], plant="identified", **kw)
+    assert on_file.before["tuning"].objective != on_model.before["tuning"].objective
+    # What a worker on another machine gets: the config with the file's sim already in it.
+    from rigd.trials import plant_config
+
+    fn = on_file.spec.objective_fn(plant_config(cfg, str(plant)), plant_loaded=True)
+    plant.unlink()
+    assert fn(on_file.study.trials[0].params).objective == pytest.approx(
+        trial_info(on_file.study.trials[0])["objective"]
+    )

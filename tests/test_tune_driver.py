@@ -72,7 +72,9 @@ def killing_map(after: int) -> Callable[[Callable[[Any], Any], Sequence[Any]], l
 @pytest.mark.parametrize("sampler", SAMPLERS)
 def test_same_seed_same_study_whatever_the_evaluation_order(sampler: str) -> None:
     kw: dict[str, Any] = dict(sampler=sampler, trials=24, batch=6)
-    a = optimise(SPACE, bowl, seed=4, **kw)
+    calls: list[tuple[int, int]] = []
+    a = optimise(SPACE, bowl, seed=4, progress=lambda d, n: calls.append((d, n)), **kw)
+    assert calls == [(0, 24), (6, 24), (12, 24), (18, 24), (24, 24)]  # once per batch
     b = optimise(SPACE, bowl, seed=4, mapper=reversed_map, **kw)
     c = optimise(SPACE, bowl, seed=5, **kw)
     assert history(a) == history(b)

@@ -190,3 +190,13 @@ def test_sweep_counts_its_trials_on_the_bar(tmp_path: Path) -> None:
     assert code == 0, seen
     assert BAR_GLYPH in seen and "sweep" in seen and "2/2" in seen
     assert "2 trial(s) on serial" in out
+
+
+def test_tune_counts_its_trials_on_the_bar(tmp_path: Path) -> None:
+    args = [sys.executable, "-m", "rigd", "tune", "--controller", "pid", "--plant", "pneumatic"]
+    args += ["--trials", "4", "--batch", "2", "--workers", "1", "--holdout", "none"]
+    args += ["--param", "controllers.pid.kp=log:20:80", "--reference", "step:0:30:1", "--json"]
+    seen, out, code = run_with_pty_stderr(args)
+    assert code == 0, seen
+    assert BAR_GLYPH in seen and "tune pid on pneumatic" in seen and "4/4" in seen
+    assert json.loads(out)["ran"] == 4

@@ -14,6 +14,7 @@ from rigd.cli import (  # noqa: F401 - registers the verbs
     simulate,
     stability,
     sweep,
+    tune,
 )
 from rigd.cli.app import app, reflow_help
 

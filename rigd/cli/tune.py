@@ -1,0 +1,324 @@
+"""``rigd tune``: optimise a controller's parameters on a simulated plant (docs/tuning.md)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from rigd.cli.app import (
+    EXIT_USAGE,
+    ConfigOption,
+    SchedulerOption,
+    WorkersOption,
+    app,
+    complete_from,
+    exit_config_errors,
+    fail,
+    load_or_exit,
+    writable_dir_or_exit,
+)
+from rigd.controllers import CONTROLLER_NAMES
+
+SAMPLER_NAMES = ("ga", "cmaes", "tpe", "random")
+
+
+@app.command()
+def tune(
+    param: Annotated[
+        list[str],
+        typer.Option(
+            "--param",
+            "-p",
+            help="A tuned key and its range: KEY=LOW:HIGH, KEY=log:LOW:HIGH or KEY=A|B|C, KEY "
+            "under controllers.pid, .tnpid, .options or .fss (repeat for each).",
+            show_default=False,
+        ),
+    ],
+    controller: Annotated[
+        str,
+        typer.Option(
+            "--controller",
+            help="The controller tuned.",
+            autocompletion=complete_from(*CONTROLLER_NAMES),
+        ),
+    ] = "tnpid+fss",
+    plant: Annotated[
+        str,
+        typer.Option(
+            "--plant",
+            help="identified, pneumatic, or a plant file written by rigd identify plant.",
+        ),
+    ] = "identified",
+    reference: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--reference",
+            "-r",
+            help="A tuning reference, step:START:SIZE:DURATION or "
+            "sine:CENTRE:AMPLITUDE:FREQ_HZ:DURATION (mm, s; repeat; default: five steps).",
+            show_default=False,
+        ),
+    ] = None,
+    holdout: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--holdout",
+            help="A held-out reference, measured before and after but never tuned on (repeat; "
+            "default: four other steps and a sine; 'none': no held-out set).",
+            show_default=False,
+        ),
+    ] = None,
+    objective: Annotated[
+        str,
+        typer.Option(
+            "--objective",
+            help="iae, itae, or a weighted sum NAME=W,... of iae, itae, overshoot, settling, "
+            "sse, saturation (each per reference, averaged; IAE and ITAE per mm of step).",
+        ),
+    ] = "iae",
+    max_overshoot: Annotated[
+        float | None,
+        typer.Option("--max-overshoot", help="Constraint: %OS of every step at most this."),
+    ] = 5.0,
+    no_overshoot_limit: Annotated[
+        bool, typer.Option("--no-overshoot-limit", help="Drop the %OS constraint.")
+    ] = False,
+    max_saturation: Annotated[
+        float | None,
+        typer.Option(
+            "--max-saturation",
+            help="Constraint: share of ticks (0-1) with the valve at a clamp at most this.",
+        ),
+    ] = None,
+    checks: Annotated[
+        bool,
+        typer.Option(
+            "--checks/--no-checks",
+            help="Constraint: the checks section's stability checks pass (rigd check stability).",
+        ),
+    ] = True,
+    sampler: Annotated[
+        str,
+        typer.Option(
+            "--sampler",
+            help="ga (optuna's NSGA-II), cmaes, tpe or random (docs/tuning.md compares them).",
+            autocompletion=complete_from(*SAMPLER_NAMES),
+        ),
+    ] = "ga",
+    trials: Annotated[int, typer.Option("--trials", help="Budget: trials in all.", min=1)] = 200,
+    batch: Annotated[
+        int,
+        typer.Option(
+            "--batch", help="Trials per batch, evaluated in parallel (the GA's population).", min=2
+        ),
+    ] = 16,
+    seed: Annotated[int, typer.Option("--seed", help="The study's seed.", min=0)] = 0,
+    study_file: Annotated[
+        Path | None,
+        typer.Option(
+            "--study-file",
+            help="SQLite file keeping the study; run again with it to continue (default: none).",
+        ),
+    ] = None,
+    study_name: Annotated[
+        str, typer.Option("--study-name", help="The study's name in the study file.")
+    ] = "rigd-tune",
+    workers: WorkersOption = None,
+    scheduler: SchedulerOption = None,
+    rate: Annotated[
+        float | None, typer.Option("--rate", help="Loop rate in Hz (default: the config's).")
+    ] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="Report directory: tuned.yaml (the overlay), report.md, summary.json, "
+            "trials.csv, responses.png, convergence.png.",
+        ),
+    ] = None,
+    as_json: Annotated[
+        bool, typer.Option("--json", help="Print the summary as JSON (schema rigd.tune/1).")
+    ] = False,
+    compare: Annotated[
+        str | None,
+        typer.Option(
+            "--compare",
+            help="Compare samplers instead (comma list, e.g. ga,cmaes,tpe,random): each runs "
+            "the same budget with each of --seeds; prints the table (docs/tuning.md).",
+        ),
+    ] = None,
+    seeds: Annotated[
+        str, typer.Option("--seeds", help="With --compare: the seeds, comma-separated.")
+    ] = "0,1,2",
+    config: ConfigOption = None,
+) -> None:
+    """Tune a controller's parameters on a simulated plant and write the result as an overlay.
+
+    Each trial runs the controller with one parameter set over the tuning references (steps of
+    several sizes from several start positions by default) and scores it by the objective; the
+    constraints (no fault, %OS, valve saturation, the stability checks) decide which trials may
+    win. The study is seeded (same seed, same result, whatever the workers) and, with
+    --study-file, kept in SQLite: the same command continues it. The best feasible parameters
+    and the config's own are then measured on the tuning and the held-out references; --out
+    writes the report and tuned.yaml, which rigd run --config tuned.yaml takes.
+    """
+    import json
+
+    from rigd.config import ConfigError
+    from rigd.trials import parse_reference
+    from rigd.tuning import (
+        Constraints,
+        ParamError,
+        StudyFileError,
+        TuneSpec,
+        default_holdout_references,
+        default_tuning_references,
+        parse_objective,
+        parse_space,
+        run_tuning,
+    )
+
+    if controller not in CONTROLLER_NAMES:
+        fail(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLER_NAMES)}", 2)
+    if sampler not in SAMPLER_NAMES:
+        fail(f"--sampler must be one of {', '.join(SAMPLER_NAMES)}, got {sampler!r}", EXIT_USAGE)
+    if plant not in ("identified", "pneumatic") and not Path(plant).is_file():
+        fail(f"--plant {plant}: not identified, pneumatic or a plant file", EXIT_USAGE)
+    if max_saturation is not None and not 0.0 <= max_saturation <= 1.0:
+        fail(f"--max-saturation must be a share in [0, 1], got {max_saturation:g}", EXIT_USAGE)
+    try:
+        space = parse_space(param)
+        goal = parse_objective(objective)
+        refs = tuple(parse_reference(r) for r in reference) if reference else None
+        held = (
+            ()
+            if holdout == ["none"]
+            else tuple(parse_reference(r) for r in holdout)
+            if holdout
+            else None
+        )
+    except ValueError as exc:  # ParamError is one
+        fail(str(exc), EXIT_USAGE)
+    cfg = load_or_exit(config)
+    if rate is not None:
+        from rigd.cli.app import with_rate_or_exit
+
+        cfg = with_rate_or_exit(cfg, rate)
+    spec = TuneSpec(
+        controller,
+        plant,
+        space,
+        refs if refs is not None else default_tuning_references(),
+        held if held is not None else default_holdout_references(),
+        goal,
+        Constraints(None if no_overshoot_limit else max_overshoot, max_saturation, checks),
+        sampler,  # type: ignore[arg-type]
+        trials,
+        batch,
+        seed,
+        rate,
+    )
+    if out is not None:
+        writable_dir_or_exit(out, "--out")
+    if study_file is not None:
+        writable_dir_or_exit(study_file.resolve().parent, "--study-file")
+    from rigd.progress import progress_bar
+
+    command = spec.command(config or ())
+    from rigd.tuning_report import report_markdown, source_commit, summary, write_report
+
+    commit = source_commit()  # of the code this run loads, before anything can change it
+    if compare is not None:
+        _compare(spec, cfg, compare, seeds, workers, scheduler, out, as_json, command, commit)
+        return
+    try:
+        with progress_bar(trials, f"tune {controller} on {plant}") as bar:
+            result = run_tuning(
+                spec,
+                cfg,
+                study_file=study_file,
+                study_name=study_name,
+                workers=workers,
+                scheduler=scheduler,
+                progress=bar.report,
+            )
+    except (ParamError, StudyFileError) as exc:
+        fail(str(exc), EXIT_USAGE)
+    except ConfigError as exc:
+        exit_config_errors(exc, "rigd: the plant file or a parameter is refused:")
+    if out is not None:
+        write_report(result, cfg, out, command, commit=commit)
+    if as_json:
+        typer.echo(json.dumps(summary(result, command, commit), indent=2))
+    else:
+        typer.echo(report_markdown(result, command, commit), nl=False)
+        typer.echo(
+            f"{result.ran} trials run ({result.resumed_from} done before"
+            + (
+                f", {result.interrupted} left unfinished by a stopped run"
+                if result.interrupted
+                else ""
+            )
+            + f") in {result.wall_s:.1f} s on {result.executor}"
+            + (f"; report and tuned.yaml in {out}" if out is not None and result.best else "")
+            + (f"; report in {out}" if out is not None and not result.best else "")
+        )
+    if result.best is None:
+        raise typer.Exit(1)
+
+
+def _compare(
+    spec: object,
+    cfg: object,
+    compare: str,
+    seeds: str,
+    workers: int | None,
+    scheduler: str | None,
+    out: Path | None,
+    as_json: bool,
+    command: str,
+    commit: str,
+) -> None:
+    import json
+
+    from rigd.tuning import TuneSpec, compare_samplers
+    from rigd.tuning_report import compare_markdown
+
+    assert isinstance(spec, TuneSpec)
+    names = [s.strip() for s in compare.split(",") if s.strip()]
+    bad = [s for s in names if s not in SAMPLER_NAMES]
+    if bad or not names:
+        fail(f"--compare: choose from {', '.join(SAMPLER_NAMES)}, got {compare!r}", EXIT_USAGE)
+    try:
+        seed_list = [int(s) for s in seeds.split(",") if s.strip()]
+    except ValueError:
+        fail(f"--seeds must be integers separated by commas, got {seeds!r}", EXIT_USAGE)
+    if not seed_list or any(s < 0 for s in seed_list):
+        fail(f"--seeds must be integers >= 0, got {seeds!r}", EXIT_USAGE)
+    from rigd.progress import progress_bar
+
+    with progress_bar(None, "compare: runs") as bar:
+        rows = compare_samplers(
+            spec,
+            cfg,
+            names,  # type: ignore[arg-type]
+            seed_list,
+            workers=workers,
+            scheduler=scheduler,
+            progress=bar.report,
+        )
+    full = command.replace(" --sampler " + spec.sampler, "").replace(f" --seed {spec.seed}", "")
+    full += f" --compare {','.join(names)} --seeds {','.join(map(str, seed_list))}"
+    table = compare_markdown(rows, spec)
+    doc = {"schema": "rigd.tune.compare/1", "command": full, "commit": commit, "runs": rows}
+    if out is not None:
+        (out / "compare.json").write_text(json.dumps(doc, indent=2) + "\n", encoding="utf-8")
+        (out / "compare.md").write_text(
+            f"Command: `{full}`  \nrigd commit `{commit}`\n\n{table}", encoding="utf-8"
+        )
+    if as_json:
+        typer.echo(json.dumps(doc, indent=2))
+    else:
+        typer.echo(f"{full}\nrigd commit {commit}\n\n{table}", nl=False)

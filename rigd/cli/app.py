@@ -15,6 +15,7 @@ import typer
 
 from hal.rig import RigParams
 from rigd import __version__
+from rigd.controllers import CONTROLLER_NAMES
 
 if TYPE_CHECKING:
     from rigd.config import Config, ConfigError
@@ -68,6 +69,16 @@ ConfigOption = Annotated[
 ]
 
 # Where a study's trials run (rigd.parallel.map_trials): rigd sweep, rigd tune.
+# ``--controller NAME|LIST|all`` of the verbs that run several laws (simulate, sweep, check
+# stability); read with rigd.cli.simulate.parse_controllers.
+ControllersOption = Annotated[
+    str,
+    typer.Option(
+        "--controller",
+        help="Controller name, comma list, or all.",
+        autocompletion=complete_from(*CONTROLLER_NAMES, lists=True),
+    ),
+]
 WorkersOption = Annotated[
     int | None,
     typer.Option(

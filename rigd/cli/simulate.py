@@ -13,9 +13,9 @@ import typer
 from rigd.cli.app import (
     EXIT_USAGE,
     ConfigOption,
+    ControllersOption,
     PlantChoice,
     app,
-    complete_from,
     fail,
     load_or_exit,
     with_rate_or_exit,
@@ -41,14 +41,7 @@ def parse_controllers(value: str) -> list[str]:
 
 @app.command()
 def simulate(
-    controller: Annotated[
-        str,
-        typer.Option(
-            "--controller",
-            help="Controller name, comma list, or all.",
-            autocompletion=complete_from(*CONTROLLER_NAMES, lists=True),
-        ),
-    ] = "all",
+    controller: ControllersOption = "all",
     plant: Annotated[
         PlantChoice | None,
         typer.Option(

@@ -11,13 +11,12 @@ from rigd.cli.app import (
     EXIT_REFUSED,
     EXIT_USAGE,
     ConfigOption,
+    ControllersOption,
     check_app,
-    complete_from,
     fail,
     load_or_exit,
 )
 from rigd.cli.simulate import parse_controllers
-from rigd.controllers import CONTROLLER_NAMES
 
 if TYPE_CHECKING:
     from rigd.config import Config
@@ -27,14 +26,7 @@ GAIN_SETS = ("identified", "pneumatic", "rig")
 
 @check_app.command("stability")
 def check_stability(
-    controller: Annotated[
-        str,
-        typer.Option(
-            "--controller",
-            help="Controller name, comma list, or all.",
-            autocompletion=complete_from(*CONTROLLER_NAMES, lists=True),
-        ),
-    ] = "all",
+    controller: ControllersOption = "all",
     gains: Annotated[
         str,
         typer.Option(

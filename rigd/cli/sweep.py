@@ -12,14 +12,13 @@ import typer
 from rigd.cli.app import (
     EXIT_USAGE,
     ConfigOption,
+    ControllersOption,
     app,
-    complete_from,
     exit_config_errors,
     fail,
     load_or_exit,
 )
 from rigd.cli.simulate import parse_controllers
-from rigd.controllers import CONTROLLER_NAMES
 
 if TYPE_CHECKING:
     from rigd.sweeps import SweepResult
@@ -61,14 +60,7 @@ def sweep(
         int,
         typer.Option("--seed", help="Seeds the draws; draw i's sensor noise is seed + i.", min=0),
     ] = 0,
-    controller: Annotated[
-        str,
-        typer.Option(
-            "--controller",
-            help="Controller name, comma list, or all.",
-            autocompletion=complete_from(*CONTROLLER_NAMES, lists=True),
-        ),
-    ] = "all",
+    controller: ControllersOption = "all",
     plant: Annotated[
         list[str] | None,
         typer.Option(

@@ -23,7 +23,7 @@ from typer.testing import CliRunner
 
 import rigd.daemon
 from rigd.cli import app
-from rigd.cli.daemon import status_text
+from rigd.cli.quick import status_text
 from rigd.client import Client, connect_error_text
 from rigd.config import Config
 from rigd.daemon import Daemon, RunOptions, recording_place, setup_logging
@@ -446,7 +446,7 @@ def test_rigd_status_against_a_running_daemon_imports_no_numpy(cfg: Config, tmp_
 
 
 def test_a_slow_watch_outlives_the_request_timeout(cfg: Config, tmp_path: Path) -> None:
-    from rigd.cli.daemon import WATCH_RECONNECT_S
+    from rigd.cli.quick import WATCH_RECONNECT_S
 
     sock = tmp_path / "rigd.sock"
     with Running(cfg, sock, DaemonConfig(request_timeout_s=0.3)):

@@ -1,24 +1,92 @@
-"""The ``rigd`` command line: one typer app, with each area's verbs in its own module."""
+"""The ``rigd`` command line: one typer app, with each area's verbs in its own module.
+
+:func:`main` first offers the arguments to :mod:`rigd.cli.quick`, which serves the client verbs
+(``status``, ``watch``, ``switch``, ...) with the standard library; everything else, and anything
+about those verbs it does not plainly understand, goes to the typer app, built on first use
+(``rigd.cli.app`` is the built app, also as ``from rigd.cli import app``).
+"""
 
 from __future__ import annotations
 
-from rigd.cli import (  # noqa: F401 - registers the verbs
-    check,
-    daemon,
-    experiment,
-    hal,
-    identify,
-    metrics,
-    report,
-    simulate,
-    stability,
-)
-from rigd.cli.app import app, reflow_help
+import sys
+import types
+from typing import TYPE_CHECKING
 
-reflow_help(app)
+if TYPE_CHECKING:
+    import typer
 
-__all__ = ["app", "main"]
+    from rigd.cli.app import app as app
+
+__all__ = ["app", "build_app", "main"]
+
+
+_built: list[typer.Typer] = []
+
+
+def build_app() -> typer.Typer:
+    """The typer app with every verb registered (imports typer and each area's module), once."""
+    if not _built:
+        from rigd.cli import (  # noqa: F401 - registers the verbs
+            check,
+            daemon,
+            experiment,
+            hal,
+            identify,
+            metrics,
+            report,
+            simulate,
+            stability,
+        )
+        from rigd.cli.app import app as typer_app
+        from rigd.cli.app import reflow_help
+
+        reflow_help(typer_app)
+        _built.append(typer_app)
+    return _built[0]
+
+
+class _Package(types.ModuleType):
+    """This package, whose ``app`` attribute is :func:`build_app`'s app, built when first read.
+
+    The name is also the submodule ``rigd.cli.app`` (where the app is declared), which the import
+    system binds here when it loads it: that binding is ignored, so ``from rigd.cli import app``
+    gives the typer app whichever was imported first, as it did when this module built it at once.
+    """
+
+    @property
+    def app(self) -> typer.Typer:
+        return build_app()
+
+    @app.setter
+    def app(self, _submodule: types.ModuleType) -> None:
+        pass
+
+
+sys.modules[__name__].__class__ = _Package
 
 
 def main() -> None:
-    app()
+    from rigd.cli import quick
+
+    argv = sys.argv[1:]
+    code = quick.run(argv)
+    if code is not None:
+        raise SystemExit(code)
+    page = quick.help_cache_path(argv) if quick.is_help(argv) else None
+    if page is None:
+        build_app()()
+        return
+    code = quick.cached_help(page)
+    if code is not None:
+        raise SystemExit(code)
+    # Render it with typer, into the real streams and a copy kept for next time.
+    out, err = quick.Tee(sys.stdout), quick.Tee(sys.stderr)
+    sys.stdout, sys.stderr = out, err
+    try:
+        build_app()()
+    except SystemExit as exc:
+        if isinstance(exc.code, int | None):
+            quick.keep_help(page, exc.code or 0, "".join(out.parts), "".join(err.parts))
+        raise
+    finally:
+        sys.stdout, sys.stderr = out.wrapped, err.wrapped

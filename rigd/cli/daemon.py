@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import json
 import math
-import sys
-import time
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import Annotated
 
 import typer
 
+from rigd.cli import quick
 from rigd.cli.app import (
-    EXIT_OK,
     EXIT_REFUSED,
-    EXIT_UNREACHABLE,
     EXIT_USAGE,
     ConfigOption,
     app,
@@ -22,7 +18,7 @@ from rigd.cli.app import (
     fail,
     load_or_exit,
 )
-from rigd.client import Client, DaemonUnreachableError
+from rigd.cli.quick import socket_path as _socket
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.daemon_config import DaemonConfig
 from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
@@ -130,120 +126,12 @@ def run(
     raise typer.Exit(code)
 
 
-# -- the client --------------------------------------------------------------------------------
+# -- the client ---------------------------------------------------------------------------------
+# The bodies are in rigd.cli.quick (stdlib only), which also serves these verbs before typer is
+# imported when their arguments are plainly good; here are their options, help and completion.
 
-STATUS_FORMATS = ("text", "json", "prometheus")
 # rigd.logs.LEVELS, without importing structlog for the client verbs.
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
-RELOAD_TIMEOUT_S = 60.0  # YAML and the stability checks, on a loaded rig PC
-WATCH_RECONNECT_S = 1.0  # rigd watch --interval from which each line uses a new connection
-
-
-def _socket(path: Path | None) -> Path:
-    return path or DaemonConfig().socket_path
-
-
-def ask(
-    path: Path | None, verb: str, refused_note: str = "", timeout_s: float = 5.0, **args: Any
-) -> dict[str, Any]:
-    """One request; exits 3 if the daemon is not reachable, 1 if it refuses (its message, then
-    ``refused_note``)."""
-    try:
-        with Client(_socket(path), timeout_s=timeout_s) as client:
-            reply = client.request(verb, **args)
-    except DaemonUnreachableError as exc:
-        fail(str(exc), EXIT_UNREACHABLE)
-    if not reply.get("ok"):
-        refuse(str(reply.get("error", "refused")) + refused_note)
-    return reply
-
-
-def refuse(message: str) -> NoReturn:
-    fail(" ".join(message.split()), EXIT_REFUSED)
-
-
-def _num(x: Any, fmt: str = ".3f") -> str:
-    """``x`` formatted, "-" for None; a value that rounds to zero prints without a sign."""
-    if x is None:
-        return "-"
-    text = format(x, fmt)
-    return text[1:] if text.startswith("-") and float(text) == 0.0 else text
-
-
-def _ms(x: Any) -> str:
-    return "-" if x is None else f"{x * 1e3:.3f}"
-
-
-def status_line(s: dict[str, Any]) -> str:
-    """The one line ``watch`` prints."""
-    t = s["timing"]
-    state = s["state"]
-    if state == "fault" and s.get("fault"):
-        state = f"fault ({s['fault']['reason']})"
-    return (
-        f"{state} | {s['controller']} | setpoint {_num(s['setpoint_mm'])} mm"
-        f" | position {_num(s['position_mm'])} mm | valve {_num(s['valve_v'])} V"
-        f" | lateness p99 {_ms(t['lateness_s']['p99'])} ms | overruns {t['overruns']}"
-        f" | tick {s['tick']}"
-    )
-
-
-def status_text(s: dict[str, Any]) -> str:
-    t = s["timing"]
-    lines = [
-        f"state       {s['state']}" + (f" ({s['fault']['reason']})" if s.get("fault") else ""),
-        f"controller  {s['controller']}",
-        f"setpoint    {_num(s['setpoint_mm'])} mm"
-        + (f" (moving to {_num(s['target_mm'])} mm)" if s.get("moving") else ""),
-        f"position    {_num(s['position_mm'])} mm, velocity {_num(s['velocity_mm_s'], '.2f')} mm/s",
-        f"valve       {_num(s['valve_v'])} V (null {_num(s['null_v'])} V), u {_num(s['u_v'])} V",
-        f"backend     {s.get('backend')}, time scale {s.get('time_scale')}, pid {s.get('pid')}",
-        f"ticks       {s['tick']}, overruns {t['overruns']} (missed {t['missed_periods']} periods)"
-        + (f", late ticks {t['late_ticks']}" if t.get("late_ticks") else ""),
-    ]
-    fe = s.get("following_error")
-    if fe and fe.get("limit_mm") is not None:
-        lines.insert(
-            4, f"following   error {_num(fe['error_mm'])} mm, limit {_num(fe['limit_mm'])} mm"
-        )
-    core = s.get("core")
-    if core:
-        health = "ticking" if core.get("ticking") else core.get("message", "not ticking")
-        lines.append(f"core        pid {core.get('pid')}, {health}")
-    for key in ("period_s", "lateness_s", "compute_s"):
-        h = t[key]
-        lines.append(
-            f"{key[:-2]:<11} last {_ms(h['last'])} p50 {_ms(h['p50'])} p99 {_ms(h['p99'])}"
-            f" max {_ms(h['max'])} ms"
-        )
-    rt = s.get("realtime")
-    if rt:
-        head = f"{rt['policy']} {rt['priority']}" if rt.get("priority") else rt["policy"]
-        locked = "memory locked" if rt.get("memory_locked") else "memory not locked"
-        degraded = f"; degraded: {'; '.join(rt['degraded'])}" if rt.get("degraded") else ""
-        lines.append(f"realtime    {head}, {locked}{degraded}")
-    rec = s.get("recording")
-    if rec:
-        lines.append(f"recording   {recording_text(rec)}")
-    if s.get("last_fault"):
-        lines.append(f"last fault  {s['last_fault']['reason']} (tick {s['last_fault']['tick']})")
-    return "\n".join(lines)
-
-
-def recording_text(rec: dict[str, Any]) -> str:
-    """The recorder's part of ``status``: on or off, the run folder, rows, drops, any error."""
-    if not rec.get("enabled", True):
-        return f"disabled ({rec.get('reason') or 'recorder.enabled: false'})"
-    if rec.get("recording"):
-        head = f"on, {rec.get('path') or 'opening a run in ' + str(rec.get('state_dir'))}"
-    else:
-        head = f"off, last run {rec['path']}" if rec.get("path") else "off"
-    counts = (
-        f"{rec.get('rows_written', 0)} rows, {rec.get('rows_dropped', 0)} dropped, "
-        f"{rec.get('rows_lost', 0)} lost"
-    )
-    error = f"; ERROR: {rec['error']}" if rec.get("error") else ""
-    return f"{head} ({counts}){error}"
 
 
 @app.command()
@@ -260,8 +148,6 @@ def status(
     socket: SocketOption = None,
 ) -> None:
     """Show the daemon's state, controller, position, valve and loop timing."""
-    if fmt not in STATUS_FORMATS:
-        fail(f"unknown --format {fmt!r}; choose one of {', '.join(STATUS_FORMATS)}", EXIT_USAGE)
     if fmt == "prometheus":
         from rigd.cli.metrics import fetch_status
         from rigd.metrics import MetricsUnavailableError, render
@@ -271,8 +157,7 @@ def status(
         except MetricsUnavailableError as exc:
             fail(str(exc), EXIT_USAGE)
         return
-    s = ask(socket, "status")["status"]
-    typer.echo(json.dumps(s, indent=2) if as_json or fmt == "json" else status_text(s))
+    quick.status(as_json, fmt, socket)
 
 
 @app.command()
@@ -287,21 +172,7 @@ def switch(
     socket: SocketOption = None,
 ) -> None:
     """Switch the running controller, bumplessly, at a tick boundary."""
-    if name not in CONTROLLER_NAMES:
-        fail(
-            f"unknown controller {name!r}; choose one of {', '.join(CONTROLLER_NAMES)}",
-            EXIT_USAGE,
-        )
-    r = ask(socket, "switch", controller=name)
-    if r.get("changed"):
-        typer.echo(f"switched {r.get('previous')} -> {r['controller']}")
-    else:
-        typer.echo(f"already running {r['controller']}")
-
-
-def _finite_or_exit(x: float, name: str) -> None:
-    if not math.isfinite(x):
-        fail(f"{name} must be a finite number, got {x:g}", EXIT_USAGE)
+    quick.switch(name, socket)
 
 
 @app.command()
@@ -325,25 +196,7 @@ def move(
     socket: SocketOption = None,
 ) -> None:
     """Move to MM along a profile (starts the closed loop if idle)."""
-    # Checked here with the option names (exit 2); the daemon checks again for other clients.
-    _finite_or_exit(mm, "MM")
-    args: dict[str, Any] = {"mm": mm}
-    if profile is not None:
-        if profile not in MOVE_PROFILES:
-            fail(
-                f"unknown --profile {profile!r}; choose one of {', '.join(MOVE_PROFILES)}",
-                EXIT_USAGE,
-            )
-        args["profile"] = profile
-    if max_velocity is not None:
-        if not (math.isfinite(max_velocity) and max_velocity > 0.0):
-            fail(f"--max-velocity must be > 0 mm/s, got {max_velocity:g}", EXIT_USAGE)
-        args["max_velocity_mm_s"] = max_velocity
-    r = ask(socket, "move", **args)
-    typer.echo(
-        f"moving {r['from_mm']:.3f} -> {r['to_mm']:.3f} mm ({r['profile']}, "
-        f"{r['duration_s']:.2f} s)"
-    )
+    quick.move(mm, profile, max_velocity, socket)
 
 
 @app.command()
@@ -352,20 +205,13 @@ def setpoint(
     socket: SocketOption = None,
 ) -> None:
     """Step the setpoint to MM (starts the closed loop if idle)."""
-    _finite_or_exit(mm, "MM")
-    r = ask(socket, "setpoint", mm=mm)
-    typer.echo(f"setpoint {r['setpoint_mm']:.3f} mm ({r['state']})")
-
-
-def _simple(verb: str, done: str, socket: Path | None, **args: Any) -> None:
-    r = ask(socket, verb, **args)
-    typer.echo(r.get("message") or f"{done}" + (f" ({r['state']})" if "state" in r else ""))
+    quick.setpoint(mm, socket)
 
 
 @app.command()
 def stop(socket: SocketOption = None) -> None:
     """Stop closed-loop control: valve to null, state idle."""
-    _simple("stop", "stopped", socket)
+    quick.simple("stop", "stopped", socket)
 
 
 @app.command()
@@ -376,11 +222,7 @@ def reset(
     socket: SocketOption = None,
 ) -> None:
     """Clear a latched fault (refused while its cause persists)."""
-    # The daemon resets the statistics before it looks at the fault, so also when it says no.
-    done = "; timing statistics reset" if stats else ""
-    r = ask(socket, "reset", refused_note=done, stats=stats)
-    head = f"fault cleared ({r['cleared']})" if r.get("cleared") else r.get("message", "ok")
-    typer.echo(f"{head}{done}; state {r['state']}")
+    quick.reset(stats, socket)
 
 
 @app.command()
@@ -389,17 +231,13 @@ def reload(socket: SocketOption = None) -> None:
 
     Waits for the answer (the stability checks take seconds): exits 0 when reloaded, 1 when
     refused (what systemd's ``ExecReload=`` reports)."""
-    r = ask(socket, "reload", timeout_s=RELOAD_TIMEOUT_S)
-    extra = (
-        f"; restart needed for {', '.join(r['restart_needed'])}" if r.get("restart_needed") else ""
-    )
-    typer.echo(f"reloaded (config {str(r.get('digest'))[:12]}){extra}")
+    quick.reload(socket)
 
 
 @app.command()
 def shutdown(socket: SocketOption = None) -> None:
     """Stop the daemon: valve to null, clean exit."""
-    _simple("shutdown", "shutting down", socket)
+    quick.simple("shutdown", "shutting down", socket)
 
 
 @app.command("sim-fault")
@@ -416,18 +254,7 @@ def sim_fault(
     socket: SocketOption = None,
 ) -> None:
     """Force a fault on the simulated rig (refused on hardware); 'clear' removes them all."""
-    if fault not in SIM_FAULTS:
-        fail(f"unknown fault {fault!r}; choose one of {', '.join(SIM_FAULTS)}", EXIT_USAGE)
-    args: dict[str, Any] = {"fault": fault}
-    if fault == "pressure":
-        if kpa is None:
-            fail("sim-fault pressure needs --kpa (the forced reading, kPa gauge)", EXIT_USAGE)
-        _finite_or_exit(kpa, "--kpa")
-        args["kpa"] = kpa
-    elif kpa is not None:
-        fail(f"--kpa is for 'sim-fault pressure' only, not {fault!r}", EXIT_USAGE)
-    r = ask(socket, "sim", **args)
-    typer.echo(f"sim fault {r['fault']}")
+    quick.sim_fault(fault, kpa, socket)
 
 
 @app.command()
@@ -447,38 +274,4 @@ def watch(
     socket: SocketOption = None,
 ) -> None:
     """A live status line: state, controller, setpoint, position, valve, lateness p99, overruns."""
-    tty = sys.stdout.isatty() and not as_json
-    n = 0
-    try:
-        with Client(_socket(socket)) as client:
-            while True:
-                r = client.request("status")
-                if not r.get("ok"):
-                    refuse(str(r.get("error")))
-                line = (
-                    json.dumps(r["status"], separators=(",", ":"))
-                    if as_json
-                    else status_line(r["status"])
-                )
-                if tty:
-                    sys.stdout.write("\r\x1b[2K" + line)
-                    sys.stdout.flush()
-                else:
-                    typer.echo(line)
-                n += 1
-                if count and n >= count:
-                    break
-                if interval >= WATCH_RECONNECT_S:
-                    # The daemon closes a connection silent for daemon.request_timeout_s (10 s
-                    # by default): a slow watch asks on a fresh one each time.
-                    client.close()
-                time.sleep(interval)
-    except DaemonUnreachableError as exc:
-        if tty:
-            typer.echo("")
-        fail(str(exc), EXIT_UNREACHABLE)
-    except KeyboardInterrupt:
-        pass
-    if tty:
-        typer.echo("")
-    raise typer.Exit(EXIT_OK)
+    quick.watch(interval, count, as_json, socket)

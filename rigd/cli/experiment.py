@@ -9,7 +9,6 @@ Every wait is in the daemon's own time (the loop's ``t_s``), so a time-scaled si
 from __future__ import annotations
 
 import contextlib
-import json
 import math
 import sys
 import time
@@ -20,8 +19,10 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from rigd.cli import quick
 from rigd.cli.app import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE, app, complete_from, fail
-from rigd.cli.daemon import SocketOption, _socket, ask
+from rigd.cli.daemon import SocketOption
+from rigd.cli.quick import socket_path as _socket
 from rigd.cli.simulate import parse_controllers
 from rigd.client import Client, DaemonUnreachableError
 from rigd.controllers import CONTROLLER_NAMES
@@ -53,37 +54,7 @@ def record(
     While the loop is active every tick is recorded anyway, one run folder per activation;
     ``on`` starts a new folder at once, ``off`` ends it (an active loop goes on in a new one).
     """
-    if what not in ("on", "off"):
-        fail(f"rigd record takes on or off, got {what!r}", EXIT_USAGE)
-    args: dict[str, Any] = {"on": what == "on"}
-    if label is not None:
-        args["label"] = label
-    r = ask(socket, "record", **args)
-    if as_json:
-        rec = ask(socket, "status").get("status", {}).get("recording") or {}
-        doc = {k: r.get(k) for k in ("recording", "segment", "path", "closed")}
-        typer.echo(json.dumps({**doc, "recorder": rec}, indent=2))
-        return
-    closed = r.get("closed")
-    if closed and closed.get("path"):
-        typer.echo(
-            f"closed {closed['path']}: {closed['rows_written']} rows, "
-            f"{closed['rows_dropped']} dropped, {closed.get('rows_lost', 0)} lost "
-            f"({closed.get('end_reason')})"
-        )
-        if closed.get("error"):
-            typer.echo(f"ERROR: {closed['error']}")
-    if r.get("path"):
-        typer.echo(f"recording into {r['path']}")
-    elif not closed:
-        typer.echo("not recording")
-    # The recorder as it stands now: a failing disk shows here at once, not after the run.
-    rec = ask(socket, "status").get("status", {}).get("recording") or {}
-    if rec.get("error"):
-        typer.echo(
-            f"recorder: {rec.get('rows_written', 0)} rows written, {rec.get('rows_lost', 0)} "
-            f"lost; ERROR: {rec['error']}"
-        )
+    quick.record(what, label, as_json, socket)
 
 
 # -- talking to the daemon ---------------------------------------------------------------------

@@ -189,3 +189,27 @@ def test_shipped_defaults_are_the_study_plain_law(cfg: Config) -> None:
         output_limit_v=None, anti_windup="none", derivative_filter_hz=None, derivative_on="error"
     )
     assert cfg.controllers.fss.sign_width_mm_s == 0.0
+
+
+def test_repeated_errors_give_the_gains_of_a_fresh_computation(cfg: Config) -> None:
+    # The law keeps the gains of the last |e| (a quantised sensor repeats its reading): a
+    # repeat, the same |e| with the other sign, 0 and -0, and NaN must all give exactly the gains
+    # computed from scratch.
+    t = cfg.controllers.tnpid
+    c = ctl(cfg, "tnpid+fss")
+    ref = 0.5
+    ys = [0.1, 0.1, 0.1, 0.9, 0.9, 0.1, 0.5, 0.5, ref + 0.0, ref - 0.0, 0.45, 0.55, 0.45]
+    ys += [0.5 - 1e-9, 0.5 + 1e-9, 0.2, 0.2, 0.8, 0.8, 0.2]
+    for y in ys:
+        c.update(ref, y, DT)
+        e = ref - y
+        assert (c.terms.kp_gain, c.terms.ki_gain, c.terms.kd_gain) == (
+            gain_p(e, t),
+            gain_i(e, t),
+            gain_d(e, t),
+        ), y
+    c.update(ref, math.nan, DT)
+    assert math.isnan(c.terms.kp_gain)
+    c.reset()
+    c.update(ref, 0.1, DT)
+    assert c.terms.kp_gain == gain_p(ref - 0.1, t)

@@ -148,8 +148,13 @@ class PositionController:
                 friction.fv_n_s_per_mm,
                 -friction.kf_v_per_n,
                 self.fss_options.sign_width_mm_s,
+                mm_per_v,
+                self._v_tau,
             )
         )
+        # The last |e| the gains were computed for, and those gains (NaN: none yet).
+        self._gains_ae = math.nan
+        self._gains = (1.0, 1.0, 1.0)
         self.reset()
 
     # -- state ------------------------------------------------------------------------------
@@ -215,15 +220,22 @@ class PositionController:
                 kd_g = gain_d(e, self.tnpid)
                 p = self._kp * kp_g * e
         else:
-            f, g, e_max_p, pi, qi, ri, e_max_i, a, b, e_max_d = tn
             # K_P(e) = 1 + f [1 - sech(g e_c)] etc. (SPEC §4). As g, r, b >= 0,
             # |g clip(e, e_max)| = g min(|e|, e_max) exactly (rounding is symmetric in sign),
             # and cosh is even: sech's argument is g min(|e|, e_max), as sech() computes it.
             # _tn is set only when g e_max <= 700, so sech's overflow guard never applies.
             ae = -e if e < 0.0 else e
-            kp_g = 1.0 + f * (1.0 - 1.0 / cosh(g * (e_max_p if ae > e_max_p else ae)))
-            ki_g = 1.0 / (pi + qi * (1.0 - 1.0 / cosh(ri * (e_max_i if ae > e_max_i else ae))))
-            kd_g = 1.0 + a * (1.0 - 1.0 / cosh(b * (e_max_d if ae > e_max_d else ae)))
+            if ae == self._gains_ae:
+                # The same |e| as last time (a quantised sensor repeats its reading while the
+                # piston holds): the same gains, without the three cosh.
+                kp_g, ki_g, kd_g = self._gains
+            else:
+                f, g, e_max_p, pi, qi, ri, e_max_i, a, b, e_max_d = tn
+                kp_g = 1.0 + f * (1.0 - 1.0 / cosh(g * (e_max_p if ae > e_max_p else ae)))
+                ki_g = 1.0 / (pi + qi * (1.0 - 1.0 / cosh(ri * (e_max_i if ae > e_max_i else ae))))
+                kd_g = 1.0 + a * (1.0 - 1.0 / cosh(b * (e_max_d if ae > e_max_d else ae)))
+                self._gains_ae = ae
+                self._gains = (kp_g, ki_g, kd_g)
             p = self._kp * kp_g * e
 
         # Derivative of the error (or of -measurement), optionally filtered.
@@ -238,19 +250,24 @@ class PositionController:
         # Friction compensation: u_out = u_ctrl - Kf * Fss(v_hat).
         fr = self._fr
         if fr is not None:
-            fc, dfs, vs, fv, neg_kf, width = fr
-            v_raw = self.mm_per_v * (measurement_v - y_prev) / dt
-            v = self._v_hat = self._v_hat + dt / (dt + self._v_tau) * (v_raw - self._v_hat)
-            if width > 0.0:
-                sgn = tanh(v / width)
-            elif v > 0.0:
-                sgn = 1.0
-            elif v < 0.0:
-                sgn = -1.0
-            else:
-                sgn = 0.0
+            fc, dfs, vs, fv, neg_kf, width, mm_per_v, v_tau = fr
+            v_raw = mm_per_v * (measurement_v - y_prev) / dt
+            v_hat = self._v_hat
+            v = self._v_hat = v_hat + dt / (dt + v_tau) * (v_raw - v_hat)
+            # Fss = sgn(v) (Fc + (Fs - Fc) exp(-(v/vs)^2)) + Fv v. With the exact sign the
+            # product with +-1 is written as the value or its negation (the same doubles for a
+            # finite Stribeck term; v = 0 or NaN keeps the product).
             r = v / vs
-            fss = neg_kf * (sgn * (fc + dfs * exp(-r * r)) + fv * v)
+            stribeck = fc + dfs * exp(-r * r)
+            if width > 0.0:
+                coulomb = tanh(v / width) * stribeck
+            elif v > 0.0:
+                coulomb = stribeck
+            elif v < 0.0:
+                coulomb = -stribeck
+            else:
+                coulomb = 0.0 * stribeck
+            fss = neg_kf * (coulomb + fv * v)
         else:
             fss = 0.0
 

@@ -67,8 +67,9 @@ S_I, S_DF, S_VHAT, S_YPREV, S_HAS_YPREV, S_EPREV, S_HAS_EPREV, S_SAT, S_PEND, S_
 # Loop, rig and sensor parameters.
 (
     L_OFFSET, L_MM_PER_V, L_NULL, L_POL, L_VMIN, L_VMAX, L_MARGIN, L_STROKE, L_HAS_P, L_PLO, L_PHI,
-    L_DT, L_ENCODER, L_CPM, L_ADC_LO, L_ADC_HI, L_LSB, L_PR_OFF, L_PR_KPA_PER_V, L_CTRL, L_N,
-) = range(21)  # fmt: skip
+    L_DT, L_ENCODER, L_CPM, L_ADC_LO, L_ADC_HI, L_LSB, L_PR_OFF, L_PR_KPA_PER_V, L_CTRL,
+    L_NOISE_POS, L_NOISE_PR, L_N,
+) = range(23)  # fmt: skip
 # Plants: 0 identified, 1 pneumatic. Identified parameters: ad (9), bd (3), c (3), then these.
 I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_N = range(15, 27)
 # Identified state: x0, x1, x2, y_v, offset_v, u_plant_v, position_mm, velocity_mm_s.
@@ -297,8 +298,11 @@ def step_pneumatic(pp: Any, st: Any, valve_v: float) -> None:
 
 
 @_njit
-def adc(lp: Any, signal_v: float) -> float:
-    """SimBackend._adc without noise."""
+def adc(lp: Any, signal_v: float, noisy: bool, noise_v: float) -> float:
+    """SimBackend._adc; ``noise_v`` is the draw the backend's random stream gave this reading
+    (added only where that channel has noise, as the backend adds it)."""
+    if noisy:
+        signal_v += noise_v
     lo, hi = lp[L_ADC_LO], lp[L_ADC_HI]
     if signal_v < lo:
         signal_v = lo
@@ -319,12 +323,15 @@ def loop(
     cs: Any,
     lp: Any,
     ref: Any,
+    noise: Any,
     terms: Any,
     out: Any,
     fault: Any,
 ) -> None:
     """n ticks of ControlLoop.step on a SimBackend (rigd/loop/tick.py, hal/sim/backend.py).
 
+    noise: (n, 3) the sensor noise of each tick's reading (position, pressure a, b), drawn
+    beforehand from the backend's random stream in the order its reads draw it.
     out: (16, n) in TRACE_COLUMNS order; fault: [code, a, b, c, tick, t_s] (code 0: none) and
     the sim clock at the end.
     """
@@ -333,6 +340,7 @@ def loop(
     offset, mm_per_v, null_v, pol = lp[L_OFFSET], lp[L_MM_PER_V], lp[L_NULL], lp[L_POL]
     vmin, vmax = lp[L_VMIN], lp[L_VMAX]
     has_p = lp[L_HAS_P] != 0.0
+    noisy_pos, noisy_pr = lp[L_NOISE_POS] != 0.0, lp[L_NOISE_PR] != 0.0
     valve_held = null_v  # the backend's valve_v: what the plant steps with
     sim_t = 0.0
     faulted = False
@@ -351,14 +359,14 @@ def loop(
         if lp[L_ENCODER] != 0.0:
             pos = math.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
         else:
-            pos = offset + mm_per_v * adc(lp, (true_mm - offset) / mm_per_v)
+            pos = offset + mm_per_v * adc(lp, (true_mm - offset) / mm_per_v, noisy_pos, noise[k, 0])
         if has_p:
             pe = pp[P_PE]
             pr_a = (pst[1] - pe) * 1e-3
             pr_b = (pst[2] - pe) * 1e-3
             off_k, kpv = lp[L_PR_OFF], lp[L_PR_KPA_PER_V]
-            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv)
-            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv)
+            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, noise[k, 1])
+            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, noise[k, 2])
         else:
             pr_a = pr_b = _NAN
         limit = False
@@ -553,9 +561,6 @@ def unsupported_reason(backend: Backend) -> str | None:
         return f"the backend is a {type(backend).__name__}, not the simulated rig"
     if type(backend.pacer) is not VirtualPacer:
         return "the pacer is not the virtual one"
-    s = backend.sensors
-    if s.position_noise_v > 0.0 or s.pressure_noise_v > 0.0:
-        return "sensor noise (Python's random stream) is not reproduced by the kernel"
     f = backend.faults
     if (
         f.limit_tripped
@@ -568,6 +573,27 @@ def unsupported_reason(backend: Backend) -> str | None:
     if _plant_vectors(backend.plant) is None:
         return f"the plant is a {type(backend.plant).__name__}"
     return None
+
+
+def _sensor_noise(backend: Any, n: int, lp: np.ndarray) -> np.ndarray:
+    """(n, 3): what the backend's random stream adds to each of n readings (position, pressure
+    a, pressure b), drawn from that stream now in the order ``SimBackend.read`` draws it, so the
+    stream is left where the pure path leaves it; sets the kernel's noise flags in ``lp``."""
+    s = backend.sensors
+    sigma_pos = s.position_noise_v if s.position_sensor != "encoder" else 0.0
+    sigma_pr = s.pressure_noise_v if backend.has_pressure else 0.0
+    lp[L_NOISE_POS] = 1.0 if sigma_pos > 0.0 else 0.0
+    lp[L_NOISE_PR] = 1.0 if sigma_pr > 0.0 else 0.0
+    noise = np.zeros((n, 3))
+    gauss = backend._rng.gauss
+    if sigma_pos > 0.0 and sigma_pr > 0.0:
+        draws = [gauss(0.0, sigma) for _ in range(n) for sigma in (sigma_pos, sigma_pr, sigma_pr)]
+        noise[:, :] = np.asarray(draws).reshape(n, 3)
+    elif sigma_pos > 0.0:
+        noise[:, 0] = [gauss(0.0, sigma_pos) for _ in range(n)]
+    elif sigma_pr > 0.0:
+        noise[:, 1:] = np.asarray([gauss(0.0, sigma_pr) for _ in range(2 * n)]).reshape(n, 2)
+    return noise
 
 
 def run_closed_loop_fast(
@@ -613,9 +639,10 @@ def run_closed_loop_fast(
     lp[L_CTRL] = (
         CONTROLLER_NAMES.index(controller.name) if controller.name in CONTROLLER_NAMES else -1
     )
+    noise = _sensor_noise(backend, n, lp)
     out = np.empty((len(TRACE_COLUMNS), n))
     fault = np.zeros(7)
-    loop(kind, pp, pst, cp, cs, lp, ref, terms, out, fault)
+    loop(kind, pp, pst, cp, cs, lp, ref, noise, terms, out, fault)
     _write_back_plant(plant, kind, pst)
     _write_back_controller(controller, cs, terms)
     # The backend's clock as the pure path leaves it: n - 1 waits on.

@@ -1,6 +1,6 @@
 """The compiled fast path (rigd.fastpath, the ``fast`` extra) against the pure runner, column by
-column: either plant, the four laws, step / multi-step / sine, the loop options, the encoder and
-a fault. Skipped when numba is not installed."""
+column: either plant, the four laws, step / multi-step / sine, the loop options, the encoder,
+sensor noise and a fault. Skipped when numba is not installed."""
 
 from __future__ import annotations
 
@@ -123,15 +123,69 @@ def test_leaves_controller_and_plant_as_the_pure_path(cfg: Config) -> None:
     assert states[0] == states[1]
 
 
-def test_unsupported_cases_fall_back(cfg: Config) -> None:
-    sensors = dataclasses.replace(cfg.sim.sensors, position_noise_v=0.001)
+@pytest.mark.parametrize(
+    ("plant", "position_noise_v", "pressure_noise_v", "sensor"),
+    [
+        ("identified", 0.002, 0.0, "analog"),
+        ("identified", 0.002, 0.05, "analog"),  # no pressure sensors there: no draws for them
+        ("pneumatic", 0.002, 0.0, "analog"),
+        ("pneumatic", 0.0, 0.05, "analog"),
+        ("pneumatic", 0.002, 0.05, "analog"),
+        ("pneumatic", 0.002, 0.05, "encoder"),  # the encoder has no noise; the pressures do
+    ],
+)
+@pytest.mark.parametrize("name", ["pid", "tnpid+fss"])
+def test_sensor_noise_the_same_draws(
+    cfg: Config,
+    plant: PlantKind,
+    name: str,
+    position_noise_v: float,
+    pressure_noise_v: float,
+    sensor: str,
+) -> None:
+    sensors = dataclasses.replace(
+        cfg.sim.sensors,
+        position_noise_v=position_noise_v,
+        pressure_noise_v=pressure_noise_v,
+        position_sensor=sensor,
+        seed=7,
+    )
     noisy = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
-    backend = make_sim_backend(noisy, "identified")
-    assert "noise" in (unsupported_reason(backend) or "")
-    ctrl = make_controller("pid", noisy.controllers_for("identified"), cfg.friction, 30.48)
+    traces, streams = [], []
+    for run in (run_closed_loop, run_closed_loop_fast):
+        backend = make_sim_backend(noisy, plant)
+        backend.plant.reset(50.0)
+        assert unsupported_reason(backend) is None
+        ctrl = make_controller(name, noisy.controllers_for(plant), cfg.friction, 30.48)
+        trace = run(backend, ctrl, PROFILES["sine"], 0.8, cfg.rig)
+        assert trace is not None
+        traces.append(trace)
+        streams.append(backend._rng.getstate())
+    pure, fast = traces
+    for col in pure.columns:  # bit for bit, not only within TOL_MM
+        assert np.array_equal(pure[col], fast[col], equal_nan=True), col
+    assert pure.meta == fast.meta
+    # The random stream is left where the pure path leaves it (a sweep's next run goes on).
+    assert streams[0] == streams[1]
+    # The noise does something: the same run without it is another run.
+    calm = dataclasses.replace(sensors, position_noise_v=0.0, pressure_noise_v=0.0)
+    quiet_cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=calm))
+    quiet = both(quiet_cfg, plant, name, PROFILES["sine"], seconds=0.8)[0]
+    changed = {c for c in pure.columns if not np.array_equal(pure[c], quiet[c], equal_nan=True)}
+    assert ("position_mm" in changed) == (position_noise_v > 0.0 and sensor == "analog")
+    if plant == "pneumatic":
+        assert "pressure_b_kpa" in changed
+
+
+def test_unsupported_cases_fall_back(cfg: Config) -> None:
+    backend = make_sim_backend(cfg, "identified")
+    backend.faults.limit_tripped = True
+    assert "fault" in (unsupported_reason(backend) or "")
+    ctrl = make_controller("pid", cfg.controllers_for("identified"), cfg.friction, 30.48)
     assert run_closed_loop_fast(backend, ctrl, PROFILES["step"], 0.2, cfg.rig) is None
     # run_offline (what `rigd simulate` calls) then runs the pure path.
-    assert len(run_offline(backend, ctrl, PROFILES["step"], 0.2, cfg.rig)) == 201
+    trace = run_offline(backend, ctrl, PROFILES["step"], 0.2, cfg.rig)
+    assert len(trace) == 201 and trace.meta["fault"] == "limit switch tripped"
 
 
 def test_rigd_simulate_writes_the_same_csvs_with_and_without_the_fast_path(

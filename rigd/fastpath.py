@@ -61,9 +61,11 @@ def available() -> bool:
     C_AW, C_KT, C_HAS_LIM, C_LIM, C_N,
 ) = range(30)  # fmt: skip
 # Controller state.
-S_I, S_DF, S_VHAT, S_YPREV, S_HAS_YPREV, S_EPREV, S_HAS_EPREV, S_SAT, S_PEND, S_HAS_PEND, S_N = (
-    range(11)
-)
+# S_GAE: the |e| the T-NPID gains S_KPG, S_KIG, S_KDG were computed for (NaN: none yet).
+(
+    S_I, S_DF, S_VHAT, S_YPREV, S_HAS_YPREV, S_EPREV, S_HAS_EPREV, S_SAT, S_PEND, S_HAS_PEND,
+    S_GAE, S_KPG, S_KIG, S_KDG, S_N,
+) = range(15)  # fmt: skip
 # Loop, rig and sensor parameters.
 (
     L_OFFSET, L_MM_PER_V, L_NULL, L_POL, L_VMIN, L_VMAX, L_MARGIN, L_STROKE, L_HAS_P, L_PLO, L_PHI,
@@ -126,9 +128,14 @@ def update(cp: Any, cs: Any, terms: Any, r_v: float, y_v: float, dt: float) -> f
     y_prev = cs[S_YPREV] if cs[S_HAS_YPREV] != 0.0 else y_v
     e_prev = cs[S_EPREV] if cs[S_HAS_EPREV] != 0.0 else e
     if cp[C_HAS_TN] != 0.0:
-        kp_g = 1.0 + cp[C_TF] * (1.0 - sech(cp[C_TG] * clip(e, cp[C_TEP])))
-        ki_g = 1.0 / (cp[C_TP] + cp[C_TQ] * (1.0 - sech(cp[C_TR] * clip(e, cp[C_TEI]))))
-        kd_g = 1.0 + cp[C_TA] * (1.0 - sech(cp[C_TB] * clip(e, cp[C_TED])))
+        ae = -e if e < 0.0 else e
+        if ae == cs[S_GAE]:  # as the law: the gains of the same |e| (sech is even in e)
+            kp_g, ki_g, kd_g = cs[S_KPG], cs[S_KIG], cs[S_KDG]
+        else:
+            kp_g = 1.0 + cp[C_TF] * (1.0 - sech(cp[C_TG] * clip(e, cp[C_TEP])))
+            ki_g = 1.0 / (cp[C_TP] + cp[C_TQ] * (1.0 - sech(cp[C_TR] * clip(e, cp[C_TEI]))))
+            kd_g = 1.0 + cp[C_TA] * (1.0 - sech(cp[C_TB] * clip(e, cp[C_TED])))
+            cs[S_GAE], cs[S_KPG], cs[S_KIG], cs[S_KDG] = ae, kp_g, ki_g, kd_g
     else:
         kp_g = ki_g = kd_g = 1.0
     p = cp[C_KP] * kp_g * e
@@ -461,6 +468,8 @@ def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarra
         cp[C_HAS_LIM], cp[C_LIM] = 1.0, o.output_limit_v
     cs = np.zeros(S_N)
     cs[S_I], cs[S_DF], cs[S_VHAT], cs[S_SAT] = ctrl._i, ctrl._d_f, ctrl._v_hat, ctrl._sat_err
+    cs[S_GAE] = ctrl._gains_ae
+    cs[S_KPG], cs[S_KIG], cs[S_KDG] = ctrl._gains
     for slot, has, value in (
         (S_YPREV, S_HAS_YPREV, ctrl._y_prev),
         (S_EPREV, S_HAS_EPREV, ctrl._e_prev),
@@ -483,6 +492,8 @@ def _write_back_controller(ctrl: PositionController, cs: np.ndarray, terms: np.n
     ctrl._y_prev = float(cs[S_YPREV]) if cs[S_HAS_YPREV] else None
     ctrl._e_prev = float(cs[S_EPREV]) if cs[S_HAS_EPREV] else None
     ctrl._pending_u0 = float(cs[S_PEND]) if cs[S_HAS_PEND] else None
+    ctrl._gains_ae = float(cs[S_GAE])
+    ctrl._gains = (float(cs[S_KPG]), float(cs[S_KIG]), float(cs[S_KDG]))
     t = ctrl.terms
     (t.e, t.p, t.i, t.d, t.fss, t.kp_gain, t.ki_gain, t.kd_gain, t.v_hat_mm_s, t.u_unsat, t.u) = (
         float(v) for v in terms

@@ -17,11 +17,13 @@ CPU time, not wall time, wherever a ratio is taken: the machine may be shared. F
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import os
 import resource
 import subprocess
 import sys
+import tempfile
 import time
 import types
 from collections.abc import Callable, Sequence
@@ -90,11 +92,15 @@ def bench_updates(cfg: Config, laws: types.ModuleType, rounds: int, seconds: flo
     dt = cfg.rig.period_s
     g = cfg.controllers_for("identified").pid
 
-    def timed(update: Callable[..., float]) -> float:
+    # The same readings each moved by a different nanovolt: no reading repeats the one before
+    # (the sensor's quantisation repeats 72 % of them), so no law can reuse a gain.
+    distinct = [y + 1e-9 * (k % 1000) for k, y in enumerate(ys)]
+
+    def timed(update: Callable[..., float], seq: list[float] = ys) -> float:
         t0 = cpu_ns()
-        for y in ys:
+        for y in seq:
             update(ref, y, dt)
-        return (cpu_ns() - t0) / len(ys)
+        return (cpu_ns() - t0) / len(seq)
 
     def timed_spid() -> float:
         pid = PID(
@@ -114,6 +120,11 @@ def bench_updates(cfg: Config, laws: types.ModuleType, rounds: int, seconds: flo
         entries.append(
             (f"{n} old", lambda n=n: timed(old_controller(laws, n, cfg, "identified").update))
         )
+    for n in ("tnpid", "tnpid+fss"):
+        entries.append(
+            (f"{n} new, no repeated reading", lambda n=n: timed(make_controller(
+                n, cfg.controllers_for("identified"), cfg.friction, 30.48).update, distinct))
+        )  # fmt: skip
     ns: dict[str, list[float]] = {label: [] for label, _ in entries}
     ratio: dict[str, list[float]] = {label: [] for label, _ in entries}
     gc.disable()
@@ -132,7 +143,9 @@ def bench_updates(cfg: Config, laws: types.ModuleType, rounds: int, seconds: flo
     title = (
         f"1. update() vs simple-pid __call__: {len(ys)} updates per round (the study's step), "
         f"{rounds} rounds, order rotated, GC off, thread CPU time\n"
-        f"'old' = rigd/controllers/laws.py at {OLD_LAWS_COMMIT} (from git)"
+        f"'old' = rigd/controllers/laws.py at {OLD_LAWS_COMMIT} (from git); 'no repeated "
+        "reading': every reading moved by k nV so none repeats (72 % repeat the one before in "
+        "the step: the 16-bit ADC)"
     )
     return table(title, ("law", "ns median", "ns best", "÷ simple-pid (median of rounds)"), rows)
 
@@ -151,57 +164,74 @@ def bench_offline(
         pass
     rows: list[Sequence[object]] = []
     start = cfg.sim.initial_position_mm
-    plants: tuple[PlantKind, ...] = ("identified", "pneumatic")
-    for plant in plants:
-        for name in ("pid", "tnpid+fss"):
+    # Seeded sensor noise on position and pressures (the kernel draws the same numbers).
+    sensors = dataclasses.replace(
+        cfg.sim.sensors, position_noise_v=0.001, pressure_noise_v=0.01, seed=1
+    )
+    noisy = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
+    cases: list[tuple[PlantKind, str, Config, str]] = [
+        (plant, name, cfg, "")
+        for plant in ("identified", "pneumatic")
+        for name in ("pid", "tnpid+fss")
+    ]
+    cases += [
+        (plant, "tnpid+fss", noisy, ", sensor noise") for plant in ("identified", "pneumatic")
+    ]
+    for plant, name, case_cfg, note in cases:
 
-            def run(which: str, plant: PlantKind = plant, name: str = name) -> tuple[Any, float]:
-                """(trace, CPU s of the run alone: the backend and controller are built first)."""
-                backend = make_sim_backend(cfg, plant)
-                backend.plant.reset(start)
-                prof = Step(start, start + STEP_MM)
-                if which == "old":
-                    ctrl = old_controller(laws, name, cfg, plant)
-                    runner = old_runner.run_closed_loop
-                else:
-                    ctrl = make_controller(name, cfg.controllers_for(plant), cfg.friction, 30.48)
-                    runner = run_closed_loop if which == "new" else fast
-                t0 = time.process_time()
-                trace = runner(backend, ctrl, prof, seconds, cfg.rig)
-                return trace, time.process_time() - t0
-
-            whiches = ["old", "new"] + (["fast"] if fast is not None else [])
-            if fast is not None:
-                run("fast")  # compile (or load the cache) outside the timing
-            cpu: dict[str, list[float]] = {w: [] for w in whiches}
-            traces: dict[str, Any] = {}
-            for _ in range(repeats):
-                for w in whiches:
-                    traces[w], spent = run(w)
-                    cpu[w].append(spent)
-            old_s, new_s = median(cpu["old"]), median(cpu["new"])
-            diff_new = float(
-                np.max(np.abs(traces["new"]["position_mm"] - traces["old"]["position_mm"]))
-            )
-            row: list[object] = [
-                f"{name} / {plant}",
-                seconds / old_s,
-                seconds / new_s,
-                old_s / new_s,
-                diff_new,
-            ]
-            if fast is not None:
-                fast_s = median(cpu["fast"])
-                diff_fast = float(
-                    np.max(np.abs(traces["fast"]["position_mm"] - traces["new"]["position_mm"]))
-                )
-                row += [seconds / fast_s, new_s / fast_s, diff_fast]
+        def run(
+            which: str, plant: PlantKind = plant, name: str = name, cfg: Config = case_cfg
+        ) -> tuple[Any, float]:
+            """(trace, CPU s of the run alone: the backend and controller are built first)."""
+            backend = make_sim_backend(cfg, plant)
+            backend.plant.reset(start)
+            prof = Step(start, start + STEP_MM)
+            if which == "old":
+                ctrl = old_controller(laws, name, cfg, plant)
+                runner = old_runner.run_closed_loop
             else:
-                row += [float("nan")] * 3
-            rows.append(row)
+                ctrl = make_controller(name, cfg.controllers_for(plant), cfg.friction, 30.48)
+                runner = run_closed_loop if which == "new" else fast
+            t0 = time.thread_time()
+            trace = runner(backend, ctrl, prof, seconds, cfg.rig)
+            return trace, time.thread_time() - t0
+
+        whiches = ["old", "new"] + (["fast"] if fast is not None else [])
+        if fast is not None:
+            run("fast")  # compile (or load the cache) outside the timing
+        cpu: dict[str, list[float]] = {w: [] for w in whiches}
+        traces: dict[str, Any] = {}
+        for _ in range(repeats):
+            for w in whiches:
+                traces[w], spent = run(w)
+                cpu[w].append(spent)
+        old_s, new_s = median(cpu["old"]), median(cpu["new"])
+        # Ratios pair by pair (the runs of one repeat are back to back), then their median.
+        old_over_new = median([o / n for o, n in zip(cpu["old"], cpu["new"], strict=True)])
+        diff_new = float(
+            np.max(np.abs(traces["new"]["position_mm"] - traces["old"]["position_mm"]))
+        )
+        row: list[object] = [
+            f"{name} / {plant}{note}",
+            seconds / old_s,
+            seconds / new_s,
+            old_over_new,
+            diff_new,
+        ]
+        if fast is not None:
+            fast_s = median(cpu["fast"])
+            diff_fast = float(
+                np.max(np.abs(traces["fast"]["position_mm"] - traces["new"]["position_mm"]))
+            )
+            new_over_fast = median([n / f for n, f in zip(cpu["new"], cpu["fast"], strict=True)])
+            row += [seconds / fast_s, new_over_fast, diff_fast]
+        else:
+            row += [float("nan")] * 3
+        rows.append(row)
     title = (
         f"2. offline closed loop: a {seconds:g} s step of {STEP_MM} mm at "
-        f"{1 / cfg.rig.period_s:g} Hz, median of {repeats}, sim s per CPU s (process time)\n"
+        f"{1 / cfg.rig.period_s:g} Hz, median of {repeats}, sim s per CPU s (thread time); "
+        "ratios: median of the repeats' pairs\n"
         f"old = runner {OLD_RUNNER_COMMIT} + laws {OLD_LAWS_COMMIT}; new = today's runner "
         "(ControlLoop.step) + today's laws; fast = rigd.fastpath (numba)"
         + ("" if fast is not None else "\n(numba not installed: no fast column)")
@@ -347,25 +377,48 @@ def bench_client(repeats: int) -> str:
 
     require_daemon()
     rigd = rigd_command()
-    with Daemon() as daemon:
-        env = {**os.environ, "RIGD_SOCKET": str(daemon.socket_path)}
-        cmds: list[tuple[str, list[str]]] = [
-            ('python3 -c "import socket, json"', [sys.executable, "-c", "import socket, json"]),
-            ("rigd status", [*rigd, "status"]),
-            ("rigd --help", [*rigd, "--help"]),
+    with Daemon() as daemon, tempfile.TemporaryDirectory(prefix="rigd-bench-cache-") as cache:
+        env = {**os.environ, "RIGD_SOCKET": str(daemon.socket_path), "XDG_CACHE_HOME": cache}
+        # label, command, whether each run gets an empty cache folder (help rendered by typer)
+        cmds: list[tuple[str, list[str], bool]] = [
+            (
+                'python3 -c "import socket, json"',
+                [sys.executable, "-c", "import socket, json"],
+                False,
+            ),
+            ("rigd status", [*rigd, "status"], False),
+            ("rigd status --json", [*rigd, "status", "--json"], False),
+            ("rigd --help (kept page)", [*rigd, "--help"], False),
+            ("rigd --help (typer renders it)", [*rigd, "--help"], True),
+            ("rigd move --help (kept page)", [*rigd, "move", "--help"], False),
         ]
         ok = subprocess.run([*rigd, "status"], env=env, capture_output=True, check=False)
         if ok.returncode != 0:
             raise BenchUnavailable(f"rigd status failed: {ok.stderr.decode()[-300:]}")
-        cpu: dict[str, list[float]] = {label: [] for label, _ in cmds}
+        for _, cmd, _ in cmds:  # warm up: the page kept, the files in the page cache
+            subprocess.run(cmd, env=env, capture_output=True, check=False, timeout=60)
+        cpu: dict[str, list[float]] = {label: [] for label, _, _ in cmds}
         for _ in range(repeats):
-            for label, cmd in cmds:
-                cpu[label].append(child_cpu_s(cmd, env))
-    base = median(cpu[cmds[0][0]])
-    rows = [(label, 1e3 * median(v), 1e3 * min(v), median(v) / base) for label, v in cpu.items()]
+            for label, cmd, fresh in cmds:
+                if fresh:
+                    with tempfile.TemporaryDirectory(dir=cache) as empty:
+                        cpu[label].append(child_cpu_s(cmd, {**env, "XDG_CACHE_HOME": empty}))
+                else:
+                    cpu[label].append(child_cpu_s(cmd, env))
+    base = cpu[cmds[0][0]]
+    rows = [
+        (
+            label,
+            1e3 * median(v),
+            1e3 * min(v),
+            median([a / b for a, b in zip(v, base, strict=True)]),
+        )
+        for label, v in cpu.items()
+    ]
     title = (
         "5. client start-up against a running `rigd run --sim`: CPU time (user + sys), "
-        f"{repeats} interleaved runs"
+        f"{repeats} interleaved runs after a warm-up; ratio: median of the runs' pairs "
+        "(python3 is this interpreter)"
     )
     return table(
         title, ("command", "ms median", "ms best", "÷ python3 -c 'import socket, json'"), rows
@@ -383,13 +436,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     laws = load_at(OLD_LAWS_COMMIT, "rigd/controllers/laws.py", "_bench_old_laws")
     old_runner = load_at(OLD_RUNNER_COMMIT, "rigd/runner.py", "_bench_old_runner")
     sections: list[Callable[[], str]] = [
-        lambda: bench_updates(cfg, laws, rounds=5 if quick else 11, seconds=5.0 if quick else 20.0),
+        lambda: bench_updates(cfg, laws, rounds=5 if quick else 21, seconds=5.0 if quick else 20.0),
         lambda: bench_offline(
-            cfg, laws, old_runner, seconds=5.0 if quick else 20.0, repeats=1 if quick else 3
+            cfg, laws, old_runner, seconds=5.0 if quick else 20.0, repeats=1 if quick else 5
         ),
         lambda: bench_peers(cfg, repeats=1 if quick else 3),
         lambda: bench_pacer(cfg, seconds=1.0 if quick else 3.0),
-        lambda: bench_client(repeats=3 if quick else 7),
+        lambda: bench_client(repeats=5 if quick else 15),
     ]
     for section in sections:
         print()

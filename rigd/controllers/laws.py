@@ -136,6 +136,9 @@ class PositionController:
                 tnpid.a,
                 tnpid.b,
                 tnpid.e_max_d,
+                1.0 + tnpid.f * (1.0 - 1.0 / cosh(tnpid.g * tnpid.e_max_p)),
+                1.0 / (tnpid.p + tnpid.q * (1.0 - 1.0 / cosh(tnpid.r * tnpid.e_max_i))),
+                1.0 + tnpid.a * (1.0 - 1.0 / cosh(tnpid.b * tnpid.e_max_d)),
             )
         )
         self._fr = (
@@ -230,10 +233,11 @@ class PositionController:
                 # piston holds): the same gains, without the three cosh.
                 kp_g, ki_g, kd_g = self._gains
             else:
-                f, g, e_max_p, pi, qi, ri, e_max_i, a, b, e_max_d = tn
-                kp_g = 1.0 + f * (1.0 - 1.0 / cosh(g * (e_max_p if ae > e_max_p else ae)))
-                ki_g = 1.0 / (pi + qi * (1.0 - 1.0 / cosh(ri * (e_max_i if ae > e_max_i else ae))))
-                kd_g = 1.0 + a * (1.0 - 1.0 / cosh(b * (e_max_d if ae > e_max_d else ae)))
+                f, g, e_max_p, pi, qi, ri, e_max_i, a, b, e_max_d, kp_sat, ki_sat, kd_sat = tn
+                # Beyond e_max the gain is the one at e_max, computed once (the same doubles).
+                kp_g = kp_sat if ae > e_max_p else 1.0 + f * (1.0 - 1.0 / cosh(g * ae))
+                ki_g = ki_sat if ae > e_max_i else 1.0 / (pi + qi * (1.0 - 1.0 / cosh(ri * ae)))
+                kd_g = kd_sat if ae > e_max_d else 1.0 + a * (1.0 - 1.0 / cosh(b * ae))
                 self._gains_ae = ae
                 self._gains = (kp_g, ki_g, kd_g)
             p = self._kp * kp_g * e
@@ -300,7 +304,8 @@ class PositionController:
                 u = lim
             elif u_unsat < -lim:
                 u = -lim
-        self._sat_err = u - u_unsat
+            # Only back-calculation reads it; the config refuses it without a limit.
+            self._sat_err = u - u_unsat
 
         self._y_prev = measurement_v
         self._e_prev = e

@@ -85,7 +85,9 @@ def main() -> None:
     try:
         build_app()()
     except SystemExit as exc:
-        if isinstance(exc.code, int | None):
+        # 0: the page; 2: rigd alone, or no such command. Not 1: a reader that went away (EPIPE)
+        # may have cut the page short.
+        if exc.code in (None, 0, 2):
             quick.keep_help(page, exc.code or 0, "".join(out.parts), "".join(err.parts))
         raise
     finally:

@@ -485,9 +485,7 @@ def run(argv: list[str]) -> int | None:
         "record": record,
     }
     try:
-        bodies[verb](**kw)
-    except SystemExit as exc:
-        return exc.code if isinstance(exc.code, int) else EXIT_REFUSED
+        bodies[verb](**kw)  # its own exit (fail, watch's end) raises SystemExit through here
     except KeyboardInterrupt:
         return 130  # as typer's main
     except BrokenPipeError:
@@ -585,7 +583,7 @@ def keep_help(path: str, code: int, out: str, err: str) -> None:
 
     folder = os.path.dirname(path)
     try:
-        os.makedirs(folder, exist_ok=True)
+        os.makedirs(folder, mode=0o700, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=folder, prefix=".help-")
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             json.dump({"code": code, "stdout": out, "stderr": err}, f)

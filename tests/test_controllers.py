@@ -213,3 +213,28 @@ def test_repeated_errors_give_the_gains_of_a_fresh_computation(cfg: Config) -> N
     c.reset()
     c.update(ref, 0.1, DT)
     assert c.terms.kp_gain == gain_p(ref - 0.1, t)
+
+
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_the_study_update_is_the_method_and_copies_keep_their_own_state(
+    cfg: Config, name: str
+) -> None:
+    import copy
+    import pickle
+
+    study = ctl(cfg, name)
+    assert "update" in vars(study)  # the study's options: the specialised closure
+    limited = ctl(cfg, name, output_limit_v=2.0)
+    assert "update" not in vars(limited)
+    generic = ctl(cfg, name)
+    seq = [(0.5, 0.05 * k % 0.7, DT) for k in range(60)] + [(0.5, 0.3, DT)] * 20
+    for r, y, dt in seq[:30]:
+        assert study.update(r, y, dt) == PositionController.update(generic, r, y, dt)
+    # A copy (run_offline deep-copies) or an unpickled controller updates its own state.
+    for twin in (copy.deepcopy(study), pickle.loads(pickle.dumps(study))):
+        assert twin.update.__closure__ is not study.update.__closure__  # type: ignore[attr-defined]
+        before = (study.integral_v, study.terms.as_dict())
+        outs = [twin.update(r, y, dt) for r, y, dt in seq[30:]]
+        assert (study.integral_v, study.terms.as_dict()) == before
+        ref = copy.deepcopy(generic)
+        assert outs == [PositionController.update(ref, r, y, dt) for r, y, dt in seq[30:]]

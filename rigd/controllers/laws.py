@@ -8,6 +8,7 @@ null (the caller adds the null and polarity and clamps to the valve range).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from math import cosh, exp, tanh
 
 from hal.physics import FrictionParams
@@ -159,6 +160,33 @@ class PositionController:
         self._gains_ae = math.nan
         self._gains = (1.0, 1.0, 1.0)
         self.reset()
+        self._bind_update()
+
+    def _bind_update(self) -> None:
+        """With the study's loop options (no limit, no anti-windup, an unfiltered D on the
+        error, the exact sign), ``update`` is :meth:`_study_update`'s closure: the same
+        operations without the branches for the other options and with the constants in
+        cells, about 13 % less per call. Every other configuration keeps the method."""
+        o = self.options
+        if (
+            o.output_limit_v is None
+            and self._aw_mode == _AW_NONE
+            and self._d_tau == 0.0
+            and not self._d_on_meas
+            and (self.tnpid is None or self._tn is not None)
+            and (self._fr is None or self._fr[5] == 0.0)
+        ):
+            self.update = self._study_update()  # type: ignore[method-assign,assignment]
+
+    # A closure is not pickled or copied: a copy builds its own (for its own state).
+    def __getstate__(self) -> dict[str, object]:
+        state = self.__dict__.copy()
+        state.pop("update", None)
+        return state
+
+    def __setstate__(self, state: dict[str, object]) -> None:
+        self.__dict__.update(state)
+        self._bind_update()
 
     # -- state ------------------------------------------------------------------------------
     def reset(
@@ -322,3 +350,79 @@ class PositionController:
         t.u_unsat = u_unsat
         t.u = u
         return u
+
+    def _study_update(self) -> Callable[[float, float, float], float]:
+        """:meth:`update` for the study's loop options, operation for operation (the reference
+        traces of tests/test_reference_traces.py pin both to the same doubles)."""
+        kp, ki, kd = self._kp, self._ki, self._kd
+        tn, fr, terms = self._tn, self._fr, self.terms
+
+        def update(reference_v: float, measurement_v: float, dt: float) -> float:
+            if not dt > 0.0:
+                raise ValueError(f"dt must be > 0 s, got {dt!r}")
+            e = reference_v - measurement_v
+            y_prev = self._y_prev
+            if y_prev is None:
+                y_prev = measurement_v
+            e_prev = self._e_prev
+            if e_prev is None:
+                e_prev = e
+            if tn is None:
+                kp_g = ki_g = kd_g = 1.0
+                p = kp * e
+            else:
+                ae = -e if e < 0.0 else e
+                if ae == self._gains_ae:
+                    kp_g, ki_g, kd_g = self._gains
+                else:
+                    f, g, e_max_p, pi, qi, ri, e_max_i, a, b, e_max_d, kps, kis, kds = tn
+                    kp_g = kps if ae > e_max_p else 1.0 + f * (1.0 - 1.0 / cosh(g * ae))
+                    ki_g = kis if ae > e_max_i else 1.0 / (pi + qi * (1.0 - 1.0 / cosh(ri * ae)))
+                    kd_g = kds if ae > e_max_d else 1.0 + a * (1.0 - 1.0 / cosh(b * ae))
+                    self._gains_ae = ae
+                    self._gains = (kp_g, ki_g, kd_g)
+                p = kp * kp_g * e
+            d = kd * kd_g * ((e - e_prev) / dt)
+            if fr is None:
+                fss = 0.0
+                v = self._v_hat
+            else:
+                fc, dfs, vs, fv, neg_kf, _, mm_per_v, v_tau = fr
+                v_raw = mm_per_v * (measurement_v - y_prev) / dt
+                v_hat = self._v_hat
+                v = self._v_hat = v_hat + dt / (dt + v_tau) * (v_raw - v_hat)
+                r = v / vs
+                stribeck = fc + dfs * exp(-r * r)
+                if v > 0.0:
+                    coulomb = stribeck
+                elif v < 0.0:
+                    coulomb = -stribeck
+                else:
+                    coulomb = 0.0 * stribeck
+                fss = neg_kf * (coulomb + fv * v)
+            inc = ki * ki_g * e * dt
+            u0 = self._pending_u0
+            if u0 is not None:
+                integral = u0 - p - d - fss
+                self._pending_u0 = None
+            else:
+                integral = self._i + inc
+            self._i = integral
+            u = p + integral + d + fss
+            self._y_prev = measurement_v
+            self._e_prev = e
+            t = terms
+            t.e = e
+            t.p = p
+            t.i = integral
+            t.d = d
+            t.fss = fss
+            t.kp_gain = kp_g
+            t.ki_gain = ki_g
+            t.kd_gain = kd_g
+            t.v_hat_mm_s = v
+            t.u_unsat = u
+            t.u = u
+            return u
+
+        return update

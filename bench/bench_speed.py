@@ -201,10 +201,15 @@ def bench_offline(
             run("fast")  # compile (or load the cache) outside the timing
         cpu: dict[str, list[float]] = {w: [] for w in whiches}
         traces: dict[str, Any] = {}
-        for _ in range(repeats):
-            for w in whiches:
-                traces[w], spent = run(w)
-                cpu[w].append(spent)
+        gc.collect()
+        gc.disable()
+        try:
+            for _ in range(repeats):
+                for w in whiches:
+                    traces[w], spent = run(w)
+                    cpu[w].append(spent)
+        finally:
+            gc.enable()
         old_s, new_s = median(cpu["old"]), median(cpu["new"])
         # Ratios pair by pair (the runs of one repeat are back to back), then their median.
         old_over_new = median([o / n for o, n in zip(cpu["old"], cpu["new"], strict=True)])
@@ -230,7 +235,7 @@ def bench_offline(
         rows.append(row)
     title = (
         f"2. offline closed loop: a {seconds:g} s step of {STEP_MM} mm at "
-        f"{1 / cfg.rig.period_s:g} Hz, median of {repeats}, sim s per CPU s (thread time); "
+        f"{1 / cfg.rig.period_s:g} Hz, median of {repeats}, sim s per CPU s (thread time, GC off); "
         "ratios: median of the repeats' pairs\n"
         f"old = runner {OLD_RUNNER_COMMIT} + laws {OLD_LAWS_COMMIT}; new = today's runner "
         "(ControlLoop.step) + today's laws; fast = rigd.fastpath (numba)"
@@ -292,11 +297,16 @@ def bench_peers(cfg: Config, repeats: int) -> str:
     runs[0][1]()  # compile / load the cache
     cpu: list[list[float]] = [[] for _ in runs]
     outs: list[Any] = [None] * len(runs)
-    for _ in range(repeats):
-        for i, (_label, fn) in enumerate(runs):
-            t0 = time.process_time()
-            outs[i] = fn()
-            cpu[i].append(time.process_time() - t0)
+    gc.collect()
+    gc.disable()  # a collection of the earlier sections' objects is no one's cost here
+    try:
+        for _ in range(repeats):
+            for i, (_label, fn) in enumerate(runs):
+                t0 = time.thread_time()
+                outs[i] = fn()
+                cpu[i].append(time.thread_time() - t0)
+    finally:
+        gc.enable()
     y_fast = outs[0]["position_mm"]
     y_dl = lin.rig.position.mm_per_v * np.asarray(outs[2][1])[:, 0]
     diffs = ["(reference)", float(np.max(np.abs(outs[1]["position_mm"] - y_fast))),
@@ -308,7 +318,8 @@ def bench_peers(cfg: Config, repeats: int) -> str:
     ]
     title = (
         f"3. the linear loop of bench_sim ({duration_s:g} s at {1 / dt:g} Hz, pid, no friction, no "
-        f"ADC), median of {repeats}, sim s per CPU s; rigd keeps 16 columns, the peers y and u"
+        f"ADC), median of {repeats}, sim s per CPU s (thread time, GC off); rigd keeps 16 "
+        "columns, the peers y and u"
     )
     return table(title, ("run", "sim s / CPU s", "÷ fast path", "max|Δy| vs fast mm"), rows)
 

@@ -338,7 +338,8 @@ def loop(
     """n ticks of ControlLoop.step on a SimBackend (rigd/loop/tick.py, hal/sim/backend.py).
 
     noise: (n, 3) the sensor noise of each tick's reading (position, pressure a, b), drawn
-    beforehand from the backend's random stream in the order its reads draw it.
+    beforehand from the backend's random stream in the order its reads draw it; (1, 3) of
+    zeros when no channel has noise.
     out: (16, n) in TRACE_COLUMNS order; fault: [code, a, b, c, tick, t_s] (code 0: none) and
     the sim clock at the end.
     """
@@ -348,6 +349,8 @@ def loop(
     vmin, vmax = lp[L_VMIN], lp[L_VMAX]
     has_p = lp[L_HAS_P] != 0.0
     noisy_pos, noisy_pr = lp[L_NOISE_POS] != 0.0, lp[L_NOISE_PR] != 0.0
+    # Without noise ``noise`` is one row of zeros (no n x 3 array to allocate and touch).
+    one_row = noise.shape[0] < n
     valve_held = null_v  # the backend's valve_v: what the plant steps with
     sim_t = 0.0
     faulted = False
@@ -362,18 +365,21 @@ def loop(
                 step_pneumatic(pp, pst, valve_held)
             sim_t += dt
         # read
+        kn = 0 if one_row else k
         true_mm = pst[6] if kind == 0 else pst[3] * 1e3
         if lp[L_ENCODER] != 0.0:
             pos = math.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
         else:
-            pos = offset + mm_per_v * adc(lp, (true_mm - offset) / mm_per_v, noisy_pos, noise[k, 0])
+            pos = offset + mm_per_v * adc(
+                lp, (true_mm - offset) / mm_per_v, noisy_pos, noise[kn, 0]
+            )
         if has_p:
             pe = pp[P_PE]
             pr_a = (pst[1] - pe) * 1e-3
             pr_b = (pst[2] - pe) * 1e-3
             off_k, kpv = lp[L_PR_OFF], lp[L_PR_KPA_PER_V]
-            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, noise[k, 1])
-            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, noise[k, 2])
+            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, noise[kn, 1])
+            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, noise[kn, 2])
         else:
             pr_a = pr_b = _NAN
         limit = False
@@ -589,12 +595,15 @@ def unsupported_reason(backend: Backend) -> str | None:
 def _sensor_noise(backend: Any, n: int, lp: np.ndarray) -> np.ndarray:
     """(n, 3): what the backend's random stream adds to each of n readings (position, pressure
     a, pressure b), drawn from that stream now in the order ``SimBackend.read`` draws it, so the
-    stream is left where the pure path leaves it; sets the kernel's noise flags in ``lp``."""
+    stream is left where the pure path leaves it (one row of zeros where no channel has noise);
+    sets the kernel's noise flags in ``lp``."""
     s = backend.sensors
     sigma_pos = s.position_noise_v if s.position_sensor != "encoder" else 0.0
     sigma_pr = s.pressure_noise_v if backend.has_pressure else 0.0
     lp[L_NOISE_POS] = 1.0 if sigma_pos > 0.0 else 0.0
     lp[L_NOISE_PR] = 1.0 if sigma_pr > 0.0 else 0.0
+    if sigma_pos <= 0.0 and sigma_pr <= 0.0:
+        return np.zeros((1, 3))
     noise = np.zeros((n, 3))
     gauss = backend._rng.gauss
     if sigma_pos > 0.0 and sigma_pr > 0.0:

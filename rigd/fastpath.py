@@ -2,11 +2,12 @@
 
 Optional (``pip install -e '.[fast]'``). :func:`run_closed_loop_fast` takes what
 :func:`rigd.runner.run_closed_loop` takes and returns the same :class:`~rigd.runner.Trace`, or
-``None`` when it cannot run that case (numba absent, sensor noise, forced faults, a pacer other
-than the virtual one, a plant it does not know); callers then run the pure path. The kernel
-repeats the pure path's tick operation for operation: the backend's sensors (ADC quantisation or
-the encoder), the loop's fault checks (limit switch, position and pressure ranges, a non-finite
-output), the control law with all its options, the valve clamp and either plant. The tests
+``None`` when it cannot run that case (numba absent, forced faults, a pacer other than the
+virtual one, a plant it does not know); callers then run the pure path. The kernel repeats the
+pure path's tick operation for operation: the backend's sensors (ADC quantisation or the
+encoder, and seeded noise drawn from the backend's own random stream), the loop's fault checks
+(limit switch, position and pressure ranges, a non-finite output), the control law with all its
+options, the valve clamp and either plant. The tests
 compare it with the pure path column by column.
 
 The daemon never runs this: its tick is :class:`rigd.loop.tick.ControlLoop`, in plain Python.
@@ -592,6 +593,65 @@ def unsupported_reason(backend: Backend) -> str | None:
     return None
 
 
+# CPython's random.Random: MT19937 (Modules/_randommodule.c) and Random.gauss (Lib/random.py),
+# written out so the draws are taken in the kernel's time; the state goes from and back to the
+# Random object, so the draws are the ones Python would have made (tests compare them).
+_MT_N, _MT_M = 624, 397
+_TWOPI = 2.0 * math.pi
+
+
+@_njit
+def _genrand_uint32(mt: Any, pos: Any) -> int:
+    if pos[0] >= _MT_N:
+        for kk in range(_MT_N):
+            y = (mt[kk] & 0x80000000) | (mt[(kk + 1) % _MT_N] & 0x7FFFFFFF)
+            v = mt[(kk + _MT_M) % _MT_N] ^ (y >> 1)
+            if y & 1:
+                v ^= 0x9908B0DF
+            mt[kk] = v
+        pos[0] = 0
+    y = np.uint64(mt[pos[0]])
+    pos[0] += 1
+    y ^= y >> 11
+    y ^= (y << 7) & 0x9D2C5680
+    y ^= (y << 15) & 0xEFC60000
+    y ^= y >> 18
+    return int(y & 0xFFFFFFFF)
+
+
+@_njit
+def _random(mt: Any, pos: Any) -> float:
+    a = _genrand_uint32(mt, pos) >> 5
+    b = _genrand_uint32(mt, pos) >> 6
+    return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
+
+
+@_njit
+def _gauss(mt: Any, pos: Any, pending: Any, sigma: float) -> float:
+    """Random.gauss(0.0, sigma); ``pending``: [1.0 if a second value is kept, that value]."""
+    if pending[0] != 0.0:
+        z = pending[1]
+        pending[0] = 0.0
+    else:
+        x2pi = _random(mt, pos) * _TWOPI
+        g2rad = math.sqrt(-2.0 * math.log(1.0 - _random(mt, pos)))
+        z = math.cos(x2pi) * g2rad
+        pending[0], pending[1] = 1.0, math.sin(x2pi) * g2rad
+    return 0.0 + z * sigma
+
+
+@_njit
+def _fill_noise(
+    mt: Any, pos: Any, pending: Any, sigma_pos: float, sigma_pr: float, out: Any
+) -> None:
+    for k in range(out.shape[0]):
+        if sigma_pos > 0.0:
+            out[k, 0] = _gauss(mt, pos, pending, sigma_pos)
+        if sigma_pr > 0.0:
+            out[k, 1] = _gauss(mt, pos, pending, sigma_pr)
+            out[k, 2] = _gauss(mt, pos, pending, sigma_pr)
+
+
 def _sensor_noise(backend: Any, n: int, lp: np.ndarray) -> np.ndarray:
     """(n, 3): what the backend's random stream adds to each of n readings (position, pressure
     a, pressure b), drawn from that stream now in the order ``SimBackend.read`` draws it, so the
@@ -604,15 +664,15 @@ def _sensor_noise(backend: Any, n: int, lp: np.ndarray) -> np.ndarray:
     lp[L_NOISE_PR] = 1.0 if sigma_pr > 0.0 else 0.0
     if sigma_pos <= 0.0 and sigma_pr <= 0.0:
         return np.zeros((1, 3))
+    rng = backend._rng
+    version, internal, kept = rng.getstate()
+    mt = np.array(internal[:_MT_N], dtype=np.uint32)
+    pos = np.array([internal[_MT_N]], dtype=np.int64)
+    pending = np.array([0.0, 0.0] if kept is None else [1.0, kept])
     noise = np.zeros((n, 3))
-    gauss = backend._rng.gauss
-    if sigma_pos > 0.0 and sigma_pr > 0.0:
-        draws = [gauss(0.0, sigma) for _ in range(n) for sigma in (sigma_pos, sigma_pr, sigma_pr)]
-        noise[:, :] = np.asarray(draws).reshape(n, 3)
-    elif sigma_pos > 0.0:
-        noise[:, 0] = [gauss(0.0, sigma_pos) for _ in range(n)]
-    elif sigma_pr > 0.0:
-        noise[:, 1:] = np.asarray([gauss(0.0, sigma_pr) for _ in range(2 * n)]).reshape(n, 2)
+    _fill_noise(mt, pos, pending, sigma_pos, sigma_pr, noise)
+    after = (*(int(w) for w in mt), int(pos[0]))
+    rng.setstate((version, after, float(pending[1]) if pending[0] else None))
     return noise
 
 

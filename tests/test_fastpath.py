@@ -213,3 +213,24 @@ def test_rigd_simulate_writes_the_same_csvs_with_and_without_the_fast_path(
         outputs[pure] = {p.name: p.read_text() for p in sorted(out.glob("*.csv"))}
     assert len(outputs["0"]) == 4
     assert outputs["0"] == outputs["1"]
+
+
+@pytest.mark.parametrize("advance", [0, 1, 313, 624])
+def test_noise_draws_go_on_from_any_state_of_the_stream(cfg: Config, advance: int) -> None:
+    # The kernel takes the stream's state (Mersenne Twister words, position, a kept second
+    # Gaussian) and gives it back: start it half-used, with a Gaussian pending (odd advance).
+    sensors = dataclasses.replace(cfg.sim.sensors, position_noise_v=0.003, seed=11)
+    noisy = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
+    outs = []
+    for run in (run_closed_loop, run_closed_loop_fast):
+        backend = make_sim_backend(noisy, "identified")
+        for _ in range(advance):
+            backend._rng.random()
+        if advance % 2:
+            backend._rng.gauss(0.0, 1.0)
+        ctrl = make_controller("pid", noisy.controllers_for("identified"), cfg.friction, 30.48)
+        trace = run(backend, ctrl, PROFILES["step"], 0.7, cfg.rig)
+        assert trace is not None
+        outs.append((trace["position_mm"], backend._rng.getstate(), backend._rng.random()))
+    assert np.array_equal(outs[0][0], outs[1][0])
+    assert outs[0][1:] == outs[1][1:]

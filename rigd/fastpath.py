@@ -7,8 +7,8 @@ virtual one, a plant it does not know); callers then run the pure path. The kern
 pure path's tick operation for operation: the backend's sensors (ADC quantisation or the
 encoder, and seeded noise drawn from the backend's own random stream), the loop's fault checks
 (limit switch, position and pressure ranges, a non-finite output), the control law with all its
-options, the valve clamp and either plant. The tests
-compare it with the pure path column by column.
+options, the valve clamp and either plant. The tests compare it with the pure path column by
+column.
 
 The daemon never runs this: its tick is :class:`rigd.loop.tick.ControlLoop`, in plain Python.
 """
@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import math
+import random
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -666,10 +667,19 @@ def _sensor_noise(backend: Any, n: int, lp: np.ndarray) -> np.ndarray:
         return np.zeros((1, 3))
     rng = backend._rng
     version, internal, kept = rng.getstate()
+    noise = np.zeros((n, 3))
+    if type(rng) is not random.Random or version != 3 or len(internal) != _MT_N + 1:
+        # Not the generator written out above: its own draws, one by one.
+        for k in range(n):
+            if sigma_pos > 0.0:
+                noise[k, 0] = rng.gauss(0.0, sigma_pos)
+            if sigma_pr > 0.0:
+                noise[k, 1] = rng.gauss(0.0, sigma_pr)
+                noise[k, 2] = rng.gauss(0.0, sigma_pr)
+        return noise
     mt = np.array(internal[:_MT_N], dtype=np.uint32)
     pos = np.array([internal[_MT_N]], dtype=np.int64)
     pending = np.array([0.0, 0.0] if kept is None else [1.0, kept])
-    noise = np.zeros((n, 3))
     _fill_noise(mt, pos, pending, sigma_pos, sigma_pr, noise)
     after = (*(int(w) for w in mt), int(pos[0]))
     rng.setstate((version, after, float(pending[1]) if pending[0] else None))

@@ -234,3 +234,22 @@ def test_noise_draws_go_on_from_any_state_of_the_stream(cfg: Config, advance: in
         outs.append((trace["position_mm"], backend._rng.getstate(), backend._rng.random()))
     assert np.array_equal(outs[0][0], outs[1][0])
     assert outs[0][1:] == outs[1][1:]
+
+
+def test_another_random_generator_gives_its_own_draws(cfg: Config) -> None:
+    import random
+
+    class Shifted(random.Random):
+        def gauss(self, mu: float = 0.0, sigma: float = 1.0) -> float:
+            return super().gauss(mu, sigma) + 1e-4
+
+    sensors = dataclasses.replace(cfg.sim.sensors, position_noise_v=0.003, seed=5)
+    noisy = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
+    traces = []
+    for run in (run_closed_loop, run_closed_loop_fast):
+        backend = make_sim_backend(noisy, "identified")
+        backend._rng = Shifted(5)
+        ctrl = make_controller("pid", noisy.controllers_for("identified"), cfg.friction, 30.48)
+        traces.append(run(backend, ctrl, PROFILES["step"], 0.3, cfg.rig))
+    assert traces[1] is not None
+    assert np.array_equal(traces[0]["position_mm"], traces[1]["position_mm"])

@@ -554,9 +554,13 @@ def help_cache_path(argv: list[str]) -> str | None:
     except (OSError, ValueError):
         size = ()
     env = sorted((k, v) for k, v in os.environ.items() if k not in _VOLATILE_ENV)
-    key = repr(
-        (argv, sys.argv[0], sys.executable, sys.version, ttys, size, env, _code_stamp())
-    ).encode("utf-8", "surrogateescape")
+    try:
+        stamp = _code_stamp()
+    except OSError:  # the code is not in plain folders (a zip): nothing to key a page on
+        return None
+    key = repr((argv, sys.argv[0], sys.executable, sys.version, ttys, size, env, stamp)).encode(
+        "utf-8", "surrogateescape"
+    )
     return os.path.join(base, "rigd", f"help-{hashlib.sha256(key).hexdigest()[:32]}.json")
 
 

@@ -451,7 +451,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         lambda: bench_offline(
             cfg, laws, old_runner, seconds=5.0 if quick else 20.0, repeats=1 if quick else 5
         ),
-        lambda: bench_peers(cfg, repeats=1 if quick else 3),
+        lambda: bench_peers(cfg, repeats=1 if quick else 7),
         lambda: bench_pacer(cfg, seconds=1.0 if quick else 3.0),
         lambda: bench_client(repeats=5 if quick else 15),
     ]

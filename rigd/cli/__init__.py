@@ -30,12 +30,15 @@ def build_app() -> typer.Typer:
             check,
             daemon,
             experiment,
+            export,
             hal,
             identify,
             metrics,
             report,
             simulate,
             stability,
+            sweep,
+            tune,
         )
         from rigd.cli.app import app as typer_app
         from rigd.cli.app import reflow_help

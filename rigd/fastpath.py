@@ -2,12 +2,13 @@
 
 Optional (``pip install -e '.[fast]'``). :func:`run_closed_loop_fast` takes what
 :func:`rigd.runner.run_closed_loop` takes and returns the same :class:`~rigd.runner.Trace`, or
-``None`` when it cannot run that case (numba absent, sensor noise, forced faults, a pacer other
-than the virtual one, a plant it does not know); callers then run the pure path. The kernel
-repeats the pure path's tick operation for operation: the backend's sensors (ADC quantisation or
-the encoder), the loop's fault checks (limit switch, position and pressure ranges, a non-finite
-output), the control law with all its options, the valve clamp and either plant. The tests
-compare it with the pure path column by column.
+``None`` when it cannot run that case (numba absent, forced faults, a pacer other than the
+virtual one, a plant it does not know); callers then run the pure path. The kernel repeats the
+pure path's tick operation for operation: the backend's sensors (ADC quantisation or the
+encoder, and seeded noise drawn from the backend's own random stream), the loop's fault checks
+(limit switch, position and pressure ranges, a non-finite output), the control law with all its
+options, the valve clamp and either plant. The tests compare it with the pure path column by
+column.
 
 The daemon never runs this: its tick is :class:`rigd.loop.tick.ControlLoop`, in plain Python.
 """
@@ -16,6 +17,7 @@ from __future__ import annotations
 
 import copy
 import math
+import random
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -61,14 +63,17 @@ def available() -> bool:
     C_AW, C_KT, C_HAS_LIM, C_LIM, C_N,
 ) = range(30)  # fmt: skip
 # Controller state.
-S_I, S_DF, S_VHAT, S_YPREV, S_HAS_YPREV, S_EPREV, S_HAS_EPREV, S_SAT, S_PEND, S_HAS_PEND, S_N = (
-    range(11)
-)
+# S_GAE: the |e| the T-NPID gains S_KPG, S_KIG, S_KDG were computed for (NaN: none yet).
+(
+    S_I, S_DF, S_VHAT, S_YPREV, S_HAS_YPREV, S_EPREV, S_HAS_EPREV, S_SAT, S_PEND, S_HAS_PEND,
+    S_GAE, S_KPG, S_KIG, S_KDG, S_N,
+) = range(15)  # fmt: skip
 # Loop, rig and sensor parameters.
 (
     L_OFFSET, L_MM_PER_V, L_NULL, L_POL, L_VMIN, L_VMAX, L_MARGIN, L_STROKE, L_HAS_P, L_PLO, L_PHI,
-    L_DT, L_ENCODER, L_CPM, L_ADC_LO, L_ADC_HI, L_LSB, L_PR_OFF, L_PR_KPA_PER_V, L_CTRL, L_N,
-) = range(21)  # fmt: skip
+    L_DT, L_ENCODER, L_CPM, L_ADC_LO, L_ADC_HI, L_LSB, L_PR_OFF, L_PR_KPA_PER_V, L_CTRL,
+    L_NOISE_POS, L_NOISE_PR, L_N,
+) = range(23)  # fmt: skip
 # Plants: 0 identified, 1 pneumatic. Identified parameters: ad (9), bd (3), c (3), then these.
 I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_N = range(15, 27)
 # Identified state: x0, x1, x2, y_v, offset_v, u_plant_v, position_mm, velocity_mm_s.
@@ -125,9 +130,14 @@ def update(cp: Any, cs: Any, terms: Any, r_v: float, y_v: float, dt: float) -> f
     y_prev = cs[S_YPREV] if cs[S_HAS_YPREV] != 0.0 else y_v
     e_prev = cs[S_EPREV] if cs[S_HAS_EPREV] != 0.0 else e
     if cp[C_HAS_TN] != 0.0:
-        kp_g = 1.0 + cp[C_TF] * (1.0 - sech(cp[C_TG] * clip(e, cp[C_TEP])))
-        ki_g = 1.0 / (cp[C_TP] + cp[C_TQ] * (1.0 - sech(cp[C_TR] * clip(e, cp[C_TEI]))))
-        kd_g = 1.0 + cp[C_TA] * (1.0 - sech(cp[C_TB] * clip(e, cp[C_TED])))
+        ae = -e if e < 0.0 else e
+        if ae == cs[S_GAE]:  # as the law: the gains of the same |e| (sech is even in e)
+            kp_g, ki_g, kd_g = cs[S_KPG], cs[S_KIG], cs[S_KDG]
+        else:
+            kp_g = 1.0 + cp[C_TF] * (1.0 - sech(cp[C_TG] * clip(e, cp[C_TEP])))
+            ki_g = 1.0 / (cp[C_TP] + cp[C_TQ] * (1.0 - sech(cp[C_TR] * clip(e, cp[C_TEI]))))
+            kd_g = 1.0 + cp[C_TA] * (1.0 - sech(cp[C_TB] * clip(e, cp[C_TED])))
+            cs[S_GAE], cs[S_KPG], cs[S_KIG], cs[S_KDG] = ae, kp_g, ki_g, kd_g
     else:
         kp_g = ki_g = kd_g = 1.0
     p = cp[C_KP] * kp_g * e
@@ -297,8 +307,11 @@ def step_pneumatic(pp: Any, st: Any, valve_v: float) -> None:
 
 
 @_njit
-def adc(lp: Any, signal_v: float) -> float:
-    """SimBackend._adc without noise."""
+def adc(lp: Any, signal_v: float, noisy: bool, noise_v: float) -> float:
+    """SimBackend._adc; ``noise_v`` is the draw the backend's random stream gave this reading
+    (added only where that channel has noise, as the backend adds it)."""
+    if noisy:
+        signal_v += noise_v
     lo, hi = lp[L_ADC_LO], lp[L_ADC_HI]
     if signal_v < lo:
         signal_v = lo
@@ -319,12 +332,16 @@ def loop(
     cs: Any,
     lp: Any,
     ref: Any,
+    noise: Any,
     terms: Any,
     out: Any,
     fault: Any,
 ) -> None:
     """n ticks of ControlLoop.step on a SimBackend (rigd/loop/tick.py, hal/sim/backend.py).
 
+    noise: (n, 3) the sensor noise of each tick's reading (position, pressure a, b), drawn
+    beforehand from the backend's random stream in the order its reads draw it; (1, 3) of
+    zeros when no channel has noise.
     out: (16, n) in TRACE_COLUMNS order; fault: [code, a, b, c, tick, t_s] (code 0: none) and
     the sim clock at the end.
     """
@@ -333,6 +350,9 @@ def loop(
     offset, mm_per_v, null_v, pol = lp[L_OFFSET], lp[L_MM_PER_V], lp[L_NULL], lp[L_POL]
     vmin, vmax = lp[L_VMIN], lp[L_VMAX]
     has_p = lp[L_HAS_P] != 0.0
+    noisy_pos, noisy_pr = lp[L_NOISE_POS] != 0.0, lp[L_NOISE_PR] != 0.0
+    # Without noise ``noise`` is one row of zeros (no n x 3 array to allocate and touch).
+    one_row = noise.shape[0] < n
     valve_held = null_v  # the backend's valve_v: what the plant steps with
     sim_t = 0.0
     faulted = False
@@ -347,18 +367,21 @@ def loop(
                 step_pneumatic(pp, pst, valve_held)
             sim_t += dt
         # read
+        kn = 0 if one_row else k
         true_mm = pst[6] if kind == 0 else pst[3] * 1e3
         if lp[L_ENCODER] != 0.0:
             pos = math.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
         else:
-            pos = offset + mm_per_v * adc(lp, (true_mm - offset) / mm_per_v)
+            pos = offset + mm_per_v * adc(
+                lp, (true_mm - offset) / mm_per_v, noisy_pos, noise[kn, 0]
+            )
         if has_p:
             pe = pp[P_PE]
             pr_a = (pst[1] - pe) * 1e-3
             pr_b = (pst[2] - pe) * 1e-3
             off_k, kpv = lp[L_PR_OFF], lp[L_PR_KPA_PER_V]
-            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv)
-            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv)
+            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, noise[kn, 1])
+            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, noise[kn, 2])
         else:
             pr_a = pr_b = _NAN
         limit = False
@@ -453,6 +476,8 @@ def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarra
         cp[C_HAS_LIM], cp[C_LIM] = 1.0, o.output_limit_v
     cs = np.zeros(S_N)
     cs[S_I], cs[S_DF], cs[S_VHAT], cs[S_SAT] = ctrl._i, ctrl._d_f, ctrl._v_hat, ctrl._sat_err
+    cs[S_GAE] = ctrl._gains_ae
+    cs[S_KPG], cs[S_KIG], cs[S_KDG] = ctrl._gains
     for slot, has, value in (
         (S_YPREV, S_HAS_YPREV, ctrl._y_prev),
         (S_EPREV, S_HAS_EPREV, ctrl._e_prev),
@@ -475,6 +500,8 @@ def _write_back_controller(ctrl: PositionController, cs: np.ndarray, terms: np.n
     ctrl._y_prev = float(cs[S_YPREV]) if cs[S_HAS_YPREV] else None
     ctrl._e_prev = float(cs[S_EPREV]) if cs[S_HAS_EPREV] else None
     ctrl._pending_u0 = float(cs[S_PEND]) if cs[S_HAS_PEND] else None
+    ctrl._gains_ae = float(cs[S_GAE])
+    ctrl._gains = (float(cs[S_KPG]), float(cs[S_KIG]), float(cs[S_KDG]))
     t = ctrl.terms
     (t.e, t.p, t.i, t.d, t.fss, t.kp_gain, t.ki_gain, t.kd_gain, t.v_hat_mm_s, t.u_unsat, t.u) = (
         float(v) for v in terms
@@ -553,9 +580,6 @@ def unsupported_reason(backend: Backend) -> str | None:
         return f"the backend is a {type(backend).__name__}, not the simulated rig"
     if type(backend.pacer) is not VirtualPacer:
         return "the pacer is not the virtual one"
-    s = backend.sensors
-    if s.position_noise_v > 0.0 or s.pressure_noise_v > 0.0:
-        return "sensor noise (Python's random stream) is not reproduced by the kernel"
     f = backend.faults
     if (
         f.limit_tripped
@@ -568,6 +592,98 @@ def unsupported_reason(backend: Backend) -> str | None:
     if _plant_vectors(backend.plant) is None:
         return f"the plant is a {type(backend.plant).__name__}"
     return None
+
+
+# CPython's random.Random: MT19937 (Modules/_randommodule.c) and Random.gauss (Lib/random.py),
+# written out so the draws are taken in the kernel's time; the state goes from and back to the
+# Random object, so the draws are the ones Python would have made (tests compare them).
+_MT_N, _MT_M = 624, 397
+_TWOPI = 2.0 * math.pi
+
+
+@_njit
+def _genrand_uint32(mt: Any, pos: Any) -> int:
+    if pos[0] >= _MT_N:
+        for kk in range(_MT_N):
+            y = (mt[kk] & 0x80000000) | (mt[(kk + 1) % _MT_N] & 0x7FFFFFFF)
+            v = mt[(kk + _MT_M) % _MT_N] ^ (y >> 1)
+            if y & 1:
+                v ^= 0x9908B0DF
+            mt[kk] = v
+        pos[0] = 0
+    y = np.uint64(mt[pos[0]])
+    pos[0] += 1
+    y ^= y >> 11
+    y ^= (y << 7) & 0x9D2C5680
+    y ^= (y << 15) & 0xEFC60000
+    y ^= y >> 18
+    return int(y & 0xFFFFFFFF)
+
+
+@_njit
+def _random(mt: Any, pos: Any) -> float:
+    a = _genrand_uint32(mt, pos) >> 5
+    b = _genrand_uint32(mt, pos) >> 6
+    return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
+
+
+@_njit
+def _gauss(mt: Any, pos: Any, pending: Any, sigma: float) -> float:
+    """Random.gauss(0.0, sigma); ``pending``: [1.0 if a second value is kept, that value]."""
+    if pending[0] != 0.0:
+        z = pending[1]
+        pending[0] = 0.0
+    else:
+        x2pi = _random(mt, pos) * _TWOPI
+        g2rad = math.sqrt(-2.0 * math.log(1.0 - _random(mt, pos)))
+        z = math.cos(x2pi) * g2rad
+        pending[0], pending[1] = 1.0, math.sin(x2pi) * g2rad
+    return 0.0 + z * sigma
+
+
+@_njit
+def _fill_noise(
+    mt: Any, pos: Any, pending: Any, sigma_pos: float, sigma_pr: float, out: Any
+) -> None:
+    for k in range(out.shape[0]):
+        if sigma_pos > 0.0:
+            out[k, 0] = _gauss(mt, pos, pending, sigma_pos)
+        if sigma_pr > 0.0:
+            out[k, 1] = _gauss(mt, pos, pending, sigma_pr)
+            out[k, 2] = _gauss(mt, pos, pending, sigma_pr)
+
+
+def _sensor_noise(backend: Any, n: int, lp: np.ndarray) -> np.ndarray:
+    """(n, 3): what the backend's random stream adds to each of n readings (position, pressure
+    a, pressure b), drawn from that stream now in the order ``SimBackend.read`` draws it, so the
+    stream is left where the pure path leaves it (one row of zeros where no channel has noise);
+    sets the kernel's noise flags in ``lp``."""
+    s = backend.sensors
+    sigma_pos = s.position_noise_v if s.position_sensor != "encoder" else 0.0
+    sigma_pr = s.pressure_noise_v if backend.has_pressure else 0.0
+    lp[L_NOISE_POS] = 1.0 if sigma_pos > 0.0 else 0.0
+    lp[L_NOISE_PR] = 1.0 if sigma_pr > 0.0 else 0.0
+    if sigma_pos <= 0.0 and sigma_pr <= 0.0:
+        return np.zeros((1, 3))
+    rng = backend._rng
+    version, internal, kept = rng.getstate()
+    noise = np.zeros((n, 3))
+    if type(rng) is not random.Random or version != 3 or len(internal) != _MT_N + 1:
+        # Not the generator written out above: its own draws, one by one.
+        for k in range(n):
+            if sigma_pos > 0.0:
+                noise[k, 0] = rng.gauss(0.0, sigma_pos)
+            if sigma_pr > 0.0:
+                noise[k, 1] = rng.gauss(0.0, sigma_pr)
+                noise[k, 2] = rng.gauss(0.0, sigma_pr)
+        return noise
+    mt = np.array(internal[:_MT_N], dtype=np.uint32)
+    pos = np.array([internal[_MT_N]], dtype=np.int64)
+    pending = np.array([0.0, 0.0] if kept is None else [1.0, kept])
+    _fill_noise(mt, pos, pending, sigma_pos, sigma_pr, noise)
+    after = (*(int(w) for w in mt), int(pos[0]))
+    rng.setstate((version, after, float(pending[1]) if pending[0] else None))
+    return noise
 
 
 def run_closed_loop_fast(
@@ -613,9 +729,10 @@ def run_closed_loop_fast(
     lp[L_CTRL] = (
         CONTROLLER_NAMES.index(controller.name) if controller.name in CONTROLLER_NAMES else -1
     )
+    noise = _sensor_noise(backend, n, lp)
     out = np.empty((len(TRACE_COLUMNS), n))
     fault = np.zeros(7)
-    loop(kind, pp, pst, cp, cs, lp, ref, terms, out, fault)
+    loop(kind, pp, pst, cp, cs, lp, ref, noise, terms, out, fault)
     _write_back_plant(plant, kind, pst)
     _write_back_controller(controller, cs, terms)
     # The backend's clock as the pure path leaves it: n - 1 waits on.

@@ -189,3 +189,52 @@ def test_shipped_defaults_are_the_study_plain_law(cfg: Config) -> None:
         output_limit_v=None, anti_windup="none", derivative_filter_hz=None, derivative_on="error"
     )
     assert cfg.controllers.fss.sign_width_mm_s == 0.0
+
+
+def test_repeated_errors_give_the_gains_of_a_fresh_computation(cfg: Config) -> None:
+    # The law keeps the gains of the last |e| (a quantised sensor repeats its reading): a
+    # repeat, the same |e| with the other sign, 0 and -0, and NaN must all give exactly the gains
+    # computed from scratch.
+    t = cfg.controllers.tnpid
+    c = ctl(cfg, "tnpid+fss")
+    ref = 0.5
+    ys = [0.1, 0.1, 0.1, 0.9, 0.9, 0.1, 0.5, 0.5, ref + 0.0, ref - 0.0, 0.45, 0.55, 0.45]
+    ys += [0.5 - 1e-9, 0.5 + 1e-9, 0.2, 0.2, 0.8, 0.8, 0.2]
+    for y in ys:
+        c.update(ref, y, DT)
+        e = ref - y
+        assert (c.terms.kp_gain, c.terms.ki_gain, c.terms.kd_gain) == (
+            gain_p(e, t),
+            gain_i(e, t),
+            gain_d(e, t),
+        ), y
+    c.update(ref, math.nan, DT)
+    assert math.isnan(c.terms.kp_gain)
+    c.reset()
+    c.update(ref, 0.1, DT)
+    assert c.terms.kp_gain == gain_p(ref - 0.1, t)
+
+
+@pytest.mark.parametrize("name", CONTROLLER_NAMES)
+def test_the_study_update_is_the_method_and_copies_keep_their_own_state(
+    cfg: Config, name: str
+) -> None:
+    import copy
+    import pickle
+
+    study = ctl(cfg, name)
+    assert "update" in vars(study)  # the study's options: the specialised closure
+    limited = ctl(cfg, name, output_limit_v=2.0)
+    assert "update" not in vars(limited)
+    generic = ctl(cfg, name)
+    seq = [(0.5, 0.05 * k % 0.7, DT) for k in range(60)] + [(0.5, 0.3, DT)] * 20
+    for r, y, dt in seq[:30]:
+        assert study.update(r, y, dt) == PositionController.update(generic, r, y, dt)
+    # A copy (run_offline deep-copies) or an unpickled controller updates its own state.
+    for twin in (copy.deepcopy(study), pickle.loads(pickle.dumps(study))):
+        assert twin.update.__closure__ is not study.update.__closure__  # type: ignore[attr-defined]
+        before = (study.integral_v, study.terms.as_dict())
+        outs = [twin.update(r, y, dt) for r, y, dt in seq[30:]]
+        assert (study.integral_v, study.terms.as_dict()) == before
+        ref = copy.deepcopy(generic)
+        assert outs == [PositionController.update(ref, r, y, dt) for r, y, dt in seq[30:]]

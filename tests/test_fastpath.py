@@ -1,6 +1,6 @@
 """The compiled fast path (rigd.fastpath, the ``fast`` extra) against the pure runner, column by
-column: either plant, the four laws, step / multi-step / sine, the loop options, the encoder and
-a fault. Skipped when numba is not installed."""
+column: either plant, the four laws, step / multi-step / sine, the loop options, the encoder,
+sensor noise and a fault. Skipped when numba is not installed."""
 
 from __future__ import annotations
 
@@ -123,15 +123,69 @@ def test_leaves_controller_and_plant_as_the_pure_path(cfg: Config) -> None:
     assert states[0] == states[1]
 
 
-def test_unsupported_cases_fall_back(cfg: Config) -> None:
-    sensors = dataclasses.replace(cfg.sim.sensors, position_noise_v=0.001)
+@pytest.mark.parametrize(
+    ("plant", "position_noise_v", "pressure_noise_v", "sensor"),
+    [
+        ("identified", 0.002, 0.0, "analog"),
+        ("identified", 0.002, 0.05, "analog"),  # no pressure sensors there: no draws for them
+        ("pneumatic", 0.002, 0.0, "analog"),
+        ("pneumatic", 0.0, 0.05, "analog"),
+        ("pneumatic", 0.002, 0.05, "analog"),
+        ("pneumatic", 0.002, 0.05, "encoder"),  # the encoder has no noise; the pressures do
+    ],
+)
+@pytest.mark.parametrize("name", ["pid", "tnpid+fss"])
+def test_sensor_noise_the_same_draws(
+    cfg: Config,
+    plant: PlantKind,
+    name: str,
+    position_noise_v: float,
+    pressure_noise_v: float,
+    sensor: str,
+) -> None:
+    sensors = dataclasses.replace(
+        cfg.sim.sensors,
+        position_noise_v=position_noise_v,
+        pressure_noise_v=pressure_noise_v,
+        position_sensor=sensor,
+        seed=7,
+    )
     noisy = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
-    backend = make_sim_backend(noisy, "identified")
-    assert "noise" in (unsupported_reason(backend) or "")
-    ctrl = make_controller("pid", noisy.controllers_for("identified"), cfg.friction, 30.48)
+    traces, streams = [], []
+    for run in (run_closed_loop, run_closed_loop_fast):
+        backend = make_sim_backend(noisy, plant)
+        backend.plant.reset(50.0)
+        assert unsupported_reason(backend) is None
+        ctrl = make_controller(name, noisy.controllers_for(plant), cfg.friction, 30.48)
+        trace = run(backend, ctrl, PROFILES["sine"], 0.8, cfg.rig)
+        assert trace is not None
+        traces.append(trace)
+        streams.append(backend._rng.getstate())
+    pure, fast = traces
+    for col in pure.columns:  # bit for bit, not only within TOL_MM
+        assert np.array_equal(pure[col], fast[col], equal_nan=True), col
+    assert pure.meta == fast.meta
+    # The random stream is left where the pure path leaves it (a sweep's next run goes on).
+    assert streams[0] == streams[1]
+    # The noise does something: the same run without it is another run.
+    calm = dataclasses.replace(sensors, position_noise_v=0.0, pressure_noise_v=0.0)
+    quiet_cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=calm))
+    quiet = both(quiet_cfg, plant, name, PROFILES["sine"], seconds=0.8)[0]
+    changed = {c for c in pure.columns if not np.array_equal(pure[c], quiet[c], equal_nan=True)}
+    assert ("position_mm" in changed) == (position_noise_v > 0.0 and sensor == "analog")
+    if plant == "pneumatic":
+        assert "pressure_b_kpa" in changed
+
+
+def test_unsupported_cases_fall_back(cfg: Config) -> None:
+    backend = make_sim_backend(cfg, "identified")
+    backend.faults.limit_tripped = True
+    assert "fault" in (unsupported_reason(backend) or "")
+    ctrl = make_controller("pid", cfg.controllers_for("identified"), cfg.friction, 30.48)
     assert run_closed_loop_fast(backend, ctrl, PROFILES["step"], 0.2, cfg.rig) is None
     # run_offline (what `rigd simulate` calls) then runs the pure path.
-    assert len(run_offline(backend, ctrl, PROFILES["step"], 0.2, cfg.rig)) == 201
+    trace = run_offline(backend, ctrl, PROFILES["step"], 0.2, cfg.rig)
+    assert len(trace) == 201 and trace.meta["fault"] == "limit switch tripped"
 
 
 def test_rigd_simulate_writes_the_same_csvs_with_and_without_the_fast_path(
@@ -159,3 +213,43 @@ def test_rigd_simulate_writes_the_same_csvs_with_and_without_the_fast_path(
         outputs[pure] = {p.name: p.read_text() for p in sorted(out.glob("*.csv"))}
     assert len(outputs["0"]) == 4
     assert outputs["0"] == outputs["1"]
+
+
+@pytest.mark.parametrize("advance", [0, 1, 313, 624])
+def test_noise_draws_go_on_from_any_state_of_the_stream(cfg: Config, advance: int) -> None:
+    # The kernel takes the stream's state (Mersenne Twister words, position, a kept second
+    # Gaussian) and gives it back: start it half-used, with a Gaussian pending (odd advance).
+    sensors = dataclasses.replace(cfg.sim.sensors, position_noise_v=0.003, seed=11)
+    noisy = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
+    outs = []
+    for run in (run_closed_loop, run_closed_loop_fast):
+        backend = make_sim_backend(noisy, "identified")
+        for _ in range(advance):
+            backend._rng.random()
+        if advance % 2:
+            backend._rng.gauss(0.0, 1.0)
+        ctrl = make_controller("pid", noisy.controllers_for("identified"), cfg.friction, 30.48)
+        trace = run(backend, ctrl, PROFILES["step"], 0.7, cfg.rig)
+        assert trace is not None
+        outs.append((trace["position_mm"], backend._rng.getstate(), backend._rng.random()))
+    assert np.array_equal(outs[0][0], outs[1][0])
+    assert outs[0][1:] == outs[1][1:]
+
+
+def test_another_random_generator_gives_its_own_draws(cfg: Config) -> None:
+    import random
+
+    class Shifted(random.Random):
+        def gauss(self, mu: float = 0.0, sigma: float = 1.0) -> float:
+            return super().gauss(mu, sigma) + 1e-4
+
+    sensors = dataclasses.replace(cfg.sim.sensors, position_noise_v=0.003, seed=5)
+    noisy = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
+    traces = []
+    for run in (run_closed_loop, run_closed_loop_fast):
+        backend = make_sim_backend(noisy, "identified")
+        backend._rng = Shifted(5)
+        ctrl = make_controller("pid", noisy.controllers_for("identified"), cfg.friction, 30.48)
+        traces.append(run(backend, ctrl, PROFILES["step"], 0.3, cfg.rig))
+    assert traces[1] is not None
+    assert np.array_equal(traces[0]["position_mm"], traces[1]["position_mm"])

@@ -191,3 +191,5 @@ def test_the_verbs_take_repeated_config_and_a_lone_overlay(
     assert f"{bad}: friction.fs_n: expected a number >= 0.0 (N), found -1" in result.output
     result = runner.invoke(app, ["check", "config", "-c", str(tuned)])
     assert result.exit_code == 0 and f"{tuned}: ok" in result.output
+    n_base = len(list(CONFIG_DIR.glob("*.yaml")))
+    assert f"sections from {n_base + 1} file(s))" in result.output  # the overlay counts too

@@ -74,7 +74,9 @@ def check_config(
         n = len(exc.issues)
         heading = f"{where}: {n} error{'s' if n != 1 else ''}"
         exit_config_errors(exc, heading + (" (checked for the real rig)" if rig else ""))
-    files = sorted({str(p) for p in cfg.sources.values()})
+    # The base's files (per section) and every file laid over it (an overlay's sections map to
+    # the base file they merge into, so count the overlays themselves).
+    files = sorted({str(p) for p in cfg.sources.values()} | {str(p) for p in paths if p.is_file()})
     if as_json:
         doc = {"path": str(where), "for": target, "ok": True, "issues": [],
                "sections": {k: str(v) for k, v in sorted(cfg.sources.items())},

@@ -41,11 +41,14 @@ __all__ = [
     "ParamError",
     "StudyFileError",
     "optimise",
+    "parse_laws",
     "parse_param",
     "parse_space",
 ]
 
 SamplerName = Literal["ga", "cmaes", "tpe", "random"]
+Combine = Literal["worst", "sum"]
+COMBINES: tuple[Combine, ...] = ("worst", "sum")
 SAMPLERS: tuple[SamplerName, ...] = ("ga", "cmaes", "tpe", "random")
 
 # Subsections of ``controllers`` a tuning may change (the gains and options of the laws).
@@ -196,6 +199,25 @@ def parse_space(texts: Sequence[str]) -> tuple[Param, ...]:
             raise ParamError(f"--param {p.key} is given twice")
         seen.add(p.key)
     return space
+
+
+def parse_laws(text: str) -> str:
+    """``pid``, ``pid,tnpid+fss`` or ``all`` (the four laws): the laws a tuning runs every
+    trial with, as the canonical comma list (in CONTROLLER_NAMES order, each once)."""
+    from rigd.controllers import CONTROLLER_NAMES
+
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if names == ["all"]:
+        return ",".join(CONTROLLER_NAMES)
+    bad = [n for n in names if n not in CONTROLLER_NAMES]
+    if bad or not names:
+        raise ParamError(
+            f"--controller {text!r}: expected a law, a comma list of laws or 'all'; "
+            f"the laws: {', '.join(CONTROLLER_NAMES)}"
+        )
+    if len(set(names)) != len(names):
+        raise ParamError(f"--controller {text!r}: a law is given twice")
+    return ",".join(n for n in CONTROLLER_NAMES if n in names)
 
 
 # -- the driver ------------------------------------------------------------------------------
@@ -581,10 +603,28 @@ class Constraints:
     max_overshoot_pct: float | None = 5.0
     max_saturation: float | None = None
     checks: bool = True  # the ``checks`` section's stability checks (rigd check stability)
+    # The pneumatic plant's known behaviours (pneumatic_behaviours): the 60 s hold's
+    # peak-to-peak (mm) and the slow ramp's share of ticks with the valve at a clamp.
+    max_hold_p2p_mm: float | None = None
+    max_ramp_saturation: float | None = None
+
+    @property
+    def needs_behaviours(self) -> bool:
+        return self.max_hold_p2p_mm is not None or self.max_ramp_saturation is not None
+
+    def identity(self) -> list[Any]:
+        """What a study file records of them (the behaviour limits only when given, so a study
+        made before they existed still matches)."""
+        out: list[Any] = [self.max_overshoot_pct, self.max_saturation, self.checks]
+        if self.needs_behaviours:
+            out += [self.max_hold_p2p_mm, self.max_ramp_saturation]
+        return out
 
     def of(self, row: Mapping[str, Any], n_refs: int) -> dict[str, float]:
         """Constraint values, each feasible at <= 0 (violations in the measure's own units)."""
         c = {"fault": float(sum(1 for i in range(n_refs) if row.get(f"ref{i}.fault")))}
+        if self.needs_behaviours and row.get("behaviour.fault"):
+            c["fault"] += 1.0
         if self.max_overshoot_pct is not None:
             os_ = row.get("overshoot_pct")
             c["overshoot"] = (os_ or 0.0) - self.max_overshoot_pct if not c["fault"] else 1.0
@@ -593,6 +633,13 @@ class Constraints:
             c["saturation"] = 1.0 if sat is None else sat - self.max_saturation
         if self.checks:
             c["checks"] = 0.0 if row.get("checks.pass") else 1.0
+        for name, limit, key in (
+            ("hold_p2p", self.max_hold_p2p_mm, "behaviour.hold_p2p_mm"),
+            ("ramp_saturation", self.max_ramp_saturation, "behaviour.ramp_saturation"),
+        ):
+            if limit is not None:
+                v = row.get(key)
+                c[name] = 1.0 if v is None or row.get("behaviour.fault") else v - limit
         return c
 
     def describe(self) -> str:
@@ -603,6 +650,12 @@ class Constraints:
             parts.append(f"valve at a clamp <= {100 * self.max_saturation:g} % of ticks")
         if self.checks:
             parts.append("the checks section's stability checks pass")
+        if self.max_hold_p2p_mm is not None:
+            parts.append(f"0 -> 100 mm hold peak-to-peak <= {self.max_hold_p2p_mm:g} mm")
+        if self.max_ramp_saturation is not None:
+            parts.append(
+                f"slow ramp: valve at a clamp <= {100 * self.max_ramp_saturation:g} % of ticks"
+            )
         return "; ".join(parts)
 
 
@@ -638,7 +691,7 @@ class TrialObjective:
     data), so it runs the same in a loky or Dask worker as here."""
 
     cfg: Any  # rigd.config.Config
-    controller: str
+    controller: str  # one law, or several comma-separated (parse_laws)
     plant: str
     references: tuple[Any, ...]
     objective: ObjectiveSpec
@@ -647,29 +700,73 @@ class TrialObjective:
     # ``cfg`` already holds the plant file's sim section (rigd.trials.plant_config): a worker
     # on another machine need not have the file.
     plant_loaded: bool = False
+    combine: Combine = "worst"
 
-    def row(self, params: Mapping[str, Any], checks: bool | None = None) -> dict[str, Any]:
+    @property
+    def laws(self) -> tuple[str, ...]:
+        return tuple(self.controller.split(","))
+
+    def row(
+        self, params: Mapping[str, Any], checks: bool | None = None, law: str | None = None
+    ) -> dict[str, Any]:
+        """The measures of one law (default: the first) with ``params`` over the references,
+        with the pneumatic plant's known behaviours (``behaviour.*``) when a constraint needs
+        them."""
         from rigd.trials import Trial, evaluate
 
-        trial = Trial(self.controller, params, self.plant, self.references, rate_hz=self.rate_hz)
-        return evaluate(
+        name = self.laws[0] if law is None else law
+        trial = Trial(name, params, self.plant, self.references, rate_hz=self.rate_hz)
+        row = evaluate(
             self.cfg,
             trial,
             checks=self.constraints.checks if checks is None else checks,
             plant_loaded=self.plant_loaded,
         )
+        if self.constraints.needs_behaviours:
+            b = pneumatic_behaviours(self.cfg, name, params)
+            row.update({f"behaviour.{k}": v for k, v in b.items()})
+        return row
+
+    def measured(self, params: Mapping[str, Any], checks: bool | None = None) -> Measured:
+        """Every law measured: its row, objective and constraints, and the combination."""
+        rows = {law: self.row(params, checks, law) for law in self.laws}
+        n = len(self.references)
+        per = {
+            law: (r, self.objective.value(r, self.references), self.constraints.of(r, n))
+            for law, r in rows.items()
+        }
+        if len(per) == 1:
+            ((row, value, cons),) = per.values()
+            return Measured(value, cons, row, per)
+        values = [v for _, v, _ in per.values()]
+        value = max(values) if self.combine == "worst" else sum(values)
+        cons = {f"{law}.{k}": v for law, (_, _, c) in per.items() for k, v in c.items()}
+        row = {f"{law}:{k}": v for law, (r, _, _) in per.items() for k, v in r.items()}
+        row.update({f"{law}:objective": v for law, (_, v, _) in per.items()})
+        return Measured(value, cons, row, per)
 
     def __call__(self, params: dict[str, Any]) -> Outcome:
         from rigd.schema import ConfigError
 
         try:
-            row = self.row(params)
+            m = self.measured(params)
         except ConfigError as exc:  # values the config refuses together (fs_n < fc_n, ...)
             msg = "; ".join(str(i) for i in exc.issues)
             return Outcome(math.inf, {"config": 1.0}, {"error": msg})
-        value = self.objective.value(row, self.references)
-        keep = {k: v for k, v in row.items() if k not in params and _jsonable(v)}
-        return Outcome(value, self.constraints.of(row, len(self.references)), {"row": keep})
+        keep = {k: v for k, v in m.row.items() if k not in params and _jsonable(v)}
+        return Outcome(m.objective, m.constraints, {"row": keep})
+
+
+@dataclass(frozen=True)
+class Measured:
+    """A parameter set measured with every law of a tuning: the combined objective,
+    constraints (each law's prefixed ``<law>.`` when there are several) and row (prefixed
+    ``<law>:``), and per law its (row, objective, constraints)."""
+
+    objective: float
+    constraints: dict[str, float]
+    row: dict[str, Any]
+    per_law: dict[str, tuple[dict[str, Any], float, dict[str, float]]]
 
 
 def _jsonable(v: Any) -> bool:
@@ -720,18 +817,27 @@ class TuneSpec:
     batch: int
     seed: int
     rate_hz: float | None = None
+    # Several laws (``controller`` a comma list): how their objectives make the trial's.
+    combine: Combine = "worst"
+
+    @property
+    def laws(self) -> tuple[str, ...]:
+        """The laws each trial runs (``controller`` is one, or a comma list: parse_laws)."""
+        return tuple(self.controller.split(","))
 
     def identity(self) -> dict[str, Any]:
         """What the study file records (the budget may grow on resume; the rest may not)."""
-        c = self.constraints
-        return {
+        out = {
             "controller": self.controller,
             "plant": self.plant,
             "references": [r.spec for r in self.references],
             "objective": self.objective.text,
-            "constraints": [c.max_overshoot_pct, c.max_saturation, c.checks],
+            "constraints": self.constraints.identity(),
             "rate_hz": self.rate_hz,
         }
+        if len(self.laws) > 1:
+            out["combine"] = self.combine
+        return out
 
     def command(self, config: Sequence[Path | str] = ()) -> str:
         """The ``rigd tune`` command line that makes this tuning (without --out, --workers:
@@ -755,6 +861,12 @@ class TuneSpec:
             args += ["--max-saturation", f"{c.max_saturation:g}"]
         if not c.checks:
             args.append("--no-checks")
+        if c.max_hold_p2p_mm is not None:
+            args += ["--max-hold-p2p", f"{c.max_hold_p2p_mm:g}"]
+        if c.max_ramp_saturation is not None:
+            args += ["--max-ramp-saturation", f"{c.max_ramp_saturation:g}"]
+        if len(self.laws) > 1:
+            args += ["--combine", self.combine]
         args += ["--sampler", self.sampler, "--trials", str(self.trials)]
         args += ["--batch", str(self.batch), "--seed", str(self.seed)]
         if self.rate_hz is not None:
@@ -776,6 +888,7 @@ class TuneSpec:
             self.constraints,
             self.rate_hz,
             plant_loaded,
+            self.combine,
         )
 
 
@@ -788,6 +901,8 @@ class Evaluated:
     feasible: bool
     constraints: dict[str, float]
     row: dict[str, Any]
+    # With several laws: each one measured alone (its own objective, constraints, row).
+    laws: dict[str, Evaluated] = field(default_factory=dict)
 
 
 @dataclass
@@ -807,8 +922,10 @@ class TuneResult:
     interrupted: int = 0
     wall_s: float = 0.0
     executor: str = "serial (this process)"
-    # The pneumatic plant only: pneumatic_behaviours before and after ("before", "after").
+    # The pneumatic plant only: pneumatic_behaviours before and after ("before", "after"),
+    # of the first law; ``law_behaviours`` the same for every law.
     behaviours: dict[str, dict[str, Any]] = field(default_factory=dict)
+    law_behaviours: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
 
     def trials_frame(self) -> list[dict[str, Any]]:
         """One dict per finished trial: number, batch, parameters, objective, feasibility,
@@ -846,11 +963,19 @@ def evaluate_set(
     """``params`` on ``references``, with the stability checks whatever the constraints say.
     ``cfg``: the config with the plant file's sim section laid over it (plant_config)."""
     fn = spec.objective_fn(cfg, references, plant_loaded=True)
-    row = fn.row(params, checks=True)
-    constraints = spec.constraints.of(row, len(references))
-    value = spec.objective.value(row, references)
-    ok = math.isfinite(value) and all(v <= 0 for v in constraints.values())
-    return Evaluated(dict(params), value, ok, constraints, row)
+    m = fn.measured(params, checks=True)
+
+    def ok(value: float, constraints: Mapping[str, float]) -> bool:
+        return math.isfinite(value) and all(v <= 0 for v in constraints.values())
+
+    laws = (
+        {law: Evaluated(dict(params), v, ok(v, c), c, r) for law, (r, v, c) in m.per_law.items()}
+        if len(m.per_law) > 1
+        else {}
+    )
+    return Evaluated(
+        dict(params), m.objective, ok(m.objective, m.constraints), m.constraints, m.row, laws
+    )
 
 
 # -- the pneumatic plant's known behaviours (docs/tuning.md) -----------------------------------
@@ -916,6 +1041,12 @@ def run_tuning(
     if not isinstance(cfg, Config):
         cfg = load_config(cfg)
     check_space(cfg, spec.space, spec.plant)
+    parse_laws(spec.controller)
+    if spec.constraints.needs_behaviours and spec.plant != "pneumatic":
+        raise ParamError(
+            "--max-hold-p2p and --max-ramp-saturation measure the pneumatic plant's known "
+            f"behaviours: they need --plant pneumatic, got {spec.plant}"
+        )
     for ref in (*spec.references, *spec.holdout):
         lo, hi = ref.span_mm()
         if lo < 0.0 or hi > cfg.rig.stroke_mm:
@@ -952,11 +1083,13 @@ def run_tuning(
         if best is not None
         else {}
     )
-    behaviours: dict[str, dict[str, Any]] = {}
+    law_behaviours: dict[str, dict[str, dict[str, Any]]] = {}
     if spec.plant == "pneumatic":
-        behaviours["before"] = pneumatic_behaviours(cfg, spec.controller, baseline)
-        if best is not None:
-            behaviours["after"] = pneumatic_behaviours(cfg, spec.controller, best)
+        for law in spec.laws:
+            b = law_behaviours[law] = {"before": pneumatic_behaviours(cfg, law, baseline)}
+            if best is not None:
+                b["after"] = pneumatic_behaviours(cfg, law, best)
+    behaviours = law_behaviours.get(spec.laws[0], {})
     return TuneResult(
         spec,
         run.study,
@@ -970,6 +1103,7 @@ def run_tuning(
         wall_s=wall,
         executor=describe_executor(workers, scheduler),
         behaviours=behaviours,
+        law_behaviours=law_behaviours,
     )
 
 
@@ -984,6 +1118,9 @@ def tune(
     max_overshoot_pct: float | None = 5.0,
     max_saturation: float | None = None,
     checks: bool = True,
+    max_hold_p2p_mm: float | None = None,
+    max_ramp_saturation: float | None = None,
+    combine: Combine = "worst",
     sampler: SamplerName = "ga",
     trials: int = 200,
     batch: int = 16,
@@ -1011,19 +1148,24 @@ def tune(
     def refs(xs: Sequence[str | Any]) -> tuple[Any, ...]:
         return tuple(parse_reference(x) if isinstance(x, str) else x for x in xs)
 
+    if combine not in COMBINES:
+        raise ParamError(f"combine must be one of {', '.join(COMBINES)}, got {combine!r}")
     spec = TuneSpec(
-        controller,
+        parse_laws(controller),
         plant,
         parse_space(list(texts)),
         refs(references) if references is not None else default_tuning_references(),
         refs(holdout) if holdout is not None else default_holdout_references(),
         parse_objective(objective),
-        Constraints(max_overshoot_pct, max_saturation, checks),
+        Constraints(
+            max_overshoot_pct, max_saturation, checks, max_hold_p2p_mm, max_ramp_saturation
+        ),
         sampler,
         trials,
         batch,
         seed,
         rate_hz,
+        combine,
     )
     cfg = config if isinstance(config, Config) else load_config(config)
     return run_tuning(

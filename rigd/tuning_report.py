@@ -196,26 +196,47 @@ def report_markdown(result: TuneResult, command: str, commit: str) -> str:
     ]
     if result.best is None:
         out += ["**No trial met the constraints**: the config's values stand.", ""]
+    several = len(spec.laws) > 1
+    if several:
+        out += [
+            f"Every trial runs {', '.join(spec.laws)} (parameters they share); its objective is "
+            + ("the worst law's" if spec.combine == "worst" else "the sum of the laws' objectives")
+            + ", and every constraint holds for each law.",
+            "",
+        ]
     for which, title in SETS.items():
         if which not in result.before:
             continue
-        out += [
-            f"## {title[0].upper() + title[1:]} (config's values → tuned)",
-            "",
-            set_table(spec, which, result.before[which], result.after.get(which)),
-            "",
-        ]
-    if result.behaviours:
+        head = f"## {title[0].upper() + title[1:]} (config's values → tuned)"
+        before, after = result.before[which], result.after.get(which)
+        if not several:
+            out += [head, "", set_table(spec, which, before, after), ""]
+            continue
+        out += [head, ""]
+        for law in spec.laws:
+            a = after.laws[law] if after is not None else None
+            out += [f"### {law}", "", set_table(spec, which, before.laws[law], a), ""]
+        obj = f"{before.objective:.5g}" + ("" if after is None else f" → {after.objective:.5g}")
+        out += [f"Combined objective ({spec.combine} over the laws): {obj}.", ""]
+    if result.law_behaviours or result.behaviours:
+        by_law = result.law_behaviours or {spec.laws[0]: result.behaviours}
         out += [
             "## Known behaviours of the pneumatic plant (docs/tuning.md)",
             "",
-            behaviours_table(result.behaviours),
+            behaviours_table(by_law),
             "",
         ]
     out += ["## Stability checks (on the identified model)", ""]
-    out.append(f"- the config's values: {stability_text(result.before['tuning'])}")
-    if "tuning" in result.after:
-        out.append(f"- tuned: {stability_text(result.after['tuning'])}")
+    for law in spec.laws:
+        pre = f"{law}, " if several else ""
+
+        def ev(which: dict[str, Evaluated], law: str = law) -> Evaluated:
+            e = which["tuning"]
+            return e.laws[law] if several else e
+
+        out.append(f"- {pre}the config's values: {stability_text(ev(result.before))}")
+        if "tuning" in result.after:
+            out.append(f"- {pre}tuned: {stability_text(ev(result.after))}")
     out.append("")
     return "\n".join(out)
 
@@ -229,23 +250,25 @@ BEHAVIOURS = (
 )
 
 
-def behaviours_table(b: Mapping[str, Mapping[str, Any]]) -> str:
-    """The 0 -> 100 mm step held 60 s and the 0 -> 270 mm ramp at 20 mm/s, before -> after."""
+def behaviours_table(by_law: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> str:
+    """Per law, the 0 -> 100 mm step held 60 s and the 0 -> 270 mm ramp at 20 mm/s, before ->
+    after."""
     lines = [
-        "| " + " | ".join(c for c, _, _ in BEHAVIOURS) + " | fault |",
-        "|---" * (len(BEHAVIOURS) + 1) + "|",
+        "| law | " + " | ".join(c for c, _, _ in BEHAVIOURS) + " | fault |",
+        "|---" * (len(BEHAVIOURS) + 2) + "|",
     ]
+    for law, b in by_law.items():
 
-    def cell(which: str, key: str, d: int) -> str:
-        v = b[which][key]
-        return f"{100 * v if key == 'ramp_saturation' else v:.{d}g}"
+        def cell(which: str, key: str, d: int, b: Mapping[str, Mapping[str, Any]] = b) -> str:
+            v = b[which][key]
+            return f"{100 * v if key == 'ramp_saturation' else v:.{d}g}"
 
-    cells = []
-    for _, key, d in BEHAVIOURS:
-        c = cell("before", key, d)
-        cells.append(c if "after" not in b else f"{c} → {cell('after', key, d)}")
-    faults = [b[w].get("fault") or "none" for w in ("before", "after") if w in b]
-    lines.append("| " + " | ".join(cells) + " | " + " → ".join(faults) + " |")
+        cells = []
+        for _, key, d in BEHAVIOURS:
+            c = cell("before", key, d)
+            cells.append(c if "after" not in b else f"{c} → {cell('after', key, d)}")
+        faults = [b[w].get("fault") or "none" for w in ("before", "after") if w in b]
+        lines.append(f"| {law} | " + " | ".join(cells) + " | " + " → ".join(faults) + " |")
     return "\n".join(lines)
 
 
@@ -263,12 +286,15 @@ def _clean(v: Any) -> Any:
 
 
 def _evaluated(ev: Evaluated) -> dict[str, Any]:
-    return {
+    out: dict[str, Any] = {
         "objective": ev.objective,
         "feasible": ev.feasible,
         "constraints": ev.constraints,
         "measures": ev.row,
     }
+    if ev.laws:
+        out["laws"] = {law: _evaluated(e) for law, e in ev.laws.items()}
+    return out
 
 
 def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
@@ -280,6 +306,8 @@ def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
             "command": command,
             "commit": commit,
             "controller": spec.controller,
+            "laws": list(spec.laws),
+            "combine": spec.combine,
             "plant": spec.plant,
             "space": [p.spec() for p in spec.space],
             "references": [r.spec for r in spec.references],
@@ -289,6 +317,8 @@ def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
                 "max_overshoot_pct": c.max_overshoot_pct,
                 "max_saturation": c.max_saturation,
                 "checks": c.checks,
+                "max_hold_p2p_mm": c.max_hold_p2p_mm,
+                "max_ramp_saturation": c.max_ramp_saturation,
             },
             "sampler": spec.sampler,
             "seed": spec.seed,
@@ -301,6 +331,7 @@ def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
             "executor": result.executor,
             "fastpath": _fastpath(),
             "behaviours": result.behaviours,
+            "law_behaviours": result.law_behaviours,
             "baseline": result.baseline,
             "best": result.best,
             "before": {k: _evaluated(v) for k, v in result.before.items()},
@@ -331,21 +362,21 @@ def write_trials_csv(result: TuneResult, path: Path) -> None:
 # -- figures --------------------------------------------------------------------------------
 
 
-def _traces(spec: TuneSpec, cfg: Any, params: Mapping[str, Any], refs: Sequence[Any]) -> list[Any]:
+def _traces(
+    spec: TuneSpec, cfg: Any, params: Mapping[str, Any], refs: Sequence[Any], law: str
+) -> list[Any]:
     from rigd.trials import Trial, simulate_profile, trial_config
 
     out: list[Any] = []
     for ref in refs:
-        tcfg = trial_config(
-            cfg, Trial(spec.controller, params, spec.plant, (ref,), rate_hz=spec.rate_hz)
-        )
+        tcfg = trial_config(cfg, Trial(law, params, spec.plant, (ref,), rate_hz=spec.rate_hz))
         kind = "pneumatic" if spec.plant == "pneumatic" else "identified"
         try:
             out.append(
                 simulate_profile(
                     tcfg,
                     kind,  # type: ignore[arg-type]
-                    spec.controller,
+                    law,
                     tcfg.controllers_for(kind),
                     ref.start_mm,
                     ref.profile(),
@@ -357,16 +388,19 @@ def _traces(spec: TuneSpec, cfg: Any, params: Mapping[str, Any], refs: Sequence[
     return out
 
 
-def plot_responses(result: TuneResult, cfg: Any, path: Path, commit: str) -> Path:
+def plot_responses(
+    result: TuneResult, cfg: Any, path: Path, commit: str, law: str | None = None
+) -> Path:
     """One panel per reference (tuning, then held out): the setpoint, the config's values and
-    the tuned ones."""
+    the tuned ones, with ``law`` (default: the tuning's first)."""
     from rigd.report import _pyplot
 
     plt = _pyplot()
     spec = result.spec
+    law = law or spec.laws[0]
     refs = [("tuning", r) for r in spec.references] + [("held out", r) for r in spec.holdout]
-    before = _traces(spec, cfg, result.baseline, [r for _, r in refs])
-    after = _traces(spec, cfg, result.best, [r for _, r in refs]) if result.best else None
+    before = _traces(spec, cfg, result.baseline, [r for _, r in refs], law)
+    after = _traces(spec, cfg, result.best, [r for _, r in refs], law) if result.best else None
     cols = 2
     rows = math.ceil(len(refs) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(9, 1.2 + 2.2 * rows), squeeze=False)
@@ -393,7 +427,7 @@ def plot_responses(result: TuneResult, cfg: Any, path: Path, commit: str) -> Pat
     fig.text(
         0.01,
         0.005,
-        f"rigd tune · {spec.controller} on {spec.plant} · {spec.sampler}, seed {spec.seed}, "
+        f"rigd tune · {law} on {spec.plant} · {spec.sampler}, seed {spec.seed}, "
         f"{spec.trials} trials · rigd {commit}",
         fontsize="x-small",
         color="0.3",
@@ -490,6 +524,11 @@ def write_report(
     if plots:
         try:
             written["responses"] = plot_responses(result, cfg, out_dir / "responses.png", commit)
+            for law in result.spec.laws[1:]:  # the first law's is responses.png
+                name = "responses-" + law.replace("+", "-") + ".png"
+                written[f"responses:{law}"] = plot_responses(
+                    result, cfg, out_dir / name, commit, law
+                )
             written["convergence"] = plot_convergence(result, out_dir / "convergence.png", commit)
         except PlotUnavailableError:
             pass

@@ -40,10 +40,21 @@ def tune(
         str,
         typer.Option(
             "--controller",
-            help="The controller tuned.",
-            autocompletion=complete_from(*CONTROLLER_NAMES),
+            help="The law tuned, or several for parameters they share (pid,tnpid+fss or all): "
+            "each trial runs every one, the constraints hold for each, --combine makes the "
+            "objective.",
+            autocompletion=complete_from(*CONTROLLER_NAMES, "all"),
         ),
     ] = "tnpid+fss",
+    combine: Annotated[
+        str,
+        typer.Option(
+            "--combine",
+            help="With several laws: the trial's objective is the worst law's (worst) or the "
+            "sum over the laws (sum).",
+            autocompletion=complete_from("worst", "sum"),
+        ),
+    ] = "worst",
     plant: Annotated[
         str,
         typer.Option(
@@ -99,6 +110,22 @@ def tune(
             help="Constraint: the checks section's stability checks pass (rigd check stability).",
         ),
     ] = True,
+    max_hold_p2p: Annotated[
+        float | None,
+        typer.Option(
+            "--max-hold-p2p",
+            help="Constraint (pneumatic plant): the 0 -> 100 mm step held 60 s moves at most "
+            "this many mm peak-to-peak, for each law.",
+        ),
+    ] = None,
+    max_ramp_saturation: Annotated[
+        float | None,
+        typer.Option(
+            "--max-ramp-saturation",
+            help="Constraint (pneumatic plant): share of ticks (0-1) with the valve at a clamp "
+            "on the slow 0 -> 270 mm ramp at 20 mm/s at most this, for each law.",
+        ),
+    ] = None,
     sampler: Annotated[
         str,
         typer.Option(
@@ -175,13 +202,31 @@ def tune(
         TuneSpec,
         default_holdout_references,
         default_tuning_references,
+        parse_laws,
         parse_objective,
         parse_space,
         run_tuning,
     )
 
-    if controller not in CONTROLLER_NAMES:
-        fail(f"unknown controller {controller!r}; choose one of {', '.join(CONTROLLER_NAMES)}", 2)
+    try:
+        controller = parse_laws(controller)
+    except ParamError as exc:
+        fail(str(exc), 2)
+    if combine not in ("worst", "sum"):
+        fail(f"--combine must be worst or sum, got {combine!r}", EXIT_USAGE)
+    if max_ramp_saturation is not None and not 0.0 <= max_ramp_saturation <= 1.0:
+        fail(
+            f"--max-ramp-saturation must be a share in [0, 1], got {max_ramp_saturation:g}",
+            EXIT_USAGE,
+        )
+    if max_hold_p2p is not None and not max_hold_p2p > 0.0:
+        fail(f"--max-hold-p2p must be > 0 mm, got {max_hold_p2p:g}", EXIT_USAGE)
+    if (max_hold_p2p is not None or max_ramp_saturation is not None) and plant != "pneumatic":
+        fail(
+            "--max-hold-p2p and --max-ramp-saturation measure the pneumatic plant's known "
+            f"behaviours: they need --plant pneumatic, got {plant}",
+            EXIT_USAGE,
+        )
     if sampler not in SAMPLER_NAMES:
         fail(f"--sampler must be one of {', '.join(SAMPLER_NAMES)}, got {sampler!r}", EXIT_USAGE)
     if plant not in ("identified", "pneumatic") and not Path(plant).is_file():
@@ -213,12 +258,19 @@ def tune(
         refs if refs is not None else default_tuning_references(),
         held if held is not None else default_holdout_references(),
         goal,
-        Constraints(None if no_overshoot_limit else max_overshoot, max_saturation, checks),
+        Constraints(
+            None if no_overshoot_limit else max_overshoot,
+            max_saturation,
+            checks,
+            max_hold_p2p,
+            max_ramp_saturation,
+        ),
         sampler,  # type: ignore[arg-type]
         trials,
         batch,
         seed,
         rate,
+        combine,  # type: ignore[arg-type]
     )
     if out is not None:
         writable_dir_or_exit(out, "--out")

@@ -21,7 +21,7 @@ from rigd.daemon_config import DaemonConfig
 from rigd.identify.params import IdentifyConfig
 from rigd.rt import RealtimeParams
 from rigd.schema import Builder, ConfigDefault, ConfigError, ConfigIssue, describe, show_value
-from rigd.sections import ChecksConfig, PlantKind, RecorderConfig, SimConfig
+from rigd.sections import ChecksConfig, CompensatorConfig, PlantKind, RecorderConfig, SimConfig
 
 __all__ = [
     "RIG_HARDWARE_KEYS",
@@ -88,6 +88,7 @@ class Config:
     daq: DaqParams = field(default_factory=DaqParams)
     recorder: RecorderConfig = field(default_factory=RecorderConfig)
     checks: ChecksConfig = field(default_factory=ChecksConfig)
+    compensator: CompensatorConfig = field(default_factory=CompensatorConfig)
     sources: Mapping[str, Path] = field(default_factory=dict, compare=False)
     digest: str = field(default="", compare=False)
     # The keys no file gave, each with the default that applies (``rigd check config
@@ -99,6 +100,14 @@ class Config:
         ``controllers`` section with the subsections of ``controllers.by_plant.<plant>`` (if any)
         put in place of the defaults."""
         return self.controllers.for_plant(plant)
+
+    def compensator_friction(self, plant: str) -> FrictionParams:
+        """The friction parameters the +Fss compensator uses on ``plant`` ("identified",
+        "pneumatic" or "rig"): the ``friction`` section (which the simulated plant runs on)
+        with the keys of the ``compensator`` section laid over it. Every caller of
+        ``make_controller`` passes these, so the compensator can be tuned without changing
+        the plant."""
+        return self.compensator.friction_for(plant, self.friction)
 
     def with_sim_plant(self, plant: PlantKind) -> Config:
         return dataclasses.replace(self, sim=dataclasses.replace(self.sim, plant=plant))
@@ -437,7 +446,8 @@ def _validate(
                 builder.defaulted(name, value, section_types[name], f.metadata)
                 defaults.extend(builder.defaults)
             continue
-        builder = Builder(str(sources[name]))
+        # A section only an override gives (no file holds it) is named by where it would go.
+        builder = Builder(str(sources.get(name, _section_file(root, name))))
         obj = builder.build(section_types[name], sections[name], name)
         issues.extend(
             dataclasses.replace(i, file=by) if (by := _given_by(i.key, given)) else i
@@ -454,11 +464,45 @@ def _validate(
         ConfigIssue(_given_by(f"daq.{k}", given) or daq_file, f"daq.{k}", e, f)
         for k, e, f in cfg.daq.check_rig(cfg.rig)
     ]
+    issues += _compensator_issues(cfg, root, given)
     if for_rig:
         issues.extend(missing_hardware_keys(cfg))
     if issues:
         raise ConfigError(issues)
     return cfg
+
+
+def _compensator_issues(cfg: Config, root: Path, given: Mapping[str, str]) -> list[ConfigIssue]:
+    """The compensator's friction, laid over the friction section, must be a valid friction
+    model too (fs_n >= fc_n) on every plant; the issue names a compensator key that was given
+    (the one at fault if it was given) and where the other value came from."""
+    file = str(cfg.sources.get("compensator", _section_file(root, "compensator")))
+    out: list[ConfigIssue] = []
+    for plant in ("identified", "pneumatic", "rig"):
+        fr = cfg.compensator_friction(plant)
+        if fr is cfg.friction:
+            continue
+        over = cfg.compensator.by_plant.get(plant)
+        origin = {k: f"compensator.friction.{k}" for k in cfg.compensator.friction.given()}
+        if over is not None:
+            origin.update(
+                {k: f"compensator.by_plant.{plant}.friction.{k}" for k in over.friction.given()}
+            )
+        for k, expected, found in fr.validate():
+            key = origin.get(k) or next(iter(origin.values()))
+            others = ", ".join(
+                f"{n} {getattr(fr, n)!r} from {origin.get(n, f'friction.{n}')}"
+                for n in ("fc_n", "fs_n")
+            )
+            issue = ConfigIssue(
+                _given_by(key, given) or file,
+                key,
+                f"{k} {expected} in the compensator's friction ({others})",
+                found if key.endswith(f".{k}") else f"{k} = {found}",
+            )
+            if issue not in out:
+                out.append(issue)
+    return out
 
 
 def config_tree(value: Any) -> Any:

@@ -174,6 +174,7 @@ def core_spec(cfg: Config, opts: RunOptions, plant_kind: str) -> CoreSpec:
         rig=cfg.rig,
         gains=gains,
         friction=cfg.friction,
+        compensator_friction=cfg.compensator_friction(plant_kind),
         controller=opts.controller or gains.default,
         # The simulator's own rules (off unless asked for): a late tick only slows its plant.
         policy=cfg.sim.overrun if opts.sim else cfg.daemon.overrun,
@@ -264,7 +265,9 @@ class Daemon:
         self.link: CoreLink | None = None
         self.port: SupervisorPort | None = None
         gains = cfg.controllers_for(self.plant_kind)
-        self._controllers = build_controllers(gains, cfg.friction, cfg.rig.position.mm_per_v)
+        self._controllers = build_controllers(
+            gains, cfg.compensator_friction(self.plant_kind), cfg.rig.position.mm_per_v
+        )
         self.recorder: Recorder | None = None
         self.recording = recording_place(cfg, opts.state_dir)
         self.socket_path = opts.socket_path or cfg.daemon.socket_path
@@ -328,13 +331,14 @@ class Daemon:
                 }
             gains = new.controllers_for(self.plant_kind)
             try:
-                controllers = build_controllers(gains, new.friction, self.cfg.rig.position.mm_per_v)
+                comp = new.compensator_friction(self.plant_kind)
+                controllers = build_controllers(gains, comp, self.cfg.rig.position.mm_per_v)
             except (ValueError, TypeError) as exc:
                 return refused(f"cannot build the controllers, nothing changed: {exc}")
             assert self.port is not None
             reply = self.port.ask(
                 "install",
-                {"blob": install_blob(gains, new.friction)},
+                {"blob": install_blob(gains, comp)},
                 self.cfg.daemon.reply_timeout_s,
             )
             if reply is None:
@@ -345,11 +349,15 @@ class Daemon:
             restart = [
                 f.name
                 for f in dataclasses.fields(new)
-                if f.name not in ("controllers", "friction", "sources", "digest")
+                if f.name not in ("controllers", "friction", "compensator", "sources", "digest")
                 and getattr(new, f.name) != getattr(self.cfg, f.name)
             ]
             self.cfg = dataclasses.replace(
-                self.cfg, controllers=new.controllers, friction=new.friction, digest=new.digest
+                self.cfg,
+                controllers=new.controllers,
+                friction=new.friction,
+                compensator=new.compensator,
+                digest=new.digest,
             )
             return {"ok": True, "digest": new.digest, "restart_needed": restart}
 

@@ -1,5 +1,5 @@
-"""Parameters of the config sections that have no module of their own: ``sim``, ``recorder``
-and ``checks``.
+"""Parameters of the config sections that have no module of their own: ``sim``, ``recorder``,
+``checks`` and ``compensator``.
 
 They live here, not beside the code that uses them (``hal.sim``, ``rigd.recorder``,
 ``rigd.stability``), so that loading or unpickling a config imports none of that code: the
@@ -9,22 +9,32 @@ of scipy and of the recorder's threads.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 from hal.params import num
+from hal.physics import FrictionParams
 from hal.sim.backend import SensorParams
 from hal.sim.identified import IdentifiedPlantParams
 from hal.sim.pneumatic import PneumaticPlantParams
 from rigd.daemon_config import OverrunPolicy
+from rigd.schema import FrozenMap
 
 # A simulator's late tick slows the simulation (its plant advances one period per tick, not with
 # the wall clock), it does not blind the controller: no overrun rule applies unless asked for.
 SIM_OVERRUN_OFF = OverrunPolicy(max_consecutive=None, budget_count=None, max_stall_s=None)
 
-__all__ = ["ChecksConfig", "PlantKind", "RecorderConfig", "SimConfig"]
+__all__ = [
+    "ChecksConfig",
+    "CompensatorConfig",
+    "CompensatorFriction",
+    "PlantKind",
+    "RecorderConfig",
+    "SimConfig",
+]
 
 PlantKind = Literal["identified", "pneumatic"]
 
@@ -101,3 +111,66 @@ class ChecksConfig:
     def validate(self) -> Iterator[tuple[str, str, str]]:
         if self.allow_rhp_poles and not self.rhp_reason.strip():
             yield "rhp_reason", "a reason when allow_rhp_poles is true", "empty"
+
+
+@dataclass(frozen=True)
+class CompensatorFriction:
+    """The friction model the +Fss compensator cancels, where it differs from the ``friction``
+    section (which the simulated plants run on too). Each key given replaces that section's
+    value for the compensator only; null (the default): the section's value."""
+
+    fc_n: float | None = num(None, unit="N", ge=0.0, doc="Coulomb friction; null: friction.fc_n")
+    fs_n: float | None = num(
+        None, unit="N", ge=0.0, doc="static (breakaway) friction; null: friction.fs_n"
+    )
+    vs_mm_s: float | None = num(
+        None, unit="mm/s", gt=0.0, doc="Stribeck velocity; null: friction.vs_mm_s"
+    )
+    fv_n_s_per_mm: float | None = num(
+        None, unit="N·s/mm", ge=0.0, doc="viscous coefficient; null: friction.fv_n_s_per_mm"
+    )
+    kf_v_per_n: float | None = num(
+        None, unit="V/N", lt=0.0, doc="force-to-valve-voltage gain; null: friction.kf_v_per_n"
+    )
+
+    def given(self) -> dict[str, float]:
+        """The keys given (not null)."""
+        return {
+            f.name: getattr(self, f.name)
+            for f in dataclasses.fields(self)
+            if getattr(self, f.name) is not None
+        }
+
+
+@dataclass(frozen=True)
+class CompensatorOverride:
+    """``compensator.by_plant.<plant>``: its keys given replace those of ``compensator``."""
+
+    friction: CompensatorFriction = field(default_factory=CompensatorFriction)
+
+
+@dataclass(frozen=True)
+class CompensatorConfig:
+    """The ``compensator`` section: the +Fss compensator's own friction parameters, in general
+    and per plant (``identified``, ``pneumatic``, ``rig``), laid key by key over the
+    ``friction`` section. Empty (the default): the compensator cancels the friction section's
+    model, the study's law."""
+
+    friction: CompensatorFriction = field(default_factory=CompensatorFriction)
+    by_plant: FrozenMap[str, CompensatorOverride] = field(default_factory=FrozenMap)
+
+    def validate(self) -> Iterator[tuple[str, str, str]]:
+        from rigd.controllers.params import PLANT_TARGETS
+
+        for plant in self.by_plant:
+            if plant not in PLANT_TARGETS:
+                yield f"by_plant.{plant}", f"one of {', '.join(PLANT_TARGETS)}", repr(plant)
+
+    def friction_for(self, plant: str, friction: FrictionParams) -> FrictionParams:
+        """``friction`` with this section's keys for ``plant`` laid over it (the same object
+        when none is given, so the default is the friction section itself)."""
+        given = self.friction.given()
+        over = self.by_plant.get(plant)
+        if over is not None:
+            given.update(over.friction.given())
+        return dataclasses.replace(friction, **given) if given else friction

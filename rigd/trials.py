@@ -209,12 +209,18 @@ class Trial:
 def plant_key(cfg: Config, plant: str, key: str) -> str:
     """Where ``key`` takes effect on ``plant``: a ``controllers.<subsection>.<k>`` key whose
     subsection ``controllers.by_plant.<plant>`` replaces goes there (the shipped pneumatic PID
-    gains are such a subsection); any other key is itself."""
+    gains are such a subsection), and so does a ``compensator.friction.<k>`` that
+    ``compensator.by_plant.<plant>.friction`` gives; any other key is itself."""
     parts = key.split(".")
     if len(parts) >= 3 and parts[0] == "controllers" and parts[1] != "by_plant":
         over = cfg.controllers.by_plant.get(plant)
         if over is not None and getattr(over, parts[1], None) is not None:
             return ".".join(["controllers", "by_plant", plant, *parts[1:]])
+    if len(parts) == 3 and parts[:2] == ["compensator", "friction"]:
+        # compensator.by_plant.<plant>.friction's keys are laid over compensator.friction's
+        comp = cfg.compensator.by_plant.get(plant)
+        if comp is not None and getattr(comp.friction, parts[2], None) is not None:
+            return f"compensator.by_plant.{plant}.friction.{parts[2]}"
     return key
 
 
@@ -277,7 +283,7 @@ def simulate_profile(
 
     backend = make_sim_backend(cfg, kind)
     backend.plant.reset(start_mm)
-    ctrl = make_controller(name, gains, cfg.friction, cfg.rig.position.mm_per_v)
+    ctrl = make_controller(name, gains, cfg.compensator_friction(kind), cfg.rig.position.mm_per_v)
     try:
         return run_offline(backend, ctrl, profile, duration_s, cfg.rig)
     finally:

@@ -51,8 +51,11 @@ Combine = Literal["worst", "sum"]
 COMBINES: tuple[Combine, ...] = ("worst", "sum")
 SAMPLERS: tuple[SamplerName, ...] = ("ga", "cmaes", "tpe", "random")
 
-# Subsections of ``controllers`` a tuning may change (the gains and options of the laws).
+# Subsections of ``controllers`` a tuning may change (the gains and options of the laws), and
+# the compensator's own friction parameters (``compensator.friction``: the compensator only,
+# not the plant, which runs on the ``friction`` section).
 TUNABLE = ("pid", "tnpid", "options", "fss")
+COMPENSATOR_FRICTION = "compensator.friction"
 
 
 class ParamError(ValueError):
@@ -78,7 +81,10 @@ class Param:
 
     @property
     def section(self) -> str:
-        """The subsection of ``controllers`` it lives in (``pid``, ``tnpid``, ...)."""
+        """The subsection of ``controllers`` it lives in (``pid``, ``tnpid``, ...), or
+        ``compensator.friction``."""
+        if self.key.startswith(COMPENSATOR_FRICTION + "."):
+            return COMPENSATOR_FRICTION
         return self.key.split(".")[1]
 
     @property
@@ -167,14 +173,19 @@ def parse_param(text: str) -> Param:
 
 def _field_of(key: str, text: str) -> dataclasses.Field[Any]:
     from rigd.controllers.params import ControllersConfig
+    from rigd.sections import CompensatorFriction
 
     parts = key.split(".")
-    if len(parts) != 3 or parts[0] != "controllers" or parts[1] not in TUNABLE:
+    compensator = len(parts) == 3 and ".".join(parts[:2]) == COMPENSATOR_FRICTION
+    if not compensator and (
+        len(parts) != 3 or parts[0] != "controllers" or parts[1] not in TUNABLE
+    ):
         raise ParamError(
-            f"--param {text}: KEY must be controllers.<{'|'.join(TUNABLE)}>.<name>, got {key!r} "
-            "(the friction section is the simulated plant's too, so it is not tuned here)"
+            f"--param {text}: KEY must be controllers.<{'|'.join(TUNABLE)}>.<name> or "
+            f"{COMPENSATOR_FRICTION}.<name>, got {key!r} (the friction section is the "
+            f"simulated plant's too: tune the compensator's with {COMPENSATOR_FRICTION})"
         )
-    sub_cls = get_type_hints(ControllersConfig)[parts[1]]
+    sub_cls = CompensatorFriction if compensator else get_type_hints(ControllersConfig)[parts[1]]
     fields = {f.name: f for f in dataclasses.fields(sub_cls)}
     if parts[2] not in fields:
         import difflib
@@ -182,7 +193,7 @@ def _field_of(key: str, text: str) -> dataclasses.Field[Any]:
         close = difflib.get_close_matches(parts[2], list(fields), n=1, cutoff=0.6)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         raise ParamError(
-            f"--param {text}: controllers.{parts[1]} has no key {parts[2]!r}{hint}; its keys: "
+            f"--param {text}: {'.'.join(parts[:2])} has no key {parts[2]!r}{hint}; its keys: "
             + ", ".join(fields)
         )
     return fields[parts[2]]
@@ -798,7 +809,13 @@ def current_values(cfg: Any, space: Sequence[Param], plant: str) -> dict[str, An
     """The config's values of the tuned keys on ``plant`` (the baseline a tuning starts from)."""
     kind = "pneumatic" if plant == "pneumatic" else "identified"
     ctrl = cfg.controllers_for(kind)
-    return {p.key: getattr(getattr(ctrl, p.section), p.name) for p in space}
+    comp = cfg.compensator_friction(kind)
+    return {
+        p.key: getattr(comp, p.name)
+        if p.section == COMPENSATOR_FRICTION
+        else getattr(getattr(ctrl, p.section), p.name)
+        for p in space
+    }
 
 
 @dataclass(frozen=True)

@@ -44,17 +44,28 @@ def plant_kind(plant: str) -> str:
 def overlay_tree(cfg: Any, spec: TuneSpec, params: Mapping[str, Any]) -> dict[str, Any]:
     """``controllers.by_plant.<plant>`` with each tuned subsection whole (a ``by_plant``
     subsection replaces the default one whole, so its untuned keys are written too, at the
-    values the tuning ran with)."""
+    values the tuning ran with); tuned compensator friction keys as
+    ``compensator.by_plant.<plant>.friction`` (laid over key by key: those keys only)."""
     from rigd.config import config_tree
+    from rigd.tuning import COMPENSATOR_FRICTION
 
     kind = plant_kind(spec.plant)
     ctrl = cfg.controllers_for(kind)
     subs: dict[str, dict[str, Any]] = {}
+    comp: dict[str, Any] = {}  # laid over key by key: only the tuned keys
     for p in spec.space:
+        if p.section == COMPENSATOR_FRICTION:
+            comp[p.name] = params[p.key]
+            continue
         if p.section not in subs:
             subs[p.section] = config_tree(getattr(ctrl, p.section))
         subs[p.section][p.name] = params[p.key]
-    return {"controllers": {"by_plant": {kind: subs}}}
+    tree: dict[str, Any] = {}
+    if subs:
+        tree["controllers"] = {"by_plant": {kind: subs}}
+    if comp:
+        tree["compensator"] = {"by_plant": {kind: {"friction": comp}}}
+    return tree
 
 
 def _fmt_params(params: Mapping[str, Any]) -> str:

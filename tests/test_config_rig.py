@@ -103,7 +103,7 @@ def test_the_shipped_config_passes_for_the_rig(cfg: Config) -> None:
     assert missing_hardware_keys(cfg) == []
     code, out = check(str(CONFIG_DIR), "--for", "rig")
     assert code == 0, out
-    assert out.strip().endswith("ok for the real rig (10 sections from 10 file(s))")
+    assert out.strip().endswith("ok for the real rig (11 sections from 11 file(s))")
     assert load_config(CONFIG_DIR, for_rig=True) == cfg
 
 

@@ -339,7 +339,9 @@ def _plant_closed_loop(
     gains = cfg.controllers_for(kind)
 
     def make_law() -> PositionController:
-        return make_controller(ex.controller, gains, cfg.friction, rig.position.mm_per_v)
+        return make_controller(
+            ex.controller, gains, cfg.compensator_friction(kind), rig.position.mm_per_v
+        )
 
     backend = _backend(cfg, sim)
     what = (

@@ -581,7 +581,9 @@ def step_check(
     def run(c: Config, kind: PlantKind, name: str, target: float) -> StepMeasures:
         backend = make_sim_backend(c, kind)
         backend.plant.reset(ex.check_from_mm)
-        law = make_controller(name, gains, cfg.friction, cfg.rig.position.mm_per_v)
+        law = make_controller(
+            name, gains, cfg.compensator_friction(plant_kind), cfg.rig.position.mm_per_v
+        )
         with backend:
             trace = run_closed_loop(
                 backend, law, Step(ex.check_from_mm, target), ex.check_duration_s, cfg.rig

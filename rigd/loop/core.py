@@ -221,7 +221,8 @@ def main(argv: list[str]) -> int:
         send_message(life_fd, ("error", " ".join(str(exc).split()) or repr(exc)))
         return 2
     try:
-        controllers = build_controllers(spec.gains, spec.friction, spec.rig.position.mm_per_v)
+        comp = spec.compensator_friction
+        controllers = build_controllers(spec.gains, comp, spec.rig.position.mm_per_v)
         ring = RowRing(spec.row_capacity, ch.rows, ch.header, H_ROW_HEAD, H_ROW_TAIL, H_ROW_DROPPED)
         rows = RowProducer(ring)
         loop = ControlLoop(

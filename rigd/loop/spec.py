@@ -44,7 +44,8 @@ class HwSpec:
 class CoreSpec:
     rig: RigParams
     gains: ControllersConfig  # for the plant in use (by_plant already applied)
-    friction: FrictionParams
+    friction: FrictionParams  # the simulated plant's
+    compensator_friction: FrictionParams  # the +Fss compensator's (Config.compensator_friction)
     controller: str
     policy: OverrunPolicy
     move: MoveDefaults

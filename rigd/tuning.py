@@ -11,7 +11,8 @@ Three layers, each usable alone:
   again from its SQLite file continues exactly as one uninterrupted run would, on any number of
   workers;
 - the rigd objective (:func:`tune`): the measures of docs/model.md §5 over a set of reference
-  steps on the ``identified`` or ``pneumatic`` plant or a plant file, with constraints.
+  steps on the ``identified`` or ``pneumatic`` plant or a plant file, with constraints, for one
+  law or for several that share the tuned parameters (:class:`TrialObjective`).
 
 Samplers (all optuna's): ``ga`` (:class:`optuna.samplers.NSGAIISampler`, a generational genetic
 algorithm: tournament selection, uniform crossover, mutation, elitist survival; constraints by
@@ -1156,7 +1157,11 @@ def tune(
     "log:5:100"}``; ``references`` / ``holdout``: ``"step:0:100:10"`` strings or
     :class:`rigd.trials.Reference` (None: the defaults; ``holdout=()``: none); ``config``: a
     loaded Config or what :func:`rigd.config.load_config` takes. ``.to_dataframe()`` of the
-    result has one row per trial; ``rigd.tuning_report.write_report`` writes the report."""
+    result has one row per trial; ``rigd.tuning_report.write_report`` writes the report.
+    ``controller``: one law, a comma list or ``"all"`` for parameters the laws share (each trial
+    runs each; ``combine``: the worst law's objective or the sum; every constraint per law);
+    ``max_hold_p2p_mm`` / ``max_ramp_saturation``: the pneumatic plant's known behaviours as
+    constraints (:func:`pneumatic_behaviours`)."""
     from rigd.config import Config, load_config
     from rigd.trials import parse_reference
 

@@ -31,9 +31,12 @@ controllers:
   # here (pid, tnpid, options, fss) replacing the default one whole. Keys: identified | pneumatic
   # | rig. The study's gains are for its identified model; on the pneumatic physics sim they hunt
   # in a ±0.5 mm stick-slip limit cycle, so that plant gets its own PID gains (tuned by a grid
-  # over kp, ki, kd and the derivative filter on three steps; see docs/tuning.md). `rigd tune`
-  # found gains with a better held-out IAE but a worse hold and, with the T-NPID laws, a failed
-  # Popov check, so these stay (docs/tuning.md, "What rigd tune found for these gains").
+  # over kp, ki, kd and the derivative filter on three steps; see docs/tuning.md). `rigd tune
+  # --controller pid` found gains with a better held-out IAE but a worse hold and, with the T-NPID
+  # laws, a failed Popov check. `rigd tune --controller all` with the hold and the slow ramp as
+  # constraints found kp 50.02, ki 0.372, kd 4.91, better on the held-out references for each law
+  # (docs/tuning.md, "Tuned for all four laws", the command and its overlay); not adopted yet
+  # because rigd identify plant's acceptance was measured with these gains and must be re-derived.
   # The T-NPID shape constants, options and compensator stay the study's.
   by_plant:
     pneumatic:

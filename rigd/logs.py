@@ -17,7 +17,6 @@ never does (docs/daemon.md).
 from __future__ import annotations
 
 import json
-import os
 import re
 import socket
 import struct
@@ -28,10 +27,10 @@ from typing import Any, TextIO
 
 import structlog
 
+from rigd.journal_stream import PRIORITY, is_journal_stream
+
 JOURNAL_SOCKET = Path("/run/systemd/journal/socket")
 LEVELS = ("debug", "info", "warning", "error", "critical")
-# syslog(3): err 3, warning 4, notice 5, info 6, debug 7.
-PRIORITY = {"debug": 7, "info": 6, "warning": 4, "error": 3, "critical": 2}
 _FIELD = re.compile(r"[^A-Z0-9_]")
 
 
@@ -44,17 +43,6 @@ class _Stderr:
 
     def flush(self) -> None:
         sys.stderr.flush()
-
-
-def is_journal_stream(stream: TextIO, env: Mapping[str, str] | None = None) -> bool:
-    """Whether ``stream`` is the journald stream systemd connected (``$JOURNAL_STREAM`` is its
-    ``device:inode``)."""
-    want = (env if env is not None else os.environ).get("JOURNAL_STREAM", "")
-    try:
-        st = os.fstat(stream.fileno())
-    except (OSError, ValueError, AttributeError):
-        return False
-    return want == f"{st.st_dev}:{st.st_ino}"
 
 
 def journal_fields(event: Mapping[str, Any], line: str) -> bytes:

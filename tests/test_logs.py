@@ -6,6 +6,7 @@ import json
 import os
 import socket
 import struct
+import sys
 from pathlib import Path
 
 import pytest
@@ -107,3 +108,41 @@ def test_native_journal_fields_so_journalctl_event_fault_works(tmp_path: Path) -
 def test_run_refuses_an_unknown_log_level() -> None:
     res = CliRunner().invoke(app, ["run", "--sim", "--log-level", "loud"])
     assert res.exit_code == 2 and "unknown --log-level 'loud'" in res.output
+
+
+def test_priority_lines_prefix_each_line_only_on_the_journal_stream(tmp_path: Path) -> None:
+    from rigd.journal_stream import priority_lines
+
+    with (tmp_path / "err").open("w") as stream:
+        st = os.fstat(stream.fileno())
+        journal = {"JOURNAL_STREAM": f"{st.st_dev}:{st.st_ino}"}
+        text = "Traceback (most recent call last):\n  File x\nValueError: boom"
+        assert priority_lines(text, "error", stream, journal) == (
+            "<3>Traceback (most recent call last):\n<3>  File x\n<3>ValueError: boom\n"
+        )
+        assert priority_lines(text, "warning", stream, journal).startswith("<4>Traceback")
+        assert priority_lines(text, "error", stream, {}) == text + "\n"  # a file, a terminal
+        assert priority_lines(text, "error", stream, {"JOURNAL_STREAM": "1:2"}) == text + "\n"
+
+
+def test_the_cores_traceback_reaches_the_journal_as_errors(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # What the core writes to stderr when the loop raises past the tick's guard.
+    from rigd.loop import core
+
+    with (tmp_path / "err").open("w+") as stream:
+        st = os.fstat(stream.fileno())
+        monkeypatch.setenv("JOURNAL_STREAM", f"{st.st_dev}:{st.st_ino}")
+        monkeypatch.setattr(sys, "stderr", stream)
+        try:
+            raise RuntimeError("the tick raised")
+        except RuntimeError:
+            import traceback
+
+            core._say(traceback.format_exc())
+        stream.seek(0)
+        lines = stream.read().splitlines()
+    assert lines[0] == "<3>Traceback (most recent call last):"
+    assert lines[-1] == "<3>RuntimeError: the tick raised"
+    assert all(line.startswith("<3>") for line in lines)

@@ -250,22 +250,31 @@ def main(argv: list[str]) -> int:
         send_message(life_fd, ("started", report))
         loop.run()  # the valve is at null when this returns or raises
         if orphaned or os.getppid() != spec.parent_pid:  # nobody is left to log it: say it here
-            sys.stderr.write(
+            _say(
                 f"rigd core {os.getpid()}: the supervisor (pid {spec.parent_pid}) is gone; "
-                f"valve at null ({backend.null_v:g} V), core exiting\n"
+                f"valve at null ({backend.null_v:g} V), core exiting"
             )
     except BaseException:
         # loop.run latched why (status block, fault text) and put the valve at null. The
         # supervisor logs the exit; the traceback goes to stderr (the journal), off the tick.
         import traceback
 
-        traceback.print_exc()
+        _say(traceback.format_exc())
         if loop is None:
             backend.safe()
         backend.close()
         return 1
     backend.close()
     return 0
+
+
+def _say(text: str) -> None:
+    """Error lines on stderr, each with its syslog priority when stderr is the journal's stream
+    (so ``journalctl -p err`` shows them under the supervisor's own ``core_died``)."""
+    from rigd.journal_stream import priority_lines
+
+    sys.stderr.write(priority_lines(text, "error", sys.stderr))
+    sys.stderr.flush()
 
 
 if __name__ == "__main__":

@@ -181,6 +181,7 @@ def test_the_verbs_take_repeated_config_and_a_lone_overlay(
         result = runner.invoke(app, [*args, *config])
         assert result.exit_code == 0, result.output
         assert "PID gains: kp 12.5, ki 0.1925, kd 0.35 (from controllers)" in result.output
+        assert f" + {tuned})" in result.output.splitlines()[0]  # the overlay is named
     bad = tmp_path / "bad.yaml"
     bad.write_text("friction:\n  fs_n: -1\n")
     result = runner.invoke(

@@ -6,7 +6,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -23,6 +23,9 @@ from rigd.cli.app import (
 )
 from rigd.controllers import CONTROLLER_NAMES
 
+if TYPE_CHECKING:
+    from rigd.config import Config
+
 
 def parse_controllers(value: str) -> list[str]:
     """``all`` or a comma-separated list of controller names."""
@@ -37,6 +40,15 @@ def parse_controllers(value: str) -> list[str]:
             EXIT_USAGE,
         )
     return names
+
+
+def _config_label(cfg: Config, given: list[Path] | None) -> str:
+    """The base config's folders, then every file laid over it (``--config`` repeated or a lone
+    overlay), in the order given: ``config + tuned.yaml``."""
+    files = {Path(p) for p in cfg.sources.values()}
+    base = sorted({str(p.parent) for p in files})
+    overlays = [str(p) for p in (given or []) if p.is_file() and p not in files]
+    return " + ".join([", ".join(base), *overlays])
 
 
 @app.command()
@@ -175,7 +187,7 @@ def simulate(
     rate_hz = cfg.rig.loop_rate_hz
     typer.echo(
         f"Step {from_mm:g} -> {target:g} mm, {duration:g} s at {rate_hz:g} Hz on the {kind} plant "
-        f"(config: {', '.join(sorted({str(p.parent) for p in cfg.sources.values()}))})"
+        f"(config: {_config_label(cfg, config)})"
     )
     where = f"controllers.by_plant.{kind}" if kind in cfg.controllers.by_plant else "controllers"
     pid = gains.pid

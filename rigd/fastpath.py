@@ -15,7 +15,6 @@ The daemon never runs this: its tick is :class:`rigd.loop.tick.ControlLoop`, in 
 
 from __future__ import annotations
 
-import copy
 import math
 import random
 from typing import TYPE_CHECKING, Any
@@ -24,7 +23,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from hal.base import Backend
-    from hal.rig import FollowingErrorLimits, RigParams
+    from hal.rig import RigParams
     from rigd.controllers import PositionController
     from rigd.profiles import Profile
     from rigd.runner import Trace
@@ -72,8 +71,8 @@ def available() -> bool:
 (
     L_OFFSET, L_MM_PER_V, L_NULL, L_POL, L_VMIN, L_VMAX, L_MARGIN, L_STROKE, L_HAS_P, L_PLO, L_PHI,
     L_DT, L_ENCODER, L_CPM, L_ADC_LO, L_ADC_HI, L_LSB, L_PR_OFF, L_PR_KPA_PER_V, L_CTRL,
-    L_NOISE_POS, L_NOISE_PR, L_N,
-) = range(23)  # fmt: skip
+    L_NOISE_POS, L_NOISE_PR, L_FE_ON, L_FE_STATIC, L_FE_TICKS, L_N,
+) = range(26)  # fmt: skip
 # Plants: 0 identified, 1 pneumatic. Identified parameters: ad (9), bd (3), c (3), then these.
 I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_N = range(15, 27)
 # Identified state: x0, x1, x2, y_v, offset_v, u_plant_v, position_mm, velocity_mm_s.
@@ -89,6 +88,7 @@ I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_
 _F_LIMIT, _F_POS_NAN, _F_POS_RANGE, _F_PRESSURE_NAN, _F_PRESSURE_RANGE, _F_NOT_FINITE = (
     1, 2, 3, 4, 5, 9
 )  # fmt: skip
+_F_FOLLOWING = 15
 P_FLOOR_PA = 1000.0
 
 
@@ -333,6 +333,7 @@ def loop(
     lp: Any,
     ref: Any,
     noise: Any,
+    fe_ring: Any,
     terms: Any,
     out: Any,
     fault: Any,
@@ -342,6 +343,8 @@ def loop(
     noise: (n, 3) the sensor noise of each tick's reading (position, pressure a, b), drawn
     beforehand from the backend's random stream in the order its reads draw it; (1, 3) of
     zeros when no channel has noise.
+    fe_ring: the following-error window, ``window_s / dt`` zeros (one when the check is off):
+    rigd.loop.safety.FollowingError.beyond, operation for operation.
     out: (16, n) in TRACE_COLUMNS order; fault: [code, a, b, c, tick, t_s] (code 0: none) and
     the sim clock at the end.
     """
@@ -359,6 +362,13 @@ def loop(
     setpoint = ref[0] if n > 0 else _NAN
     u_v = 0.0
     valve_v = null_v
+    fe_on = lp[L_FE_ON] != 0.0
+    fe_static, fe_ticks = lp[L_FE_STATIC], lp[L_FE_TICKS]
+    fe_n = fe_ring.shape[0]
+    fe_pos = 0
+    fe_travel = 0.0
+    fe_prev = _NAN  # FollowingError.start(sample.position_mm) before the first reading
+    fe_count = 0
     for k in range(n):
         if k > 0:
             if kind == 0:
@@ -409,6 +419,26 @@ def loop(
                     code, fa = _F_PRESSURE_NAN, 1.0
                 else:
                     code, fa, fb = _F_PRESSURE_RANGE, 1.0, pr_b
+        if code == 0 and not faulted and fe_on:
+            prev = fe_prev if fe_prev == fe_prev else pos
+            d = setpoint - prev
+            if d < 0.0:
+                d = -d
+            fe_prev = setpoint
+            travel = fe_travel + d - fe_ring[fe_pos]
+            fe_travel = travel if travel > 0.0 else 0.0
+            fe_ring[fe_pos] = d
+            fe_pos = fe_pos + 1 if fe_pos + 1 < fe_n else 0
+            e = setpoint - pos
+            if e < 0.0:
+                e = -e
+            fe_limit = fe_static + fe_travel
+            if e > fe_limit:
+                fe_count += 1
+                if fe_count > fe_ticks:
+                    code, fa, fb, fc = _F_FOLLOWING, e, fe_limit, float(fe_count)
+            else:
+                fe_count = 0
         if code == 0 and not faulted:
             r_v = (setpoint - offset) / mm_per_v
             u = update(cp, cs, terms, r_v, (pos - offset) / mm_per_v, dt)
@@ -699,7 +729,7 @@ def run_closed_loop_fast(
     from hal.sim.backend import SimBackend
     from rigd.controllers import CONTROLLER_NAMES
     from rigd.loop.messages import fault_text
-    from rigd.runner import TRACE_COLUMNS, Trace
+    from rigd.runner import TRACE_COLUMNS, Trace, plant_kind
 
     if unsupported_reason(backend) is not None:
         return None
@@ -729,10 +759,16 @@ def run_closed_loop_fast(
     lp[L_CTRL] = (
         CONTROLLER_NAMES.index(controller.name) if controller.name in CONTROLLER_NAMES else -1
     )
+    limits = rig.following_error.for_plant(plant_kind(backend))
+    if limits is not None:
+        lp[L_FE_ON], lp[L_FE_STATIC], lp[L_FE_TICKS] = 1.0, limits.static_mm, limits.ticks
+        fe_ring = np.zeros(max(1, round(limits.window_s / dt)))  # FollowingError's window
+    else:
+        fe_ring = np.zeros(1)
     noise = _sensor_noise(backend, n, lp)
     out = np.empty((len(TRACE_COLUMNS), n))
     fault = np.zeros(7)
-    loop(kind, pp, pst, cp, cs, lp, ref, noise, terms, out, fault)
+    loop(kind, pp, pst, cp, cs, lp, ref, noise, fe_ring, terms, out, fault)
     _write_back_plant(plant, kind, pst)
     _write_back_controller(controller, cs, terms)
     # The backend's clock as the pure path leaves it: n - 1 waits on.
@@ -762,33 +798,11 @@ def run_offline(
     (the same trace either way); ``RIGD_PURE=1`` in the environment forces the pure path."""
     import os
 
-    from rigd.runner import plant_kind, run_closed_loop
+    from rigd.runner import run_closed_loop
 
     if os.environ.get("RIGD_PURE", "") not in ("", "0"):
         return run_closed_loop(backend, controller, profile, duration_s, rig)
-    limits = rig.following_error.for_plant(plant_kind(backend))
-    before = copy.deepcopy((backend, controller)) if limits is not None else None
     trace = run_closed_loop_fast(backend, controller, profile, duration_s, rig)
     if trace is None:
         return run_closed_loop(backend, controller, profile, duration_s, rig)
-    if limits is not None and before is not None and following_error_near(trace, limits):
-        # The compiled kernel has no following-error check: where the trace comes near the
-        # limit, the pure tick (which has it) runs the case again from where it started.
-        return run_closed_loop(before[0], before[1], profile, duration_s, rig)
     return trace
-
-
-def following_error_near(
-    trace: Trace, limits: FollowingErrorLimits, margin_mm: float = 0.1
-) -> bool:
-    """Whether the trace's error ever comes within ``margin_mm`` of the following-error limit
-    (``rigd.loop.safety.FollowingError``'s rule, over the whole trace, vectorised)."""
-    r = np.asarray(trace["setpoint_mm"], dtype=float)
-    y = np.asarray(trace["position_mm"], dtype=float)
-    if len(r) == 0:
-        return False
-    d = np.abs(np.diff(r, prepend=y[0]))
-    n = max(1, round(limits.window_s / trace.dt_s))
-    cs = np.cumsum(d)
-    travel = cs - np.concatenate([np.zeros(min(n, len(cs))), cs[:-n]])[: len(cs)]
-    return bool(np.any(np.abs(r - y) > limits.static_mm + travel - margin_mm))

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from hal.rig import FollowingErrorLimits
 from rigd.backends import make_sim_backend
 from rigd.config import Config, PlantKind
 from rigd.controllers import CONTROLLER_NAMES, make_controller
@@ -108,6 +109,36 @@ def test_a_fault_ends_in_the_null_in_both(cfg: Config) -> None:
     assert_same(pure, fast)
     k = int(np.argmax(np.isnan(fast["setpoint_mm"])))
     assert (fast["valve_v"][k:] == cfg.rig.valve.null_v).all()
+
+
+def _tight_following(cfg: Config, static_mm: float, window_s: float, ticks: int) -> Config:
+    tight = FollowingErrorLimits(static_mm, window_s, ticks)
+    fe = dataclasses.replace(cfg.rig.following_error, identified=tight, pneumatic=tight)
+    return dataclasses.replace(cfg, rig=dataclasses.replace(cfg.rig, following_error=fe))
+
+
+@pytest.mark.parametrize("plant", ["identified", "pneumatic"])
+def test_the_following_error_check_trips_at_the_same_tick_in_both(
+    cfg: Config, plant: PlantKind
+) -> None:
+    # A 30 mm step allowed 30 mm of travel for 0.05 s, then 0.5 mm: the piston is still on
+    # its way when the window passes, so the check trips (the kernel has it, operation for
+    # operation: no rerun on the pure tick any more).
+    tight = _tight_following(cfg, 0.5, 0.05, 20)
+    pure, fast = both(tight, plant, "tnpid+fss", Step(50.0, 80.0), seconds=1.0)
+    assert pure.meta["fault"].startswith("following error ")
+    assert pure.meta["fault"].endswith("for 21 ticks (rig.following_error)")
+    assert_same(pure, fast)
+
+
+def test_the_following_error_count_restarts_when_back_inside_in_both(cfg: Config) -> None:
+    # The same window on a slow sine, with a count the error never outlasts: inside and
+    # outside the limit in turn, and no fault, in both.
+    tight = _tight_following(cfg, 0.4, 0.2, 400)
+    pure, fast = both(tight, "pneumatic", "pid", Sine(100.0, 20.0, 1.5), seconds=1.5)
+    err = np.abs(pure["setpoint_mm"] - pure["position_mm"])
+    assert (err > 0.4).any() and "fault" not in pure.meta
+    assert_same(pure, fast)
 
 
 def test_leaves_controller_and_plant_as_the_pure_path(cfg: Config) -> None:

@@ -306,7 +306,9 @@ def apply_overrides(
         for i, part in enumerate(parts[:-1]):
             nxt = node.get(part)
             if nxt is None:
+                # A mapping the override creates: an error under it is the override's.
                 nxt = node[part] = {}
+                given.setdefault(".".join(parts[: i + 1]), where)
             elif not isinstance(nxt, dict):
                 at = ".".join(parts[: i + 1])
                 issues.append(

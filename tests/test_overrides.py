@@ -66,6 +66,13 @@ def test_a_bad_override_is_reported_like_a_bad_file_key() -> None:
     assert len(msgs) == 4
 
 
+def test_an_error_inside_a_mapping_the_override_created_names_the_override() -> None:
+    # A misspelt plant: the override creates controllers.by_plant.pneumatc, whose pid then
+    # lacks ki and kd. Those errors are the override's, not the controllers file's.
+    msgs = issues(CONFIG_DIR, overrides={"controllers.by_plant.pneumatc.pid.kp": 5.0})
+    assert msgs and all(m.startswith("override: controllers.by_plant.pneumatc.") for m in msgs)
+
+
 def test_a_cross_key_check_names_the_override_too() -> None:
     (msg,) = issues(CONFIG_DIR, overrides={"friction.fs_n": 20.0})  # below fc_n
     assert msg == "override: friction.fs_n: expected a number >= fc_n (26.0), found 20.0"

@@ -6,9 +6,12 @@ the server, so both ends name the same choices.
 
 from __future__ import annotations
 
+from typing import Literal
+
 PROTOCOL_VERSION = 1
 
-# What ``sim`` may force on the simulated rig ("clear" removes them all).
+# What ``sim`` may force on the simulated rig ("clear" removes them all). In both tuples the
+# index is the code the loop speaks in (rigd.loop.codes uses these).
 SIM_FAULTS: tuple[str, ...] = (
     "clear",
     "limit",
@@ -19,4 +22,4 @@ SIM_FAULTS: tuple[str, ...] = (
 )
 
 # The ``move`` profiles: rigd.daemon_config.MoveProfileName (a test holds the two equal).
-MOVE_PROFILES: tuple[str, ...] = ("step", "ramp", "min_jerk")
+MOVE_PROFILES: tuple[Literal["step", "ramp", "min_jerk"], ...] = ("step", "ramp", "min_jerk")

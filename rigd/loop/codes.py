@@ -9,22 +9,17 @@ from __future__ import annotations
 
 from typing import Literal
 
+from rigd.protocol import MOVE_PROFILES as MOVE_PROFILES
+from rigd.protocol import SIM_FAULTS as SIM_FAULTS
+
 State = Literal["idle", "active", "fault"]
 STATES: tuple[State, ...] = ("idle", "active", "fault")
 IDLE, ACTIVE, FAULT = 0, 1, 2
 
-# Move profiles the ``move`` verb takes, by code (the order is the wire's).
-MOVE_PROFILES: tuple[Literal["step", "ramp", "min_jerk"], ...] = ("step", "ramp", "min_jerk")
+# Move profiles the ``move`` verb takes and the simulated faults ``sim`` forces, by code (the
+# index in rigd.protocol's tuples, which the clients check names against).
 KIND_NONE, KIND_STEP, KIND_RAMP, KIND_MIN_JERK, KIND_SINE = -1, 0, 1, 2, 3
 
-SIM_FAULTS: tuple[str, ...] = (
-    "clear",
-    "limit",
-    "position_nan",
-    "pressure",
-    "read_error",
-    "write_error",
-)
 
 # -- fault reasons: code, then up to three numbers (a, b, c) and, for errors, a text ---------
 F_NONE = 0

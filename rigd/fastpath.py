@@ -729,7 +729,7 @@ def run_closed_loop_fast(
     from hal.sim.backend import SimBackend
     from rigd.controllers import CONTROLLER_NAMES
     from rigd.loop.messages import fault_text
-    from rigd.runner import TRACE_COLUMNS, Trace, plant_kind
+    from rigd.runner import TRACE_COLUMNS, Trace, check_position_finite, plant_kind
 
     if unsupported_reason(backend) is not None:
         return None
@@ -777,9 +777,7 @@ def run_closed_loop_fast(
     backend.pacer.tick = max(n - 1, 0)
     backend.safe()
     columns = {name: out[j] for j, name in enumerate(TRACE_COLUMNS)}  # contiguous rows
-    if not np.isfinite(columns["position_mm"]).all():
-        bad = int(np.argmin(np.isfinite(columns["position_mm"])))
-        raise FloatingPointError(f"position became non-finite at t = {bad * dt:.3f} s")
+    check_position_finite(columns, dt)
     meta = {}
     if fault[0]:
         meta["fault"] = fault_text(rig, int(fault[0]), fault[1], fault[2], fault[3], None)

@@ -113,6 +113,15 @@ def plant_kind(backend: Backend) -> str:
     return "rig"
 
 
+def check_position_finite(columns: dict[str, np.ndarray], dt_s: float) -> None:
+    """An offline run whose position became NaN or infinite is a failed simulation (a plant
+    that diverged), not a trace: raise, naming when."""
+    ok = np.isfinite(columns["position_mm"])
+    if not ok.all():
+        bad = int(np.argmin(ok))
+        raise FloatingPointError(f"position became non-finite at t = {bad * dt_s:.3f} s")
+
+
 _OFFLINE_POLICY = OverrunPolicy(max_consecutive=None, budget_count=None, max_stall_s=None)
 
 
@@ -152,9 +161,7 @@ def run_closed_loop(
         loop.step()
     backend.safe()
     arrays = {name: np.asarray(v, dtype=float) for name, v in sink.cols.items()}
-    if not np.isfinite(arrays["position_mm"]).all():
-        bad = int(np.argmin(np.isfinite(arrays["position_mm"])))
-        raise FloatingPointError(f"position became non-finite at t = {bad * dt:.3f} s")
+    check_position_finite(arrays, dt)
     meta = {}
     if loop.state == "fault":
         meta["fault"] = loop.fault_reason or "fault"

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -37,3 +38,30 @@ def tick_after() -> Callable[[Any, int], int]:
             time.sleep(0.001)
 
     return wait
+
+
+@pytest.fixture()
+def conf(cfg: Config, tmp_path: Path) -> Path:
+    """A copy of the shipped config folder, for a test to edit."""
+    d = tmp_path / "config"
+    shutil.copytree(Path(cfg.sources["rig"]).parent, d)
+    return d
+
+
+@pytest.fixture()
+def short_closed_loop_conf(conf: Path) -> Path:
+    """``conf`` with the shipped closed-loop identification cut short (8 s records, order 2,
+    a 3 s step check): the design as shipped, in a test's time."""
+    path = conf / "identify.yaml"
+    text = path.read_text()
+    cuts = (
+        ("duration_s: 120.0", "duration_s: 8.0"),
+        ("orders: [1, 2, 3]", "orders: [2]"),
+        ("check_duration_s: 10.0", "check_duration_s: 3.0"),
+    )
+    assert all(old in text for old, _ in cuts), "identify.yaml's shipped keys changed"
+    short = text
+    for old, new in cuts:
+        short = short.replace(old, new)
+    path.write_text(short)
+    return conf

@@ -13,16 +13,9 @@ import pytest
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.config import Config, load_config
+from rigd.config import load_config
 
 runner = CliRunner()
-
-
-@pytest.fixture()
-def conf(cfg: Config, tmp_path: Path) -> Path:
-    d = tmp_path / "config"
-    shutil.copytree(Path(cfg.sources["rig"]).parent, d)
-    return d
 
 
 def test_identify_friction_on_the_sim_writes_a_loadable_section(conf: Path, tmp_path: Path) -> None:
@@ -105,15 +98,11 @@ def test_progress_only_on_a_terminal(capsys: pytest.CaptureFixture[str]) -> None
     assert "run 1 of 4: u = +0.500 V" in out and "run 2 of 4" in out and "s left" in out
 
 
-def test_closed_loop_on_the_pneumatic_sim_writes_a_stable_model(conf: Path, tmp_path: Path) -> None:
+def test_closed_loop_on_the_pneumatic_sim_writes_a_stable_model(
+    short_closed_loop_conf: Path, tmp_path: Path
+) -> None:
     # The shipped closed-loop design on the shipped (pneumatic) plant, with short records.
-    text = (conf / "identify.yaml").read_text()
-    text = (
-        text.replace("duration_s: 120.0", "duration_s: 8.0")
-        .replace("orders: [1, 2, 3]", "orders: [2]")
-        .replace("check_duration_s: 10.0", "check_duration_s: 3.0")
-    )
-    (conf / "identify.yaml").write_text(text)
+    conf = short_closed_loop_conf
     out = tmp_path / "sim.yaml"
     png = tmp_path / "residuals.png"
     args = ["identify", "plant", "--sim", "--rate", "500", "--config", str(conf)]

@@ -13,17 +13,10 @@ from test_progress import BAR_GLYPH, run_with_pty_stderr
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.config import Config, load_config
+from rigd.config import load_config
 from rigd.controllers import CONTROLLER_NAMES
 
 runner = CliRunner()
-
-
-@pytest.fixture()
-def conf(cfg: Config, tmp_path: Path) -> Path:
-    d = tmp_path / "config"
-    shutil.copytree(Path(cfg.sources["rig"]).parent, d)
-    return d
 
 
 def test_friction_json_with_a_bar_on_the_terminal(conf: Path) -> None:
@@ -50,14 +43,10 @@ def test_friction_json_with_a_bar_on_the_terminal(conf: Path) -> None:
     assert written["fc_n"] == pytest.approx(fit["fc_n"], rel=1e-5)
 
 
-def test_closed_loop_plant_json_writes_the_yaml_it_carries(conf: Path, tmp_path: Path) -> None:
-    text = (conf / "identify.yaml").read_text()
-    text = (
-        text.replace("duration_s: 120.0", "duration_s: 8.0")
-        .replace("orders: [1, 2, 3]", "orders: [2]")
-        .replace("check_duration_s: 10.0", "check_duration_s: 3.0")
-    )
-    (conf / "identify.yaml").write_text(text)
+def test_closed_loop_plant_json_writes_the_yaml_it_carries(
+    short_closed_loop_conf: Path, tmp_path: Path
+) -> None:
+    conf = short_closed_loop_conf
     out = tmp_path / "sim.yaml"
     args = ["identify", "plant", "--sim", "--rate", "500", "--json", "--config", str(conf)]
     res = runner.invoke(app, [*args, "--out", str(out)])

@@ -30,17 +30,15 @@ controllers:
   # Per-plant overrides: controllers_for(plant) uses the defaults above with each subsection given
   # here (pid, tnpid, options, fss) replacing the default one whole. Keys: identified | pneumatic
   # | rig. The study's gains are for its identified model; on the pneumatic physics sim they hunt
-  # in a ±0.5 mm stick-slip limit cycle, so that plant gets its own PID gains (tuned by a grid
-  # over kp, ki, kd and the derivative filter on three steps; see docs/tuning.md). `rigd tune
-  # --controller pid` found gains with a better held-out IAE but a worse hold and, with the T-NPID
-  # laws, a failed Popov check. `rigd tune --controller all` with the hold and the slow ramp as
-  # constraints found kp 50.02, ki 0.372, kd 4.91, better on the held-out references for each law
-  # (docs/tuning.md, "Tuned for all four laws", the command and its overlay); not adopted yet
-  # because rigd identify plant's acceptance was measured with these gains and must be re-derived.
-  # The T-NPID shape constants, options and compensator stay the study's.
+  # in a ±0.5 mm stick-slip limit cycle, so that plant gets its own PID gains: the output of the
+  # `rigd tune --controller all --plant pneumatic ...` command in docs/tuning.md ("Tuned for all
+  # four laws"; its overlay docs/figures/tune-pneumatic-all/tuned.yaml), which replaced the
+  # hand-run grid's kp 60, ki 0.5, kd 6 (better on held-out references for all four laws). The
+  # T-NPID shape constants, options and compensator stay the study's. `rigd identify plant`
+  # holds the piston with identify.plant.hold_gains, not with these.
   by_plant:
     pneumatic:
       pid:
-        kp: 60.0                # V/V
-        ki: 0.5                 # V/(V·s)
-        kd: 6.0                 # V·s/V
+        kp: 50.01627492639214   # V/V
+        ki: 0.3718178322139475  # V/(V·s)
+        kd: 4.905592230570795   # V·s/V

@@ -32,8 +32,8 @@ identify:
     vs_min_mm_s: 0.01           # mm/s, bounds of the vs fit
     vs_max_mm_s: 50.0           # mm/s
   plant:
-    # closed_loop (default): the piston is held by `controller` (gains: controllers.by_plant of
-    # the plant) and an excitation is added to the setpoint or the valve command; a step of
+    # closed_loop (default): the piston is held by `controller` (gains: hold_gains below, else
+    # controllers.by_plant of the plant) and an excitation is added to the setpoint or the valve command; a step of
     # bandwidth_step_mm first measures the loop's bandwidth (0.35 / rise time), which ends the
     # excitation's band (x band_factor). The fit simulates the loop (model + the same law + the
     # valve clamp): an indirect prediction-error fit, unbiased by the feedback. open_loop: the
@@ -41,6 +41,15 @@ identify:
     # not drift (the study's identified model); a cylinder drifts to the window edge in seconds.
     mode: closed_loop           # closed_loop | open_loop
     controller: pid             # law that holds the piston (closed loop)
+    # The holding law's gains per plant (identified | pneumatic | rig), laid over the controllers'
+    # own (subsections pid, tnpid, options, fss, each replacing the controllers' one whole). The
+    # record is a measurement procedure: its loop sets the excitation's band and the fit simulates
+    # it, so it stays the loop it was validated with when the controllers are retuned. The
+    # pneumatic sim keeps the hand-grid PID gains its acceptance (docs/identification.md) was
+    # measured with; the controllers' tuned ones make the same record favour order 2.
+    hold_gains:
+      pneumatic:
+        pid: {kp: 60.0, ki: 0.5, kd: 6.0}
     inject: setpoint            # setpoint | valve
     signal: prbs                # prbs | multisine
     amplitude_mm: 50.0          # mm, peak of a setpoint excitation (see docs/identification.md)

@@ -101,6 +101,12 @@ class Config:
         put in place of the defaults."""
         return self.controllers.for_plant(plant)
 
+    def identify_hold_gains(self, plant: str) -> ControllersConfig:
+        """The gains of the law that holds the piston during ``rigd identify plant``'s closed-loop
+        record on ``plant``: ``controllers_for(plant)`` with ``identify.plant.hold_gains.<plant>``
+        laid over it."""
+        return self.identify.plant.hold_controllers(plant, self.controllers_for(plant))
+
     def compensator_friction(self, plant: str) -> FrictionParams:
         """The friction parameters the +Fss compensator uses on ``plant`` ("identified",
         "pneumatic" or "rig"): the ``friction`` section (which the simulated plant runs on)

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from rigd.backends import make_sim_backend
-from rigd.config import Config, load_config
+from rigd.config import Config, config_with, load_config
 from rigd.controllers import CONTROLLER_NAMES, PositionController, make_controller
 from rigd.identify.closedloop import (
     NUDGE_FRACTION,
@@ -48,6 +48,17 @@ def _spread(row: StepComparison) -> float:
     return hi - lo
 
 
+def _hand_grid(cfg: Config) -> Config:
+    """The pneumatic laws on the hand-grid PID gains, which identification still holds the
+    piston with (identify.plant.hold_gains) and which the docs' overshoot investigation used."""
+    pid = cfg.identify_hold_gains("pneumatic").pid
+    assert pid != cfg.controllers_for("pneumatic").pid
+    return config_with(
+        cfg,
+        {f"controllers.by_plant.pneumatic.pid.{k}": v for k, v in dataclasses.asdict(pid).items()},
+    )
+
+
 def test_the_shipped_model_meets_iae_and_the_overshoot_is_the_plants_stick_slip(
     cfg: Config,
 ) -> None:
@@ -55,9 +66,11 @@ def test_the_shipped_model_meets_iae_and_the_overshoot_is_the_plants_stick_slip(
     report = step_report(rows, 0.0, 100.0)
     assert all(r.iae_within() for r in rows), report
     for r in rows:
-        # a fraction of a millimetre on the 100 mm step, several sensor steps
-        assert 0.0 < r.plant.overshoot_mm < 0.3, report
+        # at most a fraction of a millimetre on the 100 mm step
+        assert 0.0 <= r.plant.overshoot_mm < 0.3, report
         assert r.plant.resolution_mm is not None and r.plant.resolution_mm < 0.01
+    # several sensor steps where it overshoots
+    assert max(r.plant.overshoot_mm for r in rows) > 10 * rows[0].plant.resolution_mm, report
     by = {r.controller: r for r in rows}
     # Moving the target by 0.1 mm makes the plant's own T-NPID overshoot appear and vanish:
     # no model can be within 20 % of a figure the plant does not give to 20 % itself.
@@ -68,10 +81,20 @@ def test_the_shipped_model_meets_iae_and_the_overshoot_is_the_plants_stick_slip(
     assert (
         f"target ±{NUDGE_FRACTION * 100:.2g} mm" in report and "within 20 %: IAE 4 of 4" in report
     )
-    # The cause: with Fs = Fc (the same plant otherwise, the same model) the spread collapses
-    # and the model's overshoot is within 20 % of the plant's.
+    # The cause: with Fs = Fc (the same plant otherwise, the same model) the spread collapses.
     smooth = step_check(_without_stick_slip(cfg), SHIPPED_FIT.params(False), "pneumatic",
                         ["pid", "tnpid"])  # fmt: skip
+    for r in smooth:
+        assert _spread(r) <= 0.1 * max(r.plant.overshoot_pct, 1e-9) or _spread(r) == 0.0
+
+
+def test_without_stick_slip_the_model_meets_the_overshoot_on_the_hand_grid_gains(
+    cfg: Config,
+) -> None:
+    # The docs' "which nonlinearity" table, made with the hand-grid gains: with Fs = Fc the
+    # model's overshoot is within 20 % of the plant's (with the tuned gains pid misses by 23 %).
+    smooth = step_check(_hand_grid(_without_stick_slip(cfg)), SHIPPED_FIT.params(False),
+                        "pneumatic", ["pid", "tnpid"])  # fmt: skip
     for r in smooth:
         assert r.overshoot_within(), step_report(smooth, 0.0, 100.0)
         assert _spread(r) <= 0.1 * max(r.plant.overshoot_pct, 1e-9) or _spread(r) == 0.0
@@ -95,7 +118,7 @@ def test_the_unseen_variant_identifies_from_short_records(variant: Config) -> No
     backend = make_sim_backend(variant, "pneumatic")
     backend.plant.reset(152.5)
     session = Session(backend, ident, 1, 30.48)
-    gains = variant.controllers_for("pneumatic")
+    gains = variant.identify_hold_gains("pneumatic")
 
     def law() -> PositionController:
         return make_controller("pid", gains, variant.friction, 30.48)
@@ -112,7 +135,12 @@ def test_the_unseen_variant_identifies_from_short_records(variant: Config) -> No
     rows = step_check(variant, model.params(False), "pneumatic", list(CONTROLLER_NAMES))
     report = step_report(rows, 0.0, 100.0)
     assert all(r.iae_within() for r in rows), report
-    # The plant's own PID overshoot moves by more than 20 % of itself when the target moves
+    # The overshoot verdict follows the gains the laws run, not the model. With the tuned
+    # controller gains the plant's own PID overshoot is well-conditioned and the model meets
+    # it; with the hand-grid gains it moves by more than 20 % of itself when the target moves
     # by 0.1 mm.
     pid = rows[0]
-    assert pid.controller == "pid" and _spread(pid) > 0.2 * pid.plant.overshoot_pct, report
+    assert pid.controller == "pid" and pid.overshoot_within(), report
+    assert _spread(pid) < 0.1 * pid.plant.overshoot_pct, report
+    (hand,) = step_check(_hand_grid(variant), model.params(False), "pneumatic", ["pid"])
+    assert _spread(hand) > 0.2 * hand.plant.overshoot_pct, step_report([hand], 0.0, 100.0)

@@ -105,7 +105,7 @@ def test_closed_loop_record_stays_near_its_start_and_the_fit_beats_the_setpoint(
     backend = make_sim_backend(cfg, "pneumatic")
     backend.plant.reset(152.5)
     session = Session(backend, ident, 1, 30.48)
-    gains = cfg.controllers_for("pneumatic")
+    gains = cfg.identify_hold_gains("pneumatic")
 
     def law() -> PositionController:
         return make_controller("pid", gains, cfg.friction, 30.48)

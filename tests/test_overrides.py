@@ -35,10 +35,11 @@ def test_overrides_set_dotted_keys_anywhere_in_the_tree() -> None:
     )
     assert cfg.controllers.tnpid.f == 1.8
     assert cfg.controllers_for("pneumatic").pid.kp == 40.0
-    assert cfg.controllers_for("pneumatic").pid.ki == 0.5  # the rest of that subsection stays
+    base = load_config(CONFIG_DIR)
+    # the rest of that subsection stays
+    assert cfg.controllers_for("pneumatic").pid.ki == base.controllers_for("pneumatic").pid.ki
     assert cfg.controllers_for("identified").pid.kp == 5.0  # a new subsection, created
     assert cfg.sim.pneumatic.moving_mass_kg == 3.0 and cfg.friction.fs_n == 40.0
-    base = load_config(CONFIG_DIR)
     assert cfg.digest != base.digest and cfg.controllers.pid == base.controllers.pid
 
 

@@ -313,7 +313,10 @@ def test_simulate_names_the_gains_it_used() -> None:
         ["simulate", "--plant", "pneumatic", "--controller", "pid", "--duration", "0.1"],
     )
     ident = runner.invoke(app, ["simulate", "--controller", "pid", "--duration", "0.1"])
-    assert "kp 60, ki 0.5, kd 6 (from controllers.by_plant.pneumatic)" in pn.output
+    g = load_config().controllers_for("pneumatic").pid
+    assert g != load_config().controllers.pid
+    want = f"kp {g.kp:g}, ki {g.ki:g}, kd {g.kd:g} (from controllers.by_plant.pneumatic)"
+    assert want in pn.output
     assert "kp 10, ki 0.1925, kd 0.35 (from controllers)" in ident.output
 
 
@@ -346,3 +349,35 @@ def test_simulate_refuses_a_rate_the_substeps_cannot_resolve() -> None:
     )
     assert result.exit_code == 2
     assert "sim.pneumatic.substeps" in result.output and "at least 33" in result.output
+
+
+def test_the_shipped_pneumatic_gains_are_the_documented_tunings_output(cfg: Config) -> None:
+    # docs/tuning.md ("Tuned for all four laws") gives the command; its overlay is kept beside
+    # the report. Whoever changes one of the two must change the other and the docs.
+    overlay = Path(__file__).resolve().parent.parent / "docs/figures/tune-pneumatic-all/tuned.yaml"
+    tuned = load_config(overlay)
+    for sub in ("pid", "tnpid", "options", "fss"):
+        got = getattr(cfg.controllers_for("pneumatic"), sub)
+        assert getattr(tuned.controllers_for("pneumatic"), sub) == got, sub
+    assert "rigd tune --controller pid,pid+fss,tnpid,tnpid+fss --plant pneumatic" in (
+        overlay.read_text()
+    )
+
+
+def test_identification_holds_the_piston_with_its_own_gains(cfg: Config, tmp_path: Path) -> None:
+    hold = cfg.identify_hold_gains("pneumatic")
+    assert hold.pid != cfg.controllers_for("pneumatic").pid
+    # only the subsections given replace the controllers' ones
+    assert hold.tnpid == cfg.controllers_for("pneumatic").tnpid
+    assert hold.options == cfg.controllers_for("pneumatic").options
+    # no entry for a plant: the controllers' gains
+    assert cfg.identify_hold_gains("rig") is cfg.controllers_for("rig")
+    with pytest.raises(ConfigError) as err:
+        load_edited(
+            tmp_path,
+            "identify.yaml",
+            "    hold_gains:\n      pneumatic:\n",
+            "    hold_gains:\n      bench:\n",
+        )
+    assert "identify.plant.hold_gains.bench" in str(err.value)
+    assert "one of identified, pneumatic, rig" in str(err.value)

@@ -336,7 +336,7 @@ def _plant_closed_loop(
     ex = ident.plant
     rig = cfg.rig
     kind = cfg.sim.plant if sim else "rig"
-    gains = cfg.controllers_for(kind)
+    gains = cfg.identify_hold_gains(kind)
 
     def make_law() -> PositionController:
         return make_controller(
@@ -347,9 +347,17 @@ def _plant_closed_loop(
     what = (
         f"peak {ex.amplitude_mm:g} mm" if ex.inject == "setpoint" else f"peak {ex.amplitude_v:g} V"
     )
+    held_by = (
+        f"identify.plant.hold_gains.{kind}"
+        if kind in ex.hold_gains
+        else f"the controllers' gains for {kind}"
+    )
+    pid = gains.pid
+    output.doc["hold"] = {"controller": ex.controller, "pid": plain(pid), "from": held_by}
     output.say(
         f"plant identification on {_source(cfg, sim)}: closed loop, {ex.controller} "
-        f"(gains for {kind}) holds the piston; a {ex.bandwidth_step_mm:g} mm step measures the "
+        f"(kp {pid.kp:g}, ki {pid.ki:g}, kd {pid.kd:g}: {held_by}) holds the piston; a "
+        f"{ex.bandwidth_step_mm:g} mm step measures the "
         f"loop's bandwidth, then a {ex.signal} ({what}) on the {ex.inject}, 2 x "
         f"{ex.duration_s:g} s (estimation, validation)"
     )

@@ -106,7 +106,11 @@ class ControllersConfig:
 
     def for_plant(self, plant: str) -> ControllersConfig:
         """These settings with ``by_plant[plant]``'s subsections in place of the defaults."""
-        over = self.by_plant.get(plant)
+        return self.overridden(self.by_plant.get(plant))
+
+    def overridden(self, over: ControllersOverride | None) -> ControllersConfig:
+        """These settings with each subsection ``over`` gives in place of this one's (itself
+        when there is nothing to replace)."""
         if over is None:
             return self
         changes = {
@@ -114,4 +118,4 @@ class ControllersConfig:
             for f in dataclasses.fields(over)
             if getattr(over, f.name) is not None
         }
-        return dataclasses.replace(self, **changes)
+        return dataclasses.replace(self, **changes) if changes else self

@@ -8,6 +8,8 @@ from typing import Literal
 
 from hal.params import num
 from rigd.controllers import CONTROLLER_NAMES
+from rigd.controllers.params import PLANT_TARGETS, ControllersConfig, ControllersOverride
+from rigd.schema import FrozenMap
 
 
 @dataclass(frozen=True)
@@ -61,7 +63,15 @@ class PlantExcitationParams:
 
     mode: Literal["closed_loop", "open_loop"] = "closed_loop"
     controller: str = field(
-        default="pid", metadata={"doc": "law that holds the piston (gains: controllers_for)"}
+        default="pid", metadata={"doc": "law that holds the piston (gains: hold_gains)"}
+    )
+    hold_gains: FrozenMap[str, ControllersOverride] = field(
+        default_factory=FrozenMap,
+        metadata={
+            "doc": "per plant (identified | pneumatic | rig): subsections (pid, tnpid, options, "
+            "fss) laid over controllers_for(plant) for the holding law only; none: the "
+            "controllers' own"
+        },
     )
     inject: Literal["setpoint", "valve"] = "setpoint"
     signal: Literal["multisine", "prbs"] = "prbs"
@@ -104,6 +114,17 @@ class PlantExcitationParams:
             )
         if self.controller not in CONTROLLER_NAMES:
             yield "controller", f"one of {', '.join(CONTROLLER_NAMES)}", repr(self.controller)
+        for plant in self.hold_gains:
+            if plant not in PLANT_TARGETS:
+                yield f"hold_gains.{plant}", f"one of {', '.join(PLANT_TARGETS)}", repr(plant)
+
+    def hold_controllers(self, plant: str, controllers: ControllersConfig) -> ControllersConfig:
+        """The settings of the law that holds the piston on ``plant`` during the record:
+        ``controllers`` (the plant's, from ``controllers_for``) with the subsections of
+        ``hold_gains.<plant>`` in their place. The experiment is a measurement procedure: its
+        loop, whose bandwidth sets the excitation's band and whose law the fit simulates, stays
+        the one it was validated with when the controllers are retuned."""
+        return controllers.overridden(self.hold_gains.get(plant))
 
 
 @dataclass(frozen=True)

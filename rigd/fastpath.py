@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import math
 import random
+import sys
+import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -24,6 +26,7 @@ import numpy as np
 if TYPE_CHECKING:
     from hal.base import Backend
     from hal.rig import RigParams
+    from hal.sim.backend import SimBackend
     from rigd.controllers import PositionController
     from rigd.profiles import Profile
     from rigd.runner import Trace
@@ -71,8 +74,8 @@ def available() -> bool:
 (
     L_OFFSET, L_MM_PER_V, L_NULL, L_POL, L_VMIN, L_VMAX, L_MARGIN, L_STROKE, L_HAS_P, L_PLO, L_PHI,
     L_DT, L_ENCODER, L_CPM, L_ADC_LO, L_ADC_HI, L_LSB, L_PR_OFF, L_PR_KPA_PER_V, L_CTRL,
-    L_NOISE_POS, L_NOISE_PR, L_FE_ON, L_FE_STATIC, L_FE_TICKS, L_N,
-) = range(26)  # fmt: skip
+    L_NOISE_POS, L_NOISE_PR, L_FE_ON, L_FE_STATIC, L_FE_TICKS, L_DRAW, L_SIG_POS, L_SIG_PR, L_N,
+) = range(29)  # fmt: skip
 # Plants: 0 identified, 1 pneumatic. Identified parameters: ad (9), bd (3), c (3), then these.
 I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_N = range(15, 27)
 # Identified state: x0, x1, x2, y_v, offset_v, u_plant_v, position_mm, velocity_mm_s.
@@ -333,6 +336,8 @@ def loop(
     lp: Any,
     ref: Any,
     noise: Any,
+    mt: Any,
+    rng: Any,
     fe_ring: Any,
     terms: Any,
     out: Any,
@@ -340,13 +345,15 @@ def loop(
 ) -> None:
     """n ticks of ControlLoop.step on a SimBackend (rigd/loop/tick.py, hal/sim/backend.py).
 
-    noise: (n, 3) the sensor noise of each tick's reading (position, pressure a, b), drawn
-    beforehand from the backend's random stream in the order its reads draw it; (1, 3) of
-    zeros when no channel has noise.
+    The sensor noise of each tick's reading (position, pressure a, b), in the order the
+    backend's reads draw it: with ``lp[L_DRAW]`` drawn here from the backend's stream, the
+    Mersenne Twister words ``mt`` and ``rng`` = [position in mt, 1.0 if a second Gaussian is
+    kept, that Gaussian] (left where the draws leave them); else ``noise``: (n, 3) drawn
+    beforehand by another generator, or (1, 3) of zeros when no channel has noise.
     fe_ring: the following-error window, ``window_s / dt`` zeros (one when the check is off):
     rigd.loop.safety.FollowingError.beyond, operation for operation.
-    out: (16, n) in TRACE_COLUMNS order; fault: [code, a, b, c, tick, t_s] (code 0: none) and
-    the sim clock at the end.
+    out: (16, n) in TRACE_COLUMNS order; fault: [code, a, b, c, tick, t_s] (code 0: none), the
+    sim clock at the end and the first tick whose position is not finite (-1: none).
     """
     n = ref.shape[0]
     dt = lp[L_DT]
@@ -356,6 +363,10 @@ def loop(
     noisy_pos, noisy_pr = lp[L_NOISE_POS] != 0.0, lp[L_NOISE_PR] != 0.0
     # Without noise ``noise`` is one row of zeros (no n x 3 array to allocate and touch).
     one_row = noise.shape[0] < n
+    draw = lp[L_DRAW] != 0.0
+    sig_pos, sig_pr = lp[L_SIG_POS], lp[L_SIG_PR]
+    mt_pos, kept, z2 = int(rng[0]), rng[1] != 0.0, rng[2]
+    first_bad = -1
     valve_held = null_v  # the backend's valve_v: what the plant steps with
     sim_t = 0.0
     faulted = False
@@ -377,21 +388,29 @@ def loop(
                 step_pneumatic(pp, pst, valve_held)
             sim_t += dt
         # read
-        kn = 0 if one_row else k
+        if draw:
+            # Independent of the loop's state: the CPU overlaps these with the tick's chain.
+            n_pos = n_a = n_b = 0.0
+            if sig_pos > 0.0:
+                n_pos, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pos)
+            if sig_pr > 0.0:
+                n_a, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
+                n_b, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
+        else:
+            kn = 0 if one_row else k
+            n_pos, n_a, n_b = noise[kn, 0], noise[kn, 1], noise[kn, 2]
         true_mm = pst[6] if kind == 0 else pst[3] * 1e3
         if lp[L_ENCODER] != 0.0:
             pos = math.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
         else:
-            pos = offset + mm_per_v * adc(
-                lp, (true_mm - offset) / mm_per_v, noisy_pos, noise[kn, 0]
-            )
+            pos = offset + mm_per_v * adc(lp, (true_mm - offset) / mm_per_v, noisy_pos, n_pos)
         if has_p:
             pe = pp[P_PE]
             pr_a = (pst[1] - pe) * 1e-3
             pr_b = (pst[2] - pe) * 1e-3
             off_k, kpv = lp[L_PR_OFF], lp[L_PR_KPA_PER_V]
-            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, noise[kn, 1])
-            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, noise[kn, 2])
+            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, n_a)
+            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, n_b)
         else:
             pr_a = pr_b = _NAN
         limit = False
@@ -471,6 +490,8 @@ def loop(
         out[0, k] = k * dt
         out[1, k] = setpoint
         out[2, k] = pos
+        if pos - pos != 0.0 and first_bad < 0:
+            first_bad = k
         out[3, k] = u_v
         out[4, k] = valve_v
         for j in range(9):
@@ -480,6 +501,8 @@ def loop(
         if not faulted and k + 1 < n:
             setpoint = ref[k + 1]
     fault[6] = sim_t
+    fault[7] = first_bad
+    rng[0], rng[1], rng[2] = mt_pos, 1.0 if kept else 0.0, z2
 
 
 def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -632,88 +655,182 @@ _TWOPI = 2.0 * math.pi
 
 
 @_njit
-def _genrand_uint32(mt: Any, pos: Any) -> int:
-    if pos[0] >= _MT_N:
-        for kk in range(_MT_N):
-            y = (mt[kk] & 0x80000000) | (mt[(kk + 1) % _MT_N] & 0x7FFFFFFF)
-            v = mt[(kk + _MT_M) % _MT_N] ^ (y >> 1)
-            if y & 1:
-                v ^= 0x9908B0DF
-            mt[kk] = v
-        pos[0] = 0
-    y = np.uint64(mt[pos[0]])
-    pos[0] += 1
+def _twist(mt: Any) -> None:
+    """The next 624 words in place (genrand_uint32's refill, the loop split as CPython's)."""
+    for kk in range(_MT_N - _MT_M):
+        y = (mt[kk] & 0x80000000) | (mt[kk + 1] & 0x7FFFFFFF)
+        mt[kk] = mt[kk + _MT_M] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
+    for kk in range(_MT_N - _MT_M, _MT_N - 1):
+        y = (mt[kk] & 0x80000000) | (mt[kk + 1] & 0x7FFFFFFF)
+        mt[kk] = mt[kk + _MT_M - _MT_N] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
+    y = (mt[_MT_N - 1] & 0x80000000) | (mt[0] & 0x7FFFFFFF)
+    mt[_MT_N - 1] = mt[_MT_M - 1] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
+
+
+@_njit
+def _word(mt: Any, pos: int) -> tuple[int, int]:
+    """genrand_uint32: (the next tempered word, the position after it); ``mt`` holds the
+    words as int64 (all below 2**32, so no operation here overflows or changes sign)."""
+    if pos >= _MT_N:
+        _twist(mt)
+        pos = 0
+    y = mt[pos]
     y ^= y >> 11
     y ^= (y << 7) & 0x9D2C5680
     y ^= (y << 15) & 0xEFC60000
     y ^= y >> 18
-    return int(y & 0xFFFFFFFF)
+    return y, pos + 1
 
 
 @_njit
-def _random(mt: Any, pos: Any) -> float:
-    a = _genrand_uint32(mt, pos) >> 5
-    b = _genrand_uint32(mt, pos) >> 6
-    return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
+def _uniform(mt: Any, pos: int) -> tuple[float, int]:
+    """Random.random()."""
+    a, pos = _word(mt, pos)
+    b, pos = _word(mt, pos)
+    return ((a >> 5) * 67108864.0 + (b >> 6)) * (1.0 / 9007199254740992.0), pos
 
 
 @_njit
-def _gauss(mt: Any, pos: Any, pending: Any, sigma: float) -> float:
-    """Random.gauss(0.0, sigma); ``pending``: [1.0 if a second value is kept, that value]."""
-    if pending[0] != 0.0:
-        z = pending[1]
-        pending[0] = 0.0
-    else:
-        x2pi = _random(mt, pos) * _TWOPI
-        g2rad = math.sqrt(-2.0 * math.log(1.0 - _random(mt, pos)))
-        z = math.cos(x2pi) * g2rad
-        pending[0], pending[1] = 1.0, math.sin(x2pi) * g2rad
-    return 0.0 + z * sigma
+def _gauss(
+    mt: Any, pos: int, kept: bool, z2: float, sigma: float
+) -> tuple[float, int, bool, float]:
+    """Random.gauss(0.0, sigma), with ``z2`` the second value kept (if ``kept``): (the draw,
+    and the stream's position, kept flag and kept value after it)."""
+    if kept:
+        return 0.0 + z2 * sigma, pos, False, 0.0
+    u1, pos = _uniform(mt, pos)
+    u2, pos = _uniform(mt, pos)
+    x2pi = u1 * _TWOPI
+    g2rad = math.sqrt(-2.0 * math.log(1.0 - u2))
+    return 0.0 + math.cos(x2pi) * g2rad * sigma, pos, True, math.sin(x2pi) * g2rad
 
 
-@_njit
-def _fill_noise(
-    mt: Any, pos: Any, pending: Any, sigma_pos: float, sigma_pr: float, out: Any
-) -> None:
-    for k in range(out.shape[0]):
-        if sigma_pos > 0.0:
-            out[k, 0] = _gauss(mt, pos, pending, sigma_pos)
-        if sigma_pr > 0.0:
-            out[k, 1] = _gauss(mt, pos, pending, sigma_pr)
-            out[k, 2] = _gauss(mt, pos, pending, sigma_pr)
+# What the kernel gets where a run has no noise, or draws it itself (it only reads these).
+_NO_NOISE = np.zeros((1, 3))
+_NO_WORDS = np.zeros(1, dtype=np.int64)
 
 
-def _sensor_noise(backend: Any, n: int, lp: np.ndarray) -> np.ndarray:
-    """(n, 3): what the backend's random stream adds to each of n readings (position, pressure
-    a, pressure b), drawn from that stream now in the order ``SimBackend.read`` draws it, so the
-    stream is left where the pure path leaves it (one row of zeros where no channel has noise);
-    sets the kernel's noise flags in ``lp``."""
+def _sensor_noise(
+    backend: Any, n: int, lp: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any]:
+    """The kernel's noise inputs (``noise``, ``mt``, ``rng``; see :func:`loop`) and how to give
+    the stream back: None, or (random.Random, version) when the kernel draws from that
+    generator's words (:func:`_give_back_stream`). Sets the noise flags and sigmas in ``lp``.
+
+    A generator other than a plain ``random.Random`` (a subclass, another state format) gives
+    its own draws now, one by one, in the order ``SimBackend.read`` draws them: (n, 3)."""
     s = backend.sensors
     sigma_pos = s.position_noise_v if s.position_sensor != "encoder" else 0.0
     sigma_pr = s.pressure_noise_v if backend.has_pressure else 0.0
     lp[L_NOISE_POS] = 1.0 if sigma_pos > 0.0 else 0.0
     lp[L_NOISE_PR] = 1.0 if sigma_pr > 0.0 else 0.0
+    no_stream = np.zeros(3)
     if sigma_pos <= 0.0 and sigma_pr <= 0.0:
-        return np.zeros((1, 3))
+        return _NO_NOISE, _NO_WORDS, no_stream, None
     rng = backend._rng
     version, internal, kept = rng.getstate()
-    noise = np.zeros((n, 3))
     if type(rng) is not random.Random or version != 3 or len(internal) != _MT_N + 1:
-        # Not the generator written out above: its own draws, one by one.
+        noise = np.zeros((n, 3))
         for k in range(n):
             if sigma_pos > 0.0:
                 noise[k, 0] = rng.gauss(0.0, sigma_pos)
             if sigma_pr > 0.0:
                 noise[k, 1] = rng.gauss(0.0, sigma_pr)
                 noise[k, 2] = rng.gauss(0.0, sigma_pr)
-        return noise
-    mt = np.array(internal[:_MT_N], dtype=np.uint32)
-    pos = np.array([internal[_MT_N]], dtype=np.int64)
-    pending = np.array([0.0, 0.0] if kept is None else [1.0, kept])
-    _fill_noise(mt, pos, pending, sigma_pos, sigma_pr, noise)
-    after = (*(int(w) for w in mt), int(pos[0]))
-    rng.setstate((version, after, float(pending[1]) if pending[0] else None))
-    return noise
+        return noise, _NO_WORDS, no_stream, None
+    lp[L_DRAW], lp[L_SIG_POS], lp[L_SIG_PR] = 1.0, sigma_pos, sigma_pr
+    mt = np.array(internal[:_MT_N], dtype=np.int64)
+    stream = np.array([internal[_MT_N], 0.0 if kept is None else 1.0, kept or 0.0])
+    return _NO_NOISE, mt, stream, (rng, version)
+
+
+def _give_back_stream(given: Any, mt: np.ndarray, stream: np.ndarray) -> None:
+    """Leave the backend's generator where the kernel's draws left it (where the pure path's
+    reads would have)."""
+    rng, version = given
+    kept = float(stream[2]) if stream[1] else None
+    rng.setstate((version, (*mt.tolist(), int(stream[0])), kept))
+
+
+# Trace blocks of earlier runs, reused once nothing refers to them any more. A new block's
+# pages are first touched by the kernel's stores, and a page fault is a large part of a short
+# run (docs/performance.md §3); a sweep or a tuner runs the same duration again and again.
+_BLOCKS: list[np.ndarray] = []
+_BLOCKS_KEPT = 2  # the last run's trace is often still held while the next one runs
+_BLOCK_MAX_BYTES = 64 << 20
+_BLOCKS_LOCK = threading.Lock()
+
+
+def _trace_block(rows: int, n: int) -> np.ndarray:
+    """An uninitialised (rows, n) float64 block that no live array shares (the kernel writes
+    every element of it)."""
+    with _BLOCKS_LOCK:
+        for i in range(len(_BLOCKS)):
+            # 2: the list's reference and getrefcount's argument. Every view of the block (a
+            # trace's column, a slice of one) holds a reference to it: then it is in use.
+            if _BLOCKS[i].shape == (rows, n) and sys.getrefcount(_BLOCKS[i]) == 2:
+                return _BLOCKS[i]
+        block = np.empty((rows, n))
+        if block.nbytes <= _BLOCK_MAX_BYTES:
+            _BLOCKS.append(block)
+            del _BLOCKS[:-_BLOCKS_KEPT]
+        return block
+
+
+# Sampled references by (profile, ticks, period): a study runs one profile many times. Only
+# rigd.profiles' frozen dataclasses, keyed by their repr (exact floats, and -0.0 is not 0.0).
+_REFS: dict[tuple[type, str, int, float], np.ndarray] = {}
+_REFS_KEPT = 8
+
+
+def _reference(profile: Profile, n: int, dt: float) -> np.ndarray:
+    """The setpoints of ticks 0..n-1 (the profile at k * dt, as the pure runner samples it);
+    the kernel only reads them."""
+    cls = type(profile)
+    frozen = cls.__module__ == "rigd.profiles" and getattr(
+        getattr(cls, "__dataclass_params__", None), "frozen", False
+    )
+    key = (cls, repr(profile), n, dt) if frozen else None
+    if key is not None and (ref := _REFS.get(key)) is not None:
+        return ref
+    ref = np.ascontiguousarray(profile.sample(np.arange(n) * dt), dtype=float)
+    if key is not None:
+        _REFS[key] = ref
+        while len(_REFS) > _REFS_KEPT:
+            del _REFS[next(iter(_REFS))]
+    return ref
+
+
+def _loop_vector(
+    backend: SimBackend, controller: PositionController, rig: RigParams, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's loop, rig and sensor parameters (``lp``, noise left to
+    :func:`_sensor_noise`) and the following-error window."""
+    from rigd.controllers import CONTROLLER_NAMES
+    from rigd.runner import plant_kind
+
+    s, pos, pr = backend.sensors, rig.position, rig.pressure
+    lp = [0.0] * L_N
+    lp[L_OFFSET], lp[L_MM_PER_V] = pos.offset_mm, pos.mm_per_v
+    lp[L_NULL], lp[L_POL] = backend.null_v, rig.valve.polarity
+    lp[L_VMIN], lp[L_VMAX] = backend.valve_min_v, backend.valve_max_v
+    lp[L_MARGIN], lp[L_STROKE] = rig.position_fault_margin_mm, rig.stroke_mm
+    lp[L_HAS_P] = 1.0 if backend.has_pressure else 0.0
+    lp[L_PLO], lp[L_PHI] = pr.valid_min_kpa, pr.valid_max_kpa
+    lp[L_DT] = dt
+    lp[L_ENCODER] = 1.0 if s.position_sensor == "encoder" else 0.0
+    lp[L_CPM] = s.encoder_counts_per_mm
+    lp[L_ADC_LO], lp[L_ADC_HI], lp[L_LSB] = s.adc_min_v, s.adc_max_v, backend._lsb_v
+    lp[L_PR_OFF], lp[L_PR_KPA_PER_V] = pr.offset_kpa, pr.kpa_per_v
+    name = controller.name
+    lp[L_CTRL] = CONTROLLER_NAMES.index(name) if name in CONTROLLER_NAMES else -1
+    limits = rig.following_error.for_plant(plant_kind(backend))
+    if limits is not None:
+        lp[L_FE_ON], lp[L_FE_STATIC], lp[L_FE_TICKS] = 1.0, limits.static_mm, limits.ticks
+        fe_ring = np.zeros(max(1, round(limits.window_s / dt)))  # FollowingError's window
+    else:
+        fe_ring = np.zeros(1)
+    return np.array(lp), fe_ring
 
 
 def run_closed_loop_fast(
@@ -727,9 +844,8 @@ def run_closed_loop_fast(
     (:func:`unsupported_reason` says why). Backend and controller are left in the state the
     pure path leaves them in."""
     from hal.sim.backend import SimBackend
-    from rigd.controllers import CONTROLLER_NAMES
     from rigd.loop.messages import fault_text
-    from rigd.runner import TRACE_COLUMNS, Trace, check_position_finite, plant_kind
+    from rigd.runner import TRACE_COLUMNS, Trace, check_position_finite
 
     if unsupported_reason(backend) is not None:
         return None
@@ -740,35 +856,15 @@ def run_closed_loop_fast(
     kind, pp, pst = vectors
     dt = backend.dt_s
     n = round(duration_s / dt) + 1
-    ref = np.ascontiguousarray(profile.sample(np.arange(n) * dt), dtype=float)
+    ref = _reference(profile, n, dt)
     cp, cs, terms = _controller_vectors(controller)
-    s = backend.sensors
-    lp = np.zeros(L_N)
-    pos, pr = rig.position, rig.pressure
-    lp[L_OFFSET], lp[L_MM_PER_V] = pos.offset_mm, pos.mm_per_v
-    lp[L_NULL], lp[L_POL] = backend.null_v, rig.valve.polarity
-    lp[L_VMIN], lp[L_VMAX] = backend.valve_min_v, backend.valve_max_v
-    lp[L_MARGIN], lp[L_STROKE] = rig.position_fault_margin_mm, rig.stroke_mm
-    lp[L_HAS_P] = 1.0 if backend.has_pressure else 0.0
-    lp[L_PLO], lp[L_PHI] = pr.valid_min_kpa, pr.valid_max_kpa
-    lp[L_DT] = dt
-    lp[L_ENCODER] = 1.0 if s.position_sensor == "encoder" else 0.0
-    lp[L_CPM] = s.encoder_counts_per_mm
-    lp[L_ADC_LO], lp[L_ADC_HI], lp[L_LSB] = s.adc_min_v, s.adc_max_v, backend._lsb_v
-    lp[L_PR_OFF], lp[L_PR_KPA_PER_V] = pr.offset_kpa, pr.kpa_per_v
-    lp[L_CTRL] = (
-        CONTROLLER_NAMES.index(controller.name) if controller.name in CONTROLLER_NAMES else -1
-    )
-    limits = rig.following_error.for_plant(plant_kind(backend))
-    if limits is not None:
-        lp[L_FE_ON], lp[L_FE_STATIC], lp[L_FE_TICKS] = 1.0, limits.static_mm, limits.ticks
-        fe_ring = np.zeros(max(1, round(limits.window_s / dt)))  # FollowingError's window
-    else:
-        fe_ring = np.zeros(1)
-    noise = _sensor_noise(backend, n, lp)
-    out = np.empty((len(TRACE_COLUMNS), n))
-    fault = np.zeros(7)
-    loop(kind, pp, pst, cp, cs, lp, ref, noise, fe_ring, terms, out, fault)
+    lp, fe_ring = _loop_vector(backend, controller, rig, dt)
+    noise, mt, stream, given = _sensor_noise(backend, n, lp)
+    out = _trace_block(len(TRACE_COLUMNS), n)
+    fault = np.zeros(8)
+    loop(kind, pp, pst, cp, cs, lp, ref, noise, mt, stream, fe_ring, terms, out, fault)
+    if given is not None:
+        _give_back_stream(given, mt, stream)
     _write_back_plant(plant, kind, pst)
     _write_back_controller(controller, cs, terms)
     # The backend's clock as the pure path leaves it: n - 1 waits on.
@@ -777,7 +873,8 @@ def run_closed_loop_fast(
     backend.pacer.tick = max(n - 1, 0)
     backend.safe()
     columns = {name: out[j] for j, name in enumerate(TRACE_COLUMNS)}  # contiguous rows
-    check_position_finite(columns, dt)
+    if fault[7] >= 0.0:
+        check_position_finite(columns, dt)  # raises, naming when
     meta = {}
     if fault[0]:
         meta["fault"] = fault_text(rig, int(fault[0]), fault[1], fault[2], fault[3], None)

@@ -39,6 +39,9 @@ try:
     # exception per division; no division here can meet a zero with a validated config (the
     # pressures have a floor, the volumes a dead volume, the rates and scales are > 0).
     _njit: Any = numba.njit(cache=True, nogil=True, error_model="numpy")
+    # The tick's parts, inlined into the kernel before LLVM sees them: their state then lives
+    # in registers (tuples in, tuples out) instead of arrays stored and reloaded every tick.
+    _inline: Any = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     _HAVE_NUMBA = True
 except (ImportError, OSError):
     # Not installed, or a JIT is not allowed here (llvmlite's import-time check fails with
@@ -47,6 +50,7 @@ except (ImportError, OSError):
     def _njit(f: Any) -> Any:
         return f
 
+    _inline = _njit
     _HAVE_NUMBA = False
 
 _NAN = math.nan
@@ -85,7 +89,9 @@ I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_
     P_PE, P_AA, P_AB, P_V0A, P_V0B, P_STROKE, P_RT, P_NH, P_FSTAT, P_INV_M_H, P_FS, P_FC, P_INV_VS,
     P_FV, P_SUBSTEPS, P_LIM_MIN, P_LIM_MAX, P_N,
 ) = range(30)  # fmt: skip
-# Pneumatic state: spool, pa, pb, x, v, stuck.
+# Pneumatic state: spool, pa, pb, x, v, stuck (and two unused: one state type for both).
+# Both parameter vectors have _PP_N entries: the kernel takes either as one tuple type.
+_PP_N = max(I_N, P_N)
 
 # Fault codes (rigd.loop.codes): kept as plain ints so the kernel needs no import.
 _F_LIMIT, _F_POS_NAN, _F_POS_RANGE, _F_PRESSURE_NAN, _F_PRESSURE_RANGE, _F_NOT_FINITE = (
@@ -126,94 +132,82 @@ def stribeck(v: float, fc: float, fs: float, vs: float, fv: float, width: float)
     return sgn * (fc + (fs - fc) * math.exp(-r * r)) + fv * v
 
 
-@_njit
-def update(cp: Any, cs: Any, terms: Any, r_v: float, y_v: float, dt: float) -> float:
-    """PositionController.update (rigd/controllers/laws.py), the same operations."""
+@_inline
+def update(cp: Any, cs: Any, r_v: float, y_v: float, dt: float) -> tuple[float, Any, Any]:
+    """PositionController.update (rigd/controllers/laws.py), the same operations: (u, the
+    state after it, its terms). cp: the parameters (C_*), cs: the state (S_*), as tuples."""
+    i_acc, d_f, v_hat, y_prev, has_y, e_prev, has_e, sat, pend, has_pend = cs[:10]
+    g_ae, kp_c, ki_c, kd_c = cs[10:]
     e = r_v - y_v
-    y_prev = cs[S_YPREV] if cs[S_HAS_YPREV] != 0.0 else y_v
-    e_prev = cs[S_EPREV] if cs[S_HAS_EPREV] != 0.0 else e
+    if has_y == 0.0:
+        y_prev = y_v
+    if has_e == 0.0:
+        e_prev = e
     if cp[C_HAS_TN] != 0.0:
         ae = -e if e < 0.0 else e
-        if ae == cs[S_GAE]:  # as the law: the gains of the same |e| (sech is even in e)
-            kp_g, ki_g, kd_g = cs[S_KPG], cs[S_KIG], cs[S_KDG]
-        else:
-            kp_g = 1.0 + cp[C_TF] * (1.0 - sech(cp[C_TG] * clip(e, cp[C_TEP])))
-            ki_g = 1.0 / (cp[C_TP] + cp[C_TQ] * (1.0 - sech(cp[C_TR] * clip(e, cp[C_TEI]))))
-            kd_g = 1.0 + cp[C_TA] * (1.0 - sech(cp[C_TB] * clip(e, cp[C_TED])))
-            cs[S_GAE], cs[S_KPG], cs[S_KIG], cs[S_KDG] = ae, kp_g, ki_g, kd_g
+        if ae != g_ae:  # as the law: else the gains of the same |e| (sech is even in e)
+            kp_c = 1.0 + cp[C_TF] * (1.0 - sech(cp[C_TG] * clip(e, cp[C_TEP])))
+            ki_c = 1.0 / (cp[C_TP] + cp[C_TQ] * (1.0 - sech(cp[C_TR] * clip(e, cp[C_TEI]))))
+            kd_c = 1.0 + cp[C_TA] * (1.0 - sech(cp[C_TB] * clip(e, cp[C_TED])))
+            g_ae = ae
+        kp_g, ki_g, kd_g = kp_c, ki_c, kd_c
     else:
         kp_g = ki_g = kd_g = 1.0
     p = cp[C_KP] * kp_g * e
     raw = -(y_v - y_prev) / dt if cp[C_D_ON_MEAS] != 0.0 else (e - e_prev) / dt
     d_tau = cp[C_D_TAU]
     if d_tau > 0.0:
-        cs[S_DF] = cs[S_DF] + dt / (dt + d_tau) * (raw - cs[S_DF])
-        de = cs[S_DF]
+        d_f = d_f + dt / (dt + d_tau) * (raw - d_f)
+        de = d_f
     else:
         de = raw
     d = cp[C_KD] * kd_g * de
     if cp[C_HAS_FR] != 0.0:
         v_raw = cp[C_MM_PER_V] * (y_v - y_prev) / dt
-        cs[S_VHAT] = cs[S_VHAT] + dt / (dt + cp[C_V_TAU]) * (v_raw - cs[S_VHAT])
-        force = stribeck(cs[S_VHAT], cp[C_FC], cp[C_FS], cp[C_VS], cp[C_FV], cp[C_WIDTH])
+        v_hat = v_hat + dt / (dt + cp[C_V_TAU]) * (v_raw - v_hat)
+        force = stribeck(v_hat, cp[C_FC], cp[C_FS], cp[C_VS], cp[C_FV], cp[C_WIDTH])
         fss = -cp[C_KF] * force
     else:
         fss = 0.0
     inc = cp[C_KI] * ki_g * e * dt
     has_lim = cp[C_HAS_LIM] != 0.0
     lim = cp[C_LIM]
-    if cs[S_HAS_PEND] != 0.0:
-        cs[S_I] = cs[S_PEND] - p - d - fss
-        cs[S_HAS_PEND] = 0.0
+    if has_pend != 0.0:
+        i_acc = pend - p - d - fss
+        has_pend = 0.0
     elif cp[C_AW] == 2.0:
-        cs[S_I] += inc + cp[C_KT] * cs[S_SAT] * dt
+        i_acc += inc + cp[C_KT] * sat * dt
     elif cp[C_AW] == 1.0:
-        trial = p + d + fss + cs[S_I] + inc
+        trial = p + d + fss + i_acc + inc
         if (not has_lim) or -lim <= trial <= lim or (trial > lim) != (e > 0.0):
-            cs[S_I] += inc
+            i_acc += inc
     else:
-        cs[S_I] += inc
-    u_unsat = p + cs[S_I] + d + fss
+        i_acc += inc
+    u_unsat = p + i_acc + d + fss
     if has_lim and u_unsat > lim:
         u = lim
     elif has_lim and u_unsat < -lim:
         u = -lim
     else:
         u = u_unsat
-    cs[S_SAT] = u - u_unsat
-    cs[S_YPREV] = y_v
-    cs[S_HAS_YPREV] = 1.0
-    cs[S_EPREV] = e
-    cs[S_HAS_EPREV] = 1.0
-    terms[0] = e
-    terms[1] = p
-    terms[2] = cs[S_I]
-    terms[3] = d
-    terms[4] = fss
-    terms[5] = kp_g
-    terms[6] = ki_g
-    terms[7] = kd_g
-    terms[8] = cs[S_VHAT]
-    terms[9] = u_unsat
-    terms[10] = u
-    return u
+    sat = u - u_unsat
+    state = (i_acc, d_f, v_hat, y_v, 1.0, e, 1.0, sat, pend, has_pend, g_ae, kp_c, ki_c, kd_c)
+    return u, state, (e, p, i_acc, d, fss, kp_g, ki_g, kd_g, v_hat, u_unsat, u)
 
 
-@_njit
-def step_identified(pp: Any, ps: Any, valve_v: float) -> None:
-    """IdentifiedPlant.step (hal/sim/identified.py)."""
+@_inline
+def step_identified(pp: Any, ps: Any, valve_v: float) -> Any:
+    """IdentifiedPlant.step (hal/sim/identified.py): the state after it."""
+    x0, x1, x2, y_v, offset_v, _, _, vel = ps
     u = pp[I_POL] * (valve_v - pp[I_NULL])
     if pp[I_HAS_FR] != 0.0:
-        u += pp[I_KF] * stribeck(ps[7], pp[I_FC], pp[I_FS], pp[I_VS], pp[I_FV], 0.0)
-    ps[5] = u
-    x0, x1, x2 = ps[0], ps[1], ps[2]
-    ps[0] = pp[0] * x0 + pp[1] * x1 + pp[2] * x2 + pp[9] * u
-    ps[1] = pp[3] * x0 + pp[4] * x1 + pp[5] * x2 + pp[10] * u
-    ps[2] = pp[6] * x0 + pp[7] * x1 + pp[8] * x2 + pp[11] * u
-    y = pp[12] * ps[0] + pp[13] * ps[1] + pp[14] * ps[2] + pp[I_D] * u + ps[4]
-    ps[7] = pp[I_MM_PER_V] * (y - ps[3]) / pp[I_DT]
-    ps[3] = y
-    ps[6] = pp[I_MM_PER_V] * y
+        u += pp[I_KF] * stribeck(vel, pp[I_FC], pp[I_FS], pp[I_VS], pp[I_FV], 0.0)
+    n0 = pp[0] * x0 + pp[1] * x1 + pp[2] * x2 + pp[9] * u
+    n1 = pp[3] * x0 + pp[4] * x1 + pp[5] * x2 + pp[10] * u
+    n2 = pp[6] * x0 + pp[7] * x1 + pp[8] * x2 + pp[11] * u
+    y = pp[12] * n0 + pp[13] * n1 + pp[14] * n2 + pp[I_D] * u + offset_v
+    vel = pp[I_MM_PER_V] * (y - y_v) / pp[I_DT]
+    return (n0, n1, n2, y, offset_v, u, pp[I_MM_PER_V] * y, vel)
 
 
 @_njit
@@ -236,9 +230,10 @@ def flow(k: float, p1: float, p2: float, b: float, lam_r: float, lam_s: float) -
     return -k * lam_s * (p2 - p1)
 
 
-@_njit
-def step_pneumatic(pp: Any, st: Any, valve_v: float) -> None:
-    """PneumaticPlant.step (hal/sim/pneumatic.py), the same operations in the same order."""
+@_inline
+def step_pneumatic(pp: Any, st: Any, valve_v: float) -> Any:
+    """PneumaticPlant.step (hal/sim/pneumatic.py), the same operations in the same order: the
+    state after it (the last two of the 8 unused)."""
     cmd = pp[P_POL] * (valve_v - pp[P_NULL]) * pp[P_INV_HALF]
     if cmd > 1.0:
         cmd = 1.0
@@ -305,11 +300,10 @@ def step_pneumatic(pp: Any, st: Any, valve_v: float) -> None:
             x = stroke
             v = 0.0
             stuck = True
-    st[0], st[1], st[2], st[3], st[4] = xs, pa, pb, x, v
-    st[5] = 1.0 if stuck else 0.0
+    return (xs, pa, pb, x, v, 1.0 if stuck else 0.0, 0.0, 0.0)
 
 
-@_njit
+@_inline
 def adc(lp: Any, signal_v: float, noisy: bool, noise_v: float) -> float:
     """SimBackend._adc; ``noise_v`` is the draw the backend's random stream gave this reading
     (added only where that channel has noise, as the backend adds it)."""
@@ -380,16 +374,16 @@ def loop(
     fe_travel = 0.0
     fe_prev = _NAN  # FollowingError.start(sample.position_mm) before the first reading
     fe_count = 0
+    ps = (pst[0], pst[1], pst[2], pst[3], pst[4], pst[5], pst[6], pst[7])
+    cst = (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6], cs[7], cs[8], cs[9], cs[10],
+           cs[11], cs[12], cs[13])  # fmt: skip
+    tm = (terms[0], terms[1], terms[2], terms[3], terms[4], terms[5], terms[6], terms[7],
+          terms[8], terms[9], terms[10])  # fmt: skip
     for k in range(n):
-        if k > 0:
-            if kind == 0:
-                step_identified(pp, pst, valve_held)
-            else:
-                step_pneumatic(pp, pst, valve_held)
-            sim_t += dt
-        # read
         if draw:
-            # Independent of the loop's state: the CPU overlaps these with the tick's chain.
+            # This tick's reading's draws, before the plant's step: they depend on nothing
+            # the tick computes, so the CPU runs them while the plant's chain of divisions
+            # waits (after it, they would wait behind it).
             n_pos = n_a = n_b = 0.0
             if sig_pos > 0.0:
                 n_pos, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pos)
@@ -399,15 +393,22 @@ def loop(
         else:
             kn = 0 if one_row else k
             n_pos, n_a, n_b = noise[kn, 0], noise[kn, 1], noise[kn, 2]
-        true_mm = pst[6] if kind == 0 else pst[3] * 1e3
+        if k > 0:
+            if kind == 0:
+                ps = step_identified(pp, ps, valve_held)
+            else:
+                ps = step_pneumatic(pp, ps, valve_held)
+            sim_t += dt
+        # read
+        true_mm = ps[6] if kind == 0 else ps[3] * 1e3
         if lp[L_ENCODER] != 0.0:
             pos = math.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
         else:
             pos = offset + mm_per_v * adc(lp, (true_mm - offset) / mm_per_v, noisy_pos, n_pos)
         if has_p:
             pe = pp[P_PE]
-            pr_a = (pst[1] - pe) * 1e-3
-            pr_b = (pst[2] - pe) * 1e-3
+            pr_a = (ps[1] - pe) * 1e-3
+            pr_b = (ps[2] - pe) * 1e-3
             off_k, kpv = lp[L_PR_OFF], lp[L_PR_KPA_PER_V]
             pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, n_a)
             pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, n_b)
@@ -460,7 +461,7 @@ def loop(
                 fe_count = 0
         if code == 0 and not faulted:
             r_v = (setpoint - offset) / mm_per_v
-            u = update(cp, cs, terms, r_v, (pos - offset) / mm_per_v, dt)
+            u, cst, tm = update(cp, cst, r_v, (pos - offset) / mm_per_v, dt)
             if u - u != 0.0:
                 code, fa, fb = _F_NOT_FINITE, u, lp[L_CTRL]
             else:
@@ -494,14 +495,20 @@ def loop(
             first_bad = k
         out[3, k] = u_v
         out[4, k] = valve_v
-        for j in range(9):
-            out[5 + j, k] = terms[j]
+        out[5, k], out[6, k], out[7, k], out[8, k], out[9, k] = tm[0], tm[1], tm[2], tm[3], tm[4]
+        out[10, k], out[11, k], out[12, k], out[13, k] = tm[5], tm[6], tm[7], tm[8]
         out[14, k] = pr_a
         out[15, k] = pr_b
         if not faulted and k + 1 < n:
             setpoint = ref[k + 1]
     fault[6] = sim_t
     fault[7] = first_bad
+    for j in range(8):
+        pst[j] = ps[j]
+    for j in range(S_N):
+        cs[j] = cst[j]
+    for j in range(11):
+        terms[j] = tm[j]
     rng[0], rng[1], rng[2] = mt_pos, 1.0 if kept else 0.0, z2
 
 
@@ -566,7 +573,7 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
     from hal.sim.pneumatic import R_AIR_J_KG_K, PneumaticPlant
 
     if type(plant) is IdentifiedPlant:
-        pp = np.zeros(I_N)
+        pp = np.zeros(_PP_N)
         pp[0:9] = [v for row in plant._ad for v in row]
         pp[9:12] = plant._bd
         pp[12:15] = plant._c
@@ -583,7 +590,7 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
         return 0, pp, st
     if type(plant) is PneumaticPlant:
         p, fr = plant.params, plant.friction
-        pp = np.zeros(P_N)
+        pp = np.zeros(_PP_N)
         pp[P_POL], pp[P_NULL], pp[P_INV_HALF] = (
             plant.polarity,
             plant.null_v,
@@ -607,7 +614,7 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
         pp[P_LIM_MIN] = _NAN if p.limit_min_mm is None else p.limit_min_mm
         pp[P_LIM_MAX] = _NAN if p.limit_max_mm is None else p.limit_max_mm
         st = np.array([plant.spool, plant.pa_pa, plant.pb_pa, plant.x_m, plant.v_m_s,
-                       1.0 if plant.stuck else 0.0])  # fmt: skip
+                       1.0 if plant.stuck else 0.0, 0.0, 0.0])  # fmt: skip
         return 1, pp, st
     return None
 
@@ -862,7 +869,9 @@ def run_closed_loop_fast(
     noise, mt, stream, given = _sensor_noise(backend, n, lp)
     out = _trace_block(len(TRACE_COLUMNS), n)
     fault = np.zeros(8)
-    loop(kind, pp, pst, cp, cs, lp, ref, noise, mt, stream, fe_ring, terms, out, fault)
+    # Parameters as tuples: constants to the kernel, held in registers, never reloaded.
+    pt, ct, lt = tuple(pp.tolist()), tuple(cp.tolist()), tuple(lp.tolist())
+    loop(kind, pt, pst, ct, cs, lt, ref, noise, mt, stream, fe_ring, terms, out, fault)
     if given is not None:
         _give_back_stream(given, mt, stream)
     _write_back_plant(plant, kind, pst)

@@ -27,6 +27,7 @@ import tempfile
 import time
 import types
 from collections.abc import Callable, Sequence
+from functools import partial
 from typing import Any
 
 import numpy as np
@@ -163,6 +164,7 @@ def bench_offline(
     except ImportError:
         pass
     rows: list[Sequence[object]] = []
+    split: list[Sequence[object]] = []
     start = cfg.sim.initial_position_mm
     # Seeded sensor noise on position and pressures (the kernel draws the same numbers).
     sensors = dataclasses.replace(
@@ -178,9 +180,15 @@ def bench_offline(
         (plant, "tnpid+fss", noisy, ", sensor noise") for plant in ("identified", "pneumatic")
     ]
     for plant, name, case_cfg, note in cases:
+        fast_faults: list[int] = []
 
         def run(
-            which: str, plant: PlantKind = plant, name: str = name, cfg: Config = case_cfg
+            which: str,
+            plant: PlantKind = plant,
+            name: str = name,
+            cfg: Config = case_cfg,
+            duration_s: float = seconds,
+            fast_faults: list[int] = fast_faults,
         ) -> tuple[Any, float]:
             """(trace, CPU s of the run alone: the backend and controller are built first)."""
             backend = make_sim_backend(cfg, plant)
@@ -192,9 +200,13 @@ def bench_offline(
             else:
                 ctrl = make_controller(name, cfg.controllers_for(plant), cfg.friction, 30.48)
                 runner = run_closed_loop if which == "new" else fast
+            faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
             t0 = time.thread_time()
-            trace = runner(backend, ctrl, prof, seconds, cfg.rig)
-            return trace, time.thread_time() - t0
+            trace = runner(backend, ctrl, prof, duration_s, cfg.rig)
+            spent = time.thread_time() - t0
+            if which == "fast":
+                fast_faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0)
+            return trace, spent
 
         whiches = ["old", "new"] + (["fast"] if fast is not None else [])
         if fast is not None:
@@ -230,6 +242,26 @@ def bench_offline(
             )
             new_over_fast = median([n / f for n, f in zip(cpu["new"], cpu["fast"], strict=True)])
             row += [seconds / fast_s, new_over_fast, diff_fast]
+            faults = median(fast_faults)
+            fixed, floor = fast_split(
+                run,
+                partial(fresh_plant, case_cfg, plant, start),
+                traces["fast"]["valve_v"],
+                repeats,
+            )
+            ticks = len(traces["fast"]) - 1  # plant steps
+            split.append(
+                (
+                    f"{name} / {plant}{note}",
+                    1e3 * fast_s,
+                    1e6 * fixed,
+                    1e9 * (fast_s - fixed) / ticks,
+                    1e9 * floor / ticks,
+                    1e9 * new_s / ticks,
+                    new_s / floor,
+                    faults,
+                )
+            )
         else:
             row += [float("nan")] * 3
         rows.append(row)
@@ -241,7 +273,7 @@ def bench_offline(
         "(ControlLoop.step) + today's laws; fast = rigd.fastpath (numba)"
         + ("" if fast is not None else "\n(numba not installed: no fast column)")
     )
-    return table(
+    text = table(
         title,
         (
             "loop",
@@ -255,6 +287,50 @@ def bench_offline(
         ),
         rows,
     )
+    if not split:
+        return text
+    split_title = (
+        "2b. where the fast path's time goes (the same runs; CPU time, medians): fixed = a "
+        "one-tick run (setup, dispatch, state write-back, the Trace); per tick = the rest; "
+        "plant alone = the kernel's plant step through the run's valve sequence (no sensors, "
+        "checks or law: the arithmetic floor), its 'new ÷' the ratio a bit-identical kernel "
+        "with this plant's arithmetic cannot exceed; faults = minor page faults of a fast run"
+    )
+    headers = ("loop", "fast ms", "fixed µs", "per tick ns", "plant alone ns", "new ns",
+               "new ÷ plant alone", "faults")  # fmt: skip
+    return text + "\n\n" + table(split_title, headers, split)
+
+
+def fresh_plant(cfg: Config, plant: PlantKind, start_mm: float) -> Any:
+    backend = make_sim_backend(cfg, plant)
+    backend.plant.reset(start_mm)
+    return backend.plant
+
+
+def fast_split(
+    run: Callable[..., tuple[Any, float]],
+    make_plant: Callable[[], Any],
+    valve_v: np.ndarray,
+    repeats: int,
+) -> tuple[float, float]:
+    """(CPU s of a one-tick fast run, CPU s of the plant's compiled step alone through
+    ``valve_v``), medians of ``repeats``, GC off as in the runs they explain."""
+    from rigd.fastpath import step_plant_through
+
+    steps = np.ascontiguousarray(valve_v[:-1])  # the valve each plant step is taken with
+    fixed: list[float] = []
+    floor: list[float] = []
+    gc.disable()
+    try:
+        for _ in range(repeats + 1):  # the first compiles the plant driver or loads its cache
+            fixed.append(run("fast", duration_s=0.0)[1])
+            plant = make_plant()
+            t0 = time.thread_time()
+            step_plant_through(plant, steps)
+            floor.append(time.thread_time() - t0)
+    finally:
+        gc.enable()
+    return median(fixed[1:]), median(floor[1:])
 
 
 # -- 3. against dlsim / forced_response -----------------------------------------------------

@@ -512,6 +512,27 @@ def loop(
     rng[0], rng[1], rng[2] = mt_pos, 1.0 if kept else 0.0, z2
 
 
+@_njit
+def _drive(kind: int, pp: Any, pst: Any, valve: Any) -> None:
+    ps = (pst[0], pst[1], pst[2], pst[3], pst[4], pst[5], pst[6], pst[7])
+    for k in range(valve.shape[0]):
+        ps = step_identified(pp, ps, valve[k]) if kind == 0 else step_pneumatic(pp, ps, valve[k])
+    for j in range(8):
+        pst[j] = ps[j]
+
+
+def step_plant_through(plant: Any, valve_v: np.ndarray) -> None:
+    """Step a simulated plant once per valve voltage, compiled (the kernel's plant step alone,
+    without sensors, checks or law: the floor of a run's cost, for bench_speed); the plant is
+    left as ``plant.step`` would leave it."""
+    vectors = _plant_vectors(plant)
+    if vectors is None or not _HAVE_NUMBA:
+        raise ValueError(f"no compiled step for a {type(plant).__name__} here")
+    kind, pp, pst = vectors
+    _drive(kind, tuple(pp.tolist()), pst, np.ascontiguousarray(valve_v, dtype=float))
+    _write_back_plant(plant, kind, pst)
+
+
 def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     cp = np.zeros(C_N)
     g, o = ctrl.gains, ctrl.options

@@ -823,9 +823,10 @@ def _reference(profile: Profile, n: int, dt: float) -> np.ndarray:
         return ref
     ref = np.ascontiguousarray(profile.sample(np.arange(n) * dt), dtype=float)
     if key is not None:
-        _REFS[key] = ref
-        while len(_REFS) > _REFS_KEPT:
-            del _REFS[next(iter(_REFS))]
+        with _BLOCKS_LOCK:  # runs in threads (a Dask worker's) must not evict one key twice
+            _REFS[key] = ref
+            while len(_REFS) > _REFS_KEPT:
+                del _REFS[next(iter(_REFS))]
     return ref
 
 

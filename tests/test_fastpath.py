@@ -284,3 +284,68 @@ def test_another_random_generator_gives_its_own_draws(cfg: Config) -> None:
         traces.append(run(backend, ctrl, PROFILES["step"], 0.3, cfg.rig))
     assert traces[1] is not None
     assert np.array_equal(traces[0]["position_mm"], traces[1]["position_mm"])
+
+
+def test_a_reused_trace_block_never_holds_a_live_trace(cfg: Config) -> None:
+    def fast(profile: Profile) -> Trace:
+        backend = make_sim_backend(cfg, "identified")
+        backend.plant.reset(50.0)
+        ctrl = make_controller("pid", cfg.controllers_for("identified"), cfg.friction, 30.48)
+        trace = run_closed_loop_fast(backend, ctrl, profile, 0.4, cfg.rig)
+        assert trace is not None
+        return trace
+
+    step, other = PROFILES["step"], Step(50.0, 20.0)
+    first = fast(step)
+    kept = {c: first[c].copy() for c in first.columns}
+    part = first["position_mm"][100:]  # a view of a column holds its block too
+    part_before = part.copy()
+    later = [fast(other), fast(other), fast(other)]
+    for k in range(3):
+        assert not np.shares_memory(later[k]["position_mm"], first["position_mm"])
+        assert not np.shares_memory(later[k]["u_v"], part)
+    assert not np.shares_memory(later[1]["t_s"], later[2]["t_s"])
+    for c in first.columns:
+        assert np.array_equal(first[c], kept[c], equal_nan=True), c
+    del first
+    fast(other)
+    assert np.array_equal(part, part_before)
+    # Once nothing refers to a block, the next run of that length writes over it, whole.
+    block = id(later[2]["t_s"].base)
+    del later
+    again = fast(step)
+    assert id(again["t_s"].base) == block
+    for c in again.columns:
+        assert np.array_equal(again[c], kept[c], equal_nan=True), c
+
+
+def test_a_profile_sampled_once_keeps_its_exact_floats(cfg: Config) -> None:
+    # The references are kept by (profile, ticks, period): -0.0 and 0.0 are equal floats
+    # (and equal Steps) but not the same setpoint column, nor the same CSV.
+    for profile in (Step(0.0, 60.0, 0.2), Step(-0.0, 60.0, 0.2), Step(0.0, 60.0, 0.2)):
+        pure, fast = both(cfg, "identified", "pid", profile, seconds=0.3)
+        assert_same(pure, fast)
+        assert np.array_equal(np.signbit(pure["setpoint_mm"]), np.signbit(fast["setpoint_mm"]))
+
+
+@pytest.mark.parametrize("plant", ["identified", "pneumatic"])
+def test_the_plant_alone_steps_as_the_plant(cfg: Config, plant: PlantKind) -> None:
+    from rigd.fastpath import step_plant_through
+
+    valve = 5.4 + 2.0 * np.sin(np.arange(700) * 0.01)
+    plants = []
+    for compiled in (False, True):
+        p = make_sim_backend(cfg, plant).plant
+        p.reset(50.0)
+        if compiled:
+            step_plant_through(p, valve)
+        else:
+            for v in valve:
+                p.step(float(v))
+        plants.append(p)
+    pure, fast = plants
+    assert pure.position_mm == fast.position_mm and abs(pure.position_mm - 50.0) > 1.0
+    assert vars(pure).keys() == vars(fast).keys()
+    for key, value in vars(pure).items():
+        if isinstance(value, float):
+            assert value == getattr(fast, key), key

@@ -402,7 +402,8 @@ def loop(
         # read
         true_mm = ps[6] if kind == 0 else ps[3] * 1e3
         if lp[L_ENCODER] != 0.0:
-            pos = math.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
+            # A float floor: math.floor gives an int64 here, which wraps beyond 2**63 counts.
+            pos = np.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
         else:
             pos = offset + mm_per_v * adc(lp, (true_mm - offset) / mm_per_v, noisy_pos, n_pos)
         if has_p:

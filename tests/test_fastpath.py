@@ -349,3 +349,19 @@ def test_the_plant_alone_steps_as_the_plant(cfg: Config, plant: PlantKind) -> No
     for key, value in vars(pure).items():
         if isinstance(value, float):
             assert value == getattr(fast, key), key
+
+
+def test_the_encoder_counts_as_the_pure_path_far_beyond_int64(cfg: Config) -> None:
+    # 3e18 mm in counts is beyond 2**63: a float floor, not an int64 one (which wraps).
+    sensors = dataclasses.replace(cfg.sim.sensors, position_sensor="encoder")
+    enc = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
+    traces = []
+    for run in (run_closed_loop, run_closed_loop_fast):
+        backend = make_sim_backend(enc, "identified")
+        backend.plant.reset(3.0e18)
+        ctrl = make_controller("pid", enc.controllers_for("identified"), cfg.friction, 30.48)
+        traces.append(run(backend, ctrl, PROFILES["step"], 0.05, cfg.rig))
+    pure, fast = traces
+    assert fast is not None and pure["position_mm"][0] == 3.0e18
+    assert "outside the stroke" in pure.meta["fault"]
+    assert_same(pure, fast)

@@ -696,7 +696,7 @@ def _twist(mt: Any) -> None:
     mt[_MT_N - 1] = mt[_MT_M - 1] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
 
 
-@_njit
+@_inline
 def _word(mt: Any, pos: int) -> tuple[int, int]:
     """genrand_uint32: (the next tempered word, the position after it); ``mt`` holds the
     words as int64 (all below 2**32, so no operation here overflows or changes sign)."""
@@ -711,7 +711,7 @@ def _word(mt: Any, pos: int) -> tuple[int, int]:
     return y, pos + 1
 
 
-@_njit
+@_inline
 def _uniform(mt: Any, pos: int) -> tuple[float, int]:
     """Random.random()."""
     a, pos = _word(mt, pos)
@@ -719,7 +719,7 @@ def _uniform(mt: Any, pos: int) -> tuple[float, int]:
     return ((a >> 5) * 67108864.0 + (b >> 6)) * (1.0 / 9007199254740992.0), pos
 
 
-@_njit
+@_inline
 def _gauss(
     mt: Any, pos: int, kept: bool, z2: float, sigma: float
 ) -> tuple[float, int, bool, float]:

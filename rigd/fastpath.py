@@ -576,18 +576,25 @@ def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarra
 
 def _write_back_controller(ctrl: PositionController, cs: np.ndarray, terms: np.ndarray) -> None:
     """Leave the controller as the pure path would (its state and last terms)."""
-    ctrl._i, ctrl._d_f, ctrl._v_hat, ctrl._sat_err = (
-        float(cs[k]) for k in (S_I, S_DF, S_VHAT, S_SAT)
-    )
-    ctrl._y_prev = float(cs[S_YPREV]) if cs[S_HAS_YPREV] else None
-    ctrl._e_prev = float(cs[S_EPREV]) if cs[S_HAS_EPREV] else None
-    ctrl._pending_u0 = float(cs[S_PEND]) if cs[S_HAS_PEND] else None
-    ctrl._gains_ae = float(cs[S_GAE])
-    ctrl._gains = (float(cs[S_KPG]), float(cs[S_KIG]), float(cs[S_KDG]))
+    c = cs.tolist()  # Python floats
+    ctrl._i, ctrl._d_f, ctrl._v_hat, ctrl._sat_err = c[S_I], c[S_DF], c[S_VHAT], c[S_SAT]
+    ctrl._y_prev = c[S_YPREV] if c[S_HAS_YPREV] else None
+    ctrl._e_prev = c[S_EPREV] if c[S_HAS_EPREV] else None
+    ctrl._pending_u0 = c[S_PEND] if c[S_HAS_PEND] else None
+    ctrl._gains_ae = c[S_GAE]
+    ctrl._gains = (c[S_KPG], c[S_KIG], c[S_KDG])
     t = ctrl.terms
-    (t.e, t.p, t.i, t.d, t.fss, t.kp_gain, t.ki_gain, t.kd_gain, t.v_hat_mm_s, t.u_unsat, t.u) = (
-        float(v) for v in terms
-    )
+    (t.e, t.p, t.i, t.d, t.fss, t.kp_gain, t.ki_gain, t.kd_gain, t.v_hat_mm_s, t.u_unsat,
+     t.u) = terms.tolist()  # fmt: skip
+
+
+def _plant_kind(plant: Any) -> int | None:
+    """0: the identified plant, 1: the pneumatic one, None: a plant the kernel does not know."""
+    from hal.sim.identified import IdentifiedPlant
+    from hal.sim.pneumatic import PneumaticPlant
+
+    kinds: dict[type, int] = {IdentifiedPlant: 0, PneumaticPlant: 1}
+    return kinds.get(type(plant))
 
 
 def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
@@ -642,12 +649,13 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
 
 
 def _write_back_plant(plant: Any, kind: int, st: np.ndarray) -> None:
+    v = st.tolist()  # Python floats
     if kind == 0:
         (plant.x0, plant.x1, plant.x2, plant.y_v, plant.offset_v, plant.u_plant_v,
-         plant.position_mm, plant.velocity_mm_s) = (float(v) for v in st)  # fmt: skip
+         plant.position_mm, plant.velocity_mm_s) = v  # fmt: skip
     else:
-        plant.spool, plant.pa_pa, plant.pb_pa, plant.x_m, plant.v_m_s = (float(v) for v in st[:5])
-        plant.stuck = bool(st[5])
+        plant.spool, plant.pa_pa, plant.pb_pa, plant.x_m, plant.v_m_s = v[:5]
+        plant.stuck = bool(v[5])
         plant._publish()
 
 
@@ -671,7 +679,7 @@ def unsupported_reason(backend: Backend) -> str | None:
         or f.write_error
     ):
         return "a simulated fault is forced"
-    if _plant_vectors(backend.plant) is None:
+    if _plant_kind(backend.plant) is None:
         return f"the plant is a {type(backend.plant).__name__}"
     return None
 
@@ -810,17 +818,24 @@ def _trace_block(rows: int, n: int) -> np.ndarray:
 # rigd.profiles' frozen dataclasses, keyed by their repr (exact floats, and -0.0 is not 0.0).
 _REFS: dict[tuple[type, str, int, float], np.ndarray] = {}
 _REFS_KEPT = 8
+# (profile, ticks, period, reference) of the last one looked up, replaced whole (threads).
+_LAST_REF: tuple[Any, ...] = (None, 0, 0.0, None)
 
 
 def _reference(profile: Profile, n: int, dt: float) -> np.ndarray:
     """The setpoints of ticks 0..n-1 (the profile at k * dt, as the pure runner samples it);
     the kernel only reads them."""
+    global _LAST_REF
+    last = _LAST_REF
+    if last[0] is profile and last[1] == n and last[2] == dt:
+        return last[3]  # the same (frozen, still referenced) object as the last run's
     cls = type(profile)
     frozen = cls.__module__ == "rigd.profiles" and getattr(
         getattr(cls, "__dataclass_params__", None), "frozen", False
     )
     key = (cls, repr(profile), n, dt) if frozen else None
     if key is not None and (ref := _REFS.get(key)) is not None:
+        _LAST_REF = (profile, n, dt, ref)
         return ref
     ref = np.ascontiguousarray(profile.sample(np.arange(n) * dt), dtype=float)
     if key is not None:
@@ -828,6 +843,7 @@ def _reference(profile: Profile, n: int, dt: float) -> np.ndarray:
             _REFS[key] = ref
             while len(_REFS) > _REFS_KEPT:
                 del _REFS[next(iter(_REFS))]
+            _LAST_REF = (profile, n, dt, ref)
     return ref
 
 
@@ -904,7 +920,7 @@ def run_closed_loop_fast(
     backend._sim_t_s = float(fault[6])
     backend.pacer.tick = max(n - 1, 0)
     backend.safe()
-    columns = {name: out[j] for j, name in enumerate(TRACE_COLUMNS)}  # contiguous rows
+    columns = dict(zip(TRACE_COLUMNS, out, strict=True))  # the block's rows: contiguous
     if fault[7] >= 0.0:
         check_position_finite(columns, dt)  # raises, naming when
     meta = {}

@@ -5,6 +5,8 @@
 2. The offline tick: the runner of ``OLD_RUNNER_COMMIT`` with the old laws (a bare loop), today's
    runner (the daemon's ``ControlLoop`` on the virtual pacer) with today's laws, and the
    compiled fast path (``rigd.fastpath``, if numba is installed); sim-seconds per CPU-second.
+   2b: where the fast path's time goes (a one-tick run's fixed cost, the rest per tick, the
+   plant's compiled step alone through the run's valve sequence, minor page faults).
 3. The fast path against ``scipy.signal.dlsim`` and python-control's ``forced_response`` of the
    linear loop (bench_sim's), sim-seconds per CPU-second.
 4. The wall pacer: the old fixed 200 µs spin against the adaptive spin, % of a core at 1 kHz and

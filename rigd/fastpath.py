@@ -360,6 +360,8 @@ def loop(
     draw = lp[L_DRAW] != 0.0
     sig_pos, sig_pr = lp[L_SIG_POS], lp[L_SIG_PR]
     mt_pos, kept, z2 = int(rng[0]), rng[1] != 0.0, rng[2]
+    batch = np.empty((_NOISE_BATCH if draw else 1, 3))
+    batch_start = batch_end = 0
     first_bad = -1
     valve_held = null_v  # the backend's valve_v: what the plant steps with
     sim_t = 0.0
@@ -381,15 +383,22 @@ def loop(
           terms[8], terms[9], terms[10])  # fmt: skip
     for k in range(n):
         if draw:
-            # This tick's reading's draws, before the plant's step: they depend on nothing
-            # the tick computes, so the CPU runs them while the plant's chain of divisions
-            # waits (after it, they would wait behind it).
-            n_pos = n_a = n_b = 0.0
-            if sig_pos > 0.0:
-                n_pos, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pos)
-            if sig_pr > 0.0:
-                n_a, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
-                n_b, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
+            if k >= batch_end:
+                # The next ticks' draws in one tight loop, in the order the reads take them:
+                # independent of each other, they overlap there; one by one inside the tick
+                # they waited behind its chain.
+                m = min(_NOISE_BATCH, n - k)
+                for j in range(m):
+                    d_pos = d_a = d_b = 0.0
+                    if sig_pos > 0.0:
+                        d_pos, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pos)
+                    if sig_pr > 0.0:
+                        d_a, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
+                        d_b, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
+                    batch[j, 0], batch[j, 1], batch[j, 2] = d_pos, d_a, d_b
+                batch_start, batch_end = k, k + m
+            j = k - batch_start
+            n_pos, n_a, n_b = batch[j, 0], batch[j, 1], batch[j, 2]
         else:
             kn = 0 if one_row else k
             n_pos, n_a, n_b = noise[kn, 0], noise[kn, 1], noise[kn, 2]
@@ -688,6 +697,7 @@ def unsupported_reason(backend: Backend) -> str | None:
 # written out so the draws are taken in the kernel's time; the state goes from and back to the
 # Random object, so the draws are the ones Python would have made (tests compare them).
 _MT_N, _MT_M = 624, 397
+_NOISE_BATCH = 256  # ticks of draws at a time (6 KB: stays in L1)
 _TWOPI = 2.0 * math.pi
 
 

@@ -17,6 +17,8 @@ from __future__ import annotations
 
 import math
 import random
+import sys
+import threading
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -24,6 +26,7 @@ import numpy as np
 if TYPE_CHECKING:
     from hal.base import Backend
     from hal.rig import RigParams
+    from hal.sim.backend import SimBackend
     from rigd.controllers import PositionController
     from rigd.profiles import Profile
     from rigd.runner import Trace
@@ -36,6 +39,9 @@ try:
     # exception per division; no division here can meet a zero with a validated config (the
     # pressures have a floor, the volumes a dead volume, the rates and scales are > 0).
     _njit: Any = numba.njit(cache=True, nogil=True, error_model="numpy")
+    # The tick's parts, inlined into the kernel before LLVM sees them: their state then lives
+    # in registers (tuples in, tuples out) instead of arrays stored and reloaded every tick.
+    _inline: Any = numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
     _HAVE_NUMBA = True
 except (ImportError, OSError):
     # Not installed, or a JIT is not allowed here (llvmlite's import-time check fails with
@@ -44,6 +50,7 @@ except (ImportError, OSError):
     def _njit(f: Any) -> Any:
         return f
 
+    _inline = _njit
     _HAVE_NUMBA = False
 
 _NAN = math.nan
@@ -71,8 +78,8 @@ def available() -> bool:
 (
     L_OFFSET, L_MM_PER_V, L_NULL, L_POL, L_VMIN, L_VMAX, L_MARGIN, L_STROKE, L_HAS_P, L_PLO, L_PHI,
     L_DT, L_ENCODER, L_CPM, L_ADC_LO, L_ADC_HI, L_LSB, L_PR_OFF, L_PR_KPA_PER_V, L_CTRL,
-    L_NOISE_POS, L_NOISE_PR, L_FE_ON, L_FE_STATIC, L_FE_TICKS, L_N,
-) = range(26)  # fmt: skip
+    L_NOISE_POS, L_NOISE_PR, L_FE_ON, L_FE_STATIC, L_FE_TICKS, L_DRAW, L_SIG_POS, L_SIG_PR, L_N,
+) = range(29)  # fmt: skip
 # Plants: 0 identified, 1 pneumatic. Identified parameters: ad (9), bd (3), c (3), then these.
 I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_N = range(15, 27)
 # Identified state: x0, x1, x2, y_v, offset_v, u_plant_v, position_mm, velocity_mm_s.
@@ -82,7 +89,9 @@ I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_
     P_PE, P_AA, P_AB, P_V0A, P_V0B, P_STROKE, P_RT, P_NH, P_FSTAT, P_INV_M_H, P_FS, P_FC, P_INV_VS,
     P_FV, P_SUBSTEPS, P_LIM_MIN, P_LIM_MAX, P_N,
 ) = range(30)  # fmt: skip
-# Pneumatic state: spool, pa, pb, x, v, stuck.
+# Pneumatic state: spool, pa, pb, x, v, stuck (and two unused: one state type for both).
+# Both parameter vectors have _PP_N entries: the kernel takes either as one tuple type.
+_PP_N = max(I_N, P_N)
 
 # Fault codes (rigd.loop.codes): kept as plain ints so the kernel needs no import.
 _F_LIMIT, _F_POS_NAN, _F_POS_RANGE, _F_PRESSURE_NAN, _F_PRESSURE_RANGE, _F_NOT_FINITE = (
@@ -123,94 +132,82 @@ def stribeck(v: float, fc: float, fs: float, vs: float, fv: float, width: float)
     return sgn * (fc + (fs - fc) * math.exp(-r * r)) + fv * v
 
 
-@_njit
-def update(cp: Any, cs: Any, terms: Any, r_v: float, y_v: float, dt: float) -> float:
-    """PositionController.update (rigd/controllers/laws.py), the same operations."""
+@_inline
+def update(cp: Any, cs: Any, r_v: float, y_v: float, dt: float) -> tuple[float, Any, Any]:
+    """PositionController.update (rigd/controllers/laws.py), the same operations: (u, the
+    state after it, its terms). cp: the parameters (C_*), cs: the state (S_*), as tuples."""
+    i_acc, d_f, v_hat, y_prev, has_y, e_prev, has_e, sat, pend, has_pend = cs[:10]
+    g_ae, kp_c, ki_c, kd_c = cs[10:]
     e = r_v - y_v
-    y_prev = cs[S_YPREV] if cs[S_HAS_YPREV] != 0.0 else y_v
-    e_prev = cs[S_EPREV] if cs[S_HAS_EPREV] != 0.0 else e
+    if has_y == 0.0:
+        y_prev = y_v
+    if has_e == 0.0:
+        e_prev = e
     if cp[C_HAS_TN] != 0.0:
         ae = -e if e < 0.0 else e
-        if ae == cs[S_GAE]:  # as the law: the gains of the same |e| (sech is even in e)
-            kp_g, ki_g, kd_g = cs[S_KPG], cs[S_KIG], cs[S_KDG]
-        else:
-            kp_g = 1.0 + cp[C_TF] * (1.0 - sech(cp[C_TG] * clip(e, cp[C_TEP])))
-            ki_g = 1.0 / (cp[C_TP] + cp[C_TQ] * (1.0 - sech(cp[C_TR] * clip(e, cp[C_TEI]))))
-            kd_g = 1.0 + cp[C_TA] * (1.0 - sech(cp[C_TB] * clip(e, cp[C_TED])))
-            cs[S_GAE], cs[S_KPG], cs[S_KIG], cs[S_KDG] = ae, kp_g, ki_g, kd_g
+        if ae != g_ae:  # as the law: else the gains of the same |e| (sech is even in e)
+            kp_c = 1.0 + cp[C_TF] * (1.0 - sech(cp[C_TG] * clip(e, cp[C_TEP])))
+            ki_c = 1.0 / (cp[C_TP] + cp[C_TQ] * (1.0 - sech(cp[C_TR] * clip(e, cp[C_TEI]))))
+            kd_c = 1.0 + cp[C_TA] * (1.0 - sech(cp[C_TB] * clip(e, cp[C_TED])))
+            g_ae = ae
+        kp_g, ki_g, kd_g = kp_c, ki_c, kd_c
     else:
         kp_g = ki_g = kd_g = 1.0
     p = cp[C_KP] * kp_g * e
     raw = -(y_v - y_prev) / dt if cp[C_D_ON_MEAS] != 0.0 else (e - e_prev) / dt
     d_tau = cp[C_D_TAU]
     if d_tau > 0.0:
-        cs[S_DF] = cs[S_DF] + dt / (dt + d_tau) * (raw - cs[S_DF])
-        de = cs[S_DF]
+        d_f = d_f + dt / (dt + d_tau) * (raw - d_f)
+        de = d_f
     else:
         de = raw
     d = cp[C_KD] * kd_g * de
     if cp[C_HAS_FR] != 0.0:
         v_raw = cp[C_MM_PER_V] * (y_v - y_prev) / dt
-        cs[S_VHAT] = cs[S_VHAT] + dt / (dt + cp[C_V_TAU]) * (v_raw - cs[S_VHAT])
-        force = stribeck(cs[S_VHAT], cp[C_FC], cp[C_FS], cp[C_VS], cp[C_FV], cp[C_WIDTH])
+        v_hat = v_hat + dt / (dt + cp[C_V_TAU]) * (v_raw - v_hat)
+        force = stribeck(v_hat, cp[C_FC], cp[C_FS], cp[C_VS], cp[C_FV], cp[C_WIDTH])
         fss = -cp[C_KF] * force
     else:
         fss = 0.0
     inc = cp[C_KI] * ki_g * e * dt
     has_lim = cp[C_HAS_LIM] != 0.0
     lim = cp[C_LIM]
-    if cs[S_HAS_PEND] != 0.0:
-        cs[S_I] = cs[S_PEND] - p - d - fss
-        cs[S_HAS_PEND] = 0.0
+    if has_pend != 0.0:
+        i_acc = pend - p - d - fss
+        has_pend = 0.0
     elif cp[C_AW] == 2.0:
-        cs[S_I] += inc + cp[C_KT] * cs[S_SAT] * dt
+        i_acc += inc + cp[C_KT] * sat * dt
     elif cp[C_AW] == 1.0:
-        trial = p + d + fss + cs[S_I] + inc
+        trial = p + d + fss + i_acc + inc
         if (not has_lim) or -lim <= trial <= lim or (trial > lim) != (e > 0.0):
-            cs[S_I] += inc
+            i_acc += inc
     else:
-        cs[S_I] += inc
-    u_unsat = p + cs[S_I] + d + fss
+        i_acc += inc
+    u_unsat = p + i_acc + d + fss
     if has_lim and u_unsat > lim:
         u = lim
     elif has_lim and u_unsat < -lim:
         u = -lim
     else:
         u = u_unsat
-    cs[S_SAT] = u - u_unsat
-    cs[S_YPREV] = y_v
-    cs[S_HAS_YPREV] = 1.0
-    cs[S_EPREV] = e
-    cs[S_HAS_EPREV] = 1.0
-    terms[0] = e
-    terms[1] = p
-    terms[2] = cs[S_I]
-    terms[3] = d
-    terms[4] = fss
-    terms[5] = kp_g
-    terms[6] = ki_g
-    terms[7] = kd_g
-    terms[8] = cs[S_VHAT]
-    terms[9] = u_unsat
-    terms[10] = u
-    return u
+    sat = u - u_unsat
+    state = (i_acc, d_f, v_hat, y_v, 1.0, e, 1.0, sat, pend, has_pend, g_ae, kp_c, ki_c, kd_c)
+    return u, state, (e, p, i_acc, d, fss, kp_g, ki_g, kd_g, v_hat, u_unsat, u)
 
 
-@_njit
-def step_identified(pp: Any, ps: Any, valve_v: float) -> None:
-    """IdentifiedPlant.step (hal/sim/identified.py)."""
+@_inline
+def step_identified(pp: Any, ps: Any, valve_v: float) -> Any:
+    """IdentifiedPlant.step (hal/sim/identified.py): the state after it."""
+    x0, x1, x2, y_v, offset_v, _, _, vel = ps
     u = pp[I_POL] * (valve_v - pp[I_NULL])
     if pp[I_HAS_FR] != 0.0:
-        u += pp[I_KF] * stribeck(ps[7], pp[I_FC], pp[I_FS], pp[I_VS], pp[I_FV], 0.0)
-    ps[5] = u
-    x0, x1, x2 = ps[0], ps[1], ps[2]
-    ps[0] = pp[0] * x0 + pp[1] * x1 + pp[2] * x2 + pp[9] * u
-    ps[1] = pp[3] * x0 + pp[4] * x1 + pp[5] * x2 + pp[10] * u
-    ps[2] = pp[6] * x0 + pp[7] * x1 + pp[8] * x2 + pp[11] * u
-    y = pp[12] * ps[0] + pp[13] * ps[1] + pp[14] * ps[2] + pp[I_D] * u + ps[4]
-    ps[7] = pp[I_MM_PER_V] * (y - ps[3]) / pp[I_DT]
-    ps[3] = y
-    ps[6] = pp[I_MM_PER_V] * y
+        u += pp[I_KF] * stribeck(vel, pp[I_FC], pp[I_FS], pp[I_VS], pp[I_FV], 0.0)
+    n0 = pp[0] * x0 + pp[1] * x1 + pp[2] * x2 + pp[9] * u
+    n1 = pp[3] * x0 + pp[4] * x1 + pp[5] * x2 + pp[10] * u
+    n2 = pp[6] * x0 + pp[7] * x1 + pp[8] * x2 + pp[11] * u
+    y = pp[12] * n0 + pp[13] * n1 + pp[14] * n2 + pp[I_D] * u + offset_v
+    vel = pp[I_MM_PER_V] * (y - y_v) / pp[I_DT]
+    return (n0, n1, n2, y, offset_v, u, pp[I_MM_PER_V] * y, vel)
 
 
 @_njit
@@ -233,9 +230,10 @@ def flow(k: float, p1: float, p2: float, b: float, lam_r: float, lam_s: float) -
     return -k * lam_s * (p2 - p1)
 
 
-@_njit
-def step_pneumatic(pp: Any, st: Any, valve_v: float) -> None:
-    """PneumaticPlant.step (hal/sim/pneumatic.py), the same operations in the same order."""
+@_inline
+def step_pneumatic(pp: Any, st: Any, valve_v: float) -> Any:
+    """PneumaticPlant.step (hal/sim/pneumatic.py), the same operations in the same order: the
+    state after it (the last two of the 8 unused)."""
     cmd = pp[P_POL] * (valve_v - pp[P_NULL]) * pp[P_INV_HALF]
     if cmd > 1.0:
         cmd = 1.0
@@ -302,11 +300,10 @@ def step_pneumatic(pp: Any, st: Any, valve_v: float) -> None:
             x = stroke
             v = 0.0
             stuck = True
-    st[0], st[1], st[2], st[3], st[4] = xs, pa, pb, x, v
-    st[5] = 1.0 if stuck else 0.0
+    return (xs, pa, pb, x, v, 1.0 if stuck else 0.0, 0.0, 0.0)
 
 
-@_njit
+@_inline
 def adc(lp: Any, signal_v: float, noisy: bool, noise_v: float) -> float:
     """SimBackend._adc; ``noise_v`` is the draw the backend's random stream gave this reading
     (added only where that channel has noise, as the backend adds it)."""
@@ -333,6 +330,8 @@ def loop(
     lp: Any,
     ref: Any,
     noise: Any,
+    mt: Any,
+    rng: Any,
     fe_ring: Any,
     terms: Any,
     out: Any,
@@ -340,13 +339,15 @@ def loop(
 ) -> None:
     """n ticks of ControlLoop.step on a SimBackend (rigd/loop/tick.py, hal/sim/backend.py).
 
-    noise: (n, 3) the sensor noise of each tick's reading (position, pressure a, b), drawn
-    beforehand from the backend's random stream in the order its reads draw it; (1, 3) of
-    zeros when no channel has noise.
+    The sensor noise of each tick's reading (position, pressure a, b), in the order the
+    backend's reads draw it: with ``lp[L_DRAW]`` drawn here from the backend's stream, the
+    Mersenne Twister words ``mt`` and ``rng`` = [position in mt, 1.0 if a second Gaussian is
+    kept, that Gaussian] (left where the draws leave them); else ``noise``: (n, 3) drawn
+    beforehand by another generator, or (1, 3) of zeros when no channel has noise.
     fe_ring: the following-error window, ``window_s / dt`` zeros (one when the check is off):
     rigd.loop.safety.FollowingError.beyond, operation for operation.
-    out: (16, n) in TRACE_COLUMNS order; fault: [code, a, b, c, tick, t_s] (code 0: none) and
-    the sim clock at the end.
+    out: (16, n) in TRACE_COLUMNS order; fault: [code, a, b, c, tick, t_s] (code 0: none), the
+    sim clock at the end and the first tick whose position is not finite (-1: none).
     """
     n = ref.shape[0]
     dt = lp[L_DT]
@@ -356,6 +357,12 @@ def loop(
     noisy_pos, noisy_pr = lp[L_NOISE_POS] != 0.0, lp[L_NOISE_PR] != 0.0
     # Without noise ``noise`` is one row of zeros (no n x 3 array to allocate and touch).
     one_row = noise.shape[0] < n
+    draw = lp[L_DRAW] != 0.0
+    sig_pos, sig_pr = lp[L_SIG_POS], lp[L_SIG_PR]
+    mt_pos, kept, z2 = int(rng[0]), rng[1] != 0.0, rng[2]
+    batch = np.empty((_NOISE_BATCH if draw else 1, 3))
+    batch_start = batch_end = 0
+    first_bad = -1
     valve_held = null_v  # the backend's valve_v: what the plant steps with
     sim_t = 0.0
     faulted = False
@@ -369,29 +376,52 @@ def loop(
     fe_travel = 0.0
     fe_prev = _NAN  # FollowingError.start(sample.position_mm) before the first reading
     fe_count = 0
+    ps = (pst[0], pst[1], pst[2], pst[3], pst[4], pst[5], pst[6], pst[7])
+    cst = (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6], cs[7], cs[8], cs[9], cs[10],
+           cs[11], cs[12], cs[13])  # fmt: skip
+    tm = (terms[0], terms[1], terms[2], terms[3], terms[4], terms[5], terms[6], terms[7],
+          terms[8], terms[9], terms[10])  # fmt: skip
     for k in range(n):
+        if draw:
+            if k >= batch_end:
+                # The next ticks' draws in one tight loop, in the order the reads take them:
+                # independent of each other, they overlap there; one by one inside the tick
+                # they waited behind its chain.
+                m = min(_NOISE_BATCH, n - k)
+                for j in range(m):
+                    d_pos = d_a = d_b = 0.0
+                    if sig_pos > 0.0:
+                        d_pos, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pos)
+                    if sig_pr > 0.0:
+                        d_a, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
+                        d_b, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
+                    batch[j, 0], batch[j, 1], batch[j, 2] = d_pos, d_a, d_b
+                batch_start, batch_end = k, k + m
+            j = k - batch_start
+            n_pos, n_a, n_b = batch[j, 0], batch[j, 1], batch[j, 2]
+        else:
+            kn = 0 if one_row else k
+            n_pos, n_a, n_b = noise[kn, 0], noise[kn, 1], noise[kn, 2]
         if k > 0:
             if kind == 0:
-                step_identified(pp, pst, valve_held)
+                ps = step_identified(pp, ps, valve_held)
             else:
-                step_pneumatic(pp, pst, valve_held)
+                ps = step_pneumatic(pp, ps, valve_held)
             sim_t += dt
         # read
-        kn = 0 if one_row else k
-        true_mm = pst[6] if kind == 0 else pst[3] * 1e3
+        true_mm = ps[6] if kind == 0 else ps[3] * 1e3
         if lp[L_ENCODER] != 0.0:
-            pos = math.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
+            # A float floor: math.floor gives an int64 here, which wraps beyond 2**63 counts.
+            pos = np.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
         else:
-            pos = offset + mm_per_v * adc(
-                lp, (true_mm - offset) / mm_per_v, noisy_pos, noise[kn, 0]
-            )
+            pos = offset + mm_per_v * adc(lp, (true_mm - offset) / mm_per_v, noisy_pos, n_pos)
         if has_p:
             pe = pp[P_PE]
-            pr_a = (pst[1] - pe) * 1e-3
-            pr_b = (pst[2] - pe) * 1e-3
+            pr_a = (ps[1] - pe) * 1e-3
+            pr_b = (ps[2] - pe) * 1e-3
             off_k, kpv = lp[L_PR_OFF], lp[L_PR_KPA_PER_V]
-            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, noise[kn, 1])
-            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, noise[kn, 2])
+            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, n_a)
+            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, n_b)
         else:
             pr_a = pr_b = _NAN
         limit = False
@@ -441,7 +471,7 @@ def loop(
                 fe_count = 0
         if code == 0 and not faulted:
             r_v = (setpoint - offset) / mm_per_v
-            u = update(cp, cs, terms, r_v, (pos - offset) / mm_per_v, dt)
+            u, cst, tm = update(cp, cst, r_v, (pos - offset) / mm_per_v, dt)
             if u - u != 0.0:
                 code, fa, fb = _F_NOT_FINITE, u, lp[L_CTRL]
             else:
@@ -471,15 +501,46 @@ def loop(
         out[0, k] = k * dt
         out[1, k] = setpoint
         out[2, k] = pos
+        if pos - pos != 0.0 and first_bad < 0:
+            first_bad = k
         out[3, k] = u_v
         out[4, k] = valve_v
-        for j in range(9):
-            out[5 + j, k] = terms[j]
+        out[5, k], out[6, k], out[7, k], out[8, k], out[9, k] = tm[0], tm[1], tm[2], tm[3], tm[4]
+        out[10, k], out[11, k], out[12, k], out[13, k] = tm[5], tm[6], tm[7], tm[8]
         out[14, k] = pr_a
         out[15, k] = pr_b
         if not faulted and k + 1 < n:
             setpoint = ref[k + 1]
     fault[6] = sim_t
+    fault[7] = first_bad
+    for j in range(8):
+        pst[j] = ps[j]
+    for j in range(S_N):
+        cs[j] = cst[j]
+    for j in range(11):
+        terms[j] = tm[j]
+    rng[0], rng[1], rng[2] = mt_pos, 1.0 if kept else 0.0, z2
+
+
+@_njit
+def _drive(kind: int, pp: Any, pst: Any, valve: Any) -> None:
+    ps = (pst[0], pst[1], pst[2], pst[3], pst[4], pst[5], pst[6], pst[7])
+    for k in range(valve.shape[0]):
+        ps = step_identified(pp, ps, valve[k]) if kind == 0 else step_pneumatic(pp, ps, valve[k])
+    for j in range(8):
+        pst[j] = ps[j]
+
+
+def step_plant_through(plant: Any, valve_v: np.ndarray) -> None:
+    """Step a simulated plant once per valve voltage, compiled (the kernel's plant step alone,
+    without sensors, checks or law: the floor of a run's cost, for bench_speed); the plant is
+    left as ``plant.step`` would leave it."""
+    vectors = _plant_vectors(plant)
+    if vectors is None or not _HAVE_NUMBA:
+        raise ValueError(f"no compiled step for a {type(plant).__name__} here")
+    kind, pp, pst = vectors
+    _drive(kind, tuple(pp.tolist()), pst, np.ascontiguousarray(valve_v, dtype=float))
+    _write_back_plant(plant, kind, pst)
 
 
 def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -524,18 +585,25 @@ def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarra
 
 def _write_back_controller(ctrl: PositionController, cs: np.ndarray, terms: np.ndarray) -> None:
     """Leave the controller as the pure path would (its state and last terms)."""
-    ctrl._i, ctrl._d_f, ctrl._v_hat, ctrl._sat_err = (
-        float(cs[k]) for k in (S_I, S_DF, S_VHAT, S_SAT)
-    )
-    ctrl._y_prev = float(cs[S_YPREV]) if cs[S_HAS_YPREV] else None
-    ctrl._e_prev = float(cs[S_EPREV]) if cs[S_HAS_EPREV] else None
-    ctrl._pending_u0 = float(cs[S_PEND]) if cs[S_HAS_PEND] else None
-    ctrl._gains_ae = float(cs[S_GAE])
-    ctrl._gains = (float(cs[S_KPG]), float(cs[S_KIG]), float(cs[S_KDG]))
+    c = cs.tolist()  # Python floats
+    ctrl._i, ctrl._d_f, ctrl._v_hat, ctrl._sat_err = c[S_I], c[S_DF], c[S_VHAT], c[S_SAT]
+    ctrl._y_prev = c[S_YPREV] if c[S_HAS_YPREV] else None
+    ctrl._e_prev = c[S_EPREV] if c[S_HAS_EPREV] else None
+    ctrl._pending_u0 = c[S_PEND] if c[S_HAS_PEND] else None
+    ctrl._gains_ae = c[S_GAE]
+    ctrl._gains = (c[S_KPG], c[S_KIG], c[S_KDG])
     t = ctrl.terms
-    (t.e, t.p, t.i, t.d, t.fss, t.kp_gain, t.ki_gain, t.kd_gain, t.v_hat_mm_s, t.u_unsat, t.u) = (
-        float(v) for v in terms
-    )
+    (t.e, t.p, t.i, t.d, t.fss, t.kp_gain, t.ki_gain, t.kd_gain, t.v_hat_mm_s, t.u_unsat,
+     t.u) = terms.tolist()  # fmt: skip
+
+
+def _plant_kind(plant: Any) -> int | None:
+    """0: the identified plant, 1: the pneumatic one, None: a plant the kernel does not know."""
+    from hal.sim.identified import IdentifiedPlant
+    from hal.sim.pneumatic import PneumaticPlant
+
+    kinds: dict[type, int] = {IdentifiedPlant: 0, PneumaticPlant: 1}
+    return kinds.get(type(plant))
 
 
 def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
@@ -543,7 +611,7 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
     from hal.sim.pneumatic import R_AIR_J_KG_K, PneumaticPlant
 
     if type(plant) is IdentifiedPlant:
-        pp = np.zeros(I_N)
+        pp = np.zeros(_PP_N)
         pp[0:9] = [v for row in plant._ad for v in row]
         pp[9:12] = plant._bd
         pp[12:15] = plant._c
@@ -560,7 +628,7 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
         return 0, pp, st
     if type(plant) is PneumaticPlant:
         p, fr = plant.params, plant.friction
-        pp = np.zeros(P_N)
+        pp = np.zeros(_PP_N)
         pp[P_POL], pp[P_NULL], pp[P_INV_HALF] = (
             plant.polarity,
             plant.null_v,
@@ -584,18 +652,19 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
         pp[P_LIM_MIN] = _NAN if p.limit_min_mm is None else p.limit_min_mm
         pp[P_LIM_MAX] = _NAN if p.limit_max_mm is None else p.limit_max_mm
         st = np.array([plant.spool, plant.pa_pa, plant.pb_pa, plant.x_m, plant.v_m_s,
-                       1.0 if plant.stuck else 0.0])  # fmt: skip
+                       1.0 if plant.stuck else 0.0, 0.0, 0.0])  # fmt: skip
         return 1, pp, st
     return None
 
 
 def _write_back_plant(plant: Any, kind: int, st: np.ndarray) -> None:
+    v = st.tolist()  # Python floats
     if kind == 0:
         (plant.x0, plant.x1, plant.x2, plant.y_v, plant.offset_v, plant.u_plant_v,
-         plant.position_mm, plant.velocity_mm_s) = (float(v) for v in st)  # fmt: skip
+         plant.position_mm, plant.velocity_mm_s) = v  # fmt: skip
     else:
-        plant.spool, plant.pa_pa, plant.pb_pa, plant.x_m, plant.v_m_s = (float(v) for v in st[:5])
-        plant.stuck = bool(st[5])
+        plant.spool, plant.pa_pa, plant.pb_pa, plant.x_m, plant.v_m_s = v[:5]
+        plant.stuck = bool(v[5])
         plant._publish()
 
 
@@ -619,7 +688,7 @@ def unsupported_reason(backend: Backend) -> str | None:
         or f.write_error
     ):
         return "a simulated fault is forced"
-    if _plant_vectors(backend.plant) is None:
+    if _plant_kind(backend.plant) is None:
         return f"the plant is a {type(backend.plant).__name__}"
     return None
 
@@ -628,92 +697,196 @@ def unsupported_reason(backend: Backend) -> str | None:
 # written out so the draws are taken in the kernel's time; the state goes from and back to the
 # Random object, so the draws are the ones Python would have made (tests compare them).
 _MT_N, _MT_M = 624, 397
+_NOISE_BATCH = 256  # ticks of draws at a time (6 KB: stays in L1)
 _TWOPI = 2.0 * math.pi
 
 
 @_njit
-def _genrand_uint32(mt: Any, pos: Any) -> int:
-    if pos[0] >= _MT_N:
-        for kk in range(_MT_N):
-            y = (mt[kk] & 0x80000000) | (mt[(kk + 1) % _MT_N] & 0x7FFFFFFF)
-            v = mt[(kk + _MT_M) % _MT_N] ^ (y >> 1)
-            if y & 1:
-                v ^= 0x9908B0DF
-            mt[kk] = v
-        pos[0] = 0
-    y = np.uint64(mt[pos[0]])
-    pos[0] += 1
+def _twist(mt: Any) -> None:
+    """The next 624 words in place (genrand_uint32's refill, the loop split as CPython's)."""
+    for kk in range(_MT_N - _MT_M):
+        y = (mt[kk] & 0x80000000) | (mt[kk + 1] & 0x7FFFFFFF)
+        mt[kk] = mt[kk + _MT_M] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
+    for kk in range(_MT_N - _MT_M, _MT_N - 1):
+        y = (mt[kk] & 0x80000000) | (mt[kk + 1] & 0x7FFFFFFF)
+        mt[kk] = mt[kk + _MT_M - _MT_N] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
+    y = (mt[_MT_N - 1] & 0x80000000) | (mt[0] & 0x7FFFFFFF)
+    mt[_MT_N - 1] = mt[_MT_M - 1] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
+
+
+@_inline
+def _word(mt: Any, pos: int) -> tuple[int, int]:
+    """genrand_uint32: (the next tempered word, the position after it); ``mt`` holds the
+    words as int64 (all below 2**32, so no operation here overflows or changes sign)."""
+    if pos >= _MT_N:
+        _twist(mt)
+        pos = 0
+    y = mt[pos]
     y ^= y >> 11
     y ^= (y << 7) & 0x9D2C5680
     y ^= (y << 15) & 0xEFC60000
     y ^= y >> 18
-    return int(y & 0xFFFFFFFF)
+    return y, pos + 1
 
 
-@_njit
-def _random(mt: Any, pos: Any) -> float:
-    a = _genrand_uint32(mt, pos) >> 5
-    b = _genrand_uint32(mt, pos) >> 6
-    return (a * 67108864.0 + b) * (1.0 / 9007199254740992.0)
+@_inline
+def _uniform(mt: Any, pos: int) -> tuple[float, int]:
+    """Random.random()."""
+    a, pos = _word(mt, pos)
+    b, pos = _word(mt, pos)
+    return ((a >> 5) * 67108864.0 + (b >> 6)) * (1.0 / 9007199254740992.0), pos
 
 
-@_njit
-def _gauss(mt: Any, pos: Any, pending: Any, sigma: float) -> float:
-    """Random.gauss(0.0, sigma); ``pending``: [1.0 if a second value is kept, that value]."""
-    if pending[0] != 0.0:
-        z = pending[1]
-        pending[0] = 0.0
-    else:
-        x2pi = _random(mt, pos) * _TWOPI
-        g2rad = math.sqrt(-2.0 * math.log(1.0 - _random(mt, pos)))
-        z = math.cos(x2pi) * g2rad
-        pending[0], pending[1] = 1.0, math.sin(x2pi) * g2rad
-    return 0.0 + z * sigma
+@_inline
+def _gauss(
+    mt: Any, pos: int, kept: bool, z2: float, sigma: float
+) -> tuple[float, int, bool, float]:
+    """Random.gauss(0.0, sigma), with ``z2`` the second value kept (if ``kept``): (the draw,
+    and the stream's position, kept flag and kept value after it)."""
+    if kept:
+        return 0.0 + z2 * sigma, pos, False, 0.0
+    u1, pos = _uniform(mt, pos)
+    u2, pos = _uniform(mt, pos)
+    x2pi = u1 * _TWOPI
+    g2rad = math.sqrt(-2.0 * math.log(1.0 - u2))
+    return 0.0 + math.cos(x2pi) * g2rad * sigma, pos, True, math.sin(x2pi) * g2rad
 
 
-@_njit
-def _fill_noise(
-    mt: Any, pos: Any, pending: Any, sigma_pos: float, sigma_pr: float, out: Any
-) -> None:
-    for k in range(out.shape[0]):
-        if sigma_pos > 0.0:
-            out[k, 0] = _gauss(mt, pos, pending, sigma_pos)
-        if sigma_pr > 0.0:
-            out[k, 1] = _gauss(mt, pos, pending, sigma_pr)
-            out[k, 2] = _gauss(mt, pos, pending, sigma_pr)
+# What the kernel gets where a run has no noise, or draws it itself (it only reads these).
+_NO_NOISE = np.zeros((1, 3))
+_NO_WORDS = np.zeros(1, dtype=np.int64)
 
 
-def _sensor_noise(backend: Any, n: int, lp: np.ndarray) -> np.ndarray:
-    """(n, 3): what the backend's random stream adds to each of n readings (position, pressure
-    a, pressure b), drawn from that stream now in the order ``SimBackend.read`` draws it, so the
-    stream is left where the pure path leaves it (one row of zeros where no channel has noise);
-    sets the kernel's noise flags in ``lp``."""
+def _sensor_noise(
+    backend: Any, n: int, lp: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any]:
+    """The kernel's noise inputs (``noise``, ``mt``, ``rng``; see :func:`loop`) and how to give
+    the stream back: None, or (random.Random, version) when the kernel draws from that
+    generator's words (:func:`_give_back_stream`). Sets the noise flags and sigmas in ``lp``.
+
+    A generator other than a plain ``random.Random`` (a subclass, another state format) gives
+    its own draws now, one by one, in the order ``SimBackend.read`` draws them: (n, 3)."""
     s = backend.sensors
     sigma_pos = s.position_noise_v if s.position_sensor != "encoder" else 0.0
     sigma_pr = s.pressure_noise_v if backend.has_pressure else 0.0
     lp[L_NOISE_POS] = 1.0 if sigma_pos > 0.0 else 0.0
     lp[L_NOISE_PR] = 1.0 if sigma_pr > 0.0 else 0.0
+    no_stream = np.zeros(3)
     if sigma_pos <= 0.0 and sigma_pr <= 0.0:
-        return np.zeros((1, 3))
+        return _NO_NOISE, _NO_WORDS, no_stream, None
     rng = backend._rng
     version, internal, kept = rng.getstate()
-    noise = np.zeros((n, 3))
     if type(rng) is not random.Random or version != 3 or len(internal) != _MT_N + 1:
-        # Not the generator written out above: its own draws, one by one.
+        noise = np.zeros((n, 3))
         for k in range(n):
             if sigma_pos > 0.0:
                 noise[k, 0] = rng.gauss(0.0, sigma_pos)
             if sigma_pr > 0.0:
                 noise[k, 1] = rng.gauss(0.0, sigma_pr)
                 noise[k, 2] = rng.gauss(0.0, sigma_pr)
-        return noise
-    mt = np.array(internal[:_MT_N], dtype=np.uint32)
-    pos = np.array([internal[_MT_N]], dtype=np.int64)
-    pending = np.array([0.0, 0.0] if kept is None else [1.0, kept])
-    _fill_noise(mt, pos, pending, sigma_pos, sigma_pr, noise)
-    after = (*(int(w) for w in mt), int(pos[0]))
-    rng.setstate((version, after, float(pending[1]) if pending[0] else None))
-    return noise
+        return noise, _NO_WORDS, no_stream, None
+    lp[L_DRAW], lp[L_SIG_POS], lp[L_SIG_PR] = 1.0, sigma_pos, sigma_pr
+    mt = np.array(internal[:_MT_N], dtype=np.int64)
+    stream = np.array([internal[_MT_N], 0.0 if kept is None else 1.0, kept or 0.0])
+    return _NO_NOISE, mt, stream, (rng, version)
+
+
+def _give_back_stream(given: Any, mt: np.ndarray, stream: np.ndarray) -> None:
+    """Leave the backend's generator where the kernel's draws left it (where the pure path's
+    reads would have)."""
+    rng, version = given
+    kept = float(stream[2]) if stream[1] else None
+    rng.setstate((version, (*mt.tolist(), int(stream[0])), kept))
+
+
+# Trace blocks of earlier runs, reused once nothing refers to them any more. A new block's
+# pages are first touched by the kernel's stores, and a page fault is a large part of a short
+# run (docs/performance.md §3); a sweep or a tuner runs the same duration again and again.
+_BLOCKS: list[np.ndarray] = []
+_BLOCKS_KEPT = 2  # the last run's trace is often still held while the next one runs
+_BLOCK_MAX_BYTES = 64 << 20
+_BLOCKS_LOCK = threading.Lock()
+
+
+def _trace_block(rows: int, n: int) -> np.ndarray:
+    """An uninitialised (rows, n) float64 block that no live array shares (the kernel writes
+    every element of it)."""
+    with _BLOCKS_LOCK:
+        for i in range(len(_BLOCKS)):
+            # 2: the list's reference and getrefcount's argument. Every view of the block (a
+            # trace's column, a slice of one) holds a reference to it: then it is in use.
+            if _BLOCKS[i].shape == (rows, n) and sys.getrefcount(_BLOCKS[i]) == 2:
+                return _BLOCKS[i]
+        block = np.empty((rows, n))
+        if block.nbytes <= _BLOCK_MAX_BYTES:
+            _BLOCKS.append(block)
+            del _BLOCKS[:-_BLOCKS_KEPT]
+        return block
+
+
+# Sampled references by (profile, ticks, period): a study runs one profile many times. Only
+# rigd.profiles' frozen dataclasses, keyed by their repr (exact floats, and -0.0 is not 0.0).
+_REFS: dict[tuple[type, str, int, float], np.ndarray] = {}
+_REFS_KEPT = 8
+# (profile, ticks, period, reference) of the last one looked up, replaced whole (threads).
+_LAST_REF: tuple[Any, ...] = (None, 0, 0.0, None)
+
+
+def _reference(profile: Profile, n: int, dt: float) -> np.ndarray:
+    """The setpoints of ticks 0..n-1 (the profile at k * dt, as the pure runner samples it);
+    the kernel only reads them."""
+    global _LAST_REF
+    last = _LAST_REF
+    if last[0] is profile and last[1] == n and last[2] == dt:
+        return last[3]  # the same (frozen, still referenced) object as the last run's
+    cls = type(profile)
+    frozen = cls.__module__ == "rigd.profiles" and getattr(
+        getattr(cls, "__dataclass_params__", None), "frozen", False
+    )
+    key = (cls, repr(profile), n, dt) if frozen else None
+    if key is not None and (ref := _REFS.get(key)) is not None:
+        _LAST_REF = (profile, n, dt, ref)
+        return ref
+    ref = np.ascontiguousarray(profile.sample(np.arange(n) * dt), dtype=float)
+    if key is not None:
+        with _BLOCKS_LOCK:  # runs in threads (a Dask worker's) must not evict one key twice
+            _REFS[key] = ref
+            while len(_REFS) > _REFS_KEPT:
+                del _REFS[next(iter(_REFS))]
+            _LAST_REF = (profile, n, dt, ref)
+    return ref
+
+
+def _loop_vector(
+    backend: SimBackend, controller: PositionController, rig: RigParams, dt: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """The kernel's loop, rig and sensor parameters (``lp``, noise left to
+    :func:`_sensor_noise`) and the following-error window."""
+    from rigd.controllers import CONTROLLER_NAMES
+    from rigd.runner import plant_kind
+
+    s, pos, pr = backend.sensors, rig.position, rig.pressure
+    lp = [0.0] * L_N
+    lp[L_OFFSET], lp[L_MM_PER_V] = pos.offset_mm, pos.mm_per_v
+    lp[L_NULL], lp[L_POL] = backend.null_v, rig.valve.polarity
+    lp[L_VMIN], lp[L_VMAX] = backend.valve_min_v, backend.valve_max_v
+    lp[L_MARGIN], lp[L_STROKE] = rig.position_fault_margin_mm, rig.stroke_mm
+    lp[L_HAS_P] = 1.0 if backend.has_pressure else 0.0
+    lp[L_PLO], lp[L_PHI] = pr.valid_min_kpa, pr.valid_max_kpa
+    lp[L_DT] = dt
+    lp[L_ENCODER] = 1.0 if s.position_sensor == "encoder" else 0.0
+    lp[L_CPM] = s.encoder_counts_per_mm
+    lp[L_ADC_LO], lp[L_ADC_HI], lp[L_LSB] = s.adc_min_v, s.adc_max_v, backend._lsb_v
+    lp[L_PR_OFF], lp[L_PR_KPA_PER_V] = pr.offset_kpa, pr.kpa_per_v
+    name = controller.name
+    lp[L_CTRL] = CONTROLLER_NAMES.index(name) if name in CONTROLLER_NAMES else -1
+    limits = rig.following_error.for_plant(plant_kind(backend))
+    if limits is not None:
+        lp[L_FE_ON], lp[L_FE_STATIC], lp[L_FE_TICKS] = 1.0, limits.static_mm, limits.ticks
+        fe_ring = np.zeros(max(1, round(limits.window_s / dt)))  # FollowingError's window
+    else:
+        fe_ring = np.zeros(1)
+    return np.array(lp), fe_ring
 
 
 def run_closed_loop_fast(
@@ -727,9 +900,8 @@ def run_closed_loop_fast(
     (:func:`unsupported_reason` says why). Backend and controller are left in the state the
     pure path leaves them in."""
     from hal.sim.backend import SimBackend
-    from rigd.controllers import CONTROLLER_NAMES
     from rigd.loop.messages import fault_text
-    from rigd.runner import TRACE_COLUMNS, Trace, check_position_finite, plant_kind
+    from rigd.runner import TRACE_COLUMNS, Trace, check_position_finite
 
     if unsupported_reason(backend) is not None:
         return None
@@ -740,35 +912,17 @@ def run_closed_loop_fast(
     kind, pp, pst = vectors
     dt = backend.dt_s
     n = round(duration_s / dt) + 1
-    ref = np.ascontiguousarray(profile.sample(np.arange(n) * dt), dtype=float)
+    ref = _reference(profile, n, dt)
     cp, cs, terms = _controller_vectors(controller)
-    s = backend.sensors
-    lp = np.zeros(L_N)
-    pos, pr = rig.position, rig.pressure
-    lp[L_OFFSET], lp[L_MM_PER_V] = pos.offset_mm, pos.mm_per_v
-    lp[L_NULL], lp[L_POL] = backend.null_v, rig.valve.polarity
-    lp[L_VMIN], lp[L_VMAX] = backend.valve_min_v, backend.valve_max_v
-    lp[L_MARGIN], lp[L_STROKE] = rig.position_fault_margin_mm, rig.stroke_mm
-    lp[L_HAS_P] = 1.0 if backend.has_pressure else 0.0
-    lp[L_PLO], lp[L_PHI] = pr.valid_min_kpa, pr.valid_max_kpa
-    lp[L_DT] = dt
-    lp[L_ENCODER] = 1.0 if s.position_sensor == "encoder" else 0.0
-    lp[L_CPM] = s.encoder_counts_per_mm
-    lp[L_ADC_LO], lp[L_ADC_HI], lp[L_LSB] = s.adc_min_v, s.adc_max_v, backend._lsb_v
-    lp[L_PR_OFF], lp[L_PR_KPA_PER_V] = pr.offset_kpa, pr.kpa_per_v
-    lp[L_CTRL] = (
-        CONTROLLER_NAMES.index(controller.name) if controller.name in CONTROLLER_NAMES else -1
-    )
-    limits = rig.following_error.for_plant(plant_kind(backend))
-    if limits is not None:
-        lp[L_FE_ON], lp[L_FE_STATIC], lp[L_FE_TICKS] = 1.0, limits.static_mm, limits.ticks
-        fe_ring = np.zeros(max(1, round(limits.window_s / dt)))  # FollowingError's window
-    else:
-        fe_ring = np.zeros(1)
-    noise = _sensor_noise(backend, n, lp)
-    out = np.empty((len(TRACE_COLUMNS), n))
-    fault = np.zeros(7)
-    loop(kind, pp, pst, cp, cs, lp, ref, noise, fe_ring, terms, out, fault)
+    lp, fe_ring = _loop_vector(backend, controller, rig, dt)
+    noise, mt, stream, given = _sensor_noise(backend, n, lp)
+    out = _trace_block(len(TRACE_COLUMNS), n)
+    fault = np.zeros(8)
+    # Parameters as tuples: constants to the kernel, held in registers, never reloaded.
+    pt, ct, lt = tuple(pp.tolist()), tuple(cp.tolist()), tuple(lp.tolist())
+    loop(kind, pt, pst, ct, cs, lt, ref, noise, mt, stream, fe_ring, terms, out, fault)
+    if given is not None:
+        _give_back_stream(given, mt, stream)
     _write_back_plant(plant, kind, pst)
     _write_back_controller(controller, cs, terms)
     # The backend's clock as the pure path leaves it: n - 1 waits on.
@@ -776,8 +930,9 @@ def run_closed_loop_fast(
     backend._sim_t_s = float(fault[6])
     backend.pacer.tick = max(n - 1, 0)
     backend.safe()
-    columns = {name: out[j] for j, name in enumerate(TRACE_COLUMNS)}  # contiguous rows
-    check_position_finite(columns, dt)
+    columns = dict(zip(TRACE_COLUMNS, out, strict=True))  # the block's rows: contiguous
+    if fault[7] >= 0.0:
+        check_position_finite(columns, dt)  # raises, naming when
     meta = {}
     if fault[0]:
         meta["fault"] = fault_text(rig, int(fault[0]), fault[1], fault[2], fault[3], None)

@@ -8,6 +8,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import optuna
 import pytest
 
 from rigd.tuning import (
@@ -83,8 +84,9 @@ def test_same_seed_same_study_whatever_the_evaluation_order(sampler: str) -> Non
 
 
 # The stateful samplers: NSGA-II keeps its generations, CMA-ES its distribution in the storage;
-# TPE reads the trials told so far. (Random has nothing to restore.)
-@pytest.mark.parametrize("sampler", ["ga", "cmaes", "tpe"])
+# TPE reads the trials told so far; pymoo's GA is rebuilt and the stored generations replayed.
+# (Random has nothing to restore.)
+@pytest.mark.parametrize("sampler", ["ga", "pymoo", "cmaes", "tpe"])
 def test_resume_two_partial_runs_and_a_killed_run_equal_one(sampler: str, tmp_path: Path) -> None:
     kw: dict[str, Any] = dict(sampler=sampler, batch=4, seed=2)
 
@@ -108,6 +110,44 @@ def test_resume_two_partial_runs_and_a_killed_run_equal_one(sampler: str, tmp_pa
     assert again.ran == 0 and history(again) == history(one)
 
 
+def test_pymoo_resumes_inside_a_generation_and_past_a_budget_cut_inside_one(
+    tmp_path: Path,
+) -> None:
+    kw: dict[str, Any] = dict(sampler="pymoo", batch=4, seed=3)
+    one = optimise(SPACE, bowl, trials=12, storage=open_storage(tmp_path / "one.db"), **kw)
+    # A budget that ends inside the second generation, then the whole one: the cut generation
+    # is completed (its other individuals asked), then the run goes on as one would.
+    cut = open_storage(tmp_path / "cut.db")
+    assert optimise(SPACE, bowl, trials=6, storage=cut, **kw).ran == 6
+    assert history(optimise(SPACE, bowl, trials=12, storage=cut, **kw)) == history(one)
+    # Killed between enqueuing an individual and asking it: a WAITING trial, asked on resume.
+    k = open_storage(tmp_path / "k.db")
+    optimise(SPACE, bowl, trials=4, storage=k, **kw)
+    study = optuna.load_study(study_name="rigd-tune", storage=k)
+    study.enqueue_trial(dict(one.study.trials[4].params))
+    resumed = optimise(SPACE, bowl, trials=12, storage=k, **kw)
+    assert history(resumed) == history(one)
+
+
+def test_pymoo_is_steered_by_the_constraints() -> None:
+    # The unconstrained optimum (kp = 1) is infeasible: told the violation, pymoo's survival
+    # keeps the population feasible (told none, its last generations are all infeasible).
+    run = optimise(SPACE, bowl, sampler="pymoo", trials=48, batch=8, seed=0)
+    feasible = [trial_info(t)["feasible"] for t in run.study.trials]
+    assert sum(feasible[:8]) < 8 and sum(feasible[32:]) >= 12
+
+
+def test_pymoo_refuses_a_study_its_ga_would_not_have_asked(tmp_path: Path) -> None:
+    url = open_storage(tmp_path / "s.db")
+    optimise(SPACE, bowl, sampler="pymoo", trials=4, batch=4, seed=0, storage=url)
+    study = optuna.load_study(study_name="rigd-tune", storage=url)
+    # A trial the GA never asked, as a study edited by hand or made by another pymoo would have.
+    wrong = dict(study.trials[0].params, **{"controllers.pid.kp": 0.125})
+    study.enqueue_trial(wrong)
+    with pytest.raises(StudyFileError, match=r"trial 4 of the study file has .*0\.125"):
+        optimise(SPACE, bowl, sampler="pymoo", trials=8, batch=4, seed=0, storage=url)
+
+
 def test_a_study_file_of_another_tuning_is_refused(tmp_path: Path) -> None:
     url = open_storage(tmp_path / "s.db")
     optimise(SPACE, bowl, sampler="ga", trials=2, batch=2, seed=0, storage=url)
@@ -118,7 +158,7 @@ def test_a_study_file_of_another_tuning_is_refused(tmp_path: Path) -> None:
         optimise(SPACE, bowl, sampler="ga", trials=4, batch=2, seed=1, storage=url)
 
 
-@pytest.mark.parametrize("sampler", ["ga", "cmaes", "tpe"])
+@pytest.mark.parametrize("sampler", ["ga", "pymoo", "cmaes", "tpe"])
 def test_the_best_trial_meets_the_constraints(sampler: str) -> None:
     run = optimise(SPACE, bowl, sampler=sampler, trials=40, batch=8, seed=1)  # type: ignore[arg-type]
     best = best_trial(run.study)
@@ -144,5 +184,6 @@ def test_the_penalty_ranks_every_infeasible_trial_behind_every_feasible_one() ->
     for s in ("cmaes", "random"):
         values = [told_value(o, s) for o in (feasible, slightly, worse, diverged)]  # type: ignore[arg-type]
         assert values == sorted(values) and values[1] > PENALTY
-    # ga and tpe see the constraints themselves: they are told the objective.
+    # ga, pymoo and tpe see the constraints themselves: they are told the objective.
     assert told_value(slightly, "ga") == 0.1 and told_value(diverged, "tpe") == PENALTY
+    assert told_value(slightly, "pymoo") == 0.1

@@ -71,6 +71,34 @@ def test_reproducible_on_one_and_two_workers_and_the_answer_is_feasible(cfg: Con
     )
 
 
+def test_pymoo_is_reproducible_on_one_and_two_workers(cfg: Config) -> None:
+    one = small(cfg, sampler="pymoo", workers=1)
+    two = small(cfg, sampler="pymoo", workers=2)  # loky processes
+    assert [t.params for t in one.study.trials] == [t.params for t in two.study.trials]
+    assert [t.value for t in one.study.trials] == [t.value for t in two.study.trials]
+    assert [trial_info(t) for t in one.study.trials] == [trial_info(t) for t in two.study.trials]
+    assert len(one.study.trials) == 8 and one.best == two.best and one.best is not None
+    # Told like the other constrained samplers: the constraints are on the optuna trials.
+    told = [{k for k in t.system_attrs if k.startswith("constraints:")} for t in one.study.trials]
+    assert all(
+        keys == {f"constraints:{k}" for k in trial_info(t)["constraints"]} and keys
+        for keys, t in zip(told, one.study.trials, strict=True)
+    )
+
+
+def test_cli_without_pymoo_names_the_extra(monkeypatch: Any) -> None:
+    import sys
+
+    monkeypatch.setenv("RIGD_CONFIG", str(CONFIG_DIR))
+    monkeypatch.setitem(sys.modules, "pymoo", None)  # import pymoo raises ImportError
+    for how in (["--sampler", "pymoo"], ["--compare", "ga, pymoo"]):
+        args = ["tune", "--param", "controllers.pid.kp=5:20", "--trials", "2", *how]
+        res = CliRunner().invoke(app, args)
+        assert res.exit_code == 2, res.output
+        assert "pymoo needs the study extra (pymoo): pip install 'rigd[study]'" in res.output
+        assert len(res.output.strip().splitlines()) == 1
+
+
 def test_a_tight_constraint_excludes_what_it_should(cfg: Config) -> None:
     # No overshoot above 0 % and at most 1 % of ticks at the clamp: most trials fail it.
     res = small(cfg, workers=1, max_overshoot_pct=0.0, max_saturation=0.01, trials=4)

@@ -21,7 +21,7 @@ from rigd.cli.app import (
 )
 from rigd.controllers import CONTROLLER_NAMES
 
-SAMPLER_NAMES = ("ga", "cmaes", "tpe", "random")
+SAMPLER_NAMES = ("ga", "pymoo", "cmaes", "tpe", "random")
 
 
 @app.command()
@@ -130,7 +130,8 @@ def tune(
         str,
         typer.Option(
             "--sampler",
-            help="ga (optuna's NSGA-II), cmaes, tpe or random (docs/tuning.md compares them).",
+            help="ga (optuna's NSGA-II), pymoo (pymoo's GA), cmaes, tpe or random "
+            "(docs/tuning.md compares them).",
             autocompletion=complete_from(*SAMPLER_NAMES),
         ),
     ] = "ga",
@@ -172,7 +173,7 @@ def tune(
         str | None,
         typer.Option(
             "--compare",
-            help="Compare samplers instead (comma list, e.g. ga,cmaes,tpe,random): each runs "
+            help="Compare samplers instead (comma list, e.g. ga,pymoo,cmaes,tpe): each runs "
             "the same budget with each of --seeds; prints the table (docs/tuning.md).",
         ),
     ] = None,
@@ -205,6 +206,7 @@ def tune(
         parse_laws,
         parse_objective,
         parse_space,
+        require_samplers,
         run_tuning,
     )
 
@@ -229,6 +231,10 @@ def tune(
         )
     if sampler not in SAMPLER_NAMES:
         fail(f"--sampler must be one of {', '.join(SAMPLER_NAMES)}, got {sampler!r}", EXIT_USAGE)
+    try:
+        require_samplers([sampler] if compare is None else [s.strip() for s in compare.split(",")])
+    except ImportError as exc:
+        fail(str(exc), EXIT_USAGE)
     if plant not in ("identified", "pneumatic") and not Path(plant).is_file():
         fail(f"--plant {plant}: not identified, pneumatic or a plant file", EXIT_USAGE)
     if max_saturation is not None and not 0.0 <= max_saturation <= 1.0:

@@ -413,10 +413,6 @@ def optimise(
         **(identity or {}),
     }
     study, pending = open_study(storage, study_name, ident)
-    if sampler == "pymoo":
-        return _optimise_pymoo(
-            space, evaluate, study, pending, trials, batch, seed, mapper, progress
-        )
     dists = {p.key: p.distribution() for p in space}
 
     def complete() -> int:
@@ -425,6 +421,9 @@ def optimise(
     start = complete()
     if progress is not None:
         progress(min(start, trials), trials)
+    if sampler == "pymoo":
+        _optimise_pymoo(space, dists, evaluate, study, trials, batch, seed, mapper, progress)
+        return StudyRun(study, complete() - start, start, pending)
     while True:
         all_trials = study.get_trials(deepcopy=False)
         open_numbers = [t.number for t in all_trials if t.state != TrialState.COMPLETE]
@@ -592,15 +591,15 @@ class PymooGA:
 
 def _optimise_pymoo(
     space: Sequence[Param],
+    dists: dict[str, Any],
     evaluate: Callable[[dict[str, Any]], Outcome],
     study: optuna.Study,
-    pending: int,
     trials: int,
     batch: int,
     seed: int,
     mapper: Mapper,
     progress: Callable[[int, int], None] | None,
-) -> StudyRun:
+) -> None:
     """:func:`optimise` with pymoo's GA. The study is the record: each individual asked becomes
     a trial with its parameters (``enqueue_trial`` then ``ask``), told its value and constraints
     as for the other samplers. pymoo's state is not stored: it is rebuilt from the seed and the
@@ -612,14 +611,6 @@ def _optimise_pymoo(
     from optuna.trial import TrialState
 
     ga = PymooGA(space, max(2, batch), seed)
-    dists = {p.key: p.distribution() for p in space}
-
-    def complete() -> int:
-        return sum(1 for t in study.get_trials(deepcopy=False) if t.state == TrialState.COMPLETE)
-
-    start = complete()
-    if progress is not None:
-        progress(min(start, trials), trials)
     n, gen = 0, 0
     while True:
         stored = study.get_trials(deepcopy=False)
@@ -663,8 +654,10 @@ def _optimise_pymoo(
         ga.tell([(float(t.value), _violation(trial_info(t))) for t in told])  # type: ignore[arg-type]
         n, gen = n + use, gen + 1
         if members and progress is not None:
-            progress(min(complete(), trials), trials)
-    return StudyRun(study, complete() - start, start, pending)
+            done = sum(
+                1 for t in study.get_trials(deepcopy=False) if t.state == TrialState.COMPLETE
+            )
+            progress(min(done, trials), trials)
 
 
 def _violation(info: Mapping[str, Any]) -> float:

@@ -1351,7 +1351,7 @@ def tune(
     max_hold_p2p_mm: float | None = None,
     max_ramp_saturation: float | None = None,
     combine: Combine = "worst",
-    sampler: SamplerName = "ga",
+    sampler: SamplerName = "pymoo",
     trials: int = 200,
     batch: int = 16,
     seed: int = 0,

@@ -548,7 +548,8 @@ def write_report(
 
 def compare_markdown(rows: Sequence[Mapping[str, Any]], spec: TuneSpec) -> str:
     """The sampler comparison: per sampler, the best feasible objective of each seed, their
-    median, the held-out objective of each run's answer, when it got there, feasible share."""
+    median, the held-out objective of each run's answer (✗: it fails a constraint there), when
+    it got there, feasible share."""
     import statistics
 
     def f(v: Any, d: int = 4) -> str:
@@ -576,7 +577,10 @@ def compare_markdown(rows: Sequence[Mapping[str, Any]], spec: TuneSpec) -> str:
             f"| {s} | "
             + ", ".join(f(b) for b in best)
             + f" | {f(med)} | "
-            + ", ".join(f(r["best_holdout"]) for r in rs)
+            + ", ".join(
+                f(r["best_holdout"]) + (" ✗" if r.get("holdout_feasible") is False else "")
+                for r in rs
+            )
             + " | "
             + ", ".join(
                 "—" if r["trial_within_1pct"] is None else str(r["trial_within_1pct"]) for r in rs
@@ -585,4 +589,8 @@ def compare_markdown(rows: Sequence[Mapping[str, Any]], spec: TuneSpec) -> str:
             + ", ".join(f"{100 * r['feasible_share']:.0f} %" for r in rs)
             + f" | {statistics.mean(r['wall_s'] for r in rs):.1f} |"
         )
+    lines += [
+        "",
+        "✗: that answer fails a constraint on the held-out references. —: no feasible trial.",
+    ]
     return "\n".join(lines) + "\n"

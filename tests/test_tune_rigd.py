@@ -71,14 +71,15 @@ def test_reproducible_on_one_and_two_workers_and_the_answer_is_feasible(cfg: Con
     )
 
 
-def test_pymoo_is_reproducible_on_one_and_two_workers(cfg: Config) -> None:
-    one = small(cfg, sampler="pymoo", workers=1)
-    two = small(cfg, sampler="pymoo", workers=2)  # loky processes
+def test_optunas_ga_is_reproducible_on_one_and_two_workers(cfg: Config) -> None:
+    # The test above runs the default sampler (pymoo); the same for optuna's NSGA-II.
+    one = small(cfg, sampler="ga", workers=1)
+    two = small(cfg, sampler="ga", workers=2)  # loky processes
     assert [t.params for t in one.study.trials] == [t.params for t in two.study.trials]
     assert [t.value for t in one.study.trials] == [t.value for t in two.study.trials]
     assert [trial_info(t) for t in one.study.trials] == [trial_info(t) for t in two.study.trials]
     assert len(one.study.trials) == 8 and one.best == two.best and one.best is not None
-    # Told like the other constrained samplers: the constraints are on the optuna trials.
+    # The constraints are on the optuna trials, as NSGA-II ranks by them.
     told = [{k for k in t.system_attrs if k.startswith("constraints:")} for t in one.study.trials]
     assert all(
         keys == {f"constraints:{k}" for k in trial_info(t)["constraints"]} and keys
@@ -91,7 +92,7 @@ def test_cli_without_pymoo_names_the_extra(monkeypatch: Any) -> None:
 
     monkeypatch.setenv("RIGD_CONFIG", str(CONFIG_DIR))
     monkeypatch.setitem(sys.modules, "pymoo", None)  # import pymoo raises ImportError
-    for how in (["--sampler", "pymoo"], ["--compare", "ga, pymoo"]):
+    for how in ([], ["--sampler", "pymoo"], ["--compare", "ga, pymoo"]):  # [] : the default
         args = ["tune", "--param", "controllers.pid.kp=5:20", "--trials", "2", *how]
         res = CliRunner().invoke(app, args)
         assert res.exit_code == 2, res.output

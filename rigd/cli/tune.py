@@ -130,11 +130,11 @@ def tune(
         str,
         typer.Option(
             "--sampler",
-            help="ga (optuna's NSGA-II), pymoo (pymoo's GA), cmaes, tpe or random "
+            help="pymoo (pymoo's GA, the default), ga (optuna's NSGA-II), cmaes, tpe or random "
             "(docs/tuning.md compares them).",
             autocompletion=complete_from(*SAMPLER_NAMES),
         ),
-    ] = "ga",
+    ] = "pymoo",
     trials: Annotated[int, typer.Option("--trials", help="Budget: trials in all.", min=1)] = 200,
     batch: Annotated[
         int,

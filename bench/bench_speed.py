@@ -7,8 +7,9 @@
    compiled fast path (``rigd.fastpath``, if numba is installed); sim-seconds per CPU-second.
 3. The fast path against ``scipy.signal.dlsim`` and python-control's ``forced_response`` of the
    linear loop (bench_sim's), sim-seconds per CPU-second.
-4. The wall pacer: the old fixed 200 µs spin against the adaptive spin, % of a core at 1 kHz and
-   missed periods at 5 kHz (a bare read / pid / write tick on the identified sim).
+4. The wall pacer, old (fixed 200 µs spin, the kernel's timer slack) against new: % of a core
+   and missed periods at 1 and 5 kHz, a bare tick and a real ``rigd run --sim``
+   (:mod:`bench.pacer`).
 5. Client start-up: CPU time of ``rigd status`` against a running daemon and of ``rigd --help``,
    next to ``python3 -c "import socket, json"``.
 
@@ -32,7 +33,6 @@ from typing import Any
 import numpy as np
 
 from bench.common import REPO, BenchUnavailable, median, parse_args, print_machine, table
-from hal.base import Sample, WallPacer
 from rigd.backends import make_sim_backend
 from rigd.config import Config, PlantKind, load_config
 from rigd.controllers import CONTROLLER_NAMES, make_controller
@@ -325,54 +325,12 @@ def bench_peers(cfg: Config, repeats: int) -> str:
 
 
 # -- 4. pacer --------------------------------------------------------------------------------
-def pacer_run(cfg: Config, pacer: WallPacer, seconds: float) -> tuple[float, int, int, float]:
-    """(% of a core, periods missed, periods, mean spin µs) of a read / pid / write tick."""
-    backend = make_sim_backend(cfg, "identified")
-    backend.pacer = pacer
-    ctrl = make_controller("pid", cfg.controllers_for("identified"), cfg.friction, 30.48)
-    sample = Sample()
-    null_v, dt = backend.null_v, backend.dt_s
-    n = round(seconds / pacer.period_s)
-    missed = 0
-    spins = 0.0
-    waits = 0
-    gc.disable()
-    cpu0, wall0 = time.process_time(), time.monotonic()
-    try:
-        backend.start()
-        while pacer.tick < n:
-            backend.wait_next_tick()
-            missed += pacer.missed
-            spins += pacer.spin_s
-            waits += 1
-            backend.read(sample)
-            u = ctrl.update(1.0, sample.position_mm / 30.48, dt)
-            backend.write(backend.clamp_valve(null_v + u))
-    finally:
-        cpu = time.process_time() - cpu0
-        wall = time.monotonic() - wall0
-        gc.enable()
-    return 100.0 * cpu / wall, missed, pacer.tick, 1e6 * spins / max(1, waits)
-
-
 def bench_pacer(cfg: Config, seconds: float) -> str:
-    rows: list[Sequence[object]] = []
-    for hz in (1000.0, 5000.0):
-        for label, make in (
-            ("old: fixed 200 µs spin", lambda p: WallPacer(p, spin_s=200e-6)),
-            ("new: adaptive spin", lambda p: WallPacer(p)),
-        ):
-            pct, missed, ticks, spin_us = pacer_run(cfg, make(1.0 / hz), seconds)
-            rows.append(
-                (f"{hz:g} Hz, {label}", pct, missed, 100.0 * missed / max(1, ticks), spin_us)
-            )
-    title = (
-        f"4. wall pacer: {seconds:g} s per row of read / pid / write on the identified sim, "
-        "SCHED_OTHER, GC off; CPU % of one core (process time / wall time)"
-    )
-    return table(
-        title, ("pacing", "% of a core", "missed", "missed %", "spin µs, mean over waits"), rows
-    )
+    """Section 4 is bench/pacer.py (child processes and daemons of its own, not ``cfg``):
+    ``seconds`` per bare-tick row, twice that per daemon window, two rounds unless quick."""
+    from bench.pacer import section
+
+    return section(seconds, quick=seconds < 3.0)
 
 
 # -- 5. client start-up ---------------------------------------------------------------------

@@ -13,3 +13,12 @@ realtime:
                          # with RLIMIT_MEMLOCK unlimited (or CAP_IPC_LOCK)
   freeze_gc: true        # gc.collect() then gc.freeze() after start-up: later collections skip
                          # everything allocated before the loop
+  timer_slack_ns: 1      # the loop thread's timer slack (prctl PR_SET_TIMERSLACK) when it runs
+                         # SCHED_OTHER: the kernel's 50 µs lets a sleep end up to 50 µs late;
+                         # SCHED_FIFO/RR threads get none anyway; null = the kernel's
+  pacer_spin_us: null    # µs the wall pacer spins before each deadline instead of sleeping;
+                         # null = adaptive (the measured oversleep's 95th percentile + 20 µs, at
+                         # most a fifth of the period); the sample-clock pacer does not spin
+  pacer_late_run: 0.5    # a tick that finds its deadline passed less than this fraction of a
+                         # period ago runs at once, late (as after a late wake-up); the deadlines
+                         # passed longer ago are skipped (missed periods); 0 = skip every one

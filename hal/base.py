@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import time
 from abc import ABC, abstractmethod
+from collections.abc import Callable
 from dataclasses import dataclass
 
 
@@ -85,6 +86,13 @@ class WallPacer(Pacer):
     of the period. A rarer, longer delay (the thread not scheduled at all) is not one a spin
     can absorb, so the spin does not grow to the worst case. A fixed ``spin_s`` is still there
     for whoever wants one.
+
+    A wait that begins past its deadline skips the deadlines already gone, except that the
+    latest one runs at once if it passed less than ``late_run_fraction`` of a period ago: a
+    tick that overran by a few microseconds runs late, as it would after a late wake-up, rather
+    than lose a whole period; never more than that one tick, so no burst of catch-up ticks.
+
+    ``clock`` and ``sleep`` are the time source and the sleep (tests pass fake ones).
     """
 
     SPIN_QUANTILE = 0.95
@@ -92,8 +100,17 @@ class WallPacer(Pacer):
     SPIN_FLOOR_S = 20e-6
     SPIN_MAX_FRACTION = 0.2  # at 1 kHz: the old fixed spin, 200 µs
     SPIN_START_S = 100e-6  # until the first wake-ups are measured
+    LATE_RUN_FRACTION = 0.5
 
-    def __init__(self, period_s: float, spin_s: float | None = None) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        spin_s: float | None = None,
+        *,
+        late_run_fraction: float = LATE_RUN_FRACTION,
+        clock: Callable[[], float] = time.monotonic,
+        sleep: Callable[[float], object] = time.sleep,
+    ) -> None:
         super().__init__(period_s)
         self.fixed_spin = spin_s is not None
         self._max_spin_s = self.SPIN_MAX_FRACTION * period_s
@@ -102,40 +119,52 @@ class WallPacer(Pacer):
         # The tracked quantile of the measured oversleep (s).
         self.oversleep_s = max(0.0, start - self.SPIN_FLOOR_S)
         self._up = self.SPIN_STEP_S * self.SPIN_QUANTILE / (1.0 - self.SPIN_QUANTILE)
+        if not 0.0 <= late_run_fraction < 1.0:
+            raise ValueError(f"late_run_fraction must be in [0, 1), got {late_run_fraction}")
+        self._late_run_s = late_run_fraction * period_s
+        self._clock = clock
+        self._sleep = sleep
         self._t0 = 0.0
 
     def start(self) -> None:
-        self._t0 = time.monotonic()
+        self._t0 = self._clock()
         self.tick = 0
         self.missed = 0
 
     def now(self) -> float:
-        return time.monotonic() - self._t0
+        return self._clock() - self._t0
 
     def wait(self) -> float:
         period = self.period_s
+        clock = self._clock
         self.tick += 1
         deadline = self._t0 + self.tick * period
-        now = time.monotonic()
+        now = clock()
         if now > deadline:
-            # Late already: skip to the next deadline still ahead, counting the lost periods.
-            self.behind_s = now - deadline
-            behind = int((now - deadline) / period) + 1
-            self.missed = behind
-            self.tick += behind
+            # Late already: the deadlines wholly gone are lost; the latest runs now if only
+            # just past, else the wait is for the next one still ahead.
+            late = now - deadline
+            gone = int(late / period)
+            self.behind_s = late
+            late -= gone * period
+            if late < self._late_run_s:
+                self.missed = gone
+                self.tick += gone
+                return late
+            self.missed = gone + 1
+            self.tick += gone + 1
             deadline = self._t0 + self.tick * period
         else:
             self.missed = 0
             self.behind_s = 0.0
-        remaining = deadline - now
         spin = self.spin_s
-        if remaining > spin:
+        if deadline - now > spin:
             wake_at = deadline - spin
-            time.sleep(wake_at - now)
+            self._sleep(wake_at - now)
             if not self.fixed_spin:
-                self._adapt(time.monotonic() - wake_at)
+                self._adapt(clock() - wake_at)
         while True:
-            now = time.monotonic()
+            now = clock()
             if now >= deadline:
                 return now - deadline
 

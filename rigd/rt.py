@@ -1,4 +1,5 @@
-"""Real-time process setup for the control loop: scheduler, memory locking, CPU pinning, GC freeze.
+"""Real-time process setup for the control loop: scheduler, memory locking, CPU pinning, GC freeze,
+timer slack.
 
 :func:`apply_realtime` asks for each thing the config's ``realtime`` section wants. What the
 kernel does not permit (no ``CAP_SYS_NICE`` and ``RLIMIT_RTPRIO`` too low, ``RLIMIT_MEMLOCK``
@@ -7,9 +8,11 @@ with the reason and the process carries on. The :class:`RealtimeReport` says wha
 what was degraded, for the daemon to log and to show in ``rigd status``.
 
 The daemon's core process calls it from its only thread, the tick's, after the imports and the
-spec are done: on Linux the scheduler and the CPU affinity belong to the calling thread, while the
-memory lock and the GC freeze are process-wide. A supervisor started real-time (a unit with
-CPUSchedulingPolicy=) calls :func:`leave_realtime` so that only the core competes at its priority.
+spec are done: on Linux the scheduler, the CPU affinity and the timer slack belong to the calling
+thread, while the memory lock and the GC freeze are process-wide. A supervisor started real-time
+(a unit with CPUSchedulingPolicy=) calls :func:`leave_realtime` so that only the core competes at
+its priority. The section also holds the wall pacer's two settings (``pacer_spin_us``,
+``pacer_late_run``), which the core's backend takes (:func:`rigd.loop.spec.make_backend`).
 """
 
 from __future__ import annotations
@@ -57,6 +60,24 @@ class RealtimeParams:
     cpu: int | None = num(None, ge=0, doc="CPU to pin the core process to; null = not pinned")
     lock_memory: bool = True
     freeze_gc: bool = True
+    timer_slack_ns: int | None = num(
+        1,
+        ge=1,
+        unit="ns",
+        doc="the loop thread's timer slack when it runs SCHED_OTHER; null = the kernel's",
+    )
+    pacer_spin_us: float | None = num(
+        None,
+        gt=0.0,
+        unit="µs",
+        doc="the wall pacer's spin before each deadline; null = adaptive (hal/base.py)",
+    )
+    pacer_late_run: float = num(
+        0.5,
+        ge=0.0,
+        lt=1.0,
+        doc="periods a passed deadline may be late and still get its tick; 0 = skip it",
+    )
 
 
 @dataclass(frozen=True)
@@ -115,7 +136,8 @@ def apply_realtime(params: RealtimeParams) -> RealtimeReport:
         # Heavy work (faulting in and locking every page, a full collection) first, at the
         # ordinary priority; the scheduler last, so start-up does not hog a CPU at real-time
         # priority for longer than it must.
-        for step in (_pin_cpu, _lock_memory, _freeze_gc, _set_scheduler):
+        # The timer slack after the scheduler: a real-time thread needs none set.
+        for step in (_pin_cpu, _lock_memory, _freeze_gc, _set_scheduler, _set_timer_slack):
             done, problem, note = step(params)
             if done:
                 applied.append(done)
@@ -204,6 +226,26 @@ def _set_scheduler(params: RealtimeParams) -> _Step:
     return f"scheduler: {want}", None, None
 
 
+def _set_timer_slack(params: RealtimeParams) -> _Step:
+    # A SCHED_OTHER sleep may end up to the thread's timer slack (50 µs by default) after its
+    # deadline, so the kernel can batch wake-ups; the loop wants its wake-up on time. The
+    # kernel gives SCHED_FIFO/SCHED_RR threads no slack whatever is set.
+    want = params.timer_slack_ns
+    if want is None:
+        return None, None, "timer slack: the kernel's (realtime.timer_slack_ns: null)"
+    policy, _ = current_scheduling()
+    if policy in ("SCHED_FIFO", "SCHED_RR"):
+        return None, None, f"timer slack: none ({policy} threads sleep without slack)"
+    try:
+        before = _timer_slack(None)
+        _timer_slack(want)
+        now = _timer_slack(None)
+    except OSError as exc:
+        why = _errno_text(exc)
+        return None, f"timer slack: setting {want} ns failed ({why}); sleeps may wake late", None
+    return f"timer slack: {now} ns (was {before} ns)", None, None
+
+
 def _pin_cpu(params: RealtimeParams) -> _Step:
     if params.cpu is None:
         return None, None, "affinity: not pinned (realtime.cpu: null)"
@@ -255,14 +297,39 @@ def _freeze_gc(params: RealtimeParams) -> _Step:
 _libc: Any = None
 
 
-def _mlockall(flags: int) -> None:
-    """mlockall(2) through ctypes (Python's os has no binding); raises OSError on failure."""
+def _load_libc() -> Any:
     global _libc
     if _libc is None:
         _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-    if _libc.mlockall(ctypes.c_int(flags)) != 0:
+    return _libc
+
+
+def _mlockall(flags: int) -> None:
+    """mlockall(2) through ctypes (Python's os has no binding); raises OSError on failure."""
+    if _load_libc().mlockall(ctypes.c_int(flags)) != 0:
         code = ctypes.get_errno()
         raise OSError(code, os.strerror(code))
+
+
+_PR_SET_TIMERSLACK = 29
+_PR_GET_TIMERSLACK = 30
+
+
+def _timer_slack(ns: int | None) -> int:
+    """The calling thread's timer slack (ns) through prctl(2): read it (``None``) or set it
+    (returns ``ns``); raises OSError on failure."""
+    libc = _load_libc()
+    zero = ctypes.c_ulong(0)
+    if ns is None:
+        got = int(libc.prctl(_PR_GET_TIMERSLACK, zero, zero, zero, zero))
+    elif libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), zero, zero, zero) == 0:
+        got = ns
+    else:
+        got = -1
+    if got < 0:
+        code = ctypes.get_errno()
+        raise OSError(code, os.strerror(code))
+    return got
 
 
 def _has_capability(bit: int) -> bool:

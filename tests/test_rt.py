@@ -27,11 +27,12 @@ ROOT_ONLY = pytest.mark.skipif(os.geteuid() != 0, reason="needs root to grant or
 # The child applies the params given as JSON in argv[1] and prints its report plus what
 # /proc/self/status says about locked memory.
 CHILD = """
-import json, sys
+import ctypes, json, sys
 from rigd.rt import RealtimeParams, apply_realtime
 report = apply_realtime(RealtimeParams(**json.loads(sys.argv[1])))
 vm_lck = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmLck:"))
-print(json.dumps({**report.as_dict(), "vm_lck_kb": vm_lck}))
+slack = ctypes.CDLL(None).prctl(30, 0, 0, 0, 0)  # PR_GET_TIMERSLACK, this thread's
+print(json.dumps({**report.as_dict(), "vm_lck_kb": vm_lck, "slack_ns": slack}))
 """
 
 # Runs CHILD after putting the process where systemd would: capabilities dropped from the
@@ -73,7 +74,15 @@ def _a_cpu() -> int:
 def test_shipped_config_has_the_realtime_section(cfg: Config) -> None:
     assert cfg.sources["realtime"].name == "realtime.yaml"
     assert cfg.realtime == RealtimeParams(
-        enabled=True, policy="fifo", priority=80, cpu=None, lock_memory=True, freeze_gc=True
+        enabled=True,
+        policy="fifo",
+        priority=80,
+        cpu=None,
+        lock_memory=True,
+        freeze_gc=True,
+        timer_slack_ns=1,
+        pacer_spin_us=None,
+        pacer_late_run=0.5,
     )
 
 
@@ -96,6 +105,25 @@ def test_section_is_optional_and_errors_name_the_key(tmp_path: Path) -> None:
     }
 
 
+def test_the_pacer_and_slack_keys_are_checked(tmp_path: Path) -> None:
+    for f in CONFIG_DIR.glob("*.yaml"):
+        if f.name != "realtime.yaml":
+            (tmp_path / f.name).write_text(f.read_text())
+    bad = tmp_path / "realtime.yaml"
+    bad.write_text("realtime:\n  timer_slack_ns: 0\n  pacer_spin_us: -5\n  pacer_late_run: 1.0\n")
+    with pytest.raises(ConfigError) as err:
+        load_config(tmp_path)
+    found = {(i.key, i.found) for i in err.value.issues}
+    assert found == {
+        ("realtime.timer_slack_ns", "0"),
+        ("realtime.pacer_spin_us", "-5"),
+        ("realtime.pacer_late_run", "1.0"),
+    }
+    bad.write_text("realtime:\n  timer_slack_ns: null\n  pacer_spin_us: 200\n")
+    rt = load_config(tmp_path).realtime
+    assert (rt.timer_slack_ns, rt.pacer_spin_us, rt.pacer_late_run) == (None, 200.0, 0.5)
+
+
 # -- the real kernel, in a subprocess so the test process keeps its scheduler and memory -----------
 @ROOT_ONLY
 def test_as_root_everything_is_applied() -> None:
@@ -106,6 +134,22 @@ def test_as_root_everything_is_applied() -> None:
     assert r["memory_locked"] and r["vm_lck_kb"] > 0
     assert r["gc_frozen"] > 0
     assert [a.split(":")[0] for a in r["applied"]] == ["affinity", "memory", "gc", "scheduler"]
+    # A real-time thread sleeps without slack whatever is set: nothing to set, and it is 0.
+    assert "timer slack: none (SCHED_FIFO threads sleep without slack)" in r["notes"]
+    assert r["slack_ns"] == 0
+
+
+def test_under_sched_other_the_timer_slack_is_set() -> None:
+    r = _run({"policy": "other", "lock_memory": False, "freeze_gc": False})
+    assert r["degraded"] == []
+    assert r["policy"] == "SCHED_OTHER"
+    assert r["applied"][-1].startswith("timer slack: 1 ns (was ")
+    assert r["slack_ns"] == 1
+    r = _run({"policy": "other", "lock_memory": False, "timer_slack_ns": 20000})
+    assert r["applied"][-1].startswith("timer slack: 20000 ns (was ") and r["slack_ns"] == 20000
+    r = _run({"policy": "other", "lock_memory": False, "timer_slack_ns": None})
+    assert "timer slack: the kernel's (realtime.timer_slack_ns: null)" in r["notes"]
+    assert not any("slack" in a for a in r["applied"])
 
 
 def _can_raise_limits() -> bool:
@@ -188,6 +232,13 @@ def refused(monkeypatch: pytest.MonkeyPatch) -> _Calls:
     monkeypatch.setattr(os, "sched_setscheduler", refuse("sched_setscheduler"))
     monkeypatch.setattr(os, "sched_setaffinity", refuse("sched_setaffinity"))
     monkeypatch.setattr(rt, "_mlockall", refuse("mlockall"))
+
+    def slack(ns: int | None) -> int:
+        if ns is None:
+            return 50000
+        return int(refuse("prctl")())
+
+    monkeypatch.setattr(rt, "_timer_slack", slack)
     monkeypatch.setattr(rt.gc, "freeze", lambda: calls.made.append("gc.freeze"))
     monkeypatch.setattr(rt.gc, "collect", lambda: 0)
     monkeypatch.setattr(rt, "_has_capability", lambda bit: False)
@@ -200,7 +251,13 @@ def refused(monkeypatch: pytest.MonkeyPatch) -> _Calls:
 def test_each_refusal_is_a_degraded_message(refused: _Calls) -> None:
     cpu = _a_cpu()
     report = apply_realtime(RealtimeParams(cpu=cpu))
-    assert refused.made == ["sched_setaffinity", "mlockall", "gc.freeze", "sched_setscheduler"]
+    assert refused.made == [
+        "sched_setaffinity",
+        "mlockall",
+        "gc.freeze",
+        "sched_setscheduler",
+        "prctl",
+    ]
     policy, prio = rt.current_scheduling()
     running = f"{policy} {prio}" if prio else policy
     assert report.degraded == (
@@ -209,6 +266,7 @@ def test_each_refusal_is_a_degraded_message(refused: _Calls) -> None:
         "scheduler: SCHED_FIFO priority 80 not permitted (EPERM: Operation not permitted;"
         " no CAP_SYS_NICE and RLIMIT_RTPRIO is 0 (needs >= 80: LimitRTPRIO= in the unit));"
         f" running {running}",
+        "timer slack: setting 1 ns failed (EPERM: Operation not permitted); sleeps may wake late",
     )
     assert report.is_degraded
     assert report.applied == (f"gc: collected 0, froze {report.gc_frozen} objects",)
@@ -275,8 +333,8 @@ def test_cpu_outside_the_allowed_set_is_not_tried(refused: _Calls) -> None:
 def test_no_scheduler_api_on_the_platform(refused: _Calls, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delattr(os, "sched_setscheduler")
     report = apply_realtime(RealtimeParams(lock_memory=False, freeze_gc=False))
-    assert report.degraded == (
-        "scheduler: SCHED_FIFO priority 80 is not supported on this platform",
+    assert report.degraded[0] == (
+        "scheduler: SCHED_FIFO priority 80 is not supported on this platform"
     )
 
 

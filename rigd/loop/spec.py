@@ -95,10 +95,19 @@ def make_sim_backend(
 
 def make_backend(spec: CoreSpec) -> Backend:
     """The core's backend, not opened yet."""
+    backend: Backend
     if isinstance(spec.backend, SimSpec):
-        return make_sim_backend(spec.backend, spec.rig, spec.friction, realtime=True)
-    from hal.nidaq.backend import NidaqBackend
-    from hal.nidaq.system import driver_version
+        backend = make_sim_backend(spec.backend, spec.rig, spec.friction, realtime=True)
+    else:
+        from hal.nidaq.backend import NidaqBackend
+        from hal.nidaq.system import driver_version
 
-    driver_version()
-    return NidaqBackend(spec.backend.daq, spec.rig)
+        driver_version()
+        backend = NidaqBackend(spec.backend.daq, spec.rig)
+    rt = spec.realtime
+    if type(backend.pacer) is WallPacer:  # the sample clock's pacer has neither setting
+        spin_s = None if rt.pacer_spin_us is None else 1e-6 * rt.pacer_spin_us
+        backend.pacer = WallPacer(
+            backend.pacer.period_s, spin_s, late_run_fraction=rt.pacer_late_run
+        )
+    return backend

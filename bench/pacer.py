@@ -1,10 +1,11 @@
 """Issue 14 goal 5, the wall pacer, old against new in the same run (section 4 of bench_speed).
 
-"old" is the pacer as the issue found it: a fixed 200 µs spin before each deadline and the
-kernel's timer slack (50 µs for SCHED_OTHER). "new" is what rigd ships: the adaptive spin
-(:class:`hal.base.WallPacer`) and ``realtime.timer_slack_ns: 1``. Both run with each scheduling
-policy the daemon may get: SCHED_FIFO 80 (the shipped ``realtime.policy``, where permitted) and
-SCHED_OTHER (where it is not).
+"old" is the pacer as the issue found it: a fixed 200 µs spin before each deadline, the kernel's
+timer slack (50 µs for SCHED_OTHER) and every passed deadline skipped. "new" is what rigd ships:
+the adaptive spin (:class:`hal.base.WallPacer`), ``realtime.timer_slack_ns: 1`` and
+``realtime.pacer_late_run: 0.5``. Both run with each scheduling policy the daemon may get:
+SCHED_FIFO 80 (the shipped ``realtime.policy``, where permitted) and SCHED_OTHER (where it is
+not); the bare tick also runs new with one setting as it was (what each change does alone).
 
 1. A bare read / pid / write tick on the identified sim, one child process per row (so that
    each gets its scheduler and slack from :func:`rigd.rt.apply_realtime`, as the daemon's core
@@ -259,8 +260,9 @@ def bench_bare(seconds: float) -> str:
 
 # -- 2. the simulated daemon --------------------------------------------------------------------
 def daemon_overrides(p: Pacing) -> dict[str, dict[str, Any]]:
-    # The pneumatic plant's integration step stays the shipped 0.1 ms at every rate: 10
-    # sub-steps at 1 kHz, 2 at 5 kHz.
+    # The pneumatic plant's integration step stays the shipped 0.1 ms at every rate (10
+    # sub-steps at 1 kHz, 2 at 5 kHz): the same physics, and the tick costs what it does at
+    # 1 kHz. The shipped 10 also passes the plant's step check at 5 kHz (a finer step).
     substeps = max(1, round(10 * 1000.0 / p.hz))
     return {
         "rig": {"loop_rate_hz": p.hz},
@@ -313,13 +315,15 @@ def bench_daemon(seconds: float, rounds: int, settle_s: float = 1.0) -> str:
     for p, runs in results.items():
         missed = sum(x["missed"] for x in runs)
         periods = sum(x["periods"] for x in runs)
+        late = sum(x["late_ticks"] for x in runs)
         rows.append(
             (
                 p.label,
                 median([x["core_pct"] for x in runs]),
                 100.0 * missed / max(1, periods),
                 " ".join(f"{100.0 * x['missed'] / max(1, x['periods']):.2f}" for x in runs),
-                sum(x["late_ticks"] for x in runs),
+                late,
+                missed / late if late else float("nan"),
                 median([x["compute_p99_us"] for x in runs]),
                 median([x["late_p99_us"] for x in runs]),
                 max(x["late_max_ms"] for x in runs),
@@ -330,11 +334,12 @@ def bench_daemon(seconds: float, rounds: int, settle_s: float = 1.0) -> str:
     title = (
         f"4b. wall pacer in `rigd run --sim` (pneumatic plant, 0.1 ms sub-steps, holding "
         f"{SETPOINT_MM:g} mm): {rounds} round(s) of {seconds:g} s per row, rows interleaved; "
-        "the core's status (timing) and the core process's CPU time"
+        "the core's status (timing) and the core process's CPU time; a late tick is one that "
+        "followed missed periods"
     )
     heads = ("pacing", "% of a core (median)", "missed %", "missed % per round", "late ticks",
-             "compute p99 µs", "lateness p99 µs", "lateness max ms", "steal ms",
-             "the core's policy; slack")  # fmt: skip
+             "missed per late tick", "compute p99 µs", "lateness p99 µs", "lateness max ms",
+             "steal ms", "the core's policy; slack")  # fmt: skip
     return table(title, heads, rows)
 
 

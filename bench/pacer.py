@@ -17,7 +17,7 @@ not); the bare tick also runs new with one setting as it was (what each change d
    ``timing``) over a window after ``reset stats``, and the core process's CPU time
    (/proc/PID/stat) over the same window.
 
-``python -m bench.pacer [--quick]`` runs this section alone.
+``python -m bench.pacer [--quick] [--rounds N]`` runs this section alone (N daemon rounds).
 """
 
 from __future__ import annotations
@@ -343,12 +343,13 @@ def bench_daemon(seconds: float, rounds: int, settle_s: float = 1.0) -> str:
     return table(title, heads, rows)
 
 
-def section(seconds: float, quick: bool) -> str:
+def section(seconds: float, quick: bool, rounds: int | None = None) -> str:
     """Both tables, with the load average before and after."""
     before = loadavg()
     parts = [bench_bare(seconds)]
     try:
-        parts.append(bench_daemon(seconds=2 * seconds, rounds=1 if quick else 2))
+        rounds = rounds or (1 if quick else 2)
+        parts.append(bench_daemon(seconds=2 * seconds, rounds=rounds))
     except BenchUnavailable as exc:
         parts.append(f"(4b skipped: {exc})")
     parts.append(f"load average {before} before section 4, {loadavg()} after")
@@ -361,12 +362,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         fields, seconds = json.loads(args[1])
         print(json.dumps(bare_tick(Pacing(**fields), float(seconds))))
         return 0
+    rounds = 0
+    if "--rounds" in args:  # more daemon rounds than the section's two, for a steadier figure
+        i = args.index("--rounds")
+        rounds = int(args[i + 1])
+        del args[i : i + 2]
     quick = parse_args(args, __doc__ or "").quick
     print(machine_line())
     head = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--short", "HEAD"],
                           capture_output=True, text=True, check=False).stdout.strip()  # fmt: skip
     print(f"measured on commit {head or '?'}\n")
-    print(section(seconds=1.0 if quick else 3.0, quick=quick))
+    print(section(seconds=1.0 if quick else 3.0, quick=quick, rounds=rounds or None))
     return 0
 
 

@@ -160,12 +160,7 @@ def bare_tick(pacing: Pacing, seconds: float) -> dict[str, Any]:
         wall = time.monotonic() - wall0
         steal = steal_s() - steal0
         gc.enable()
-    # The periods missed at wait i follow the wake-up of wait i-1 (late, then the tick ran).
-    by_class = [0, 0, 0]
-    for i in range(1, waits):
-        if missed[i]:
-            k = sum(late[i - 1] >= e * period for e in LATE_EDGES)
-            by_class[k] += missed[i]
+    by_class = missed_by_wake(late[:waits], missed[:waits], period)
     return {
         "core_pct": 100.0 * cpu / wall,
         "missed": int(sum(missed[:waits])),
@@ -178,6 +173,18 @@ def bare_tick(pacing: Pacing, seconds: float) -> dict[str, Any]:
         "rt": report.summary(),
         "rt_applied": list(report.applied) + list(report.notes),
     }
+
+
+def missed_by_wake(late: Sequence[float], missed: Sequence[int], period_s: float) -> list[int]:
+    """The periods missed, split by how late the wake-up before them was: less than
+    ``LATE_EDGES[0]`` periods, up to ``LATE_EDGES[1]``, more. The periods missed at wait ``i``
+    follow the wake-up of wait ``i - 1`` (late, then the tick ran)."""
+    by_class = [0] * (len(LATE_EDGES) + 1)
+    for i in range(1, len(missed)):
+        if missed[i]:
+            k = sum(late[i - 1] >= e * period_s for e in LATE_EDGES)
+            by_class[k] += missed[i]
+    return by_class
 
 
 def run_child(pacing: Pacing, seconds: float) -> dict[str, Any]:
@@ -210,9 +217,15 @@ def cyclictest_missed(hz: float, policy: str, seconds: float) -> tuple[float, in
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60 + 2 * seconds)
     if proc.returncode != 0:
         raise BenchUnavailable(f"cyclictest exited {proc.returncode}: {proc.stderr[-300:]}")
-    lost = wakes = over = 0
-    overflows = 0
-    for line in proc.stdout.splitlines():
+    return cyclictest_lost(proc.stdout, period_us, hist_max)
+
+
+def cyclictest_lost(text: str, period_us: int, hist_max_us: int) -> tuple[float, int]:
+    """(% of periods lost, wake-ups at least a period late) from ``cyclictest -q -h N`` output
+    (one thread): a wake-up ``l`` µs late loses ``l // period`` periods; an overflow (beyond the
+    histogram) at least ``hist_max_us // period``."""
+    lost = wakes = over = overflows = 0
+    for line in text.splitlines():
         if line.startswith("# Histogram Overflows"):
             overflows = int(line.split(":")[1].split()[0])
         if line.startswith("#") or not line.strip():
@@ -221,7 +234,7 @@ def cyclictest_missed(hz: float, policy: str, seconds: float) -> tuple[float, in
         wakes += count
         lost += (us // period_us) * count
         over += count if us >= period_us else 0
-    lost += overflows * (hist_max // period_us)  # at least that many each
+    lost += overflows * (hist_max_us // period_us)
     wakes += overflows
     return 100.0 * lost / max(1, wakes + lost), over + overflows
 
@@ -299,17 +312,22 @@ def daemon_window(p: Pacing, seconds: float, settle_s: float) -> dict[str, Any]:
     }
 
 
+def round_order(r: int) -> list[Pacing]:
+    """The rows of round ``r``: old and new of each pair next to each other, the pair's order
+    alternating between rounds (old first in even rounds)."""
+    order = pacings()
+    if r % 2:
+        order = [q for pair in zip(order[1::2], order[::2], strict=True) for q in pair]
+    return order
+
+
 def bench_daemon(seconds: float, rounds: int, settle_s: float = 1.0) -> str:
     from bench.daemon import require_daemon
 
     require_daemon()
     results: dict[Pacing, list[dict[str, Any]]] = {p: [] for p in pacings()}
     for r in range(rounds):
-        # Old and new next to each other; the order of each pair alternates between rounds.
-        order = pacings()
-        if r % 2:
-            order = [q for pair in zip(order[1::2], order[::2], strict=True) for q in pair]
-        for p in order:
+        for p in round_order(r):
             results[p].append(daemon_window(p, seconds, settle_s))
     rows: list[Sequence[object]] = []
     for p, runs in results.items():

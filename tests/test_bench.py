@@ -346,3 +346,61 @@ def test_load_scenarios_drive_a_real_daemon() -> None:
         assert summary.internal_errors == summary.failures == summary.ok == 0
         st = d.status()
         assert st["core"]["ticking"] and st["state"] == "active"
+
+
+# -- bench/pacer.py (issue 14 goal 5) ------------------------------------------------------------
+def test_cyclictest_floor_counts_whole_periods_lost_per_wake_up() -> None:
+    from bench.pacer import cyclictest_lost
+
+    # 200 µs interval: 90 wake-ups on time, 7 late by 250 µs (1 period lost each), 2 by 450 µs
+    # (2 each), one beyond the 1000 µs histogram (at least 5).
+    text = "\n".join(
+        [
+            "# /dev/cpu_dma_latency set to 0us",
+            "000020 000090",
+            "000250 000007",
+            "000450 000002",
+            "# Total: 000000099",
+            "# Histogram Overflows: 00001",
+        ]
+    )
+    pct, late = cyclictest_lost(text, period_us=200, hist_max_us=1000)
+    lost = 7 * 1 + 2 * 2 + 1 * 5
+    assert pct == pytest.approx(100.0 * lost / (100 + lost))
+    assert late == 10
+
+
+def test_missed_periods_are_split_by_the_wake_up_before_them() -> None:
+    from bench.pacer import missed_by_wake
+
+    period = 200e-6
+    late = [0.0, 300e-6, 0.0, 5e-3, 0.0, 50e-6, 0.0]
+    missed = [0, 0, 1, 0, 24, 0, 1]  # after a 1.5-period, a 25-period and a 0.25-period wake
+    assert missed_by_wake(late, missed, period) == [1, 1, 24]
+    assert missed_by_wake(late, [0] * 7, period) == [0, 0, 0]
+
+
+def test_pacer_rows_pair_old_with_new_and_alternate_the_pair_order() -> None:
+    from bench.pacer import OLD_SPIN_US, ablations, pacings, round_order
+    from rigd.rt import RealtimeParams
+
+    rows = pacings()
+    assert len(rows) == 8
+    for old, new in zip(rows[::2], rows[1::2], strict=True):
+        assert (old.hz, old.policy) == (new.hz, new.policy)
+        assert (old.spin_us, old.slack_ns, old.late_run) == (OLD_SPIN_US, None, 0.0)
+        assert (new.spin_us, new.slack_ns) == (None, 1)
+        assert "old" in old.label and "new" in new.label
+    assert round_order(0) == rows
+    odd = round_order(1)
+    assert odd[::2] == rows[1::2] and odd[1::2] == rows[::2]
+    # Every row's realtime section is one the config accepts, and new is what ships.
+    for p in rows + ablations():
+        RealtimeParams(**p.realtime())
+    shipped = RealtimeParams()
+    new = rows[1].realtime()
+    assert (shipped.timer_slack_ns, shipped.pacer_spin_us, shipped.pacer_late_run) == (
+        new["timer_slack_ns"],
+        new["pacer_spin_us"],
+        new["pacer_late_run"],
+    )

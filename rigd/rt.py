@@ -40,6 +40,7 @@ __all__ = [
 Policy = Literal["fifo", "rr", "other"]
 
 _POLICY_NAMES = {"fifo": "SCHED_FIFO", "rr": "SCHED_RR", "other": "SCHED_OTHER"}
+_RT_POLICIES = ("SCHED_FIFO", "SCHED_RR")  # the kernel gives their sleeps no timer slack
 
 # mlockall(2) flags: 1/2 on x86, arm, riscv; PowerPC, SPARC and Alpha use 0x2000/0x4000.
 _OTHER_MCL = platform.machine().startswith(("ppc", "powerpc", "sparc", "alpha"))
@@ -84,8 +85,9 @@ class RealtimeParams:
 class RealtimeReport:
     """What :func:`apply_realtime` did. ``degraded`` is empty when everything asked was applied.
 
-    ``policy``/``priority``/``cpus`` are read back from the kernel afterwards: what the loop
-    thread really runs with, whoever set it (rigd, or systemd's CPUSchedulingPolicy=).
+    ``policy``/``priority``/``cpus``/``timer_slack_ns`` are read back from the kernel afterwards:
+    what the loop thread really runs with, whoever set it (rigd, or systemd's
+    CPUSchedulingPolicy= and TimerSlackNSec=); ``timer_slack_ns`` is None where it cannot be read.
     """
 
     applied: tuple[str, ...]
@@ -96,6 +98,7 @@ class RealtimeReport:
     cpus: tuple[int, ...]
     memory_locked: bool
     gc_frozen: int
+    timer_slack_ns: int | None = None
 
     @property
     def is_degraded(self) -> bool:
@@ -106,6 +109,8 @@ class RealtimeReport:
         head = f"{self.policy} {self.priority}" if self.priority else self.policy
         cpus = ",".join(str(c) for c in self.cpus)
         text = f"{head}, cpus {cpus}, memory {'locked' if self.memory_locked else 'not locked'}"
+        if self.timer_slack_ns is not None and self.policy not in _RT_POLICIES:
+            text += f", timer slack {self.timer_slack_ns} ns"
         if self.degraded:
             text += f"; degraded: {'; '.join(self.degraded)}"
         return text
@@ -121,6 +126,7 @@ class RealtimeReport:
             "cpus": list(self.cpus),
             "memory_locked": self.memory_locked,
             "gc_frozen": self.gc_frozen,
+            "timer_slack_ns": self.timer_slack_ns,
         }
 
 
@@ -157,6 +163,7 @@ def apply_realtime(params: RealtimeParams) -> RealtimeReport:
         cpus=_current_cpus(),
         memory_locked=memory_locked or _vm_locked_kb() > 0,
         gc_frozen=gc.get_freeze_count(),
+        timer_slack_ns=_read_timer_slack(),
     )
 
 
@@ -234,12 +241,14 @@ def _set_timer_slack(params: RealtimeParams) -> _Step:
     if want is None:
         return None, None, "timer slack: the kernel's (realtime.timer_slack_ns: null)"
     policy, _ = current_scheduling()
-    if policy in ("SCHED_FIFO", "SCHED_RR"):
+    if policy in _RT_POLICIES:
         return None, None, f"timer slack: none ({policy} threads sleep without slack)"
     try:
         before = _timer_slack(None)
         _timer_slack(want)
         now = _timer_slack(None)
+    except AttributeError:  # no prctl(2): not Linux
+        return None, f"timer slack: setting {want} ns is not supported on this platform", None
     except OSError as exc:
         why = _errno_text(exc)
         return None, f"timer slack: setting {want} ns failed ({why}); sleeps may wake late", None
@@ -330,6 +339,13 @@ def _timer_slack(ns: int | None) -> int:
         code = ctypes.get_errno()
         raise OSError(code, os.strerror(code))
     return got
+
+
+def _read_timer_slack() -> int | None:
+    try:
+        return _timer_slack(None)
+    except (OSError, AttributeError):
+        return None
 
 
 def _has_capability(bit: int) -> bool:

@@ -136,7 +136,7 @@ def test_as_root_everything_is_applied() -> None:
     assert [a.split(":")[0] for a in r["applied"]] == ["affinity", "memory", "gc", "scheduler"]
     # A real-time thread sleeps without slack whatever is set: nothing to set, and it is 0.
     assert "timer slack: none (SCHED_FIFO threads sleep without slack)" in r["notes"]
-    assert r["slack_ns"] == 0
+    assert r["slack_ns"] == 0 and r["timer_slack_ns"] == 0
 
 
 def test_under_sched_other_the_timer_slack_is_set() -> None:
@@ -144,7 +144,7 @@ def test_under_sched_other_the_timer_slack_is_set() -> None:
     assert r["degraded"] == []
     assert r["policy"] == "SCHED_OTHER"
     assert r["applied"][-1].startswith("timer slack: 1 ns (was ")
-    assert r["slack_ns"] == 1
+    assert r["slack_ns"] == 1 and r["timer_slack_ns"] == 1  # the kernel's, and the report's
     r = _run({"policy": "other", "lock_memory": False, "timer_slack_ns": 20000})
     assert r["applied"][-1].startswith("timer slack: 20000 ns (was ") and r["slack_ns"] == 20000
     r = _run({"policy": "other", "lock_memory": False, "timer_slack_ns": None})
@@ -269,6 +269,8 @@ def test_each_refusal_is_a_degraded_message(refused: _Calls) -> None:
         "timer slack: setting 1 ns failed (EPERM: Operation not permitted); sleeps may wake late",
     )
     assert report.is_degraded
+    assert report.timer_slack_ns == 50000  # read back: the kernel's, unchanged
+    assert "memory not locked, timer slack 50000 ns; degraded: affinity" in report.summary()
     assert report.applied == (f"gc: collected 0, froze {report.gc_frozen} objects",)
     assert "degraded: affinity: pinning" in report.summary()
     assert report.as_dict()["degraded"] == list(report.degraded)
@@ -336,6 +338,17 @@ def test_no_scheduler_api_on_the_platform(refused: _Calls, monkeypatch: pytest.M
     assert report.degraded[0] == (
         "scheduler: SCHED_FIFO priority 80 is not supported on this platform"
     )
+
+
+def test_no_prctl_on_the_platform(refused: _Calls, monkeypatch: pytest.MonkeyPatch) -> None:
+    def absent(ns: int | None) -> int:
+        raise AttributeError("function 'prctl' not found")
+
+    monkeypatch.setattr(rt, "_timer_slack", absent)
+    report = apply_realtime(RealtimeParams(policy="other", lock_memory=False, freeze_gc=False))
+    assert report.degraded[-1] == "timer slack: setting 1 ns is not supported on this platform"
+    assert report.timer_slack_ns is None
+    assert "timer slack" not in report.summary().split(";")[0]
 
 
 def test_reset_on_fork_is_kept(refused: _Calls, monkeypatch: pytest.MonkeyPatch) -> None:

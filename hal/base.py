@@ -37,7 +37,8 @@ class Pacer(ABC):
 
     ``wait()`` blocks until the next deadline and returns the wake-up lateness in seconds. A tick
     that finds itself already past one or more deadlines skips whole periods (counted in
-    ``missed``) rather than running a burst of catch-up ticks.
+    ``missed``) rather than running a burst of catch-up ticks (:class:`WallPacer` may give the
+    latest of them its tick, late, when it passed only just).
     """
 
     def __init__(self, period_s: float) -> None:

@@ -55,6 +55,7 @@ class Pacing:
     spin_us: float | None  # None: adaptive
     slack_ns: int | None  # None: the kernel's
     late_run: float  # WallPacer's late_run_fraction (0: every passed deadline skipped)
+    cpu_latency_us: int | None = None  # realtime.cpu_dma_latency_us
 
     @property
     def label(self) -> str:
@@ -62,6 +63,8 @@ class Pacing:
             which = "old (fixed 200 µs, kernel slack, skip)"
         elif self == self.new():
             which = "new (adaptive, slack 1 ns, late run)"
+        elif self == dataclasses.replace(self.new(), cpu_latency_us=self.cpu_latency_us):
+            which = f"new + cpu_dma_latency {self.cpu_latency_us} µs"
         else:
             spin = "adaptive" if self.spin_us is None else f"fixed {self.spin_us:g} µs"
             slack = "kernel slack" if self.slack_ns is None else f"slack {self.slack_ns} ns"
@@ -83,6 +86,7 @@ class Pacing:
             "timer_slack_ns": self.slack_ns,
             "pacer_spin_us": self.spin_us,
             "pacer_late_run": self.late_run,
+            "cpu_dma_latency_us": self.cpu_latency_us,
         }
 
 
@@ -94,6 +98,11 @@ def pacings() -> list[Pacing]:
             base = Pacing(hz, pol, None, None, 0.0)
             rows += [base.old(), base.new()]
     return rows
+
+
+def extras() -> list[Pacing]:
+    """New with the idle CPUs held out of their slow idle states (not shipped: it costs power)."""
+    return [dataclasses.replace(p, cpu_latency_us=0) for p in pacings()[1::2]]
 
 
 def ablations() -> list[Pacing]:
@@ -241,7 +250,7 @@ def cyclictest_lost(text: str, period_us: int, hist_max_us: int) -> tuple[float,
 
 def bench_bare(seconds: float) -> str:
     rows: list[Sequence[object]] = []
-    for p in pacings() + ablations():
+    for p in pacings() + extras() + ablations():
         r = run_child(p, seconds)
         under, mid, long_ = r["by_class"]
         rows.append(
@@ -318,14 +327,14 @@ def round_order(r: int) -> list[Pacing]:
     order = pacings()
     if r % 2:
         order = [q for pair in zip(order[1::2], order[::2], strict=True) for q in pair]
-    return order
+    return order + extras()
 
 
 def bench_daemon(seconds: float, rounds: int, settle_s: float = 1.0) -> str:
     from bench.daemon import require_daemon
 
     require_daemon()
-    results: dict[Pacing, list[dict[str, Any]]] = {p: [] for p in pacings()}
+    results: dict[Pacing, list[dict[str, Any]]] = {p: [] for p in round_order(0)}
     for r in range(rounds):
         for p in round_order(r):
             results[p].append(daemon_window(p, seconds, settle_s))

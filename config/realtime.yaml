@@ -16,6 +16,10 @@ realtime:
   timer_slack_ns: 1      # the loop thread's timer slack (prctl PR_SET_TIMERSLACK) when it runs
                          # SCHED_OTHER: the kernel's 50 µs lets a sleep end up to 50 µs late;
                          # SCHED_FIFO/RR threads get none anyway; null = the kernel's
+  cpu_dma_latency_us: null  # µs of CPU wake-up latency to hold in /dev/cpu_dma_latency (PM QoS,
+                         # every CPU) while the core runs: 0 keeps idle CPUs polling, out of the
+                         # idle states slow to leave (a VM's halted vCPU); costs power; needs
+                         # write access to the device (root); null = not asked
   pacer_spin_us: null    # µs the wall pacer spins before each deadline instead of sleeping;
                          # null = adaptive (the measured oversleep's 95th percentile + 20 µs, at
                          # most a fifth of the period); the sample-clock pacer does not spin

@@ -24,6 +24,7 @@ import gc
 import os
 import platform
 import resource
+import struct
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -72,6 +73,12 @@ class RealtimeParams:
         gt=0.0,
         unit="µs",
         doc="the wall pacer's spin before each deadline; null = adaptive (hal/base.py)",
+    )
+    cpu_dma_latency_us: int | None = num(
+        None,
+        ge=0,
+        unit="µs",
+        doc="held in /dev/cpu_dma_latency while the core runs (every CPU); null = not asked",
     )
     pacer_late_run: float = num(
         0.5,
@@ -143,7 +150,8 @@ def apply_realtime(params: RealtimeParams) -> RealtimeReport:
         # ordinary priority; the scheduler last, so start-up does not hog a CPU at real-time
         # priority for longer than it must.
         # The timer slack after the scheduler: a real-time thread needs none set.
-        for step in (_pin_cpu, _lock_memory, _freeze_gc, _set_scheduler, _set_timer_slack):
+        steps = (_pin_cpu, _lock_memory, _freeze_gc, _hold_cpu_latency, _set_scheduler)
+        for step in (*steps, _set_timer_slack):
             done, problem, note = step(params)
             if done:
                 applied.append(done)
@@ -255,6 +263,23 @@ def _set_timer_slack(params: RealtimeParams) -> _Step:
     return f"timer slack: {now} ns (was {before} ns)", None, None
 
 
+def _hold_cpu_latency(params: RealtimeParams) -> _Step:
+    # An idle CPU may go into an idle state it takes long to leave (a VM's halted vCPU waits for
+    # the host to run it again), which the loop's wake-up pays for. Writing a latency to
+    # /dev/cpu_dma_latency keeps every CPU out of the states slower than that for as long as
+    # the file stays open: the process's lifetime. It costs power (the idle CPUs poll).
+    us = params.cpu_dma_latency_us
+    if us is None:
+        return None, None, "cpu latency: not held (realtime.cpu_dma_latency_us: null)"
+    try:
+        _hold_pm_qos(us)
+    except OSError as exc:
+        verb = "not permitted" if isinstance(exc, PermissionError) else "failed"
+        why = _errno_text(exc)
+        return None, f"cpu latency: holding {us} µs in {_PM_QOS} {verb} ({why})", None
+    return f"cpu latency: {us} µs held ({_PM_QOS}, every CPU)", None, None
+
+
 def _pin_cpu(params: RealtimeParams) -> _Step:
     if params.cpu is None:
         return None, None, "affinity: not pinned (realtime.cpu: null)"
@@ -318,6 +343,24 @@ def _mlockall(flags: int) -> None:
     if _load_libc().mlockall(ctypes.c_int(flags)) != 0:
         code = ctypes.get_errno()
         raise OSError(code, os.strerror(code))
+
+
+_PM_QOS = "/dev/cpu_dma_latency"
+_pm_qos_fd: int | None = None  # open for the process's lifetime: closing it drops the request
+
+
+def _hold_pm_qos(us: int) -> None:
+    """Ask the kernel's PM QoS for at most ``us`` µs of CPU wake-up latency, until exit."""
+    global _pm_qos_fd
+    fd = os.open(_PM_QOS, os.O_WRONLY | os.O_CLOEXEC)
+    try:
+        os.write(fd, struct.pack("=i", us))
+    except OSError:
+        os.close(fd)
+        raise
+    if _pm_qos_fd is not None:
+        os.close(_pm_qos_fd)
+    _pm_qos_fd = fd
 
 
 _PR_SET_TIMERSLACK = 29

@@ -381,7 +381,7 @@ def test_missed_periods_are_split_by_the_wake_up_before_them() -> None:
 
 
 def test_pacer_rows_pair_old_with_new_and_alternate_the_pair_order() -> None:
-    from bench.pacer import OLD_SPIN_US, ablations, pacings, round_order
+    from bench.pacer import OLD_SPIN_US, ablations, extras, pacings, round_order
     from rigd.rt import RealtimeParams
 
     rows = pacings()
@@ -391,11 +391,14 @@ def test_pacer_rows_pair_old_with_new_and_alternate_the_pair_order() -> None:
         assert (old.spin_us, old.slack_ns, old.late_run) == (OLD_SPIN_US, None, 0.0)
         assert (new.spin_us, new.slack_ns) == (None, 1)
         assert "old" in old.label and "new" in new.label
-    assert round_order(0) == rows
-    odd = round_order(1)
+    assert round_order(0) == rows + extras()
+    odd = round_order(1)[: len(rows)]
     assert odd[::2] == rows[1::2] and odd[1::2] == rows[::2]
+    assert [p.cpu_latency_us for p in extras()] == [0] * 4 and "cpu_dma_latency" in extras()[
+        0
+    ].label
     # Every row's realtime section is one the config accepts, and new is what ships.
-    for p in rows + ablations():
+    for p in rows + extras() + ablations():
         RealtimeParams(**p.realtime())
     shipped = RealtimeParams()
     new = rows[1].realtime()

@@ -81,6 +81,7 @@ def test_shipped_config_has_the_realtime_section(cfg: Config) -> None:
         lock_memory=True,
         freeze_gc=True,
         timer_slack_ns=1,
+        cpu_dma_latency_us=None,
         pacer_spin_us=None,
         pacer_late_run=0.5,
     )
@@ -137,6 +138,42 @@ def test_as_root_everything_is_applied() -> None:
     # A real-time thread sleeps without slack whatever is set: nothing to set, and it is 0.
     assert "timer slack: none (SCHED_FIFO threads sleep without slack)" in r["notes"]
     assert r["slack_ns"] == 0 and r["timer_slack_ns"] == 0
+
+
+@ROOT_ONLY
+def test_the_cpu_latency_is_held_while_the_process_lives() -> None:
+    code = (
+        "import json, struct; from rigd.rt import RealtimeParams, apply_realtime; "
+        "r = apply_realtime(RealtimeParams(policy='other', lock_memory=False, freeze_gc=False, "
+        "cpu_dma_latency_us=7)); "
+        "held = struct.unpack('=i', open('/dev/cpu_dma_latency', 'rb').read(4))[0]; "
+        "print(json.dumps([r.applied[0], held]))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    applied, held = json.loads(out.stdout)
+    assert applied == "cpu latency: 7 µs held (/dev/cpu_dma_latency, every CPU)"
+    assert held <= 7  # the kernel's aggregate: the lowest request of every process holding one
+
+
+def test_a_refused_cpu_latency_is_degraded(
+    refused: _Calls, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    def hold(us: int) -> None:
+        refused.made.append(f"pm_qos {us}")
+        raise PermissionError(errno.EACCES, "Permission denied")
+
+    monkeypatch.setattr(rt, "_hold_pm_qos", hold)
+    report = apply_realtime(
+        RealtimeParams(lock_memory=False, freeze_gc=False, cpu_dma_latency_us=0)
+    )
+    assert "pm_qos 0" in refused.made
+    assert (
+        "cpu latency: holding 0 µs in /dev/cpu_dma_latency not permitted"
+        " (EACCES: Permission denied)"
+    ) in report.degraded
+    report = apply_realtime(RealtimeParams(lock_memory=False, freeze_gc=False))
+    assert "cpu latency: not held (realtime.cpu_dma_latency_us: null)" in report.notes
 
 
 def test_under_sched_other_the_timer_slack_is_set() -> None:

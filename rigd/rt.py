@@ -1,4 +1,5 @@
-"""Real-time process setup for the control loop: scheduler, memory locking, CPU pinning, GC freeze.
+"""Real-time process setup for the control loop: scheduler, memory locking, CPU pinning, GC freeze,
+timer slack.
 
 :func:`apply_realtime` asks for each thing the config's ``realtime`` section wants. What the
 kernel does not permit (no ``CAP_SYS_NICE`` and ``RLIMIT_RTPRIO`` too low, ``RLIMIT_MEMLOCK``
@@ -7,9 +8,11 @@ with the reason and the process carries on. The :class:`RealtimeReport` says wha
 what was degraded, for the daemon to log and to show in ``rigd status``.
 
 The daemon's core process calls it from its only thread, the tick's, after the imports and the
-spec are done: on Linux the scheduler and the CPU affinity belong to the calling thread, while the
-memory lock and the GC freeze are process-wide. A supervisor started real-time (a unit with
-CPUSchedulingPolicy=) calls :func:`leave_realtime` so that only the core competes at its priority.
+spec are done: on Linux the scheduler, the CPU affinity and the timer slack belong to the calling
+thread, while the memory lock and the GC freeze are process-wide. A supervisor started real-time
+(a unit with CPUSchedulingPolicy=) calls :func:`leave_realtime` so that only the core competes at
+its priority. The section also holds the wall pacer's two settings (``pacer_spin_us``,
+``pacer_late_run``), which the core's backend takes (:func:`rigd.loop.spec.make_backend`).
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import gc
 import os
 import platform
 import resource
+import struct
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -37,6 +41,7 @@ __all__ = [
 Policy = Literal["fifo", "rr", "other"]
 
 _POLICY_NAMES = {"fifo": "SCHED_FIFO", "rr": "SCHED_RR", "other": "SCHED_OTHER"}
+_RT_POLICIES = ("SCHED_FIFO", "SCHED_RR")  # the kernel gives their sleeps no timer slack
 
 # mlockall(2) flags: 1/2 on x86, arm, riscv; PowerPC, SPARC and Alpha use 0x2000/0x4000.
 _OTHER_MCL = platform.machine().startswith(("ppc", "powerpc", "sparc", "alpha"))
@@ -57,14 +62,39 @@ class RealtimeParams:
     cpu: int | None = num(None, ge=0, doc="CPU to pin the core process to; null = not pinned")
     lock_memory: bool = True
     freeze_gc: bool = True
+    timer_slack_ns: int | None = num(
+        1,
+        ge=1,
+        unit="ns",
+        doc="the loop thread's timer slack when it runs SCHED_OTHER; null = the kernel's",
+    )
+    pacer_spin_us: float | None = num(
+        None,
+        gt=0.0,
+        unit="µs",
+        doc="the wall pacer's spin before each deadline; null = adaptive (hal/base.py)",
+    )
+    cpu_dma_latency_us: int | None = num(
+        None,
+        ge=0,
+        unit="µs",
+        doc="held in /dev/cpu_dma_latency while the core runs (every CPU); null = not asked",
+    )
+    pacer_late_run: float = num(
+        0.5,
+        ge=0.0,
+        lt=1.0,
+        doc="periods a passed deadline may be late and still get its tick; 0 = skip it",
+    )
 
 
 @dataclass(frozen=True)
 class RealtimeReport:
     """What :func:`apply_realtime` did. ``degraded`` is empty when everything asked was applied.
 
-    ``policy``/``priority``/``cpus`` are read back from the kernel afterwards: what the loop
-    thread really runs with, whoever set it (rigd, or systemd's CPUSchedulingPolicy=).
+    ``policy``/``priority``/``cpus``/``timer_slack_ns`` are read back from the kernel afterwards:
+    what the loop thread really runs with, whoever set it (rigd, or systemd's
+    CPUSchedulingPolicy= and TimerSlackNSec=); ``timer_slack_ns`` is None where it cannot be read.
     """
 
     applied: tuple[str, ...]
@@ -75,6 +105,7 @@ class RealtimeReport:
     cpus: tuple[int, ...]
     memory_locked: bool
     gc_frozen: int
+    timer_slack_ns: int | None = None
 
     @property
     def is_degraded(self) -> bool:
@@ -85,6 +116,8 @@ class RealtimeReport:
         head = f"{self.policy} {self.priority}" if self.priority else self.policy
         cpus = ",".join(str(c) for c in self.cpus)
         text = f"{head}, cpus {cpus}, memory {'locked' if self.memory_locked else 'not locked'}"
+        if self.timer_slack_ns is not None and self.policy not in _RT_POLICIES:
+            text += f", timer slack {self.timer_slack_ns} ns"
         if self.degraded:
             text += f"; degraded: {'; '.join(self.degraded)}"
         return text
@@ -100,6 +133,7 @@ class RealtimeReport:
             "cpus": list(self.cpus),
             "memory_locked": self.memory_locked,
             "gc_frozen": self.gc_frozen,
+            "timer_slack_ns": self.timer_slack_ns,
         }
 
 
@@ -115,7 +149,9 @@ def apply_realtime(params: RealtimeParams) -> RealtimeReport:
         # Heavy work (faulting in and locking every page, a full collection) first, at the
         # ordinary priority; the scheduler last, so start-up does not hog a CPU at real-time
         # priority for longer than it must.
-        for step in (_pin_cpu, _lock_memory, _freeze_gc, _set_scheduler):
+        # The timer slack after the scheduler: a real-time thread needs none set.
+        steps = (_pin_cpu, _lock_memory, _freeze_gc, _hold_cpu_latency, _set_scheduler)
+        for step in (*steps, _set_timer_slack):
             done, problem, note = step(params)
             if done:
                 applied.append(done)
@@ -135,6 +171,7 @@ def apply_realtime(params: RealtimeParams) -> RealtimeReport:
         cpus=_current_cpus(),
         memory_locked=memory_locked or _vm_locked_kb() > 0,
         gc_frozen=gc.get_freeze_count(),
+        timer_slack_ns=_read_timer_slack(),
     )
 
 
@@ -204,6 +241,45 @@ def _set_scheduler(params: RealtimeParams) -> _Step:
     return f"scheduler: {want}", None, None
 
 
+def _set_timer_slack(params: RealtimeParams) -> _Step:
+    # A SCHED_OTHER sleep may end up to the thread's timer slack (50 µs by default) after its
+    # deadline, so the kernel can batch wake-ups; the loop wants its wake-up on time. The
+    # kernel gives SCHED_FIFO/SCHED_RR threads no slack whatever is set.
+    want = params.timer_slack_ns
+    if want is None:
+        return None, None, "timer slack: the kernel's (realtime.timer_slack_ns: null)"
+    policy, _ = current_scheduling()
+    if policy in _RT_POLICIES:
+        return None, None, f"timer slack: none ({policy} threads sleep without slack)"
+    try:
+        before = _timer_slack(None)
+        _timer_slack(want)
+        now = _timer_slack(None)
+    except AttributeError:  # no prctl(2): not Linux
+        return None, f"timer slack: setting {want} ns is not supported on this platform", None
+    except OSError as exc:
+        why = _errno_text(exc)
+        return None, f"timer slack: setting {want} ns failed ({why}); sleeps may wake late", None
+    return f"timer slack: {now} ns (was {before} ns)", None, None
+
+
+def _hold_cpu_latency(params: RealtimeParams) -> _Step:
+    # An idle CPU may go into an idle state it takes long to leave (a VM's halted vCPU waits for
+    # the host to run it again), which the loop's wake-up pays for. Writing a latency to
+    # /dev/cpu_dma_latency keeps every CPU out of the states slower than that for as long as
+    # the file stays open: the process's lifetime. It costs power (the idle CPUs poll).
+    us = params.cpu_dma_latency_us
+    if us is None:
+        return None, None, "cpu latency: not held (realtime.cpu_dma_latency_us: null)"
+    try:
+        _hold_pm_qos(us)
+    except OSError as exc:
+        verb = "not permitted" if isinstance(exc, PermissionError) else "failed"
+        why = _errno_text(exc)
+        return None, f"cpu latency: holding {us} µs in {_PM_QOS} {verb} ({why})", None
+    return f"cpu latency: {us} µs held ({_PM_QOS}, every CPU)", None, None
+
+
 def _pin_cpu(params: RealtimeParams) -> _Step:
     if params.cpu is None:
         return None, None, "affinity: not pinned (realtime.cpu: null)"
@@ -255,14 +331,64 @@ def _freeze_gc(params: RealtimeParams) -> _Step:
 _libc: Any = None
 
 
-def _mlockall(flags: int) -> None:
-    """mlockall(2) through ctypes (Python's os has no binding); raises OSError on failure."""
+def _load_libc() -> Any:
     global _libc
     if _libc is None:
         _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
-    if _libc.mlockall(ctypes.c_int(flags)) != 0:
+    return _libc
+
+
+def _mlockall(flags: int) -> None:
+    """mlockall(2) through ctypes (Python's os has no binding); raises OSError on failure."""
+    if _load_libc().mlockall(ctypes.c_int(flags)) != 0:
         code = ctypes.get_errno()
         raise OSError(code, os.strerror(code))
+
+
+_PM_QOS = "/dev/cpu_dma_latency"
+_pm_qos_fd: int | None = None  # open for the process's lifetime: closing it drops the request
+
+
+def _hold_pm_qos(us: int) -> None:
+    """Ask the kernel's PM QoS for at most ``us`` µs of CPU wake-up latency, until exit."""
+    global _pm_qos_fd
+    fd = os.open(_PM_QOS, os.O_WRONLY | os.O_CLOEXEC)
+    try:
+        os.write(fd, struct.pack("=i", us))
+    except OSError:
+        os.close(fd)
+        raise
+    if _pm_qos_fd is not None:
+        os.close(_pm_qos_fd)
+    _pm_qos_fd = fd
+
+
+_PR_SET_TIMERSLACK = 29
+_PR_GET_TIMERSLACK = 30
+
+
+def _timer_slack(ns: int | None) -> int:
+    """The calling thread's timer slack (ns) through prctl(2): read it (``None``) or set it
+    (returns ``ns``); raises OSError on failure."""
+    libc = _load_libc()
+    zero = ctypes.c_ulong(0)
+    if ns is None:
+        got = int(libc.prctl(_PR_GET_TIMERSLACK, zero, zero, zero, zero))
+    elif libc.prctl(_PR_SET_TIMERSLACK, ctypes.c_ulong(ns), zero, zero, zero) == 0:
+        got = ns
+    else:
+        got = -1
+    if got < 0:
+        code = ctypes.get_errno()
+        raise OSError(code, os.strerror(code))
+    return got
+
+
+def _read_timer_slack() -> int | None:
+    try:
+        return _timer_slack(None)
+    except (OSError, AttributeError):
+        return None
 
 
 def _has_capability(bit: int) -> bool:

@@ -196,6 +196,25 @@ def test_a_value_that_rounds_to_zero_prints_without_a_sign(cfg: Config) -> None:
     assert "velocity -0.01 mm/s" in status_text(s)
 
 
+def test_the_realtime_line_shows_the_timer_slack_only_where_it_applies(cfg: Config) -> None:
+    from test_loop import make_loop
+
+    loop = make_loop(cfg)
+    loop.step()
+    base = summarise(loop.snapshot())
+    loop.finish()
+    rt = {"policy": "SCHED_OTHER", "priority": 0, "memory_locked": False, "degraded": []}
+
+    def line(**over: object) -> str:
+        text = status_text({**base, "realtime": {**rt, **over}})
+        return next(x for x in text.splitlines() if x.startswith("realtime"))
+
+    assert line(timer_slack_ns=1) == "realtime    SCHED_OTHER, memory not locked, timer slack 1 ns"
+    assert "slack" not in line(timer_slack_ns=None)
+    fifo = line(policy="SCHED_FIFO", priority=80, memory_locked=True, timer_slack_ns=0)
+    assert fifo == "realtime    SCHED_FIFO 80, memory locked"
+
+
 def test_the_stuck_plant_holds_velocity_exactly_zero(cfg: Config) -> None:
     from rigd.backends import make_plant
 

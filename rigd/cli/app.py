@@ -68,9 +68,8 @@ ConfigOption = Annotated[
     ),
 ]
 
-# Where a study's trials run (rigd.parallel.map_trials): rigd sweep, rigd tune.
 # ``--controller NAME|LIST|all`` of the verbs that run several laws (simulate, sweep, check
-# stability); read with rigd.cli.simulate.parse_controllers.
+# stability, experiment step|sine); read with rigd.cli.simulate.parse_controllers.
 ControllersOption = Annotated[
     str,
     typer.Option(
@@ -79,6 +78,7 @@ ControllersOption = Annotated[
         autocompletion=complete_from(*CONTROLLER_NAMES, lists=True),
     ),
 ]
+# Where a study's trials run (rigd.parallel.map_trials): rigd sweep, rigd tune.
 WorkersOption = Annotated[
     int | None,
     typer.Option(

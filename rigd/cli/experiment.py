@@ -21,12 +21,18 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from rigd.cli import quick
-from rigd.cli.app import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE, app, complete_from, fail
+from rigd.cli.app import (
+    EXIT_REFUSED,
+    EXIT_UNREACHABLE,
+    EXIT_USAGE,
+    ControllersOption,
+    app,
+    fail,
+)
 from rigd.cli.daemon import SocketOption
 from rigd.cli.quick import socket_path as _socket
 from rigd.cli.simulate import parse_controllers
 from rigd.client import Client, DaemonUnreachableError
-from rigd.controllers import CONTROLLER_NAMES
 from rigd.progress import Bar, progress_bar
 
 if TYPE_CHECKING:
@@ -297,14 +303,6 @@ def print_results(
 
 SettleOptions = tuple[float, float, float]
 
-ControllerOption = Annotated[
-    str,
-    typer.Option(
-        "--controller",
-        help="Controller name, comma list, or all.",
-        autocompletion=complete_from(*CONTROLLER_NAMES, lists=True),
-    ),
-]
 StillWindowOption = Annotated[
     float, typer.Option("--still-window", help="Still means: over this many seconds...")
 ]
@@ -367,7 +365,7 @@ def step(
     hold: Annotated[
         float, typer.Option("--hold", help="Seconds recorded after the step (the study: 50).")
     ] = 50.0,
-    controller: ControllerOption = "all",
+    controller: ControllersOption = "all",
     repeat: Annotated[int, typer.Option("--repeat", help="Runs per controller.", min=1)] = 1,
     still_window: StillWindowOption = 1.0,
     still_mm: StillMmOption = 0.05,
@@ -425,7 +423,7 @@ def sine(
         float | None, typer.Option("--centre", help="Centre in mm (default: where it is).")
     ] = None,
     cycles: Annotated[int, typer.Option("--cycles", help="Cycles recorded.", min=1)] = 5,
-    controller: ControllerOption = "all",
+    controller: ControllersOption = "all",
     still_window: StillWindowOption = 1.0,
     still_mm: StillMmOption = 0.05,
     settle_timeout: SettleTimeoutOption = 120.0,

@@ -13,20 +13,18 @@ from pathlib import Path
 
 import pytest
 
-from rigd.backends import make_sim_backend
 from rigd.config import Config, config_with, load_config
-from rigd.controllers import CONTROLLER_NAMES, PositionController, make_controller
+from rigd.controllers import CONTROLLER_NAMES
 from rigd.identify.closedloop import (
     NUDGE_FRACTION,
     StepComparison,
-    design_and_run,
     fit_closed_loop,
     law_u_range,
     step_check,
 )
 from rigd.identify.linear import LinearModel
 from rigd.identify.output import step_report
-from rigd.identify.session import Session
+from tests._identify import record_closed_loop
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 VARIANT = Path(__file__).resolve().parent / "data" / "pneumatic_variant" / "sim.yaml"
@@ -115,16 +113,7 @@ def test_the_unseen_variant_identifies_from_short_records(variant: Config) -> No
     ident = dataclasses.replace(
         variant.identify, plant=dataclasses.replace(variant.identify.plant, duration_s=30.0)
     )
-    backend = make_sim_backend(variant, "pneumatic")
-    backend.plant.reset(152.5)
-    session = Session(backend, ident, 1, 30.48)
-    gains = variant.identify_hold_gains("pneumatic")
-
-    def law() -> PositionController:
-        return make_controller("pid", gains, variant.friction, 30.48)
-
-    with backend:
-        rec = design_and_run(session, ident, law(), variant.rig.stroke_mm)
+    rec, session, law = record_closed_loop(variant, ident, variant.rig.stroke_mm)
     fit = fit_closed_loop(rec, law, (3,), 0.005, law_u_range(session), 30.48)
     model = fit.chosen.model
     assert all(p.real < 0 for p in model.poles())

@@ -8,12 +8,16 @@ import numpy as np
 import pytest
 
 from hal.sim.identified import IdentifiedPlant
-from rigd.backends import make_sim_backend
 from rigd.config import Config
-from rigd.controllers import PositionController, make_controller
-from rigd.identify.closedloop import design_and_run, fit_closed_loop, law_u_range, simulate_loop
+from rigd.controllers import make_controller
+from rigd.identify.closedloop import (
+    Design,
+    fit_closed_loop,
+    law_u_range,
+    simulate_loop,
+)
 from rigd.identify.linear import LinearModel, cancellation, intervals, whiteness
-from rigd.identify.session import Session
+from tests._identify import record_closed_loop
 
 # The study's model (docs/model.md §2) as a LinearModel.
 STUDY = LinearModel((0.2921, 0.02056, 0.000085), (0.03468, 0.1468, -0.002041))
@@ -102,17 +106,8 @@ def test_closed_loop_record_stays_near_its_start_and_the_fit_beats_the_setpoint(
     ident = dataclasses.replace(
         cfg.identify, plant=dataclasses.replace(cfg.identify.plant, duration_s=10.0)
     )
-    backend = make_sim_backend(cfg, "pneumatic")
-    backend.plant.reset(152.5)
-    session = Session(backend, ident, 1, 30.48)
-    gains = cfg.identify_hold_gains("pneumatic")
-
-    def law() -> PositionController:
-        return make_controller("pid", gains, cfg.friction, 30.48)
-
-    seen = []
-    with backend:
-        rec = design_and_run(session, ident, law(), 304.8, seen.append)
+    seen: list[Design] = []
+    rec, session, law = record_closed_loop(cfg, ident, 304.8, seen.append)
     design = seen[0]
     assert 0.5 < design.bandwidth_hz < 10.0
     assert design.record_s == pytest.approx(21.0)

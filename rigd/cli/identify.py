@@ -26,7 +26,6 @@ from rigd.cli.jsondoc import echo_json, plain
 
 if TYPE_CHECKING:
     from rigd.config import Config
-    from rigd.controllers import PositionController
     from rigd.identify.session import Progress
 
 identify_app = typer.Typer(
@@ -321,11 +320,11 @@ _LONG = frozenset({"cov", "y_sim_v", "y_meas_v", "excitation_v", "auto", "cross"
 def _plant_closed_loop(
     cfg: Config, sim: bool, out: Path | None, plot: Path | None, output: Output
 ) -> None:
-    from rigd.controllers import make_controller
     from rigd.identify.closedloop import (
         Design,
         design_and_run,
         fit_closed_loop,
+        hold_law,
         law_u_range,
         step_check,
     )
@@ -337,11 +336,7 @@ def _plant_closed_loop(
     rig = cfg.rig
     kind = cfg.sim.plant if sim else "rig"
     gains = cfg.identify_hold_gains(kind)
-
-    def make_law() -> PositionController:
-        return make_controller(
-            ex.controller, gains, cfg.compensator_friction(kind), rig.position.mm_per_v
-        )
+    make_law = hold_law(cfg, kind)
 
     backend = _backend(cfg, sim)
     what = (

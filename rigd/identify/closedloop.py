@@ -136,6 +136,21 @@ class _Loop:
         return pos
 
 
+def hold_law(cfg: Config, plant: str) -> Callable[[], PositionController]:
+    """Fresh instances of the law that holds the piston on ``plant`` during the record:
+    ``identify.plant.controller`` with ``Config.identify_hold_gains(plant)``. The record takes
+    one and the fit simulates the loop with others, so each call gives a new one."""
+    law = cfg.identify.plant.controller
+    gains = cfg.identify_hold_gains(plant)
+    friction = cfg.compensator_friction(plant)
+    mm_per_v = cfg.rig.position.mm_per_v
+
+    def make() -> PositionController:
+        return make_controller(law, gains, friction, mm_per_v)
+
+    return make
+
+
 def design_and_run(
     session: Session,
     ident: IdentifyConfig,

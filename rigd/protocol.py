@@ -23,3 +23,15 @@ SIM_FAULTS: tuple[str, ...] = (
 
 # The ``move`` profiles: rigd.daemon_config.MoveProfileName (a test holds the two equal).
 MOVE_PROFILES: tuple[Literal["step", "ramp", "min_jerk"], ...] = ("step", "ramp", "min_jerk")
+
+
+# ``realtime.policy`` values of the status (rigd.rt) whose sleeps the kernel gives no timer slack.
+REALTIME_POLICIES: tuple[str, ...] = ("SCHED_FIFO", "SCHED_RR")
+
+
+def timer_slack_text(policy: str, slack_ns: int | None) -> str:
+    """``", timer slack N ns"`` where the slack applies (a known slack, an ordinary policy),
+    else ``""``: the daemon's log line and ``rigd status`` say it the same way."""
+    if slack_ns is None or policy in REALTIME_POLICIES:
+        return ""
+    return f", timer slack {slack_ns} ns"

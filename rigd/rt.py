@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from hal.params import num
+from rigd.protocol import REALTIME_POLICIES, timer_slack_text
 
 __all__ = [
     "RealtimeParams",
@@ -41,7 +42,6 @@ __all__ = [
 Policy = Literal["fifo", "rr", "other"]
 
 _POLICY_NAMES = {"fifo": "SCHED_FIFO", "rr": "SCHED_RR", "other": "SCHED_OTHER"}
-_RT_POLICIES = ("SCHED_FIFO", "SCHED_RR")  # the kernel gives their sleeps no timer slack
 
 # mlockall(2) flags: 1/2 on x86, arm, riscv; PowerPC, SPARC and Alpha use 0x2000/0x4000.
 _OTHER_MCL = platform.machine().startswith(("ppc", "powerpc", "sparc", "alpha"))
@@ -116,8 +116,7 @@ class RealtimeReport:
         head = f"{self.policy} {self.priority}" if self.priority else self.policy
         cpus = ",".join(str(c) for c in self.cpus)
         text = f"{head}, cpus {cpus}, memory {'locked' if self.memory_locked else 'not locked'}"
-        if self.timer_slack_ns is not None and self.policy not in _RT_POLICIES:
-            text += f", timer slack {self.timer_slack_ns} ns"
+        text += timer_slack_text(self.policy, self.timer_slack_ns)
         if self.degraded:
             text += f"; degraded: {'; '.join(self.degraded)}"
         return text
@@ -249,7 +248,7 @@ def _set_timer_slack(params: RealtimeParams) -> _Step:
     if want is None:
         return None, None, "timer slack: the kernel's (realtime.timer_slack_ns: null)"
     policy, _ = current_scheduling()
-    if policy in _RT_POLICIES:
+    if policy in REALTIME_POLICIES:
         return None, None, f"timer slack: none ({policy} threads sleep without slack)"
     try:
         before = _timer_slack(None)

@@ -25,7 +25,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from rigd.client import Client, DaemonUnreachableError
-from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
+from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, timer_slack_text
 
 # Exit codes, the same for every verb (rigd.cli.app re-exports them).
 EXIT_OK = 0
@@ -148,10 +148,7 @@ def status_text(s: dict[str, Any]) -> str:
     if rt:
         head = f"{rt['policy']} {rt['priority']}" if rt.get("priority") else rt["policy"]
         locked = "memory locked" if rt.get("memory_locked") else "memory not locked"
-        slack = rt.get("timer_slack_ns")
-        if slack is not None and rt["policy"] not in ("SCHED_FIFO", "SCHED_RR"):
-            # a real-time thread's sleeps get no slack: only the ordinary scheduler's matter
-            locked += f", timer slack {slack} ns"
+        locked += timer_slack_text(rt["policy"], rt.get("timer_slack_ns"))
         degraded = f"; degraded: {'; '.join(rt['degraded'])}" if rt.get("degraded") else ""
         lines.append(f"realtime    {head}, {locked}{degraded}")
     rec = s.get("recording")

@@ -16,11 +16,11 @@ from collections.abc import Callable, Sequence
 
 from bench.common import BenchUnavailable, median, parse_args, print_machine, table
 from hal.base import Sample
-from rigd.backends import make_plant, make_sim_backend
-from rigd.config import Config, PlantKind, load_config
+from rigd.config.load import Config, PlantKind, load_config
 from rigd.controllers import CONTROLLER_NAMES, make_controller
+from rigd.offline.backends import make_plant, make_sim_backend
+from rigd.offline.runner import run_closed_loop
 from rigd.profiles import Step
-from rigd.runner import run_closed_loop
 
 STEP_MM = 30.48  # the study's 1 V step
 
@@ -186,7 +186,7 @@ def bench_ticks(cfg: Config, repeats: int, duration_s: float) -> str:
             rows.append((f"{name} + {plant}", median(w), min(w), median(w) / base))
         rows.append((f"{plant} plant alone", base, min(alone[plant]), 1.0))
     title = (
-        "Time per tick: rigd.runner.run_closed_loop on make_sim_backend (shipped config: "
+        "Time per tick: rigd.offline.runner.run_closed_loop on make_sim_backend (shipped config: "
         f"friction, 16-bit ADC), a {duration_s:g} s step of {STEP_MM} mm = {n_ticks} ticks, "
         f"{repeats} interleaved repeats\n"
         "'plant alone' = read + write(null) + plant step per tick: no controller, no trace"

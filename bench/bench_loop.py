@@ -43,9 +43,9 @@ from bench.loop_load import (
     summary_table,
 )
 from hal.base import Sample
-from rigd.backends import make_sim_backend
-from rigd.config import Config, load_config
+from rigd.config.load import Config, load_config
 from rigd.controllers import make_controller
+from rigd.offline.backends import make_sim_backend
 
 # The load scenarios open 16 status connections besides the benchmark's own and the other
 # loads': more than the shipped daemon.max_clients (16) and max_clients_per_uid (8) allow.

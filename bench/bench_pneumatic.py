@@ -13,11 +13,11 @@ import time
 from collections.abc import Sequence
 
 from hal.sim.pneumatic import PneumaticPlant
-from rigd.backends import make_sim_backend
-from rigd.config import Config, load_config
+from rigd.config.load import Config, load_config
 from rigd.controllers import make_controller
+from rigd.offline.backends import make_sim_backend
+from rigd.offline.runner import run_closed_loop
 from rigd.profiles import Step
-from rigd.runner import run_closed_loop
 
 
 def plant_tick_s(cfg: Config, substeps: int, seconds: float, repeats: int) -> float:

@@ -22,7 +22,7 @@ import yaml
 
 from bench.common import REPO
 from bench.daemon import Daemon
-from rigd.config import load_config
+from rigd.config.load import load_config
 
 
 def us(x: float | None) -> str:

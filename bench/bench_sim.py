@@ -24,12 +24,12 @@ from scipy import signal
 
 from bench.common import BenchUnavailable, median, parse_args, print_machine, table
 from hal.sim.identified import zoh_discretise
-from rigd.backends import make_plant, make_sim_backend
-from rigd.config import Config, PlantKind, load_config
+from rigd.config.load import Config, PlantKind, load_config
 from rigd.controllers import make_controller
 from rigd.controllers.params import ControllersConfig, LoopOptions
+from rigd.offline.backends import make_plant, make_sim_backend
+from rigd.offline.runner import Trace, run_closed_loop
 from rigd.profiles import Step
-from rigd.runner import Trace, run_closed_loop
 
 LINEAR_STEP_MM = 9.144  # 0.3 V: Kp*e = 3 V at the step, well inside the +-5 V around the null
 STUDY_STEP_MM = 30.48

@@ -4,9 +4,9 @@
    ``OLD_LAWS_COMMIT`` (loaded from git), interleaved rounds, CPU time of this thread.
 2. The offline tick: the runner of ``OLD_RUNNER_COMMIT`` with the old laws (a bare loop), today's
    runner (the daemon's ``ControlLoop`` on the virtual pacer) with today's laws, and the
-   compiled fast path (``rigd.fastpath``, if numba is installed); sim-seconds per CPU-second.
-   2b: where the fast path's time goes (a one-tick run's fixed cost, the rest per tick, the
-   plant's compiled step alone through the run's valve sequence, minor page faults).
+   compiled fast path (``rigd.offline.compiled``, if numba is installed); sim-seconds per
+   CPU-second. 2b: where the fast path's time goes (a one-tick run's fixed cost, the rest per tick,
+   the plant's compiled step alone through the run's valve sequence, minor page faults).
 3. The fast path against ``scipy.signal.dlsim`` and python-control's ``forced_response`` of the
    linear loop (bench_sim's), sim-seconds per CPU-second.
 4. The wall pacer, old (fixed 200 µs spin, the kernel's timer slack) against new: % of a core
@@ -36,11 +36,11 @@ from typing import Any
 import numpy as np
 
 from bench.common import REPO, BenchUnavailable, median, parse_args, print_machine, table
-from rigd.backends import make_sim_backend
-from rigd.config import Config, PlantKind, load_config
+from rigd.config.load import Config, PlantKind, load_config
 from rigd.controllers import CONTROLLER_NAMES, make_controller
+from rigd.offline.backends import make_sim_backend
+from rigd.offline.runner import run_closed_loop
 from rigd.profiles import Step
-from rigd.runner import run_closed_loop
 
 OLD_LAWS_COMMIT = "e18331f"  # main before issue 14's laws
 OLD_RUNNER_COMMIT = "4bccb5e"  # the runner before it drove the daemon's tick
@@ -159,7 +159,7 @@ def bench_offline(
 ) -> str:
     fast: Callable[..., Any] | None = None
     try:
-        from rigd.fastpath import available, run_closed_loop_fast
+        from rigd.offline.compiled import available, run_closed_loop_fast
 
         if available():
             fast = run_closed_loop_fast
@@ -272,7 +272,7 @@ def bench_offline(
         f"{1 / cfg.rig.period_s:g} Hz, median of {repeats}, sim s per CPU s (thread time, GC off); "
         "ratios: median of the repeats' pairs\n"
         f"old = runner {OLD_RUNNER_COMMIT} + laws {OLD_LAWS_COMMIT}; new = today's runner "
-        "(ControlLoop.step) + today's laws; fast = rigd.fastpath (numba)"
+        "(ControlLoop.step) + today's laws; fast = rigd.offline.compiled (numba)"
         + ("" if fast is not None else "\n(numba not installed: no fast column)")
     )
     text = table(
@@ -317,7 +317,7 @@ def fast_split(
 ) -> tuple[float, float]:
     """(CPU s of a one-tick fast run, CPU s of the plant's compiled step alone through
     ``valve_v``), medians of ``repeats``, GC off as in the runs they explain."""
-    from rigd.fastpath import step_plant_through
+    from rigd.offline.compiled import step_plant_through
 
     steps = np.ascontiguousarray(valve_v[:-1])  # the valve each plant step is taken with
     fixed: list[float] = []
@@ -341,7 +341,7 @@ def bench_peers(cfg: Config, repeats: int) -> str:
         import control
         from scipy import signal
 
-        from rigd.fastpath import available, run_closed_loop_fast
+        from rigd.offline.compiled import available, run_closed_loop_fast
     except ImportError as exc:
         raise BenchUnavailable(f"needs python-control and the fast extra: {exc}") from exc
     if not available():
@@ -481,7 +481,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           capture_output=True, text=True, check=False).stdout.strip()  # fmt: skip
     print(f"measured on commit {head or '?'}")
     laws = load_at(OLD_LAWS_COMMIT, "rigd/controllers/laws.py", "_bench_old_laws")
-    old_runner = load_at(OLD_RUNNER_COMMIT, "rigd/runner.py", "_bench_old_runner")
+    old_runner = load_at(OLD_RUNNER_COMMIT, "rigd/offline/runner.py", "_bench_old_runner")
     sections: list[Callable[[], str]] = [
         lambda: bench_updates(cfg, laws, rounds=5 if quick else 21, seconds=5.0 if quick else 20.0),
         lambda: bench_offline(

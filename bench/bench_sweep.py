@@ -20,10 +20,10 @@ import time
 from collections.abc import Callable, Sequence
 
 from bench.common import REPO, BenchUnavailable, median, parse_args, print_machine, table
-from rigd.config import Config, load_config
+from rigd.config.load import Config, load_config
 from rigd.controllers import CONTROLLER_NAMES
-from rigd.sweeps import build_trials, run_sweep
-from rigd.trials import Trial, default_references, parse_reference
+from rigd.studies.sweeps import build_trials, run_sweep
+from rigd.studies.trials import Trial, default_references, parse_reference
 
 
 def fixed_sweep(quick: bool) -> list[Trial]:

@@ -18,8 +18,8 @@ from typing import Any
 import yaml
 
 from bench.common import BenchUnavailable
-from rigd.client import Client, DaemonUnreachableError
-from rigd.config import default_config_path
+from rigd.client.connection import Client, DaemonUnreachableError
+from rigd.config.load import default_config_path
 
 
 def rigd_command() -> list[str]:

@@ -28,7 +28,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from rigd.client import Client, DaemonUnreachableError
+from rigd.client.connection import Client, DaemonUnreachableError
 
 KINDS = ("status", "reload", "bad-input")
 

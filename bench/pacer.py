@@ -8,8 +8,8 @@ SCHED_FIFO 80 (the shipped ``realtime.policy``, where permitted) and SCHED_OTHER
 not); the bare tick also runs new with one setting as it was (what each change does alone).
 
 1. A bare read / pid / write tick on the identified sim, one child process per row (so that
-   each gets its scheduler and slack from :func:`rigd.rt.apply_realtime`, as the daemon's core
-   does), every wait's lateness kept: the missed periods are split by how late the wake-up
+   each gets its scheduler and slack from :func:`rigd.platform.rt.apply_realtime`, as the daemon's
+   core does), every wait's lateness kept: the missed periods are split by how late the wake-up
    before them was, with the steal time of the row (/proc/stat) next to them, and cyclictest
    at the same interval and policy as the floor a C loop sees on this machine.
 2. A real ``rigd run --sim`` (the pneumatic plant, holding a setpoint) per row, rows
@@ -131,10 +131,10 @@ def bare_tick(pacing: Pacing, seconds: float) -> dict[str, Any]:
     import gc
 
     from hal.base import Sample, WallPacer
-    from rigd.backends import make_sim_backend
-    from rigd.config import load_config
+    from rigd.config.load import load_config
     from rigd.controllers import make_controller
-    from rigd.rt import RealtimeParams, apply_realtime
+    from rigd.offline.backends import make_sim_backend
+    from rigd.platform.rt import RealtimeParams, apply_realtime
 
     cfg = load_config()
     period = 1.0 / pacing.hz

@@ -14,15 +14,15 @@ __version__ = "0.1.0"
 
 # Name -> the module that defines it, imported when the name is first asked for.
 _LAZY = {
-    "simulate": "rigd.api",
-    "sweep": "rigd.api",
-    "Simulation": "rigd.api",
-    "SweepResult": "rigd.sweeps",
-    "Trial": "rigd.trials",
-    "Reference": "rigd.trials",
-    "evaluate": "rigd.trials",
-    "tune": "rigd.tuning",
-    "TuneResult": "rigd.tuning",
+    "simulate": "rigd.studies.notebook",
+    "sweep": "rigd.studies.notebook",
+    "Simulation": "rigd.studies.notebook",
+    "SweepResult": "rigd.studies.sweeps",
+    "Trial": "rigd.studies.trials",
+    "Reference": "rigd.studies.trials",
+    "evaluate": "rigd.studies.trials",
+    "tune": "rigd.studies.tuning",
+    "TuneResult": "rigd.studies.tuning",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -1,7 +1,7 @@
 """The control socket's shared words: protocol version, verb choices (stdlib only).
 
-Imported by the client (``rigd.client``, which must start fast: no numpy, no yaml), the CLI and
-the server, so both ends name the same choices.
+Imported by the client (``rigd.client.connection``, which must start fast: no numpy, no yaml), the
+CLI and the server, so both ends name the same choices.
 """
 
 from __future__ import annotations
@@ -21,11 +21,12 @@ SIM_FAULTS: tuple[str, ...] = (
     "write_error",
 )
 
-# The ``move`` profiles: rigd.daemon_config.MoveProfileName (a test holds the two equal).
+# The ``move`` profiles: rigd.loop.params.MoveProfileName (a test holds the two equal).
 MOVE_PROFILES: tuple[Literal["step", "ramp", "min_jerk"], ...] = ("step", "ramp", "min_jerk")
 
 
-# ``realtime.policy`` values of the status (rigd.rt) whose sleeps the kernel gives no timer slack.
+# ``realtime.policy`` values of the status (rigd.platform.rt) whose sleeps the kernel gives no timer
+# slack.
 REALTIME_POLICIES: tuple[str, ...] = ("SCHED_FIFO", "SCHED_RR")
 
 

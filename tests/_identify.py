@@ -4,12 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-from rigd.backends import make_sim_backend
-from rigd.config import Config
+from rigd.config.load import Config
 from rigd.controllers import PositionController
 from rigd.identify.closedloop import ClosedLoopRecord, Design, design_and_run, hold_law
 from rigd.identify.params import IdentifyConfig
 from rigd.identify.session import Session
+from rigd.offline.backends import make_sim_backend
 
 START_MM = 152.5
 

@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from rigd.config import Config, load_config
+from rigd.config.load import Config, load_config
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 

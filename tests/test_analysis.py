@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rigd.analysis import (
+from rigd.analysis.measures import (
     comparison_tables,
     improvement_pct,
     improvements,

@@ -15,19 +15,21 @@ from typing import Any
 
 import pytest
 
-from rigd.backends import make_sim_backend
-from rigd.client import PROTOCOL_VERSION, Client, DaemonUnreachableError
-from rigd.config import Config
-from rigd.daemon_config import DaemonConfig, OverrunPolicy
-from rigd.loop import ControlLoop, build_controllers
-from rigd.port import LoopPort
-from rigd.server import (
+from rigd.client.connection import PROTOCOL_VERSION, Client, DaemonUnreachableError
+from rigd.config.load import Config
+from rigd.controllers import build_controllers
+from rigd.daemon.params import DaemonConfig
+from rigd.daemon.port import LoopPort
+from rigd.daemon.server import (
     ApiServer,
     SocketInUseError,
     bind_socket,
     peer_allowed,
     supplementary_groups,
 )
+from rigd.loop.params import OverrunPolicy
+from rigd.loop.tick import ControlLoop
+from rigd.offline.backends import make_sim_backend
 
 TickAfter = Callable[[Client, int], int]
 
@@ -334,12 +336,12 @@ def test_peer_credentials_policy() -> None:
 def test_a_refused_peer_gets_an_error_and_is_closed(
     running: Running, sock_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    import rigd.server
+    import rigd.daemon.server
 
     def nobody(sock: socket.socket) -> tuple[int, int, int]:
         return (os.getpid(), os.getuid() + 777, 99999)
 
-    monkeypatch.setattr(rigd.server, "peer_credentials", nobody)
+    monkeypatch.setattr(rigd.daemon.server, "peer_credentials", nobody)
     with Client(sock_path) as c:
         r = c.read_reply()
         assert not r["ok"] and "permission denied" in r["error"]

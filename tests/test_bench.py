@@ -16,7 +16,7 @@ import bench.__main__ as runner
 from bench.bench_loop import Percentiles, parse_cyclictest
 from bench.bench_sim import LINEAR_STEP_MM, closed_loop, linear_config, linear_gains, rigd_run
 from bench.common import BenchUnavailable, percentile, table
-from rigd.config import Config
+from rigd.config.load import Config
 
 CYCLICTEST_OUT = """\
 # /dev/cpu_dma_latency set to 0us
@@ -261,7 +261,7 @@ def test_load_tables_interleave_rounds_and_judge_each_ratio() -> None:
 
 def test_bad_input_corpus_is_refused_by_the_request_parser() -> None:
     from bench.load import bad_input_corpus
-    from rigd.server import RequestError, parse_request
+    from rigd.daemon.server import RequestError, parse_request
 
     corpus = bad_input_corpus()
     kinds = {kind for kind, _ in corpus}
@@ -382,7 +382,7 @@ def test_missed_periods_are_split_by_the_wake_up_before_them() -> None:
 
 def test_pacer_rows_pair_old_with_new_and_alternate_the_pair_order() -> None:
     from bench.pacer import OLD_SPIN_US, ablations, extras, pacings, round_order
-    from rigd.rt import RealtimeParams
+    from rigd.platform.rt import RealtimeParams
 
     rows = pacings()
     assert len(rows) == 8

@@ -21,14 +21,15 @@ import pytest
 from test_api import Running
 from typer.testing import CliRunner
 
-import rigd.daemon
+import rigd.daemon.service
 from rigd.cli import app
-from rigd.cli.quick import status_text
-from rigd.client import Client, connect_error_text
-from rigd.config import Config
-from rigd.daemon import Daemon, RunOptions, recording_place, setup_logging
-from rigd.daemon_config import DaemonConfig
-from rigd.loop import V_REST_MM_S, summarise
+from rigd.client.connection import Client, connect_error_text
+from rigd.client.verbs import status_text
+from rigd.config.load import Config
+from rigd.daemon.params import DaemonConfig
+from rigd.daemon.service import Daemon, RunOptions, recording_place, setup_logging
+from rigd.loop.messages import summarise
+from rigd.loop.tick import V_REST_MM_S
 
 NOBODY = 65534
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
@@ -51,7 +52,7 @@ def as_nobody(code: str) -> subprocess.CompletedProcess[str]:
     """Run ``code`` in a fresh interpreter that becomes uid 65534 once rigd and what the CLI
     imports lazily are loaded as root (the venv may be where that user cannot read)."""
     prologue = (
-        "import contextlib, io, os, sys, rigd.cli, rigd.daemon, rigd.config\n"
+        "import contextlib, io, os, sys, rigd.cli, rigd.daemon.service, rigd.config.load\n"
         "with contextlib.redirect_stderr(io.StringIO()), contextlib.suppress(SystemExit):\n"
         "    rigd.cli.app(['status', '--socket', '/nonexistent/rigd.sock'])\n"
         f"os.setgroups([]); os.setgid({NOBODY}); os.setuid({NOBODY})\n"
@@ -216,7 +217,7 @@ def test_the_realtime_line_shows_the_timer_slack_only_where_it_applies(cfg: Conf
 
 
 def test_the_stuck_plant_holds_velocity_exactly_zero(cfg: Config) -> None:
-    from rigd.backends import make_plant
+    from rigd.offline.backends import make_plant
 
     p = make_plant(cfg, "pneumatic")
     null_v = cfg.rig.valve.null_v
@@ -267,13 +268,13 @@ def test_an_unwritable_default_state_dir_is_said_plainly(cfg: Config, public_dir
     os.chown(home, NOBODY, NOBODY)
     code = (
         "import dataclasses, json\n"
-        "cfg = rigd.config.load_config(None)\n"
+        "cfg = rigd.config.load.load_config(None)\n"
         "cfg = dataclasses.replace(cfg, daemon=dataclasses.replace(cfg.daemon, "
-        f"state_dir=rigd.config.Path({str(locked)!r})))\n"
+        f"state_dir=rigd.config.load.Path({str(locked)!r})))\n"
         "out = []\n"
         f"for env in ({{'HOME': {str(home)!r}}}, {{'HOME': {str(locked)!r}}}, "
         f"{{'HOME': {str(home)!r}, 'STATE_DIRECTORY': {str(locked)!r}}}):\n"
-        "    p = rigd.daemon.recording_place(cfg, None, env)\n"
+        "    p = rigd.daemon.service.recording_place(cfg, None, env)\n"
         "    out.append([str(p.path) if p.path else None, p.source, p.message, p.warning])\n"
         "print(json.dumps(out))\n"
     )
@@ -336,7 +337,7 @@ def test_dev_run_start_up_lines_and_status(
     # Not under systemd, /var/lib/rigd not ours, no home to fall back to: recording is off.
     for var in ("STATE_DIRECTORY", "HOME", "XDG_STATE_HOME"):
         monkeypatch.delenv(var, raising=False)
-    monkeypatch.setattr(rigd.daemon, "_writable_dir", lambda path: False)
+    monkeypatch.setattr(rigd.daemon.service, "_writable_dir", lambda path: False)
     opts = RunOptions(tmp_path, sim=True, socket_path=tmp_path / "rigd.sock")
     log, status = run_daemon_once(cfg, opts)
     socket_lines = [e for e in log if e["event"] == "socket"]
@@ -368,7 +369,7 @@ def test_the_socket_group_warning_on_the_system_socket(
     cfg = dataclasses.replace(
         cfg, daemon=dataclasses.replace(cfg.daemon, socket_group="no-such-group-rigd")
     )
-    monkeypatch.setattr(rigd.daemon, "SYSTEM_RUNTIME_DIR", tmp_path)  # stands for /run/rigd
+    monkeypatch.setattr(rigd.daemon.service, "SYSTEM_RUNTIME_DIR", tmp_path)  # stands for /run/rigd
     opts = RunOptions(
         tmp_path, sim=True, socket_path=tmp_path / "rigd.sock", state_dir=tmp_path / "runs"
     )
@@ -420,7 +421,7 @@ def test_every_help_reads_as_plain_text() -> None:
     assert seen > 20
 
 
-HEAVY = ("numpy", "scipy", "yaml", "structlog", "rigd.loop", "rigd.config", "hal.sim")
+HEAVY = ("numpy", "scipy", "yaml", "structlog", "rigd.loop", "rigd.config.load", "hal.sim")
 
 
 def _modules_after(code: str) -> dict[str, Any]:
@@ -439,9 +440,10 @@ def _modules_after(code: str) -> dict[str, Any]:
 
 def test_the_client_module_imports_the_standard_library_only() -> None:
     code = (
-        "import rigd.client\n"
+        "import rigd.client.connection\n"
         "ours = sorted(m for m in sys.modules if m.split('.')[0] not in sys.stdlib_module_names"
-        " and m not in ('rigd', 'rigd.client', 'rigd.protocol') and not m.startswith('_'))\n"
+        " and m not in ('rigd', 'rigd.client', 'rigd.client.connection', 'rigd.protocol')"
+        " and not m.startswith('_'))\n"
         "print(json.dumps(ours))"
     )
     out = _modules_after(code)
@@ -465,7 +467,7 @@ def test_rigd_status_against_a_running_daemon_imports_no_numpy(cfg: Config, tmp_
 
 
 def test_a_slow_watch_outlives_the_request_timeout(cfg: Config, tmp_path: Path) -> None:
-    from rigd.cli.quick import WATCH_RECONNECT_S
+    from rigd.client.verbs import WATCH_RECONNECT_S
 
     sock = tmp_path / "rigd.sock"
     with Running(cfg, sock, DaemonConfig(request_timeout_s=0.3)):
@@ -480,6 +482,6 @@ def test_the_cli_plant_choice_is_the_config_plant_kind() -> None:
     from typing import get_args
 
     from rigd.cli.app import PlantChoice
-    from rigd.config import PlantKind
+    from rigd.config.load import PlantKind
 
     assert get_args(PlantChoice) == get_args(PlantKind)

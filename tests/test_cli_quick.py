@@ -1,4 +1,5 @@
-"""The client verbs' quick route (rigd.cli.quick, before typer is imported) against the typer app.
+"""The client verbs' quick route (rigd.client.verbs, before typer is imported) against the typer
+app.
 
 Both routes run the same bodies; what must agree is how they read the arguments, and which
 arguments the quick route leaves to typer (help, every usage error typer words). So: for each
@@ -22,9 +23,10 @@ import pytest
 from test_api import Running
 from typer.testing import CliRunner
 
-from rigd.cli import app, quick
-from rigd.config import Config
-from rigd.daemon_config import DaemonConfig
+from rigd.cli import app
+from rigd.client import verbs as quick
+from rigd.config.load import Config
+from rigd.daemon.params import DaemonConfig
 
 SOCK = "/tmp/rigd-quick-test/none.sock"
 REPO = Path(__file__).resolve().parent.parent
@@ -209,7 +211,7 @@ MAIN = (
     "try:\n"
     "    main()\n"
     "finally:\n"
-    "    heavy = [m for m in ('typer', 'numpy', 'yaml', 'rigd.config') if m in sys.modules]\n"
+    "    heavy = [m for m in ('typer', 'numpy', 'yaml', 'rigd.config.load') if m in sys.modules]\n"
     "    print(json.dumps(heavy), file=sys.stderr)\n"
 )
 

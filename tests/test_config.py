@@ -10,7 +10,7 @@ import yaml
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.config import Config, ConfigError, load_config
+from rigd.config.load import Config, ConfigError, load_config
 from tests.conftest import CONFIG_DIR
 
 
@@ -188,12 +188,12 @@ def test_yaml_merge_keys_still_load(tmp_path: Path) -> None:
 
 
 def test_no_config_anywhere_says_where_one_is_looked_for(monkeypatch: pytest.MonkeyPatch) -> None:
-    import rigd.config
+    import rigd.config.load
 
     # What a wheel install without /etc/rigd and $RIGD_CONFIG sees: no shipped config/.
     monkeypatch.delenv("RIGD_CONFIG", raising=False)
-    monkeypatch.setattr(rigd.config, "_SHIPPED", Path("/nonexistent/rigd/config"))
-    monkeypatch.setattr(rigd.config, "default_config_path", lambda: rigd.config._SHIPPED)
+    monkeypatch.setattr(rigd.config.load, "_SHIPPED", Path("/nonexistent/rigd/config"))
+    monkeypatch.setattr(rigd.config.load, "default_config_path", lambda: rigd.config.load._SHIPPED)
     (msg,) = errors(None)
     assert msg.startswith("(no config): (file): expected --config PATH, $RIGD_CONFIG or /etc/rigd")
 

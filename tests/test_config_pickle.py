@@ -11,7 +11,7 @@ import sys
 
 import pytest
 
-from rigd.config import Config
+from rigd.config.load import Config
 from rigd.schema import FrozenMap
 
 # What the core receives. Every other section pickles too (checked below).
@@ -70,7 +70,8 @@ def test_the_core_s_sections_unpickle_without_yaml_scipy_structlog_or_typer(cfg:
 
 
 def test_the_whole_config_needs_the_loader_to_unpickle(cfg: Config) -> None:
-    # Config itself lives in rigd.config (which reads YAML): a check that the test above can fail.
+    # Config itself lives in rigd.config.load (which reads YAML): a check that the test above can
+    # fail.
     _, heavy = _unpickle_in_a_fresh_interpreter(pickle.dumps(cfg))
     assert "yaml" in heavy
 
@@ -79,7 +80,7 @@ def test_importing_the_config_loader_imports_neither_the_recorder_nor_the_stabil
     None
 ):
     code = (
-        "import sys, rigd.config\n"
+        "import sys, rigd.config.load\n"
         "print(' '.join(sorted(m for m in sys.modules if m.split('.')[0] in "
         "('scipy', 'rigd', 'structlog', 'typer'))))\n"
     )
@@ -87,6 +88,11 @@ def test_importing_the_config_loader_imports_neither_the_recorder_nor_the_stabil
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     )
     loaded = set(out.stdout.split())
-    assert "rigd.config" in loaded
-    assert not loaded & {"rigd.stability", "rigd.recorder", "rigd.runner", "rigd.loop"}
+    assert "rigd.config.load" in loaded
+    assert not loaded & {
+        "rigd.analysis.stability",
+        "rigd.daemon.recorder",
+        "rigd.offline.runner",
+        "rigd.loop.tick",
+    }
     assert not [m for m in loaded if m.split(".")[0] in ("scipy", "structlog", "typer")]

@@ -16,7 +16,7 @@ import yaml
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.config import (
+from rigd.config.load import (
     RIG_HARDWARE_KEYS,
     Config,
     ConfigError,

@@ -8,7 +8,7 @@ import math
 import pytest
 
 from hal.physics import stribeck_force_n
-from rigd.config import Config
+from rigd.config.load import Config
 from rigd.controllers import (
     CONTROLLER_NAMES,
     PositionController,

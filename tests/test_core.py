@@ -19,11 +19,11 @@ import pytest
 from test_daemon import DEADLINE_S, DaemonProcess, _datagrams
 from test_loop import make_loop, ticks
 
-from rigd.client import Client
-from rigd.config import Config
-from rigd.daemon import RunOptions, core_spec
-from rigd.port import LoopPort
-from rigd.server import ApiServer
+from rigd.client.connection import Client
+from rigd.config.load import Config
+from rigd.daemon.port import LoopPort
+from rigd.daemon.server import ApiServer
+from rigd.daemon.service import RunOptions, core_spec
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 HEAVY = {"yaml", "scipy", "typer", "click", "structlog", "matplotlib", "pydantic", "numpy"}

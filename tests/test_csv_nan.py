@@ -10,11 +10,11 @@ import numpy as np
 from test_export import record_idle_then_active
 from typer.testing import CliRunner
 
+from rigd.analysis.report import load_run
 from rigd.cli import app
-from rigd.config import Config
-from rigd.recorder import CSV_NAME, read_recording, spell_non_finite
-from rigd.report import load_run
-from rigd.runner import Trace
+from rigd.config.load import Config
+from rigd.daemon.recorder import CSV_NAME, read_recording, spell_non_finite
+from rigd.offline.runner import Trace
 
 runner = CliRunner()
 

@@ -26,7 +26,7 @@ from typer.testing import CliRunner
 
 from hal.base import BackendError, DriverNotFoundError
 from rigd.cli import app
-from rigd.client import Client
+from rigd.client.connection import Client
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 TIME_SCALE = "5"
@@ -587,12 +587,12 @@ def test_run_usage_and_hardware_errors_are_one_line(tmp_path: Path) -> None:
 def test_hardware_backend_errors_are_one_line_and_non_zero(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, error: Exception
 ) -> None:
-    import rigd.backends
+    import rigd.offline.backends
 
     def make_hw_backend(cfg: object) -> None:
         raise error
 
-    monkeypatch.setattr(rigd.backends, "make_hw_backend", make_hw_backend, raising=False)
+    monkeypatch.setattr(rigd.offline.backends, "make_hw_backend", make_hw_backend, raising=False)
     res = CliRunner().invoke(
         app, ["run", "--config", str(CONFIG_DIR), "--socket", str(tmp_path / "hw.sock")]
     )
@@ -607,9 +607,9 @@ def test_hardware_backend_errors_are_one_line_and_non_zero(
 def test_the_systemd_status_line_reads_the_loop(tmp_path: Path) -> None:
     from test_loop import make_loop
 
-    from rigd.config import load_config
-    from rigd.daemon import Daemon, RunOptions
-    from rigd.port import LoopPort
+    from rigd.config.load import load_config
+    from rigd.daemon.port import LoopPort
+    from rigd.daemon.service import Daemon, RunOptions
 
     cfg = load_config(CONFIG_DIR)
     opts = RunOptions(CONFIG_DIR, sim=True, socket_path=tmp_path / "s.sock", controller="pid")

@@ -11,15 +11,15 @@ import pytest
 from test_loop import ask, events, ticks
 
 from hal.base import VirtualPacer
-from rigd.backends import make_sim_backend
-from rigd.config import Config
-from rigd.controllers import CONTROLLER_NAMES, make_controller
-from rigd.daemon_config import OverrunPolicy
-from rigd.loop import ControlLoop, build_controllers
+from rigd.config.load import Config
+from rigd.config.sections import SIM_OVERRUN_OFF
+from rigd.controllers import CONTROLLER_NAMES, build_controllers, make_controller
+from rigd.loop.params import OverrunPolicy
 from rigd.loop.shm import S
+from rigd.loop.tick import ControlLoop
+from rigd.offline.backends import make_sim_backend
+from rigd.offline.runner import run_closed_loop
 from rigd.profiles import MinJerk, Sine, Step
-from rigd.runner import run_closed_loop
-from rigd.sections import SIM_OVERRUN_OFF
 
 
 def loop_on(

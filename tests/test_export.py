@@ -14,10 +14,10 @@ import pytest
 from test_recorder import FakeLoop, _recorder
 from typer.testing import CliRunner
 
+from rigd.analysis.export import FORMATS, load_tables, unit_of
 from rigd.cli import app
-from rigd.config import Config
-from rigd.export import FORMATS, load_tables, unit_of
-from rigd.recorder import CSV_NAME, META_NAME, RECORD_COLUMNS, read_recording
+from rigd.config.load import Config
+from rigd.daemon.recorder import CSV_NAME, META_NAME, RECORD_COLUMNS, read_recording
 
 runner = CliRunner()
 

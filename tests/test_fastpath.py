@@ -1,6 +1,6 @@
-"""The compiled fast path (rigd.fastpath, the ``fast`` extra) against the pure runner, column by
-column: either plant, the four laws, step / multi-step / sine, the loop options, the encoder,
-sensor noise and a fault. Skipped when numba is not installed."""
+"""The compiled fast path (rigd.offline.compiled, the ``fast`` extra) against the pure runner,
+column by column: either plant, the four laws, step / multi-step / sine, the loop options, the
+encoder, sensor noise and a fault. Skipped when numba is not installed."""
 
 from __future__ import annotations
 
@@ -11,13 +11,13 @@ import numpy as np
 import pytest
 
 from hal.rig import FollowingErrorLimits
-from rigd.backends import make_sim_backend
-from rigd.config import Config, PlantKind
+from rigd.config.load import Config, PlantKind
 from rigd.controllers import CONTROLLER_NAMES, make_controller
 from rigd.controllers.params import FssOptions, LoopOptions
-from rigd.fastpath import available, run_closed_loop_fast, run_offline, unsupported_reason
+from rigd.offline.backends import make_sim_backend
+from rigd.offline.compiled import available, run_closed_loop_fast, run_offline, unsupported_reason
+from rigd.offline.runner import Trace, run_closed_loop
 from rigd.profiles import MultiStep, Profile, Sine, Step
-from rigd.runner import Trace, run_closed_loop
 
 pytestmark = pytest.mark.skipif(not available(), reason="numba (the 'fast' extra) not installed")
 
@@ -227,7 +227,7 @@ def test_rigd_simulate_writes_the_same_csvs_with_and_without_the_fast_path(
     from rigd.cli import app
 
     outputs = {}
-    import rigd.runner
+    import rigd.offline.runner
 
     for pure in ("1", "0"):
         monkeypatch.setenv("RIGD_PURE", pure)
@@ -236,7 +236,7 @@ def test_rigd_simulate_writes_the_same_csvs_with_and_without_the_fast_path(
             def refuse(*args: object) -> None:
                 raise AssertionError("the pure path ran")
 
-            monkeypatch.setattr(rigd.runner, "run_closed_loop", refuse)
+            monkeypatch.setattr(rigd.offline.runner, "run_closed_loop", refuse)
         out = tmp_path / f"pure{pure}"
         args = ["simulate", "--controller", "all", "--plant", "pneumatic", "--from", "50"]
         res = CliRunner().invoke(app, [*args, "--duration", "1", "--out", str(out)])
@@ -330,7 +330,7 @@ def test_a_profile_sampled_once_keeps_its_exact_floats(cfg: Config) -> None:
 
 @pytest.mark.parametrize("plant", ["identified", "pneumatic"])
 def test_the_plant_alone_steps_as_the_plant(cfg: Config, plant: PlantKind) -> None:
-    from rigd.fastpath import step_plant_through
+    from rigd.offline.compiled import step_plant_through
 
     valve = 5.4 + 2.0 * np.sin(np.arange(700) * 0.01)
     plants = []

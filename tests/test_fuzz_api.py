@@ -14,10 +14,10 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_api import Running
 
-from rigd.client import Client
-from rigd.config import Config
-from rigd.daemon_config import DaemonConfig
-from rigd.verbs import install_record
+from rigd.client.connection import Client
+from rigd.config.load import Config
+from rigd.daemon.params import DaemonConfig
+from rigd.daemon.verbs import install_record
 
 TickAfter = Callable[[Client, int], int]
 

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from rigd.config import Config, config_with, load_config
+from rigd.config.load import Config, config_with, load_config
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.identify.closedloop import (
     NUDGE_FRACTION,

@@ -13,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.config import load_config
+from rigd.config.load import load_config
 
 runner = CliRunner()
 

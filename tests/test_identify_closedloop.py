@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from hal.sim.identified import IdentifiedPlant
-from rigd.config import Config
+from rigd.config.load import Config
 from rigd.controllers import make_controller
 from rigd.identify.closedloop import (
     Design,

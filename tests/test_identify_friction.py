@@ -16,8 +16,7 @@ import pytest
 
 from hal.physics import FrictionParams
 from hal.sim.backend import SimBackend
-from rigd.backends import make_sim_backend
-from rigd.config import Config, load_config
+from rigd.config.load import Config, load_config
 from rigd.identify.friction import (
     Areas,
     Breakaway,
@@ -31,6 +30,7 @@ from rigd.identify.output import friction_yaml
 from rigd.identify.params import FrictionRunParams, IdentifyConfig
 from rigd.identify.session import SafetyAbort, Session
 from rigd.identify.signals import derivative, longest_steady
+from rigd.offline.backends import make_sim_backend
 
 TEST_RATE_HZ = 500.0
 
@@ -217,8 +217,8 @@ def test_works_on_another_plant_through_the_backend_interface(cfg: Config) -> No
 def test_the_session_arms_the_valve_after_its_first_write_and_disarms_at_the_end(
     cfg: Config,
 ) -> None:
-    from rigd.backends import make_sim_backend
     from rigd.identify.session import Session
+    from rigd.offline.backends import make_sim_backend
 
     backend = make_sim_backend(cfg, plant="identified")
     said: list[bool] = []

@@ -13,7 +13,7 @@ from test_progress import BAR_GLYPH, run_with_pty_stderr
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.config import load_config
+from rigd.config.load import load_config
 from rigd.controllers import CONTROLLER_NAMES
 
 runner = CliRunner()

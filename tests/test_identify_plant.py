@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 
 from hal.sim.identified import IdentifiedPlant
-from rigd.backends import make_sim_backend
-from rigd.config import Config, load_config
+from rigd.analysis.stability import analyse, failures
+from rigd.config.load import Config, load_config
 from rigd.identify.output import plant_yaml
 from rigd.identify.plant import PlantFit, ThirdOrderModel, fit_plant, run_plant_experiment
 from rigd.identify.session import Session
 from rigd.identify.signals import best_fit_pct, multisine
-from rigd.stability import analyse, failures
+from rigd.offline.backends import make_sim_backend
 
 TRUE = ThirdOrderModel(0.2921, 0.02056, 0.000085, 0.03468, 0.1468, -0.002041)
 

@@ -10,8 +10,8 @@ from test_api import Running
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.config import Config
-from rigd.daemon_config import DaemonConfig
+from rigd.config.load import Config
+from rigd.daemon.params import DaemonConfig
 
 
 def test_check_config_json_ok_and_every_issue(tmp_path: Path) -> None:

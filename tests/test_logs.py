@@ -14,7 +14,7 @@ import structlog
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.logs import setup_logging
+from rigd.daemon.logs import setup_logging
 
 
 @pytest.fixture(autouse=True)
@@ -111,7 +111,7 @@ def test_run_refuses_an_unknown_log_level() -> None:
 
 
 def test_priority_lines_prefix_each_line_only_on_the_journal_stream(tmp_path: Path) -> None:
-    from rigd.journal_stream import priority_lines
+    from rigd.platform.journal import priority_lines
 
     with (tmp_path / "err").open("w") as stream:
         st = os.fstat(stream.fileno())

@@ -12,19 +12,14 @@ import pytest
 from hal.base import Backend, Sample, VirtualPacer
 from hal.sim.backend import SimBackend
 from hal.sim.identified import IdentifiedPlant
-from rigd.backends import make_plant, make_sim_backend
-from rigd.config import Config
-from rigd.controllers import CONTROLLER_NAMES
-from rigd.daemon_config import OverrunPolicy
-from rigd.loop import (
-    Command,
-    ControlLoop,
-    Event,
-    Histogram,
-    build_controllers,
-    sample_fault,
-    summarise,
-)
+from rigd.config.load import Config
+from rigd.controllers import CONTROLLER_NAMES, build_controllers
+from rigd.loop.commands import Command
+from rigd.loop.messages import Event, sample_fault, summarise
+from rigd.loop.params import OverrunPolicy
+from rigd.loop.tick import ControlLoop
+from rigd.loop.timing import Histogram
+from rigd.offline.backends import make_plant, make_sim_backend
 
 NO_OVERRUN_POLICY = OverrunPolicy(max_consecutive=None, budget_count=None, max_stall_s=None)
 

@@ -16,10 +16,10 @@ from typer.testing import CliRunner
 
 from rigd.cli import app
 from rigd.cli.metrics import fetch_status, serve
-from rigd.client import Client
-from rigd.config import Config
-from rigd.daemon_config import DaemonConfig
-from rigd.metrics import histogram_buckets, render
+from rigd.client.connection import Client
+from rigd.config.load import Config
+from rigd.daemon.metrics import histogram_buckets, render
+from rigd.daemon.params import DaemonConfig
 
 pytest.importorskip("prometheus_client")
 from prometheus_client.openmetrics import parser as om_parser

@@ -33,8 +33,8 @@ from hal.base import BackendError, DriverNotFoundError, Sample, WallPacer
 from hal.nidaq import AIVoltageChannel, DaqParams, EncoderChannel, LimitSwitch, PositionChannel
 from hal.nidaq.backend import NidaqBackend
 from hal.nidaq.realtime import SampleClockPacer
-from rigd.backends import make_hw_backend
-from rigd.config import Config
+from rigd.config.load import Config
+from rigd.offline.backends import make_hw_backend
 
 HWTSP = AcquisitionType.HW_TIMED_SINGLE_POINT.value
 VOLTS = VoltageUnits.VOLTS.value

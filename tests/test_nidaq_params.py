@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from hal.nidaq.params import ai_input_range_v
-from rigd.config import Config, ConfigError, load_config
+from rigd.config.load import Config, ConfigError, load_config
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 

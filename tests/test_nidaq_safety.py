@@ -25,7 +25,7 @@ from hal.base import BackendError, Sample
 from hal.nidaq import DaqParams, EncoderChannel, PositionChannel, write_null_on_demand
 from hal.nidaq.backend import NidaqBackend, describe
 from hal.nidaq.realtime import SampleClockPacer
-from rigd.config import Config
+from rigd.config.load import Config
 
 AO0 = "Dev1/ao0"
 ENABLE = "Dev1/port0/line1"

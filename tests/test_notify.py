@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from rigd.notify import Notifier
+from rigd.platform.notify import Notifier
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -165,7 +165,7 @@ def test_a_real_child_process_notifies_from_its_environment(
 ) -> None:
     path, rx = path_socket
     code = (
-        "import os; from rigd.notify import Notifier; "
+        "import os; from rigd.platform.notify import Notifier; "
         "n = Notifier.from_env(unset=True); "
         "assert 'NOTIFY_SOCKET' not in os.environ; "
         "n.ready(); n.ping_if_due(0.0); n.stopping()"

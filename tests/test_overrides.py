@@ -10,9 +10,9 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-import rigd.config
+import rigd.config.load
 from rigd.cli import app
-from rigd.config import Config, ConfigError, config_with, load_config
+from rigd.config.load import Config, ConfigError, config_with, load_config
 from tests.conftest import CONFIG_DIR
 
 
@@ -167,8 +167,8 @@ def test_config_with_a_loaded_config_keeps_its_values_and_pickles(cfg: Config) -
 def test_the_shipped_config_is_package_data() -> None:
     # rigd/shipped_config is the repository's config/ (a link), and pyproject ships its files
     # with the package, so a wheel install has the defaults (docs/studies.md).
-    shipped = rigd.config._SHIPPED
-    assert shipped.parent == Path(rigd.config.__file__).resolve().parent
+    shipped = rigd.config.load._SHIPPED
+    assert shipped.parent == Path(rigd.config.load.__file__).resolve().parents[1]
     assert shipped.resolve() == CONFIG_DIR.resolve()
     assert load_config(shipped) == load_config(CONFIG_DIR)
     pyproject = tomllib.loads((CONFIG_DIR.parent / "pyproject.toml").read_text())

@@ -9,8 +9,8 @@ from scipy import signal
 from hal.base import Sample
 from hal.sim import IdentifiedPlant, SensorParams, SimBackend
 from hal.sim.identified import IdentifiedPlantParams
-from rigd.backends import make_sim_backend
-from rigd.config import Config
+from rigd.config.load import Config
+from rigd.offline.backends import make_sim_backend
 
 
 def _no_friction(cfg: Config) -> IdentifiedPlantParams:

@@ -14,12 +14,12 @@ from typer.testing import CliRunner
 from hal.base import Sample
 from hal.sim.backend import SimBackend
 from hal.sim.pneumatic import PneumaticPlant, null_pressure_pa
-from rigd.backends import make_plant, make_sim_backend
 from rigd.cli import app
-from rigd.config import Config, ConfigError, load_config
+from rigd.config.load import Config, ConfigError, load_config
 from rigd.controllers import CONTROLLER_NAMES, make_controller
+from rigd.offline.backends import make_plant, make_sim_backend
+from rigd.offline.runner import run_closed_loop
 from rigd.profiles import Step
-from rigd.runner import run_closed_loop
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 

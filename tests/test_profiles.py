@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from rigd.analysis import tracking_measures
-from rigd.backends import make_sim_backend
-from rigd.config import Config
+from rigd.analysis.measures import tracking_measures
+from rigd.config.load import Config
 from rigd.controllers import make_controller
+from rigd.offline.backends import make_sim_backend
+from rigd.offline.runner import run_closed_loop
 from rigd.profiles import MultiStep, Sine, Step
-from rigd.runner import run_closed_loop
 
 
 @pytest.mark.parametrize(

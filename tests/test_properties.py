@@ -6,8 +6,8 @@ import numpy as np
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from rigd.analysis import step_measures
-from rigd.config import load_config
+from rigd.analysis.measures import step_measures
+from rigd.config.load import load_config
 from rigd.controllers import gain_d, gain_i, gain_p
 from tests.conftest import CONFIG_DIR
 

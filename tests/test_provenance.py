@@ -20,9 +20,9 @@ from typer.testing import CliRunner
 
 from rigd import __version__
 from rigd.cli import app
-from rigd.config import Config
-from rigd.provenance import git_commit, ni_driver_version, package_version, source_root
-from rigd.recorder import read_recording
+from rigd.config.load import Config
+from rigd.config.provenance import git_commit, ni_driver_version, package_version, source_root
+from rigd.daemon.recorder import read_recording
 
 REPO = Path(__file__).resolve().parent.parent
 FIELDS = {

@@ -14,12 +14,9 @@ from typing import Any
 import pytest
 
 from hal.base import Sample
-from rigd.backends import make_sim_backend
-from rigd.config import Config
+from rigd.config.load import Config
 from rigd.controllers import CONTROLLER_NAMES, make_controller
-from rigd.loop.rows import STRIDE, RowProducer, RowRing
-from rigd.loop.shm import END_STOP
-from rigd.recorder import (
+from rigd.daemon.recorder import (
     CSV_NAME,
     META_NAME,
     RECORD_COLUMNS,
@@ -29,7 +26,10 @@ from rigd.recorder import (
     read_recording,
     resolve_state_dir,
 )
-from rigd.runner import TRACE_COLUMNS
+from rigd.loop.rows import STRIDE, RowProducer, RowRing
+from rigd.loop.shm import END_STOP
+from rigd.offline.backends import make_sim_backend
+from rigd.offline.runner import TRACE_COLUMNS
 
 STATES = ("idle", "active", "fault")
 

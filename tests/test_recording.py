@@ -18,13 +18,13 @@ from test_progress import BAR_GLYPH, run_with_pty_stderr
 from test_recorder import expected_row
 from typer.testing import CliRunner
 
-from rigd.backends import make_sim_backend
 from rigd.cli import app
-from rigd.client import Client
-from rigd.config import Config
+from rigd.client.connection import Client
+from rigd.config.load import Config
 from rigd.controllers import CONTROLLER_NAMES
-from rigd.loop import ControlLoop
-from rigd.recorder import CSV_NAME, RECORD_COLUMNS, Recorder, RecorderConfig, read_recording
+from rigd.daemon.recorder import CSV_NAME, RECORD_COLUMNS, Recorder, RecorderConfig, read_recording
+from rigd.loop.tick import ControlLoop
+from rigd.offline.backends import make_sim_backend
 
 STATES = ("idle", "active", "fault")
 

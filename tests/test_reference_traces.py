@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from hal.sim.pneumatic import PneumaticPlant
-from rigd.config import Config
+from rigd.config.load import Config
 from rigd.controllers import CONTROLLER_NAMES, gain_d, gain_i, gain_p, make_controller
 from tests.data.make_reference import (
     OPTION_SETS,

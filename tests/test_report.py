@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from rigd.analysis import StepMeasures, TrackingMeasures
+from rigd.analysis.measures import StepMeasures, TrackingMeasures
+from rigd.analysis.report import PLOT_FILES, infer_step, load_runs
 from rigd.cli import app
-from rigd.report import PLOT_FILES, infer_step, load_runs
-from rigd.runner import TRACE_COLUMNS, Trace
+from rigd.offline.runner import TRACE_COLUMNS, Trace
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 DT = 0.01

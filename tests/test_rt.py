@@ -14,9 +14,9 @@ from typing import Any
 
 import pytest
 
-from rigd import rt
-from rigd.config import Config, ConfigError, load_config
-from rigd.rt import RealtimeParams, apply_realtime
+from rigd.config.load import Config, ConfigError, load_config
+from rigd.platform import rt
+from rigd.platform.rt import RealtimeParams, apply_realtime
 
 REPO = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO / "config"
@@ -28,7 +28,7 @@ ROOT_ONLY = pytest.mark.skipif(os.geteuid() != 0, reason="needs root to grant or
 # /proc/self/status says about locked memory.
 CHILD = """
 import ctypes, json, sys
-from rigd.rt import RealtimeParams, apply_realtime
+from rigd.platform.rt import RealtimeParams, apply_realtime
 report = apply_realtime(RealtimeParams(**json.loads(sys.argv[1])))
 vm_lck = next(int(l.split()[1]) for l in open("/proc/self/status") if l.startswith("VmLck:"))
 slack = ctypes.CDLL(None).prctl(30, 0, 0, 0, 0)  # PR_GET_TIMERSLACK, this thread's
@@ -143,7 +143,7 @@ def test_as_root_everything_is_applied() -> None:
 @ROOT_ONLY
 def test_the_cpu_latency_is_held_while_the_process_lives() -> None:
     code = (
-        "import json, struct; from rigd.rt import RealtimeParams, apply_realtime; "
+        "import json, struct; from rigd.platform.rt import RealtimeParams, apply_realtime; "
         "r = apply_realtime(RealtimeParams(policy='other', lock_memory=False, freeze_gc=False, "
         "cpu_dma_latency_us=7)); "
         "held = struct.unpack('=i', open('/dev/cpu_dma_latency', 'rb').read(4))[0]; "
@@ -237,7 +237,7 @@ def test_unprivileged_without_limits_runs_degraded() -> None:
 @ROOT_ONLY
 def test_leave_realtime_returns_a_thread_to_sched_other() -> None:
     code = (
-        "import os, json; from rigd.rt import leave_realtime, current_scheduling; "
+        "import os, json; from rigd.platform.rt import leave_realtime, current_scheduling; "
         "os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(5)); "
         "before = current_scheduling(); problem = leave_realtime(); "
         "print(json.dumps([before, current_scheduling(), problem, "

@@ -28,18 +28,20 @@ from typer.testing import CliRunner
 from hal.base import BackendError
 from hal.nidaq.backend import NidaqBackend
 from hal.sim.backend import SimBackend
-from rigd.backends import make_sim_backend
 from rigd.cli import app
-from rigd.config import Config, ConfigError, load_config
-from rigd.controllers import make_controller
+from rigd.config.load import Config, ConfigError, load_config
+from rigd.controllers import build_controllers, make_controller
 from rigd.controllers.laws import gain_d, gain_i, gain_p, sech
-from rigd.daemon import Daemon, RunOptions, setup_logging
+from rigd.daemon.port import LoopPort
+from rigd.daemon.server import ApiServer
+from rigd.daemon.service import Daemon, RunOptions, setup_logging
 from rigd.identify.friction import Areas, run_friction_experiment
 from rigd.identify.plant import run_plant_experiment
 from rigd.identify.session import Session
-from rigd.loop import Command, ControlLoop, build_controllers, summarise
-from rigd.port import LoopPort
-from rigd.server import ApiServer
+from rigd.loop.commands import Command
+from rigd.loop.messages import summarise
+from rigd.loop.tick import ControlLoop
+from rigd.offline.backends import make_sim_backend
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 

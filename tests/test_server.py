@@ -18,16 +18,17 @@ from test_api import Running, tick
 from test_loop import make_loop
 from typer.testing import CliRunner
 
-import rigd.server
+import rigd.daemon.server
 from rigd.cli import app
-from rigd.client import Client, DaemonUnreachableError
-from rigd.config import Config
-from rigd.daemon_config import DaemonConfig, MoveProfileName
-from rigd.loop import MOVE_PROFILES as LOOP_MOVE_PROFILES
-from rigd.port import LoopPort
+from rigd.client.connection import Client, DaemonUnreachableError
+from rigd.config.load import Config
+from rigd.daemon.params import DaemonConfig
+from rigd.daemon.port import LoopPort
+from rigd.daemon.server import MAX_DEPTH, ApiServer, admission_refusal, parse_request
+from rigd.daemon.verbs import RequestError
+from rigd.loop.codes import MOVE_PROFILES as LOOP_MOVE_PROFILES
+from rigd.loop.params import MoveProfileName
 from rigd.protocol import MOVE_PROFILES
-from rigd.server import MAX_DEPTH, ApiServer, admission_refusal, parse_request
-from rigd.verbs import RequestError
 
 TickAfter = Callable[[Client, int], int]
 
@@ -99,7 +100,7 @@ def test_a_recursion_error_from_the_parser_is_answered(
     cfg: Config, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     # With the nesting scan out of the way, the JSON parser itself overflows the stack.
-    monkeypatch.setattr(rigd.server, "MAX_DEPTH", 1_000_000)
+    monkeypatch.setattr(rigd.daemon.server, "MAX_DEPTH", 1_000_000)
     reply = offline_server(cfg, tmp_path).handle_line(b"[" * 100_000)
     assert reply["ok"] is False and "nested deeper than" in reply["error"]
 
@@ -202,7 +203,7 @@ class FakeCredentials:
 @pytest.fixture
 def creds(monkeypatch: pytest.MonkeyPatch) -> FakeCredentials:
     fake = FakeCredentials()
-    monkeypatch.setattr(rigd.server, "peer_credentials", fake)
+    monkeypatch.setattr(rigd.daemon.server, "peer_credentials", fake)
     return fake
 
 

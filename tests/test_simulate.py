@@ -9,14 +9,14 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-from rigd.analysis import step_measures
-from rigd.backends import make_sim_backend
+from rigd.analysis.measures import step_measures
 from rigd.cli import app
 from rigd.cli.simulate import simulate as simulate_callback
-from rigd.config import Config
+from rigd.config.load import Config
 from rigd.controllers import make_controller
+from rigd.offline.backends import make_sim_backend
+from rigd.offline.runner import run_closed_loop
 from rigd.profiles import Step
-from rigd.runner import run_closed_loop
 
 KEYS = {
     "rise_time_s",

@@ -14,10 +14,7 @@ import scipy.signal
 from scipy.optimize import brentq, minimize_scalar
 from typer.testing import CliRunner
 
-from rigd.cli import app
-from rigd.config import Config, ConfigError, load_config
-from rigd.controllers import gain_d, gain_i, gain_p
-from rigd.stability import (
+from rigd.analysis.stability import (
     ChecksConfig,
     analyse,
     enforce,
@@ -25,6 +22,9 @@ from rigd.stability import (
     plant_polynomials,
     popov_sector,
 )
+from rigd.cli import app
+from rigd.config.load import Config, ConfigError, load_config
+from rigd.controllers import gain_d, gain_i, gain_p
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 

@@ -1,6 +1,6 @@
-"""Sweeps (rigd.sweeps, rigd.parallel, rigd sweep): the trials a spec makes, the table, and the
-CI requirement: the same seeded sweep serially, on 2 loky workers and on a 2-worker Dask
-LocalCluster gives identical tables."""
+"""Sweeps (rigd.studies.sweeps, rigd.studies.parallel, rigd sweep): the trials a spec makes, the
+table, and the CI requirement: the same seeded sweep serially, on 2 loky workers and on a 2-worker
+Dask LocalCluster gives identical tables."""
 
 from __future__ import annotations
 
@@ -16,9 +16,9 @@ import yaml
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.config import Config, ConfigError
-from rigd.parallel import describe_executor, map_trials
-from rigd.sweeps import (
+from rigd.config.load import Config, ConfigError
+from rigd.studies.parallel import describe_executor, map_trials
+from rigd.studies.sweeps import (
     Distribution,
     _row,
     build_trials,
@@ -28,7 +28,7 @@ from rigd.sweeps import (
     read_sets,
     run_sweep,
 )
-from rigd.trials import parse_reference
+from rigd.studies.trials import parse_reference
 from tests.conftest import CONFIG_DIR
 
 SHORT = (parse_reference("step:0:40:1.5"), parse_reference("step:100:-20:1"))
@@ -282,7 +282,7 @@ def test_the_python_api_is_lazy_and_gives_dataframes(tmp_path: Path) -> None:
     pytest.importorskip("pandas")
     code = (
         "import sys, rigd; "
-        "print(sorted(m for m in ('numpy', 'yaml', 'rigd.api') if m in sys.modules))"
+        "print(sorted(m for m in ('numpy', 'yaml', 'rigd.studies.notebook') if m in sys.modules))"
     )
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert done.stdout.strip() == "[]"

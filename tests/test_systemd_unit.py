@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from rigd.cli.app import EXIT_USAGE
-from rigd.config import Config
+from rigd.config.load import Config
 
 REPO = Path(__file__).resolve().parent.parent
 UNIT = REPO / "systemd" / "rigd.service"
@@ -157,7 +157,7 @@ try:  # the check is really on: writable+executable memory is refused
 except PermissionError:
     pass
 import nidaqmx, numpy, scipy.linalg, scipy.signal, structlog, typer, yaml
-import rigd.cli, rigd.notify, rigd.rt
+import rigd.cli, rigd.platform.notify, rigd.platform.rt
 callback = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_int)(lambda x: 2 * x)
 assert callback(21) == 42
 from rigd.cli import main
@@ -203,7 +203,7 @@ def test_rigd_runs_under_memory_deny_write_execute(mode: str) -> None:
 MDWE_DAEMON_CHILD = MDWE_CHILD.replace(
     'sys.argv = ["rigd", "simulate", "--controller", "tnpid+fss", "--duration", "0.2"]\nmain()\n',
     """import tempfile, threading, time
-from rigd.client import Client
+from rigd.client.connection import Client
 tmp = tempfile.mkdtemp()
 sock = tmp + "/rigd.sock"
 def client():
@@ -268,7 +268,8 @@ def test_syscall_filter_permits_the_realtime_setup() -> None:
         for group in entry.lstrip("~").split():
             calls = _syscalls(group) if group.startswith("@") else {group}
             (denied if deny else allowed).update(calls)
-    # What rigd.rt and rigd.notify call, and what CPython needs for the loop's clock and sleep.
+    # What rigd.platform.rt and rigd.platform.notify call, and what CPython needs for the loop's
+    # clock and sleep.
     needed = {
         "sched_setscheduler",
         "sched_getscheduler",

@@ -1,4 +1,5 @@
-"""One trial of a study (rigd.trials): references, the flat row, determinism, plant files."""
+"""One trial of a study (rigd.studies.trials): references, the flat row, determinism, plant
+files."""
 
 from __future__ import annotations
 
@@ -9,8 +10,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from rigd.config import Config, ConfigError
-from rigd.trials import (
+from rigd.config.load import Config, ConfigError
+from rigd.studies.trials import (
     AGGREGATE_MEASURES,
     Reference,
     Trial,

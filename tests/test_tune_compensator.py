@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 import rigd
-from rigd.config import Config, ConfigError, config_with, load_config
-from rigd.trials import Reference, Trial, evaluate, plant_key, run_trial, simulate_profile
-from rigd.tuning import ParamError, current_values, parse_param
-from rigd.tuning_report import overlay_tree
+from rigd.config.load import Config, ConfigError, config_with, load_config
+from rigd.studies.trials import Reference, Trial, evaluate, plant_key, run_trial, simulate_profile
+from rigd.studies.tuning import ParamError, current_values, parse_param
+from rigd.studies.tuning_report import overlay_tree
 
 REFS = (Reference.step(0.0, 30.0, 1.5), Reference.step(150.0, -5.0, 1.5))
 
@@ -48,7 +48,7 @@ def test_a_compensator_friction_changes_the_compensator_and_not_the_plant(cfg: C
     # Without the compensator the laws do not read it: identical, so the plant is the same.
     assert all(np.array_equal(run(cfg, "pid")[k], run(changed, "pid")[k]) for k in base)
     # And the plant itself, given the same valve input, moves the same.
-    from rigd.backends import make_sim_backend
+    from rigd.offline.backends import make_sim_backend
 
     def open_loop(c: Config) -> list[float]:
         backend = make_sim_backend(c, "pneumatic")

@@ -11,7 +11,7 @@ from typing import Any
 import optuna
 import pytest
 
-from rigd.tuning import (
+from rigd.studies.tuning import (
     PENALTY,
     SAMPLERS,
     Outcome,

@@ -12,8 +12,8 @@ from typer.testing import CliRunner
 
 import rigd
 from rigd.cli import app
-from rigd.config import Config
-from rigd.tuning import (
+from rigd.config.load import Config
+from rigd.studies.tuning import (
     Constraints,
     ParamError,
     TuneResult,
@@ -21,7 +21,7 @@ from rigd.tuning import (
     pneumatic_behaviours,
     trial_info,
 )
-from rigd.tuning_report import report_markdown, summary
+from rigd.studies.tuning_report import report_markdown, summary
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 REFS = ["step:0:30:1", "step:150:-20:1"]

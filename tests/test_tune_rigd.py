@@ -13,9 +13,9 @@ from typer.testing import CliRunner
 
 import rigd
 from rigd.cli import app
-from rigd.config import Config, load_config
-from rigd.tuning import TuneResult, pneumatic_behaviours, trial_info
-from rigd.tuning_report import write_report
+from rigd.config.load import Config, load_config
+from rigd.studies.tuning import TuneResult, pneumatic_behaviours, trial_info
+from rigd.studies.tuning_report import write_report
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
 
@@ -229,7 +229,7 @@ def test_a_plant_file_is_read_once_by_the_tuner(cfg: Config, tmp_path: Path) -> 
     on_model = rigd.tune(["controllers.pid.kp=log:2:20"], plant="identified", **kw)
     assert on_file.before["tuning"].objective != on_model.before["tuning"].objective
     # What a worker on another machine gets: the config with the file's sim already in it.
-    from rigd.trials import plant_config
+    from rigd.studies.trials import plant_config
 
     fn = on_file.spec.objective_fn(plant_config(cfg, str(plant)), plant_loaded=True)
     plant.unlink()

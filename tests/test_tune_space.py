@@ -7,9 +7,9 @@ import re
 
 import pytest
 
-from rigd.config import Config
-from rigd.trials import Reference
-from rigd.tuning import (
+from rigd.config.load import Config
+from rigd.studies.trials import Reference
+from rigd.studies.tuning import (
     Constraints,
     ParamError,
     check_space,

@@ -10,8 +10,8 @@ from pathlib import Path
 import pytest
 
 from hal.base import WallPacer
-from rigd.config import Config
-from rigd.daemon import RunOptions, core_spec
+from rigd.config.load import Config
+from rigd.daemon.service import RunOptions, core_spec
 from rigd.loop.spec import make_backend
 
 CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"

@@ -1,6 +1,6 @@
 """The ``rigd`` command line: one typer app, with each area's verbs in its own module.
 
-:func:`main` first offers the arguments to :mod:`rigd.cli.quick`, which serves the client verbs
+:func:`main` first offers the arguments to :mod:`rigd.client.verbs`, which serves the client verbs
 (``status``, ``watch``, ``switch``, ...) with the standard library; everything else, and anything
 about those verbs it does not plainly understand, goes to the typer app, built on first use
 (``rigd.cli.app`` is the built app, also as ``from rigd.cli import app``).
@@ -69,7 +69,7 @@ sys.modules[__name__].__class__ = _Package
 
 
 def main() -> None:
-    from rigd.cli import quick
+    from rigd.client import verbs as quick
 
     argv = sys.argv[1:]
     code = quick.run(argv)

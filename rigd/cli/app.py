@@ -18,10 +18,10 @@ from rigd import __version__
 from rigd.controllers import CONTROLLER_NAMES
 
 if TYPE_CHECKING:
-    from rigd.config import Config, ConfigError
+    from rigd.config.load import Config, ConfigError
 
-# rigd.config.PlantKind, spelt here because loading rigd.config takes numpy and yaml, which a
-# client verb (rigd status) does not need; a test holds the two equal.
+# rigd.config.load.PlantKind, spelt here because loading rigd.config.load takes numpy and yaml,
+# which a client verb (rigd status) does not need; a test holds the two equal.
 PlantChoice = Literal["identified", "pneumatic"]
 
 # Exit codes, the same for every verb.
@@ -78,7 +78,7 @@ ControllersOption = Annotated[
         autocompletion=complete_from(*CONTROLLER_NAMES, lists=True),
     ),
 ]
-# Where a study's trials run (rigd.parallel.map_trials): rigd sweep, rigd tune.
+# Where a study's trials run (rigd.studies.parallel.map_trials): rigd sweep, rigd tune.
 WorkersOption = Annotated[
     int | None,
     typer.Option(
@@ -155,8 +155,8 @@ def exit_config_errors(exc: ConfigError, heading: str) -> NoReturn:
 def load_or_exit(path: Path | Sequence[Path] | None, *, for_rig: bool = False) -> Config:
     """Load the config; on errors print every one (file, key, expected, found) and exit 2.
     ``for_rig``: it will drive the real rig, so every key describing the hardware must be given
-    (:func:`rigd.config.missing_hardware_keys`)."""
-    from rigd.config import ConfigError, load_config
+    (:func:`rigd.config.load.missing_hardware_keys`)."""
+    from rigd.config.load import ConfigError, load_config
 
     try:
         return load_config(path or None, for_rig=for_rig)

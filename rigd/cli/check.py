@@ -13,7 +13,7 @@ import typer
 from rigd.cli.app import EXIT_USAGE, check_app, exit_config_errors
 
 if TYPE_CHECKING:
-    from rigd.config import Config
+    from rigd.config.load import Config
 
 
 @check_app.command("config")
@@ -55,7 +55,7 @@ def check_config(
     ] = False,
 ) -> None:
     """Validate the config: every error with its file, key, expected and found value."""
-    from rigd.config import ConfigError, default_config_path, load_config
+    from rigd.config.load import ConfigError, default_config_path, load_config
 
     paths = [*([path] if path is not None else []), *(config or [])] or [default_config_path()]
     where = " + ".join(str(p) for p in paths)

@@ -8,7 +8,6 @@ from typing import Annotated
 
 import typer
 
-from rigd.cli import quick
 from rigd.cli.app import (
     EXIT_REFUSED,
     EXIT_USAGE,
@@ -18,9 +17,10 @@ from rigd.cli.app import (
     fail,
     load_or_exit,
 )
-from rigd.cli.quick import socket_path as _socket
+from rigd.client import verbs as quick
+from rigd.client.verbs import socket_path as _socket
 from rigd.controllers import CONTROLLER_NAMES
-from rigd.daemon_config import DaemonConfig
+from rigd.daemon.params import DaemonConfig
 from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
 
 SocketOption = Annotated[
@@ -94,9 +94,9 @@ def run(
     Refuses (exit 1) a config whose controllers fail the checks of its ``checks`` section
     (``rigd check stability``) unless ``--force``.
     """
-    from rigd import daemon
     from rigd.cli.stability import refuse_unless_checks_pass
-    from rigd.config import default_config_path
+    from rigd.config.load import default_config_path
+    from rigd.daemon import service as daemon
 
     if controller is not None and controller not in CONTROLLER_NAMES:
         fail(
@@ -127,10 +127,10 @@ def run(
 
 
 # -- the client ---------------------------------------------------------------------------------
-# The bodies are in rigd.cli.quick (stdlib only), which also serves these verbs before typer is
+# The bodies are in rigd.client.verbs (stdlib only), which also serves these verbs before typer is
 # imported when their arguments are plainly good; here are their options, help and completion.
 
-# rigd.logs.LEVELS, without importing structlog for the client verbs.
+# rigd.daemon.logs.LEVELS, without importing structlog for the client verbs.
 LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
 
 
@@ -150,7 +150,7 @@ def status(
     """Show the daemon's state, controller, position, valve and loop timing."""
     if fmt == "prometheus":
         from rigd.cli.metrics import fetch_status
-        from rigd.metrics import MetricsUnavailableError, render
+        from rigd.daemon.metrics import MetricsUnavailableError, render
 
         try:
             typer.echo(render(fetch_status(_socket(socket))), nl=False)

@@ -20,7 +20,6 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from rigd.cli import quick
 from rigd.cli.app import (
     EXIT_REFUSED,
     EXIT_UNREACHABLE,
@@ -30,13 +29,14 @@ from rigd.cli.app import (
     fail,
 )
 from rigd.cli.daemon import SocketOption
-from rigd.cli.quick import socket_path as _socket
 from rigd.cli.simulate import parse_controllers
-from rigd.client import Client, DaemonUnreachableError
+from rigd.client import verbs as quick
+from rigd.client.connection import Client, DaemonUnreachableError
+from rigd.client.verbs import socket_path as _socket
 from rigd.progress import Bar, progress_bar
 
 if TYPE_CHECKING:
-    from rigd.report import Run as MeasuredRun
+    from rigd.analysis.report import Run as MeasuredRun
 
 experiment_app = typer.Typer(
     help="Run the study's experiments on the running daemon and compare the controllers.",
@@ -251,8 +251,8 @@ def _finish_run(sess: Session, name: str, controller: str) -> Run:
 def measure_runs(runs: list[Run], notes: list[str] | None = None) -> list[MeasuredRun]:
     """The experiment's run folders measured by ``rigd report``'s own code (one definition of
     every measure: the sine's window, the step's start), labelled as the report labels them."""
-    from rigd.recorder import CSV_NAME, META_NAME
-    from rigd.report import RunError, label_runs, load_run
+    from rigd.analysis.report import RunError, label_runs, load_run
+    from rigd.daemon.recorder import CSV_NAME, META_NAME
 
     measured: list[MeasuredRun] = []
     notes = [] if notes is None else notes
@@ -269,7 +269,7 @@ def print_results(
     sess: Session, runs: list[Run], as_json: bool, experiment: dict[str, Any]
 ) -> None:
     """The comparison: the tables, or with ``--json`` the report document (docs/json.md)."""
-    from rigd.report import group_tables, report_dict
+    from rigd.analysis.report import group_tables, report_dict
 
     notes: list[str] = []
     measured = measure_runs(runs, notes)

@@ -1,4 +1,4 @@
-"""``rigd export``: runs as MATLAB, Parquet, HDF5 or TDMS files (rigd.export)."""
+"""``rigd export``: runs as MATLAB, Parquet, HDF5 or TDMS files (rigd.analysis.export)."""
 
 from __future__ import annotations
 
@@ -47,7 +47,14 @@ def export(
     A run is named after its recorder run folder, else its CSV. parquet, h5 and tdms need the
     export extra (pyarrow, h5py, npTDMS); docs/recording.md, "Exports".
     """
-    from rigd.export import ExportError, ExportUnavailableError, load_tables, require, target, write
+    from rigd.analysis.export import (
+        ExportError,
+        ExportUnavailableError,
+        load_tables,
+        require,
+        target,
+        write,
+    )
     from rigd.progress import progress_bar
 
     try:

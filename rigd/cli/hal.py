@@ -20,7 +20,7 @@ from rigd.cli.jsondoc import echo_json
 if TYPE_CHECKING:
     from hal.nidaq.backend import NidaqBackend
     from hal.nidaq.system import DeviceInfo, SystemInfo
-    from rigd.config import Config
+    from rigd.config.load import Config
 
 hal_app = typer.Typer(help="Commission the hardware (the NI DAQ card).", no_args_is_help=True)
 app.add_typer(hal_app, name="hal")
@@ -180,7 +180,7 @@ def _config(path: Path | Sequence[Path] | None, report: Report) -> Config:
     ``rigd check config --json`` lists them, under ``issues``)."""
     if not report.as_json:
         return load_or_exit(path, for_rig=True)
-    from rigd.config import ConfigError, load_config
+    from rigd.config.load import ConfigError, load_config
 
     try:
         return load_config(path or None, for_rig=True)

@@ -25,7 +25,7 @@ from rigd.cli.app import (
 from rigd.cli.jsondoc import echo_json, plain
 
 if TYPE_CHECKING:
-    from rigd.config import Config
+    from rigd.config.load import Config
     from rigd.identify.session import Progress
 
 identify_app = typer.Typer(
@@ -98,13 +98,16 @@ def _prepare(
 
 def _backend(cfg: Config, sim: bool) -> Backend:
     if sim:
-        from rigd.backends import make_sim_backend
+        from rigd.offline.backends import make_sim_backend
 
         return make_sim_backend(cfg)
     try:
-        from rigd.backends import make_hw_backend
+        from rigd.offline.backends import make_hw_backend
     except ImportError:
-        fail("this build has no hardware backend (rigd.backends.make_hw_backend); use --sim", 1)
+        fail(
+            "this build has no hardware backend (rigd.offline.backends.make_hw_backend); use --sim",
+            1,
+        )
     try:
         backend: Backend = make_hw_backend(cfg)
     except DriverNotFoundError as exc:

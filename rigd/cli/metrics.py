@@ -11,7 +11,7 @@ import typer
 
 from rigd.cli.app import EXIT_USAGE, ConfigOption, app, fail, load_or_exit
 from rigd.cli.daemon import SocketOption
-from rigd.client import Client, DaemonUnreachableError
+from rigd.client.connection import Client, DaemonUnreachableError
 
 
 def fetch_status(path: Path, timeout_s: float = 2.0) -> dict[str, Any] | None:
@@ -30,7 +30,7 @@ def fetch_status(path: Path, timeout_s: float = 2.0) -> dict[str, Any] | None:
 def serve(address: str, port: int, sock: Path, stop: threading.Event, ready: Any = None) -> None:
     """Serve ``/metrics`` on ``address:port`` until ``stop`` is set; each scrape asks the daemon
     once. ``ready(port)`` is called with the bound port (0 picks a free one)."""
-    from rigd.metrics import MetricsUnavailableError, StatusCollector, _client
+    from rigd.daemon.metrics import MetricsUnavailableError, StatusCollector, _client
 
     try:
         pc = _client()

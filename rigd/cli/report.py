@@ -51,7 +51,7 @@ def report(
     A recording made while idle is left out with a note; a run whose controller was switched
     is split at the switches.
     """
-    from rigd.report import (
+    from rigd.analysis.report import (
         FORMATS,
         PlotUnavailableError,
         RunError,

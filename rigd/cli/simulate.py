@@ -24,7 +24,7 @@ from rigd.cli.app import (
 from rigd.controllers import CONTROLLER_NAMES
 
 if TYPE_CHECKING:
-    from rigd.config import Config
+    from rigd.config.load import Config
 
 
 def parse_controllers(value: str) -> list[str]:
@@ -94,16 +94,16 @@ def simulate(
     of the shipped config (the valve clamp the only limit). Gains are the config's for the
     chosen plant (controllers.by_plant). FROM and the target must lie within the stroke.
     """
-    from rigd.analysis import comparison_tables
+    from rigd.analysis.measures import comparison_tables
 
     cfg = load_or_exit(config)
     names = parse_controllers(controller)
     if rate is not None:
         cfg = with_rate_or_exit(cfg, rate)
-    from rigd.analysis import StepMeasures
+    from rigd.analysis.measures import StepMeasures
+    from rigd.analysis.report import Run, label_runs, report_dict
     from rigd.progress import progress_bar
-    from rigd.report import Run, label_runs, report_dict
-    from rigd.study import STUDY_RUNS, compare_study, simulate_step
+    from rigd.studies.published import STUDY_RUNS, compare_study, simulate_step
 
     if study:
         with progress_bar(STUDY_RUNS, "compare-study") as bar:
@@ -148,7 +148,7 @@ def simulate(
         },
     }
     if out is not None:  # the sidecars say where they came from
-        from rigd.provenance import provenance as run_provenance
+        from rigd.config.provenance import provenance as run_provenance
 
         base_meta["provenance"] = run_provenance(cfg.digest)
     runs: list[Run] = []

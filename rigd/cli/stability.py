@@ -19,7 +19,7 @@ from rigd.cli.app import (
 from rigd.cli.simulate import parse_controllers
 
 if TYPE_CHECKING:
-    from rigd.config import Config
+    from rigd.config.load import Config
 
 GAIN_SETS = ("identified", "pneumatic", "rig")
 
@@ -44,7 +44,7 @@ def check_stability(
     margins, the Nyquist count Z = N + P checked against the poles, and the Popov sector of each
     T-NPID term. Exits 1 if a check the ``checks`` section enforces fails.
     """
-    from rigd.stability import analyse, failures, format_report
+    from rigd.analysis.stability import analyse, failures, format_report
 
     cfg = load_or_exit(config)
     names = parse_controllers(controller)
@@ -68,7 +68,7 @@ def check_stability(
 def refuse_unless_checks_pass(cfg: Config, gains_for: str, force: bool) -> None:
     """For ``rigd run``: exit 1 listing every failed check of the ``checks`` section, unless
     ``force`` (then the failures are printed as a warning and the run goes on)."""
-    from rigd.stability import enforce
+    from rigd.analysis.stability import enforce
 
     problems = enforce(cfg, gains_for=gains_for)
     if not problems:

@@ -21,7 +21,7 @@ from rigd.cli.app import (
 from rigd.cli.simulate import parse_controllers
 
 if TYPE_CHECKING:
-    from rigd.sweeps import SweepResult
+    from rigd.studies.sweeps import SweepResult
 
 
 @app.command()
@@ -119,9 +119,9 @@ def sweep(
     following_margin_mm, fault). Trials run on every local core by default, or on a Dask cluster
     (--scheduler); the table is the same either way. docs/studies.md has worked examples.
     """
-    from rigd.config import ConfigError
-    from rigd.sweeps import build_trials, parse_assignment, read_sets, run_sweep
-    from rigd.trials import parse_reference
+    from rigd.config.load import ConfigError
+    from rigd.studies.sweeps import build_trials, parse_assignment, read_sets, run_sweep
+    from rigd.studies.trials import parse_reference
 
     cfg = load_or_exit(config)
     names = parse_controllers(controller)

@@ -194,9 +194,9 @@ def tune(
     """
     import json
 
-    from rigd.config import ConfigError
-    from rigd.trials import parse_reference
-    from rigd.tuning import (
+    from rigd.config.load import ConfigError
+    from rigd.studies.trials import parse_reference
+    from rigd.studies.tuning import (
         Constraints,
         ParamError,
         StudyFileError,
@@ -285,7 +285,7 @@ def tune(
     from rigd.progress import progress_bar
 
     command = spec.command(config or ())
-    from rigd.tuning_report import report_markdown, source_commit, summary, write_report
+    from rigd.studies.tuning_report import report_markdown, source_commit, summary, write_report
 
     commit = source_commit()  # of the code this run loads, before anything can change it
     if compare is not None:
@@ -341,8 +341,8 @@ def _compare(
 ) -> None:
     import json
 
-    from rigd.tuning import TuneSpec, compare_samplers
-    from rigd.tuning_report import compare_markdown
+    from rigd.studies.tuning import TuneSpec, compare_samplers
+    from rigd.studies.tuning_report import compare_markdown
 
     assert isinstance(spec, TuneSpec)
     names = [s.strip() for s in compare.split(",") if s.strip()]

@@ -13,6 +13,7 @@ __all__ = [
     "PositionController",
     "Terms",
     "UnknownControllerError",
+    "build_controllers",
     "gain_d",
     "gain_i",
     "gain_p",
@@ -44,3 +45,10 @@ def make_controller(
         fss=cfg.fss,
         mm_per_v=mm_per_v,
     )
+
+
+def build_controllers(
+    gains: ControllersConfig, friction: FrictionParams, mm_per_v: float
+) -> dict[str, PositionController]:
+    """All four controllers, built ahead so a switch at a tick boundary allocates nothing."""
+    return {name: make_controller(name, gains, friction, mm_per_v) for name in CONTROLLER_NAMES}

@@ -24,8 +24,8 @@ import numpy as np
 from scipy.optimize import minimize
 
 from hal.sim.identified import IdentifiedPlantParams
-from rigd.analysis import StepMeasures, position_resolution_mm, step_measures
-from rigd.config import Config, PlantKind
+from rigd.analysis.measures import StepMeasures, position_resolution_mm, step_measures
+from rigd.config.load import Config, PlantKind
 from rigd.controllers import PositionController, make_controller
 from rigd.identify.linear import (
     Interval,
@@ -584,8 +584,8 @@ def step_check(
     pneumatic piston's overshoot of a fraction of a millimetre is where stick-slip leaves it,
     and the spread shows what precision the plant itself gives that figure.
     """
-    from rigd.backends import make_sim_backend
-    from rigd.runner import run_closed_loop
+    from rigd.offline.backends import make_sim_backend
+    from rigd.offline.runner import run_closed_loop
 
     ex = cfg.identify.plant
     gains = cfg.controllers_for(plant_kind)

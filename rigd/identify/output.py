@@ -10,8 +10,8 @@ import yaml
 
 from hal.physics import FrictionParams
 from hal.sim.identified import IdentifiedPlantParams
-from rigd.analysis import StepMeasures
-from rigd.config import Config
+from rigd.analysis.measures import StepMeasures
+from rigd.config.load import Config
 from rigd.identify.closedloop import (
     NUDGE_FRACTION,
     STEP_TOLERANCE,

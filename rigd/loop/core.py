@@ -22,7 +22,8 @@ import struct
 import sys
 from typing import Any
 
-from rigd.loop import build_controllers, codes
+from rigd.controllers import build_controllers
+from rigd.loop import codes
 from rigd.loop.rows import STRIDE, RowProducer, RowRing
 from rigd.loop.shm import (
     BLOB_BYTES,
@@ -244,7 +245,7 @@ def main(argv: list[str]) -> int:
             switch_min_interval_s=spec.switch_min_interval_s,
         )
         loop.rows = rows
-        from rigd.rt import apply_realtime
+        from rigd.platform.rt import apply_realtime
 
         report = apply_realtime(spec.realtime)
         send_message(life_fd, ("started", report))
@@ -271,7 +272,7 @@ def main(argv: list[str]) -> int:
 def _say(text: str) -> None:
     """Error lines on stderr, each with its syslog priority when stderr is the journal's stream
     (so ``journalctl -p err`` shows them under the supervisor's own ``core_died``)."""
-    from rigd.journal_stream import priority_lines
+    from rigd.platform.journal import priority_lines
 
     sys.stderr.write(priority_lines(text, "error", sys.stderr))
     sys.stderr.flush()

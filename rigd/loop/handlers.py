@@ -21,8 +21,8 @@ from rigd.profiles import SineCycles
 
 if TYPE_CHECKING:
     from hal.base import Backend, Sample
-    from rigd.daemon_config import MoveDefaults
     from rigd.loop.bump import SwitchBump
+    from rigd.loop.params import MoveDefaults
     from rigd.loop.safety import FollowingError
     from rigd.loop.timing import OverrunRules
     from rigd.loop.trajectory import Trajectory

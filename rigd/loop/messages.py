@@ -12,12 +12,16 @@ from collections.abc import Mapping, Sequence
 from queue import SimpleQueue
 from typing import Any
 
+from hal.base import Sample
+from hal.rig import RigParams
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.loop import codes
+from rigd.loop.safety import sample_fault_code, setpoint_refusal
 from rigd.loop.shm import NSTATUS, STATUS_FIELDS, T_FAULT, T_IO, T_LAST_FAULT
 from rigd.loop.timing import summary
 
 Reply = dict[str, Any]
+Event = tuple[str, "dict[str, Any] | None"]
 
 
 def refused(message: str) -> Reply:
@@ -399,3 +403,15 @@ __all__ = [
     "status_document",
     "summarise",
 ]
+
+
+def check_setpoint(rig: RigParams, mm: float) -> str | None:
+    """Why a setpoint is refused, in words, or None if it is inside the soft limits."""
+    code, a, b, c = setpoint_refusal(rig, mm)
+    return None if code == 0 else reply("setpoint", {}, code, (a, b, c), None, rig)["error"]
+
+
+def sample_fault(rig: RigParams, sample: Sample, has_pressure: bool) -> str | None:
+    """The fault a sample shows, in words, or None."""
+    code, a, b, c = sample_fault_code(rig, sample, has_pressure)
+    return None if code == 0 else fault_text(rig, code, a, b, c, None)

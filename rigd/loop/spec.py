@@ -17,8 +17,8 @@ from hal.sim.backend import Plant, SensorParams, SimBackend
 from hal.sim.identified import IdentifiedPlant, IdentifiedPlantParams
 from hal.sim.pneumatic import PneumaticPlant, PneumaticPlantParams
 from rigd.controllers.params import ControllersConfig
-from rigd.daemon_config import MoveDefaults, OverrunPolicy
-from rigd.rt import RealtimeParams
+from rigd.loop.params import MoveDefaults, OverrunPolicy
+from rigd.platform.rt import RealtimeParams
 
 
 @dataclass(frozen=True)

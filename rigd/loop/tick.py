@@ -2,8 +2,8 @@
 
 The same :class:`ControlLoop` runs in the daemon's core process (its status words, histograms,
 events and rows in shared memory, :mod:`rigd.loop.shm`), offline on the virtual pacer
-(:mod:`rigd.runner`) and in tests (local arrays). It makes no strings: what it has to say is a
-code and numbers (:mod:`rigd.loop.codes`); :mod:`rigd.loop.messages` makes the words for whoever
+(:mod:`rigd.offline.runner`) and in tests (local arrays). It makes no strings: what it has to say is
+a code and numbers (:mod:`rigd.loop.codes`); :mod:`rigd.loop.messages` makes the words for whoever
 reads them.
 """
 
@@ -19,11 +19,11 @@ from typing import Any, Protocol
 from hal.base import Backend, BackendError, Sample
 from hal.rig import FollowingErrorLimits
 from rigd.controllers import CONTROLLER_NAMES, PositionController
-from rigd.daemon_config import MoveDefaults, OverrunPolicy
 from rigd.loop import codes
 from rigd.loop.bump import SwitchBump
 from rigd.loop.commands import Command, NumericReply
 from rigd.loop.handlers import CommandHandlers
+from rigd.loop.params import MoveDefaults, OverrunPolicy
 from rigd.loop.safety import FollowingError, sample_fault_code
 from rigd.loop.shm import NSTATUS, T_FAULT, T_IO, S
 from rigd.loop.timing import Histogram, OverrunRules

@@ -6,8 +6,8 @@ import math
 from array import array
 from typing import Any
 
-from rigd.daemon_config import OverrunPolicy
 from rigd.loop import codes
+from rigd.loop.params import OverrunPolicy
 
 NBINS = 20_000  # 1 µs bins up to 20 ms, then one overflow bin
 BIN_S = 1e-6

@@ -19,7 +19,7 @@ import subprocess
 from pathlib import Path
 
 from hal.sim.pneumatic import PneumaticPlant
-from rigd.config import load_config
+from rigd.config.load import load_config
 from rigd.controllers import CONTROLLER_NAMES, Terms, make_controller
 from rigd.controllers.params import FssOptions, LoopOptions
 

@@ -57,7 +57,7 @@ def ni_driver_version(ask: bool | None = None) -> str:
 
 def source_root() -> Path:
     """The folder that holds the ``rigd`` package: a checkout's root, or site-packages."""
-    return Path(__file__).resolve().parent.parent
+    return Path(__file__).resolve().parents[2]
 
 
 def git_commit(root: Path | None = None) -> tuple[str | None, bool | None]:

@@ -14,7 +14,7 @@ from typing import Any
 
 import yaml
 
-from rigd.tuning import Evaluated, TuneResult, TuneSpec, convergence
+from rigd.studies.tuning import Evaluated, TuneResult, TuneSpec, convergence
 
 SUMMARY_SCHEMA = "rigd.tune/1"
 SETS = {"tuning": "tuning references", "holdout": "held-out references"}
@@ -46,8 +46,8 @@ def overlay_tree(cfg: Any, spec: TuneSpec, params: Mapping[str, Any]) -> dict[st
     subsection replaces the default one whole, so its untuned keys are written too, at the
     values the tuning ran with); tuned compensator friction keys as
     ``compensator.by_plant.<plant>.friction`` (laid over key by key: those keys only)."""
-    from rigd.config import config_tree
-    from rigd.tuning import COMPENSATOR_FRICTION
+    from rigd.config.load import config_tree
+    from rigd.studies.tuning import COMPENSATOR_FRICTION
 
     kind = plant_kind(spec.plant)
     ctrl = cfg.controllers_for(kind)
@@ -353,7 +353,7 @@ def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
 
 
 def _fastpath() -> bool:
-    from rigd.fastpath import available
+    from rigd.offline.compiled import available
 
     return available()
 
@@ -376,7 +376,7 @@ def write_trials_csv(result: TuneResult, path: Path) -> None:
 def _traces(
     spec: TuneSpec, cfg: Any, params: Mapping[str, Any], refs: Sequence[Any], law: str
 ) -> list[Any]:
-    from rigd.trials import Trial, simulate_profile, trial_config
+    from rigd.studies.trials import Trial, simulate_profile, trial_config
 
     out: list[Any] = []
     for ref in refs:
@@ -404,7 +404,7 @@ def plot_responses(
 ) -> Path:
     """One panel per reference (tuning, then held out): the setpoint, the config's values and
     the tuned ones, with ``law`` (default: the tuning's first)."""
-    from rigd.report import _pyplot
+    from rigd.analysis.report import _pyplot
 
     plt = _pyplot()
     spec = result.spec
@@ -451,8 +451,8 @@ def plot_responses(
 
 def plot_convergence(result: TuneResult, path: Path, commit: str) -> Path:
     """Every trial's objective (feasible dots, infeasible crosses) and the best feasible so far."""
-    from rigd.report import _pyplot
-    from rigd.tuning import counted_trials, trial_info
+    from rigd.analysis.report import _pyplot
+    from rigd.studies.tuning import counted_trials, trial_info
 
     plt = _pyplot()
     spec = result.spec
@@ -514,7 +514,7 @@ def write_report(
     ``summary.json``, ``trials.csv`` and, with matplotlib, ``responses.png`` and
     ``convergence.png``. Returns what was written by name. ``commit``: of the code that ran
     the study (default: the checkout's now)."""
-    from rigd.report import PlotUnavailableError
+    from rigd.analysis.report import PlotUnavailableError
 
     commit = commit or source_commit()
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -1,14 +1,14 @@
 """The compiled fast path for studies: a whole offline closed loop in one numba-compiled function.
 
 Optional (``pip install -e '.[fast]'``). :func:`run_closed_loop_fast` takes what
-:func:`rigd.runner.run_closed_loop` takes and returns the same :class:`~rigd.runner.Trace`, or
-``None`` when it cannot run that case (numba absent, forced faults, a pacer other than the
-virtual one, a plant it does not know); callers then run the pure path. The kernel repeats the
-pure path's tick operation for operation: the backend's sensors (ADC quantisation or the
-encoder, and seeded noise drawn from the backend's own random stream), the loop's fault checks
-(limit switch, position and pressure ranges, a non-finite output), the control law with all its
-options, the valve clamp and either plant. The tests compare it with the pure path column by
-column.
+:func:`rigd.offline.runner.run_closed_loop` takes and returns the same
+:class:`~rigd.offline.runner.Trace`, or ``None`` when it cannot run that case (numba absent, forced
+faults, a pacer other than the virtual one, a plant it does not know); callers then run the pure
+path. The kernel repeats the pure path's tick operation for operation: the backend's sensors (ADC
+quantisation or the encoder, and seeded noise drawn from the backend's own random stream), the
+loop's fault checks (limit switch, position and pressure ranges, a non-finite output), the control
+law with all its options, the valve clamp and either plant. The tests compare it with the pure path
+column by column.
 
 The daemon never runs this: its tick is :class:`rigd.loop.tick.ControlLoop`, in plain Python.
 """
@@ -28,8 +28,8 @@ if TYPE_CHECKING:
     from hal.rig import RigParams
     from hal.sim.backend import SimBackend
     from rigd.controllers import PositionController
+    from rigd.offline.runner import Trace
     from rigd.profiles import Profile
-    from rigd.runner import Trace
 
 try:
     import numba
@@ -863,7 +863,7 @@ def _loop_vector(
     """The kernel's loop, rig and sensor parameters (``lp``, noise left to
     :func:`_sensor_noise`) and the following-error window."""
     from rigd.controllers import CONTROLLER_NAMES
-    from rigd.runner import plant_kind
+    from rigd.offline.runner import plant_kind
 
     s, pos, pr = backend.sensors, rig.position, rig.pressure
     lp = [0.0] * L_N
@@ -896,12 +896,12 @@ def run_closed_loop_fast(
     duration_s: float,
     rig: RigParams,
 ) -> Trace | None:
-    """:func:`rigd.runner.run_closed_loop` compiled, or None when it cannot run this case
+    """:func:`rigd.offline.runner.run_closed_loop` compiled, or None when it cannot run this case
     (:func:`unsupported_reason` says why). Backend and controller are left in the state the
     pure path leaves them in."""
     from hal.sim.backend import SimBackend
     from rigd.loop.messages import fault_text
-    from rigd.runner import TRACE_COLUMNS, Trace, check_position_finite
+    from rigd.offline.runner import TRACE_COLUMNS, Trace, check_position_finite
 
     if unsupported_reason(backend) is not None:
         return None
@@ -947,11 +947,11 @@ def run_offline(
     duration_s: float,
     rig: RigParams,
 ) -> Trace:
-    """The compiled path when it can run this case, else :func:`rigd.runner.run_closed_loop`
+    """The compiled path when it can run this case, else :func:`rigd.offline.runner.run_closed_loop`
     (the same trace either way); ``RIGD_PURE=1`` in the environment forces the pure path."""
     import os
 
-    from rigd.runner import run_closed_loop
+    from rigd.offline.runner import run_closed_loop
 
     if os.environ.get("RIGD_PURE", "") not in ("", "0"):
         return run_closed_loop(backend, controller, profile, duration_s, rig)

@@ -1,7 +1,7 @@
 """A sweep: many trials (a grid, a list, a Monte-Carlo sample of parameters and plant
 perturbations, for one or more controllers and plants), run wherever
-:func:`rigd.parallel.map_trials` runs them, into one table with a row per trial (``rigd sweep``,
-:func:`rigd.sweep`).
+:func:`rigd.studies.parallel.map_trials` runs them, into one table with a row per trial (``rigd
+sweep``, :func:`rigd.sweep`).
 """
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from rigd.config import Config, ConfigSource, load_config
-from rigd.trials import Reference, Trial, default_references, evaluate, plant_config
+from rigd.config.load import Config, ConfigSource, load_config
+from rigd.studies.trials import Reference, Trial, default_references, evaluate, plant_config
 
 if TYPE_CHECKING:
     import pandas
@@ -309,7 +309,7 @@ def write_table(
 
 
 def plant_bases(cfg: Config, trials: Sequence[Trial]) -> dict[str, Config]:
-    """The config of each plant of ``trials`` (:func:`rigd.trials.plant_config`)."""
+    """The config of each plant of ``trials`` (:func:`rigd.studies.trials.plant_config`)."""
     return {p: plant_config(cfg, p) for p in dict.fromkeys(t.plant for t in trials)}
 
 
@@ -317,8 +317,8 @@ def check_trials(cfg: Config, trials: Sequence[Trial]) -> dict[str, Config]:
     """Raise one ConfigError with every distinct issue of every trial's config (or the first
     ValueError: an unknown controller, a reference outside the stroke); else return
     :func:`plant_bases`."""
-    from rigd.config import ConfigError
-    from rigd.trials import check_trial
+    from rigd.config.load import ConfigError
+    from rigd.studies.trials import check_trial
 
     bases = plant_bases(cfg, trials)
     issues: dict[Any, None] = {}
@@ -344,10 +344,10 @@ def run_sweep(
     progress: Callable[[int, int], None] | None = None,
     checks: bool = False,
 ) -> SweepResult:
-    """Evaluate every trial (:func:`rigd.trials.evaluate`) where ``workers``/``scheduler`` say
-    (:func:`rigd.parallel.map_trials`). Every trial is checked here first
+    """Evaluate every trial (:func:`rigd.studies.trials.evaluate`) where ``workers``/``scheduler``
+    say (:func:`rigd.studies.parallel.map_trials`). Every trial is checked here first
     (:func:`check_trials`), so a value the config refuses is reported before any runs."""
-    from rigd.parallel import describe_executor, map_trials
+    from rigd.studies.parallel import describe_executor, map_trials
 
     cfg = config_source if isinstance(config_source, Config) else load_config(config_source)
     bases = check_trials(cfg, trials)

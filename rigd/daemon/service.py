@@ -29,21 +29,28 @@ from typing import Any, TextIO
 import structlog
 
 from hal.base import BackendError, DriverNotFoundError
-from rigd import verbs
-from rigd.backends import sim_spec
-from rigd.config import Config, ConfigError, load_config
-from rigd.controllers import CONTROLLER_NAMES
-from rigd.logs import setup_logging
-from rigd.loop import Event, build_controllers, codes, messages, refused
+from rigd.analysis.stability import enforce
+from rigd.config.load import Config, ConfigError, load_config
+from rigd.controllers import CONTROLLER_NAMES, build_controllers
+from rigd.daemon import verbs
+from rigd.daemon.logs import setup_logging
+from rigd.daemon.recorder import Recorder
+from rigd.daemon.server import ApiServer, SocketInUseError
+from rigd.daemon.supervisor import (
+    CoreLink,
+    CoreSource,
+    CoreStartError,
+    SupervisorPort,
+    install_blob,
+)
+from rigd.loop import codes, messages
 from rigd.loop.codes import E_FAULT
+from rigd.loop.messages import Event, refused
 from rigd.loop.shm import T_FAULT, S
 from rigd.loop.spec import CoreSpec, HwSpec, SimSpec
-from rigd.notify import Notifier
-from rigd.recorder import Recorder
-from rigd.rt import RealtimeParams, leave_realtime
-from rigd.server import ApiServer, SocketInUseError
-from rigd.stability import enforce
-from rigd.supervisor import CoreLink, CoreSource, CoreStartError, SupervisorPort, install_blob
+from rigd.offline.backends import sim_spec
+from rigd.platform.notify import Notifier
+from rigd.platform.rt import RealtimeParams, leave_realtime
 
 Reply = dict[str, Any]
 
@@ -154,7 +161,7 @@ class StartError(Exception):
 class RunOptions:
     """What ``rigd run`` was asked for."""
 
-    config_path: Path | tuple[Path, ...]  # several: laid one over the other (rigd.config)
+    config_path: Path | tuple[Path, ...]  # several: laid one over the other (rigd.config.load)
     sim: bool = False
     socket_path: Path | None = None
     controller: str | None = None
@@ -163,7 +170,7 @@ class RunOptions:
         None  # run folders (default: recorder.state_dir, daemon.state_dir/runs)
     )
     force: bool = False  # run and reload even if the configured stability checks fail
-    log_level: str = "info"  # the least severe level logged (rigd.logs.LEVELS)
+    log_level: str = "info"  # the least severe level logged (rigd.daemon.logs.LEVELS)
 
 
 def core_spec(cfg: Config, opts: RunOptions, plant_kind: str) -> CoreSpec:
@@ -192,7 +199,7 @@ def core_spec(cfg: Config, opts: RunOptions, plant_kind: str) -> CoreSpec:
 def check_hardware(cfg: Config) -> None:
     """Refuse at once, in one line, where the NI driver is missing (before anything starts)."""
     try:
-        from rigd.backends import make_hw_backend
+        from rigd.offline.backends import make_hw_backend
 
         make_hw_backend(cfg)  # checks the driver; opens nothing
     except (DriverNotFoundError, BackendError) as exc:

@@ -101,7 +101,7 @@ class Table:
 
 def _run_name(csv: Path) -> str:
     # A recorder run folder holds run.csv: name the run after its folder (the time and law).
-    from rigd.recorder import CSV_NAME
+    from rigd.daemon.recorder import CSV_NAME
 
     return csv.parent.name if csv.name == CSV_NAME else csv.stem
 
@@ -109,8 +109,8 @@ def _run_name(csv: Path) -> str:
 def load_tables(paths: Sequence[Path]) -> list[Table]:
     """Every run the RUN arguments name (as ``rigd report`` finds them: a CSV, a folder of CSVs,
     a recorder run folder, a folder of run folders), read whole."""
-    from rigd.report import RunError, find_runs, read_meta
-    from rigd.runner import Trace
+    from rigd.analysis.report import RunError, find_runs, read_meta
+    from rigd.offline.runner import Trace
 
     tables = []
     for path in paths:

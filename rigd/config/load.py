@@ -16,12 +16,18 @@ import yaml
 from hal.nidaq.params import DaqParams
 from hal.physics import FrictionParams
 from hal.rig import RigParams
+from rigd.config.sections import (
+    ChecksConfig,
+    CompensatorConfig,
+    PlantKind,
+    RecorderConfig,
+    SimConfig,
+)
 from rigd.controllers.params import ControllersConfig
-from rigd.daemon_config import DaemonConfig
+from rigd.daemon.params import DaemonConfig
 from rigd.identify.params import IdentifyConfig
-from rigd.rt import RealtimeParams
+from rigd.platform.rt import RealtimeParams
 from rigd.schema import Builder, ConfigDefault, ConfigError, ConfigIssue, describe, show_value
-from rigd.sections import ChecksConfig, CompensatorConfig, PlantKind, RecorderConfig, SimConfig
 
 __all__ = [
     "RIG_HARDWARE_KEYS",
@@ -147,7 +153,7 @@ RIG_HARDWARE_KEYS: tuple[str, ...] = (
 
 # The config/ shipped with rigd: package data (rigd/shipped_config, in the checkout a link to the
 # repository's config/), so a wheel install has its defaults too.
-_SHIPPED = Path(__file__).resolve().parent / "shipped_config"
+_SHIPPED = Path(__file__).resolve().parents[1] / "shipped_config"
 
 
 def default_config_path() -> Path:

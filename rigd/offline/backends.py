@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from hal.base import Backend
 from hal.sim.backend import Plant, SimBackend
-from rigd.config import Config, PlantKind
+from rigd.config.load import Config, PlantKind
 from rigd.loop import spec
 from rigd.loop.spec import SimSpec
 

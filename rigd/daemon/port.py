@@ -13,7 +13,9 @@ from collections.abc import Mapping, Sequence
 from typing import Any, Protocol
 
 from hal.rig import RigParams
-from rigd.loop import Command, ControlLoop, summarise
+from rigd.loop.commands import Command
+from rigd.loop.messages import summarise
+from rigd.loop.tick import ControlLoop
 
 Reply = dict[str, Any]
 

@@ -13,13 +13,13 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from rigd.analysis import StepMeasures, improvements
-from rigd.config import Config, ControllersConfig, PlantKind
+from rigd.analysis.measures import StepMeasures, improvements
+from rigd.analysis.report import Run, StepInfo, run_from_trace
+from rigd.config.load import Config, ControllersConfig, PlantKind
 from rigd.controllers import CONTROLLER_NAMES
+from rigd.offline.runner import Trace
 from rigd.profiles import Step
-from rigd.report import Run, StepInfo, run_from_trace
-from rigd.runner import Trace
-from rigd.trials import simulate_profile
+from rigd.studies.trials import simulate_profile
 
 NAMES = CONTROLLER_NAMES  # pid, pid+fss, tnpid, tnpid+fss: the study's column order
 

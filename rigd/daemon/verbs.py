@@ -2,8 +2,8 @@
 
 A handler takes the server and the parsed request (a dict with ``v`` and ``verb`` checked) and
 returns the reply fields; a :class:`RequestError` is answered as ``{"ok": false, "error": ...}``.
-Handlers reach the loop only through the server's :class:`~rigd.port.CorePort`, so they are the
-same whether the loop runs in this process or in another. The fields of every verb are listed in
+Handlers reach the loop only through the server's :class:`~rigd.daemon.port.CorePort`, so they are
+the same whether the loop runs in this process or in another. The fields of every verb are listed in
 docs/protocol.md.
 """
 
@@ -15,13 +15,13 @@ from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
 
 from rigd.controllers import CONTROLLER_NAMES
-from rigd.loop import check_setpoint
-from rigd.port import CoreUnavailableError
+from rigd.daemon.port import CoreUnavailableError
+from rigd.loop.messages import check_setpoint
 from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
 
 if TYPE_CHECKING:
-    from rigd.recorder import Recorder
-    from rigd.server import ApiServer
+    from rigd.daemon.recorder import Recorder
+    from rigd.daemon.server import ApiServer
 
 Reply = dict[str, Any]
 Handler = Callable[["ApiServer", dict[str, Any]], Reply]

@@ -1,10 +1,10 @@
 """Parameters of the config sections that have no module of their own: ``sim``, ``recorder``,
 ``checks`` and ``compensator``.
 
-They live here, not beside the code that uses them (``hal.sim``, ``rigd.recorder``,
-``rigd.stability``), so that loading or unpickling a config imports none of that code: the
-daemon's real-time core receives the config's sections by pickle, and ``rigd.config`` stays free
-of scipy and of the recorder's threads.
+They live here, not beside the code that uses them (``hal.sim``, ``rigd.daemon.recorder``,
+``rigd.analysis.stability``), so that loading or unpickling a config imports none of that code: the
+daemon's real-time core receives the config's sections by pickle, and ``rigd.config.load`` stays
+free of scipy and of the recorder's threads.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from hal.physics import FrictionParams
 from hal.sim.backend import SensorParams
 from hal.sim.identified import IdentifiedPlantParams
 from hal.sim.pneumatic import PneumaticPlantParams
-from rigd.daemon_config import OverrunPolicy
+from rigd.loop.params import OverrunPolicy
 from rigd.schema import FrozenMap
 
 # A simulator's late tick slows the simulation (its plant advances one period per tick, not with
@@ -57,8 +57,8 @@ class RecorderConfig:
     """The ``recorder`` section: where runs go, the ring's size, how often the file is flushed."""
 
     # Folder for the run folders; None: $STATE_DIRECTORY/runs (systemd's StateDirectory), else
-    # daemon.state_dir/runs (rigd.daemon.recording_place; outside the daemon
-    # rigd.recorder.resolve_state_dir).
+    # daemon.state_dir/runs (rigd.daemon.service.recording_place; outside the daemon
+    # rigd.daemon.recorder.resolve_state_dir).
     state_dir: Path | None = None
     enabled: bool = True  # false: the daemon records nothing (e.g. to measure its cost)
     capacity_rows: int = num(32768, unit="rows", ge=16, doc="ring buffer size (preallocated)")

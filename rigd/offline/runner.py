@@ -11,7 +11,7 @@ import numpy as np
 from hal.base import Backend
 from hal.rig import RigParams
 from rigd.controllers import PositionController
-from rigd.daemon_config import OverrunPolicy
+from rigd.loop.params import OverrunPolicy
 from rigd.loop.rows import TRACE_COLUMNS
 from rigd.loop.tick import ControlLoop
 from rigd.profiles import Profile
@@ -38,7 +38,7 @@ class Trace:
 
     def write_csv(self, path: Path) -> None:
         """Floats exactly (repr), NaN and Inf spelt as the recorder spells them."""
-        from rigd.recorder import NON_FINITE_CSV
+        from rigd.daemon.recorder import NON_FINITE_CSV
 
         path.parent.mkdir(parents=True, exist_ok=True)
         names = list(self.columns)

@@ -22,13 +22,13 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from rigd.config.sections import ChecksConfig
 from rigd.controllers import CONTROLLER_NAMES, gain_d, gain_i, gain_p
 from rigd.controllers.params import ControllersConfig, TNPIDParams
-from rigd.sections import ChecksConfig
 
 if TYPE_CHECKING:
     from hal.sim.identified import IdentifiedPlantParams
-    from rigd.config import Config
+    from rigd.config.load import Config
 
 __all__ = [
     "ChecksConfig",

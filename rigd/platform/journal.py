@@ -3,7 +3,7 @@
 journald reads a ``<N>`` prefix on each line of a service's stderr as that line's priority
 (``SyslogLevelPrefix=``, on by default), so ``journalctl -p err`` finds it. Standard library only:
 the real-time core writes its few stderr lines (a traceback, "the supervisor is gone") through
-:func:`priority_lines` and must not import :mod:`rigd.logs` (structlog).
+:func:`priority_lines` and must not import :mod:`rigd.daemon.logs` (structlog).
 """
 
 from __future__ import annotations

@@ -17,15 +17,15 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from rigd.analysis import position_resolution_mm, step_measures, tracking_measures
-from rigd.config import Config, ConfigSource, PlantKind, config_with, load_config
+from rigd.analysis.measures import position_resolution_mm, step_measures, tracking_measures
+from rigd.config.load import Config, ConfigSource, PlantKind, config_with, load_config
 from rigd.schema import FrozenMap
 
 if TYPE_CHECKING:
     from hal.rig import FollowingErrorLimits
     from rigd.controllers.params import ControllersConfig
+    from rigd.offline.runner import Trace
     from rigd.profiles import Profile
-    from rigd.runner import Trace
 
 __all__ = [
     "AGGREGATE_MEASURES",
@@ -276,10 +276,10 @@ def simulate_profile(
     duration_s: float,
 ) -> Trace:
     """One offline closed loop on the simulated ``kind`` plant, from rest at ``start_mm``
-    (compiled when numba is installed, :func:`rigd.fastpath.run_offline`)."""
-    from rigd.backends import make_sim_backend
+    (compiled when numba is installed, :func:`rigd.offline.compiled.run_offline`)."""
     from rigd.controllers import make_controller
-    from rigd.fastpath import run_offline
+    from rigd.offline.backends import make_sim_backend
+    from rigd.offline.compiled import run_offline
 
     backend = make_sim_backend(cfg, kind)
     backend.plant.reset(start_mm)
@@ -420,7 +420,7 @@ def check_trial(base: Config, trial: Trial, *, plant_loaded: bool = False) -> Co
 def _checks(cfg: Config, controller: str, gains_for: str) -> dict[str, Any]:
     """The stability checks of the ``checks`` section for this trial's gains, on the identified
     model (``rigd check stability``), as row columns."""
-    from rigd.stability import analyse, failures
+    from rigd.analysis.stability import analyse, failures
 
     report = analyse(cfg, [controller], gains_for)
     (c,) = report.controllers
@@ -447,7 +447,7 @@ def evaluate(
 ) -> dict[str, Any]:
     """Run ``trial`` and measure it: one flat row (docs/studies.md lists its columns).
 
-    ``config_source`` is a loaded Config (it pickles) or what :func:`rigd.config.load_config`
+    ``config_source`` is a loaded Config (it pickles) or what :func:`rigd.config.load.load_config`
     takes. Raises ConfigError for parameters the config refuses, ValueError for a reference
     outside the stroke or a plant that does not suit the loop rate; a run that faults or
     diverges is a row with ``fault`` set, not an exception. ``checks``: add the stability

@@ -5,10 +5,10 @@ Three layers, each usable alone:
 - the search space: ``KEY=SPEC`` strings (:func:`parse_param`), KEY a dotted config key under
   ``controllers.{pid,tnpid,options,fss}``, SPEC ``LOW:HIGH``, ``log:LOW:HIGH`` or ``A|B|C``;
 - the optimiser driver (:func:`optimise`): an optuna study in batches, each batch asked in a fixed
-  order, evaluated by a mapper (``rigd.parallel.map_trials``: serial, loky or Dask), told back in
-  the same order. The sampler is built anew for every batch from the seed and the batch's number
-  and reads everything else from the study's storage, so a study stopped after any batch and run
-  again from its SQLite file continues exactly as one uninterrupted run would, on any number of
+  order, evaluated by a mapper (``rigd.studies.parallel.map_trials``: serial, loky or Dask), told
+  back in the same order. The sampler is built anew for every batch from the seed and the batch's
+  number and reads everything else from the study's storage, so a study stopped after any batch and
+  run again from its SQLite file continues exactly as one uninterrupted run would, on any number of
   workers;
 - the rigd objective (:func:`tune`): the measures of docs/model.md §5 over a set of reference
   steps on the ``identified`` or ``pneumatic`` plant or a plant file, with constraints, for one
@@ -178,8 +178,8 @@ def parse_param(text: str) -> Param:
 
 
 def _field_of(key: str, text: str) -> dataclasses.Field[Any]:
+    from rigd.config.sections import CompensatorFriction
     from rigd.controllers.params import ControllersConfig
-    from rigd.sections import CompensatorFriction
 
     parts = key.split(".")
     compensator = len(parts) == 3 and ".".join(parts[:2]) == COMPENSATOR_FRICTION
@@ -356,7 +356,7 @@ def open_study(
         sampler=optuna.samplers.RandomSampler(seed=0),  # replaced for every trial asked
     )
     stored = study.user_attrs.get("rigd.identity")
-    from rigd.config import config_tree
+    from rigd.config.load import config_tree
 
     want = {k: config_tree(v) for k, v in identity.items()}
     if stored is None:
@@ -885,7 +885,7 @@ class Constraints:
 
 def default_tuning_references() -> tuple[Any, ...]:
     """Steps of several sizes, up and down, from several start positions, 10 s each."""
-    from rigd.trials import Reference
+    from rigd.studies.trials import Reference
 
     return (
         Reference.step(0.0, 30.48, 10.0),
@@ -898,7 +898,7 @@ def default_tuning_references() -> tuple[Any, ...]:
 
 def default_holdout_references() -> tuple[Any, ...]:
     """Steps the tuning does not see: other sizes and start positions, and a slow sine."""
-    from rigd.trials import Reference
+    from rigd.studies.trials import Reference
 
     return (
         Reference.step(50.0, 60.0, 10.0),
@@ -914,15 +914,15 @@ class TrialObjective:
     """One trial's evaluation for :func:`optimise`: picklable (a loaded Config and plain
     data), so it runs the same in a loky or Dask worker as here."""
 
-    cfg: Any  # rigd.config.Config
+    cfg: Any  # rigd.config.load.Config
     controller: str  # one law, or several comma-separated (parse_laws)
     plant: str
     references: tuple[Any, ...]
     objective: ObjectiveSpec
     constraints: Constraints
     rate_hz: float | None = None
-    # ``cfg`` already holds the plant file's sim section (rigd.trials.plant_config): a worker
-    # on another machine need not have the file.
+    # ``cfg`` already holds the plant file's sim section (rigd.studies.trials.plant_config): a
+    # worker on another machine need not have the file.
     plant_loaded: bool = False
     combine: Combine = "worst"
 
@@ -936,7 +936,7 @@ class TrialObjective:
         """The measures of one law (default: the first) with ``params`` over the references,
         with the pneumatic plant's known behaviours (``behaviour.*``) when a constraint needs
         them."""
-        from rigd.trials import Trial, evaluate
+        from rigd.studies.trials import Trial, evaluate
 
         name = self.laws[0] if law is None else law
         trial = Trial(name, params, self.plant, self.references, rate_hz=self.rate_hz)
@@ -1000,9 +1000,9 @@ def _jsonable(v: Any) -> bool:
 def check_space(cfg: Any, space: Sequence[Param], plant: str) -> None:
     """Each end of each range, and each choice, must be a value the config accepts at that key
     (its bounds and types): raises :class:`ParamError` with the config's own message."""
-    from rigd.config import config_with
+    from rigd.config.load import config_with
     from rigd.schema import ConfigError
-    from rigd.trials import plant_key
+    from rigd.studies.trials import plant_key
 
     kind = "pneumatic" if plant == "pneumatic" else "identified"
     for p in space:
@@ -1222,7 +1222,7 @@ def pneumatic_behaviours(cfg: Any, controller: str, params: Mapping[str, Any]) -
     import numpy as np
 
     from rigd.profiles import Ramp, Step
-    from rigd.trials import Trial, simulate_profile, trial_config
+    from rigd.studies.trials import Trial, simulate_profile, trial_config
 
     tcfg = trial_config(cfg, Trial(controller, params, "pneumatic", rate_hz=None))
     gains = tcfg.controllers_for("pneumatic")
@@ -1265,8 +1265,8 @@ def run_tuning(
     import functools
     import time
 
-    from rigd.config import Config, load_config
-    from rigd.parallel import describe_executor, map_trials
+    from rigd.config.load import Config, load_config
+    from rigd.studies.parallel import describe_executor, map_trials
 
     if not isinstance(cfg, Config):
         cfg = load_config(cfg)
@@ -1284,7 +1284,7 @@ def run_tuning(
                 f"reference {ref.spec} spans {lo:g}..{hi:g} mm, outside the stroke "
                 f"[0, {cfg.rig.stroke_mm:g}] mm (rig.stroke_mm)"
             )
-    from rigd.trials import plant_config
+    from rigd.studies.trials import plant_config
 
     pcfg = plant_config(cfg, spec.plant)  # the plant file read once, here
     mapper = functools.partial(map_trials, workers=workers, scheduler=scheduler)
@@ -1367,15 +1367,15 @@ def tune(
 
     ``params``: ``["controllers.pid.kp=log:5:100", ...]`` or ``{"controllers.pid.kp":
     "log:5:100"}``; ``references`` / ``holdout``: ``"step:0:100:10"`` strings or
-    :class:`rigd.trials.Reference` (None: the defaults; ``holdout=()``: none); ``config``: a
-    loaded Config or what :func:`rigd.config.load_config` takes. ``.to_dataframe()`` of the
-    result has one row per trial; ``rigd.tuning_report.write_report`` writes the report.
+    :class:`rigd.studies.trials.Reference` (None: the defaults; ``holdout=()``: none); ``config``: a
+    loaded Config or what :func:`rigd.config.load.load_config` takes. ``.to_dataframe()`` of the
+    result has one row per trial; ``rigd.studies.tuning_report.write_report`` writes the report.
     ``controller``: one law, a comma list or ``"all"`` for parameters the laws share (each trial
     runs each; ``combine``: the worst law's objective or the sum; every constraint per law);
     ``max_hold_p2p_mm`` / ``max_ramp_saturation``: the pneumatic plant's known behaviours as
     constraints (:func:`pneumatic_behaviours`)."""
-    from rigd.config import Config, load_config
-    from rigd.trials import parse_reference
+    from rigd.config.load import Config, load_config
+    from rigd.studies.trials import parse_reference
 
     texts = [f"{k}={v}" for k, v in params.items()] if isinstance(params, Mapping) else params
 

@@ -9,7 +9,8 @@ value out of range, a missing argument, shell completion, ``--format prometheus`
 same bodies) handles it, with its own help and errors. So both routes print the same and exit
 with the same codes: this module never words a usage error of its own that typer words too.
 
-Imports: the standard library, :mod:`rigd.client` and :mod:`rigd.protocol` (tests hold it so).
+Imports: the standard library, :mod:`rigd.client.connection` and :mod:`rigd.protocol` (tests hold it
+so).
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
-from rigd.client import Client, DaemonUnreachableError
+from rigd.client.connection import Client, DaemonUnreachableError
 from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, timer_slack_text
 
 # Exit codes, the same for every verb (rigd.cli.app re-exports them).
@@ -179,7 +180,8 @@ def recording_text(rec: dict[str, Any]) -> str:
 
 
 def status(as_json: bool, fmt: str, socket: Path | None) -> None:
-    """``fmt`` "prometheus" is not served here (it needs rigd.metrics): the typer verb does."""
+    """``fmt`` "prometheus" is not served here (it needs rigd.daemon.metrics): the typer verb
+    does."""
     if fmt not in STATUS_FORMATS:
         fail(f"unknown --format {fmt!r}; choose one of {', '.join(STATUS_FORMATS)}", EXIT_USAGE)
     s = ask(socket, "status")["status"]

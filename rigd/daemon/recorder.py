@@ -34,14 +34,14 @@ from queue import SimpleQueue
 from typing import TYPE_CHECKING, Any
 
 from rigd import __version__
+from rigd.config.sections import RecorderConfig
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.loop.rows import COL_CONTROLLER, NCOLS, RECORD_COLUMNS, SEG, STRIDE, RowProducer, RowRing
 from rigd.loop.shm import END_REASONS
-from rigd.rt import RealtimeParams, current_scheduling, set_thread_scheduler
-from rigd.sections import RecorderConfig
+from rigd.platform.rt import RealtimeParams, current_scheduling, set_thread_scheduler
 
 if TYPE_CHECKING:
-    from rigd.config import Config
+    from rigd.config.load import Config
 
 __all__ = [
     "CSV_NAME",
@@ -609,7 +609,7 @@ class Recorder:
         os.replace(tmp, f.meta_path)  # atomic: the sidecar is always whole
 
     def _base_meta(self) -> dict[str, Any]:
-        from rigd.provenance import provenance
+        from rigd.config.provenance import provenance
 
         cfg = self._config
         return {

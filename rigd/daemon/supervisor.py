@@ -321,7 +321,7 @@ class CoreSource:
 
 class SupervisorPort:
     """The control socket's way to the loop when the loop is the core process (the
-    ``CorePort`` of :mod:`rigd.verbs`): commands through the ring, status from the block."""
+    ``CorePort`` of :mod:`rigd.daemon.verbs`): commands through the ring, status from the block."""
 
     def __init__(self, link: CoreLink, rig: Any, controllers: Callable[[], Mapping[str, Any]]):
         self.link = link

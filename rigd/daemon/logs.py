@@ -27,7 +27,7 @@ from typing import Any, TextIO
 
 import structlog
 
-from rigd.journal_stream import PRIORITY, is_journal_stream
+from rigd.platform.journal import PRIORITY, is_journal_stream
 
 JOURNAL_SOCKET = Path("/run/systemd/journal/socket")
 LEVELS = ("debug", "info", "warning", "error", "critical")

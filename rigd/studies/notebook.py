@@ -11,8 +11,8 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from rigd.config import Config, ConfigSource, load_config
-from rigd.sweeps import (
+from rigd.config.load import Config, ConfigSource, load_config
+from rigd.studies.sweeps import (
     Distribution,
     SweepResult,
     build_trials,
@@ -20,12 +20,12 @@ from rigd.sweeps import (
     parse_spec,
     run_sweep,
 )
-from rigd.trials import Reference, Trial, parse_reference, run_trial
+from rigd.studies.trials import Reference, Trial, parse_reference, run_trial
 
 if TYPE_CHECKING:
     import pandas
 
-    from rigd.runner import Trace
+    from rigd.offline.runner import Trace
 
 __all__ = ["Simulation", "simulate", "sweep"]
 

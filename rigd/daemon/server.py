@@ -2,9 +2,9 @@
 
 One thread runs a selector over the listening socket and every connection. A request line is
 parsed here (:func:`parse_request`: bounded nesting, finite numbers, UTF-8 only), checked for the
-protocol version, and handed to its verb (:mod:`rigd.verbs`), which reaches the loop through a
-:class:`~rigd.port.CorePort`. Whatever a request does, it gets one reply line and the thread goes
-on: nothing raised while handling one request or one connection ends the server.
+protocol version, and handed to its verb (:mod:`rigd.daemon.verbs`), which reaches the loop through
+a :class:`~rigd.daemon.port.CorePort`. Whatever a request does, it gets one reply line and the
+thread goes on: nothing raised while handling one request or one connection ends the server.
 
 Who may connect and for how long (docs/protocol.md): peers by credentials (:func:`peer_allowed`);
 at most ``daemon.max_clients`` connections, one more kept for root and the daemon's own uid; at
@@ -38,10 +38,10 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from rigd.daemon_config import DaemonConfig
-from rigd.port import CorePort
+from rigd.daemon.params import DaemonConfig
+from rigd.daemon.port import CorePort
+from rigd.daemon.verbs import DEFAULT_VERBS, Deferred, Handler, RequestError
 from rigd.protocol import PROTOCOL_VERSION
-from rigd.verbs import DEFAULT_VERBS, Deferred, Handler, RequestError
 
 Reply = dict[str, Any]
 

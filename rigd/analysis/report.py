@@ -1,12 +1,12 @@
 """Reports on recorded or simulated runs: the docs/model.md §5 tables, one JSON schema, figures.
 
-A run is a CSV with the columns of :data:`rigd.runner.TRACE_COLUMNS` (``rigd simulate --out``) or
-of the recorder (``run.csv``), optionally with a metadata sidecar (``<name>.json``/``.yaml`` next
-to it, or the folder's ``meta.json`` when it holds one CSV). The controller's name comes from the
-sidecar's ``controller`` key, else the file name. The step comes from the sidecar's ``step``
-mapping (``from_mm``, ``to_mm``, ``t_step_s``), else from the setpoint column (see
-:func:`infer_step`). Rows without a setpoint (the recorder's idle ticks) before and after the
-active stretch are left out; a run whose controller was switched is split at the switches.
+A run is a CSV with the columns of :data:`rigd.offline.runner.TRACE_COLUMNS` (``rigd simulate
+--out``) or of the recorder (``run.csv``), optionally with a metadata sidecar
+(``<name>.json``/``.yaml`` next to it, or the folder's ``meta.json`` when it holds one CSV). The
+controller's name comes from the sidecar's ``controller`` key, else the file name. The step comes
+from the sidecar's ``step`` mapping (``from_mm``, ``to_mm``, ``t_step_s``), else from the setpoint
+column (see :func:`infer_step`). Rows without a setpoint (the recorder's idle ticks) before and
+after the active stretch are left out; a run whose controller was switched is split at the switches.
 
 Runs are grouped by experiment (a step from/to, a sine, a hold, a moving setpoint): tables,
 improvements and figures compare like with like. The same code measures ``rigd simulate``'s
@@ -31,7 +31,7 @@ import numpy as np
 import yaml
 
 from rigd import __version__
-from rigd.analysis import (
+from rigd.analysis.measures import (
     IMPROVEMENT_MEASURES,
     StepMeasures,
     TrackingMeasures,
@@ -42,7 +42,7 @@ from rigd.analysis import (
     tracking_measures,
     tracking_table,
 )
-from rigd.runner import Trace
+from rigd.offline.runner import Trace
 
 __all__ = [
     "FORMATS",

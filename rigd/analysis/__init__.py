@@ -1,0 +1,1 @@
+"""Analysis of runs: the measures, stability checks, reports and figures, exports."""

@@ -1,0 +1,1 @@
+"""The config: loading and overlays, the sections, provenance."""

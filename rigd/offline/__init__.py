@@ -1,0 +1,1 @@
+"""Offline closed loops: the pure runner, the compiled kernel, the backends a config describes."""

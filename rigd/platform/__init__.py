@@ -1,0 +1,1 @@
+"""The operating system: real-time scheduling, systemd notification, the journal stream."""

@@ -353,7 +353,7 @@ class PositionController:
 
     def _study_update(self) -> Callable[[float, float, float], float]:
         """:meth:`update` for the study's loop options, operation for operation (the reference
-        traces of tests/test_reference_traces.py pin both to the same doubles)."""
+        traces of tests/offline/test_reference_traces.py pin both to the same doubles)."""
         kp, ki, kd = self._kp, self._ki, self._kd
         tn, fr, terms = self._tn, self._fr, self.terms
 

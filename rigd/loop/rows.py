@@ -190,7 +190,7 @@ class RowProducer:
         sample = loop.sample
         buf = ring.buf
         k = (w % ring.capacity) * STRIDE
-        # Offsets into RECORD_COLUMNS (tests/test_recorder.py pins the order).
+        # Offsets into RECORD_COLUMNS (tests/daemon/test_recorder.py pins the order).
         buf[k] = loop.tick
         buf[k + 1] = sample.t_s
         buf[k + 2] = loop.setpoint_mm

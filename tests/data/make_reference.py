@@ -1,8 +1,8 @@
 """Record the laws' outputs and the pneumatic plant's states on fixed inputs (``*_reference.json``).
 
 Run from the repository root (``python tests/data/make_reference.py``) only when a law or the
-plant is meant to change its numbers; ``tests/test_reference_traces.py`` asserts that today's code
-reproduces the recorded files bit for bit. Laws: each case keeps its outputs ``u`` as
+plant is meant to change its numbers; ``tests/offline/test_reference_traces.py`` asserts that
+today's code reproduces the recorded files bit for bit. Laws: each case keeps its outputs ``u`` as
 ``float.hex`` (to show where a difference starts) and a SHA-256 of every term of every step
 (``Terms``, packed as doubles). Plant: a SHA-256 of every tick's state, every 10th as hex.
 """

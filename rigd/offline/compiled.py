@@ -23,6 +23,20 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+# Module-level numbers: numba compiles them in as constants. The disk cache is keyed by this
+# file alone, so a change to one of these in its own module needs this file's cache cleared
+# (delete rigd/offline/__pycache__/compiled.*.nb[ci]).
+from hal.sim.pneumatic import P_FLOOR_PA
+from rigd.loop.codes import (
+    F_FOLLOWING,
+    F_LIMIT,
+    F_NOT_FINITE,
+    F_POS_NAN,
+    F_POS_RANGE,
+    F_PRESSURE_NAN,
+    F_PRESSURE_RANGE,
+)
+
 if TYPE_CHECKING:
     from hal.base import Backend
     from hal.rig import RigParams
@@ -92,13 +106,6 @@ I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_
 # Pneumatic state: spool, pa, pb, x, v, stuck (and two unused: one state type for both).
 # Both parameter vectors have _PP_N entries: the kernel takes either as one tuple type.
 _PP_N = max(I_N, P_N)
-
-# Fault codes (rigd.loop.codes): kept as plain ints so the kernel needs no import.
-_F_LIMIT, _F_POS_NAN, _F_POS_RANGE, _F_PRESSURE_NAN, _F_PRESSURE_RANGE, _F_NOT_FINITE = (
-    1, 2, 3, 4, 5, 9
-)  # fmt: skip
-_F_FOLLOWING = 15
-P_FLOOR_PA = 1000.0
 
 
 @_njit
@@ -433,22 +440,22 @@ def loop(
         fa = fb = fc = 0.0
         margin, stroke = lp[L_MARGIN], lp[L_STROKE]
         if limit:
-            code = _F_LIMIT
+            code = F_LIMIT
         elif pos != pos:
-            code = _F_POS_NAN
+            code = F_POS_NAN
         elif pos < -margin or pos > stroke + margin:
-            code, fa, fb, fc = _F_POS_RANGE, pos, stroke, margin
+            code, fa, fb, fc = F_POS_RANGE, pos, stroke, margin
         elif has_p:
             lo, hi = lp[L_PLO], lp[L_PHI]
             if not (lo <= pr_a <= hi and lo <= pr_b <= hi):
                 if pr_a != pr_a:
-                    code = _F_PRESSURE_NAN
+                    code = F_PRESSURE_NAN
                 elif not lo <= pr_a <= hi:
-                    code, fb = _F_PRESSURE_RANGE, pr_a
+                    code, fb = F_PRESSURE_RANGE, pr_a
                 elif pr_b != pr_b:
-                    code, fa = _F_PRESSURE_NAN, 1.0
+                    code, fa = F_PRESSURE_NAN, 1.0
                 else:
-                    code, fa, fb = _F_PRESSURE_RANGE, 1.0, pr_b
+                    code, fa, fb = F_PRESSURE_RANGE, 1.0, pr_b
         if code == 0 and not faulted and fe_on:
             prev = fe_prev if fe_prev == fe_prev else pos
             d = setpoint - prev
@@ -466,14 +473,14 @@ def loop(
             if e > fe_limit:
                 fe_count += 1
                 if fe_count > fe_ticks:
-                    code, fa, fb, fc = _F_FOLLOWING, e, fe_limit, float(fe_count)
+                    code, fa, fb, fc = F_FOLLOWING, e, fe_limit, float(fe_count)
             else:
                 fe_count = 0
         if code == 0 and not faulted:
             r_v = (setpoint - offset) / mm_per_v
             u, cst, tm = update(cp, cst, r_v, (pos - offset) / mm_per_v, dt)
             if u - u != 0.0:
-                code, fa, fb = _F_NOT_FINITE, u, lp[L_CTRL]
+                code, fa, fb = F_NOT_FINITE, u, lp[L_CTRL]
             else:
                 vv = null_v + pol * u
                 if vv != vv:

@@ -31,6 +31,8 @@ from typing import Any
 
 import numpy as np
 
+from rigd.trace import CSV_NAME, Trace
+
 FORMATS: dict[str, str] = {"mat": ".mat", "parquet": ".parquet", "h5": ".h5", "tdms": ".tdms"}
 EXTRA = "export"
 _LIBRARY = {"parquet": "pyarrow", "h5": "h5py", "tdms": "nptdms"}
@@ -101,8 +103,6 @@ class Table:
 
 def _run_name(csv: Path) -> str:
     # A recorder run folder holds run.csv: name the run after its folder (the time and law).
-    from rigd.daemon.recorder import CSV_NAME
-
     return csv.parent.name if csv.name == CSV_NAME else csv.stem
 
 
@@ -110,7 +110,6 @@ def load_tables(paths: Sequence[Path]) -> list[Table]:
     """Every run the RUN arguments name (as ``rigd report`` finds them: a CSV, a folder of CSVs,
     a recorder run folder, a folder of run folders), read whole."""
     from rigd.analysis.report import RunError, find_runs, read_meta
-    from rigd.offline.runner import Trace
 
     tables = []
     for path in paths:

@@ -1,6 +1,6 @@
 """Reports on recorded or simulated runs: the docs/model.md §5 tables, one JSON schema, figures.
 
-A run is a CSV with the columns of :data:`rigd.offline.runner.TRACE_COLUMNS` (``rigd simulate
+A run is a CSV with the columns of :data:`rigd.trace.TRACE_COLUMNS` (``rigd simulate
 --out``) or of the recorder (``run.csv``), optionally with a metadata sidecar
 (``<name>.json``/``.yaml`` next to it, or the folder's ``meta.json`` when it holds one CSV). The
 controller's name comes from the sidecar's ``controller`` key, else the file name. The step comes
@@ -42,7 +42,7 @@ from rigd.analysis.measures import (
     tracking_measures,
     tracking_table,
 )
-from rigd.offline.runner import Trace
+from rigd.trace import Trace
 
 __all__ = [
     "FORMATS",

@@ -39,6 +39,7 @@ from rigd.controllers import CONTROLLER_NAMES
 from rigd.loop.rows import COL_CONTROLLER, NCOLS, RECORD_COLUMNS, SEG, STRIDE, RowProducer, RowRing
 from rigd.loop.shm import END_REASONS
 from rigd.platform.rt import RealtimeParams, current_scheduling, set_thread_scheduler
+from rigd.trace import CSV_NAME, META_NAME, NON_FINITE_CSV, spell_non_finite
 
 if TYPE_CHECKING:
     from rigd.config.load import Config
@@ -53,10 +54,9 @@ __all__ = [
     "RecorderConfig",
     "read_recording",
     "resolve_state_dir",
+    "spell_non_finite",
 ]
 
-CSV_NAME = "run.csv"
-META_NAME = "meta.json"
 DEFAULT_STATE_DIR = Path("/var/lib/rigd/runs")
 ACTIVE = "active"  # the loop state that is always recorded
 
@@ -68,16 +68,6 @@ _INT_COLUMNS = frozenset({"tick", "controller", "state"})
 _LINE_FORMAT = ",".join("%d" if c in _INT_COLUMNS else "%r" for c in RECORD_COLUMNS) + "\n"
 _KEEP_RUNS = 64  # runs whose status the recorder keeps (wait_run, status)
 _HEADER = (",".join(RECORD_COLUMNS) + "\n").encode()
-# How a CSV of rigd's spells numbers that are not finite: MATLAB's readtable guesses a column's
-# type from its first rows, which are NaN in a recording that starts idle, and takes Python's
-# "nan" for text. Python, numpy and pandas read these spellings too.
-NON_FINITE_CSV = {"nan": "NaN", "inf": "Inf", "-inf": "-Inf"}
-
-
-def spell_non_finite(text: str) -> str:
-    """CSV text of repr'd floats with NaN and Inf spelt as in :data:`NON_FINITE_CSV` (no other
-    token of such a line holds the letters "nan" or "inf")."""
-    return text.replace("nan", "NaN").replace("inf", "Inf")
 
 
 def resolve_state_dir(

@@ -21,35 +21,38 @@ from typing import Any
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.loop import codes
 from rigd.loop.shm import END_FAULT, END_RECORD_OFF, END_RECORD_ON, END_SHUTDOWN, END_STOP
-
-# CSV columns of a recording, in order. The names shared with the offline trace are spelled the
-# same so ``rigd report`` reads offline traces and recordings alike. ``controller`` and ``state``
-# are small integer codes (the metadata maps them to names) so every column stays numeric;
-# ``tick`` is the loop's tick index, so dropped rows show as gaps. The controller's terms (``e_v``
-# to ``v_hat_mm_s``) are NaN on ticks where no controller ran (idle, fault).
-TRACE_COLUMNS: tuple[str, ...] = (
-    "t_s",
-    "setpoint_mm",
-    "position_mm",
-    "u_v",
-    "valve_v",
-    "e_v",
-    "p_v",
-    "i_v",
-    "d_v",
-    "fss_v",
-    "kp_gain",
-    "ki_gain",
-    "kd_gain",
-    "v_hat_mm_s",
-    "pressure_a_kpa",
-    "pressure_b_kpa",
+from rigd.trace import (
+    COL_D_V,
+    COL_E_V,
+    COL_FSS_V,
+    COL_I_V,
+    COL_KD_GAIN,
+    COL_KI_GAIN,
+    COL_KP_GAIN,
+    COL_P_V,
+    COL_POSITION_MM,
+    COL_PRESSURE_A_KPA,
+    COL_PRESSURE_B_KPA,
+    COL_SETPOINT_MM,
+    COL_T_S,
+    COL_U_V,
+    COL_V_HAT_MM_S,
+    COL_VALVE_V,
+    TRACE_COLUMNS,
 )
+
+# CSV columns of a recording, in order: the tick index (dropped rows show as gaps), the trace's
+# columns (rigd.trace, so ``rigd report`` reads offline traces and recordings alike), then the
+# controller and the state as small integer codes (the metadata maps them to names, and every
+# column stays numeric) and the tick's lateness.
 RECORD_COLUMNS: tuple[str, ...] = ("tick", *TRACE_COLUMNS, "controller", "state", "lateness_s")
 NCOLS = len(RECORD_COLUMNS)
 SEG = NCOLS  # the ring's extra column: the segment (run) a row belongs to; not in the CSV
 STRIDE = NCOLS + 1
 COL_CONTROLLER = RECORD_COLUMNS.index("controller")
+_AT_TRACE = RECORD_COLUMNS.index(TRACE_COLUMNS[0])  # where a row's trace columns start
+_AT_STATE = RECORD_COLUMNS.index("state")
+_AT_LATENESS = RECORD_COLUMNS.index("lateness_s")
 _NAN = math.nan
 _INDEX = {name: k for k, name in enumerate(CONTROLLER_NAMES)}
 _STATE_CODE: dict[str, int] = {name: k for k, name in enumerate(codes.STATES)}
@@ -186,35 +189,40 @@ class RowProducer:
             c[ring.i_dropped] += 1
             self.seg_dropped += 1
             return
-        ctrl = loop.controller
-        sample = loop.sample
         buf = ring.buf
         k = (w % ring.capacity) * STRIDE
-        # Offsets into RECORD_COLUMNS (tests/daemon/test_recorder.py pins the order).
         buf[k] = loop.tick
-        buf[k + 1] = sample.t_s
-        buf[k + 2] = loop.setpoint_mm
-        buf[k + 3] = sample.position_mm
-        buf[k + 4] = loop.u_v
-        buf[k + 5] = loop.valve_v
-        if state == "active":
-            terms = ctrl.terms
-            buf[k + 6] = terms.e
-            buf[k + 7] = terms.p
-            buf[k + 8] = terms.i
-            buf[k + 9] = terms.d
-            buf[k + 10] = terms.fss
-            buf[k + 11] = terms.kp_gain
-            buf[k + 12] = terms.ki_gain
-            buf[k + 13] = terms.kd_gain
-            buf[k + 14] = terms.v_hat_mm_s
-        else:  # no law ran this tick: its terms are stale, say so
-            for j in range(6, 15):
-                buf[k + j] = _NAN
-        buf[k + 15] = sample.pressure_a_kpa
-        buf[k + 16] = sample.pressure_b_kpa
-        buf[k + 17] = _INDEX.get(ctrl.name, -1)
-        buf[k + 18] = _STATE_CODE[state]
-        buf[k + 19] = loop.lateness_s
+        put_trace_row(buf, k + _AT_TRACE, loop.sample.t_s, loop)
+        buf[k + COL_CONTROLLER] = _INDEX.get(loop.controller.name, -1)
+        buf[k + _AT_STATE] = _STATE_CODE[state]
+        buf[k + _AT_LATENESS] = loop.lateness_s
         buf[k + SEG] = self.segment
         c[ring.i_head] = w + 1  # last: the row is whole before the consumer sees it
+
+
+def put_trace_row(buf: Any, at: int, t_s: float, loop: Any) -> None:
+    """The tick's trace columns (rigd.trace) into ``buf[at : at + len(TRACE_COLUMNS)]``: the
+    recorder's rows and the pure offline runner's. The terms are NaN unless the loop is
+    active (the rule rigd.trace states); ``t_s`` is the caller's clock."""
+    sample = loop.sample
+    buf[at + COL_T_S] = t_s
+    buf[at + COL_SETPOINT_MM] = loop.setpoint_mm
+    buf[at + COL_POSITION_MM] = sample.position_mm
+    buf[at + COL_U_V] = loop.u_v
+    buf[at + COL_VALVE_V] = loop.valve_v
+    if loop.state == "active":
+        terms = loop.controller.terms
+        buf[at + COL_E_V] = terms.e
+        buf[at + COL_P_V] = terms.p
+        buf[at + COL_I_V] = terms.i
+        buf[at + COL_D_V] = terms.d
+        buf[at + COL_FSS_V] = terms.fss
+        buf[at + COL_KP_GAIN] = terms.kp_gain
+        buf[at + COL_KI_GAIN] = terms.ki_gain
+        buf[at + COL_KD_GAIN] = terms.kd_gain
+        buf[at + COL_V_HAT_MM_S] = terms.v_hat_mm_s
+    else:  # no law ran this tick: its terms are stale, say so
+        for j in range(at + COL_E_V, at + COL_V_HAT_MM_S + 1):
+            buf[j] = _NAN
+    buf[at + COL_PRESSURE_A_KPA] = sample.pressure_a_kpa
+    buf[at + COL_PRESSURE_B_KPA] = sample.pressure_b_kpa

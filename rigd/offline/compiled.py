@@ -2,7 +2,7 @@
 
 Optional (``pip install -e '.[fast]'``). :func:`run_closed_loop_fast` takes what
 :func:`rigd.offline.runner.run_closed_loop` takes and returns the same
-:class:`~rigd.offline.runner.Trace`, or ``None`` when it cannot run that case (numba absent, forced
+:class:`~rigd.trace.Trace`, or ``None`` when it cannot run that case (numba absent, forced
 faults, a pacer other than the virtual one, a plant it does not know); callers then run the pure
 path. The kernel repeats the pure path's tick operation for operation: the backend's sensors (ADC
 quantisation or the encoder, and seeded noise drawn from the backend's own random stream), the
@@ -36,13 +36,32 @@ from rigd.loop.codes import (
     F_PRESSURE_NAN,
     F_PRESSURE_RANGE,
 )
+from rigd.trace import (
+    COL_D_V,
+    COL_E_V,
+    COL_FSS_V,
+    COL_I_V,
+    COL_KD_GAIN,
+    COL_KI_GAIN,
+    COL_KP_GAIN,
+    COL_P_V,
+    COL_POSITION_MM,
+    COL_PRESSURE_A_KPA,
+    COL_PRESSURE_B_KPA,
+    COL_SETPOINT_MM,
+    COL_T_S,
+    COL_U_V,
+    COL_V_HAT_MM_S,
+    COL_VALVE_V,
+    TRACE_COLUMNS,
+    Trace,
+)
 
 if TYPE_CHECKING:
     from hal.base import Backend
     from hal.rig import RigParams
     from hal.sim.backend import SimBackend
     from rigd.controllers import PositionController
-    from rigd.offline.runner import Trace
     from rigd.profiles import Profile
 
 try:
@@ -505,17 +524,23 @@ def loop(
             valve_held = null_v
             valve_v = null_v
             u_v = 0.0
-        out[0, k] = k * dt
-        out[1, k] = setpoint
-        out[2, k] = pos
+        out[COL_T_S, k] = k * dt
+        out[COL_SETPOINT_MM, k] = setpoint
+        out[COL_POSITION_MM, k] = pos
         if pos - pos != 0.0 and first_bad < 0:
             first_bad = k
-        out[3, k] = u_v
-        out[4, k] = valve_v
-        out[5, k], out[6, k], out[7, k], out[8, k], out[9, k] = tm[0], tm[1], tm[2], tm[3], tm[4]
-        out[10, k], out[11, k], out[12, k], out[13, k] = tm[5], tm[6], tm[7], tm[8]
-        out[14, k] = pr_a
-        out[15, k] = pr_b
+        out[COL_U_V, k] = u_v
+        out[COL_VALVE_V, k] = valve_v
+        if faulted:  # the loop is not active: no terms (rigd.trace's rule)
+            for j in range(COL_E_V, COL_V_HAT_MM_S + 1):
+                out[j, k] = _NAN
+        else:  # tm holds the terms in TERM_FIELDS order
+            out[COL_E_V, k], out[COL_P_V, k], out[COL_I_V, k] = tm[0], tm[1], tm[2]
+            out[COL_D_V, k], out[COL_FSS_V, k] = tm[3], tm[4]
+            out[COL_KP_GAIN, k], out[COL_KI_GAIN, k], out[COL_KD_GAIN, k] = tm[5], tm[6], tm[7]
+            out[COL_V_HAT_MM_S, k] = tm[8]
+        out[COL_PRESSURE_A_KPA, k] = pr_a
+        out[COL_PRESSURE_B_KPA, k] = pr_b
         if not faulted and k + 1 < n:
             setpoint = ref[k + 1]
     fault[6] = sim_t
@@ -908,7 +933,7 @@ def run_closed_loop_fast(
     pure path leaves them in."""
     from hal.sim.backend import SimBackend
     from rigd.loop.messages import fault_text
-    from rigd.offline.runner import TRACE_COLUMNS, Trace, check_position_finite
+    from rigd.offline.runner import check_position_finite
 
     if unsupported_reason(backend) is not None:
         return None

@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-import csv
-from dataclasses import dataclass, field
-from pathlib import Path
+from array import array
 
 import numpy as np
 
@@ -12,92 +10,38 @@ from hal.base import Backend
 from hal.rig import RigParams
 from rigd.controllers import PositionController
 from rigd.loop.params import OverrunPolicy
-from rigd.loop.rows import TRACE_COLUMNS
+from rigd.loop.rows import put_trace_row
 from rigd.loop.tick import ControlLoop
 from rigd.profiles import Profile
+from rigd.trace import TRACE_COLUMNS, Trace
 
-# Columns of a trace, in CSV order (the recorder's, from t_s to pressure_b_kpa). ``u_v`` is the
-# controller output relative to the null.
+# Trace and its columns are rigd.trace's (the analysis reads traces without the runner), named
+# here as well: rigd.offline.runner.Trace is how callers of run_closed_loop name its result.
 __all__ = ["TRACE_COLUMNS", "Trace", "run_closed_loop"]
 
-
-@dataclass
-class Trace:
-    """A recorded run: one array per column, all the same length."""
-
-    controller: str
-    dt_s: float
-    columns: dict[str, np.ndarray]
-    meta: dict[str, str] = field(default_factory=dict)
-
-    def __getitem__(self, name: str) -> np.ndarray:
-        return self.columns[name]
-
-    def __len__(self) -> int:
-        return len(self.columns["t_s"])
-
-    def write_csv(self, path: Path) -> None:
-        """Floats exactly (repr), NaN and Inf spelt as the recorder spells them."""
-        from rigd.daemon.recorder import NON_FINITE_CSV
-
-        path.parent.mkdir(parents=True, exist_ok=True)
-        names = list(self.columns)
-        cols = [self.columns[n] for n in names]
-        spell = NON_FINITE_CSV.get
-        with path.open("w", newline="") as fh:
-            w = csv.writer(fh)
-            w.writerow(names)
-            for row in zip(*cols, strict=True):
-                w.writerow([spell(r, r) for r in map(repr, map(float, row))])
-
-    @classmethod
-    def read_csv(cls, path: Path, controller: str | None = None) -> Trace:
-        with path.open(newline="") as fh:
-            rows = list(csv.reader(fh))
-        if not rows:
-            raise ValueError(f"{path}: empty file, expected a CSV header")
-        header, body = rows[0], rows[1:]
-        data = np.array(body, dtype=float) if body else np.zeros((0, len(header)))
-        columns = {name: data[:, k] for k, name in enumerate(header)}
-        t = columns.get("t_s")
-        if t is None:
-            raise ValueError(f"{path}: no t_s column")
-        dt = float(np.median(np.diff(t))) if len(t) > 1 else 0.0
-        return cls(controller or path.stem, dt, columns)
+_WIDTH = len(TRACE_COLUMNS)
 
 
 class _TraceSink:
-    """Keeps every tick's trace columns (the offline runs' sink of the loop's tick)."""
+    """Keeps every tick's trace columns (the offline runs' sink of the loop's tick), written as
+    the recorder writes its rows (:func:`rigd.loop.rows.put_trace_row`), on the virtual clock."""
 
     def __init__(self, n: int, dt_s: float) -> None:
-        self.cols = {name: [0.0] * n for name in TRACE_COLUMNS}
+        self.n = n
+        self.rows = array("d", bytes(8 * _WIDTH * n))
         self.k = 0
         self.dt_s = dt_s
 
     def push(self, loop: ControlLoop) -> None:
         k = self.k
-        if k >= len(self.cols["t_s"]):
+        if k >= self.n:
             return
-        c = self.cols
-        t = loop.controller.terms
-        s = loop.sample
-        c["t_s"][k] = k * self.dt_s
-        c["setpoint_mm"][k] = loop.setpoint_mm
-        c["position_mm"][k] = s.position_mm
-        c["u_v"][k] = loop.u_v
-        c["valve_v"][k] = loop.valve_v
-        c["e_v"][k] = t.e
-        c["p_v"][k] = t.p
-        c["i_v"][k] = t.i
-        c["d_v"][k] = t.d
-        c["fss_v"][k] = t.fss
-        c["kp_gain"][k] = t.kp_gain
-        c["ki_gain"][k] = t.ki_gain
-        c["kd_gain"][k] = t.kd_gain
-        c["v_hat_mm_s"][k] = t.v_hat_mm_s
-        c["pressure_a_kpa"][k] = s.pressure_a_kpa
-        c["pressure_b_kpa"][k] = s.pressure_b_kpa
+        put_trace_row(self.rows, k * _WIDTH, k * self.dt_s, loop)
         self.k = k + 1
+
+    def columns(self) -> dict[str, np.ndarray]:
+        table = np.frombuffer(self.rows, dtype=float).reshape(self.n, _WIDTH)
+        return {name: table[:, j].copy() for j, name in enumerate(TRACE_COLUMNS)}
 
 
 def plant_kind(backend: Backend) -> str:
@@ -160,7 +104,7 @@ def run_closed_loop(
     for _ in range(n):
         loop.step()
     backend.safe()
-    arrays = {name: np.asarray(v, dtype=float) for name, v in sink.cols.items()}
+    arrays = sink.columns()
     check_position_finite(arrays, dt)
     meta = {}
     if loop.state == "fault":

@@ -99,6 +99,30 @@ class SimBackend(Backend):
         self._counts_per_mm = self.sensors.encoder_counts_per_mm
         self._sim_t_s = 0.0
 
+    @property
+    def lsb_v(self) -> float:
+        """The ADC's step (V; 0: no quantisation)."""
+        return self._lsb_v
+
+    @property
+    def noise_rng(self) -> random.Random:
+        """The seeded generator of the sensor noise: each read draws one Gaussian per channel
+        that has noise, position first, then pressure A and B."""
+        return self._rng
+
+    @property
+    def sim_t_s(self) -> float:
+        """The plant's time since :meth:`start` (s): the periods stepped, summed."""
+        return self._sim_t_s
+
+    def load_clock(self, ticks: int, sim_t_s: float) -> None:
+        """The clock as ``ticks`` calls of :meth:`wait_next_tick` after :meth:`start` leave it,
+        ``sim_t_s`` the time they summed, without stepping the plant: for a run whose plant was
+        stepped elsewhere (the compiled offline path), which then loads the plant's state."""
+        self.start()
+        self._sim_t_s = sim_t_s
+        self.pacer.tick = ticks
+
     def _adc(self, signal_v: float, noise_v: float) -> float:
         if noise_v > 0.0:
             signal_v += self._rng.gauss(0.0, noise_v)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +40,11 @@ def zoh_discretise(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray,
     m[:n, n] = b
     e = expm(m * dt)
     return e[:n, :n], e[:n, n]
+
+
+# The plant's state (IdentifiedPlant.state, load_state): the model's x, its output, the output
+# offset of the start position, the input of the last step and the readings.
+STATE = ("x0", "x1", "x2", "y_v", "offset_v", "u_plant_v", "position_mm", "velocity_mm_s")
 
 
 class IdentifiedPlant(Plant):
@@ -83,6 +88,15 @@ class IdentifiedPlant(Plant):
         self.u_plant_v = 0.0
         self.position_mm = position_mm
         self.velocity_mm_s = 0.0
+
+    def state(self) -> tuple[float, ...]:
+        """Everything a step reads and writes, in the order of :data:`STATE`."""
+        return tuple(getattr(self, name) for name in STATE)
+
+    def load_state(self, state: Sequence[float]) -> None:
+        """Continue from ``state``, in the order of :data:`STATE`."""
+        for name, value in zip(STATE, state, strict=True):
+            setattr(self, name, value)
 
     def step(self, valve_v: float) -> None:
         u = self.polarity * (valve_v - self.null_v)

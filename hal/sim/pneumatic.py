@@ -25,7 +25,7 @@ exceeds Fs. So there is no chatter at v = 0 and the breakaway does not depend on
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 from hal.params import num
@@ -259,6 +259,17 @@ class PneumaticPlant(Plant):
         return (p.limit_min_mm is not None and pos <= p.limit_min_mm) or (
             p.limit_max_mm is not None and pos >= p.limit_max_mm
         )
+
+    def state(self) -> tuple[float, float, float, float, float, bool]:
+        """Everything a step reads and writes: ``spool, pa_pa, pb_pa, x_m, v_m_s, stuck``
+        (the readings, position and pressures in rig units, follow from these)."""
+        return self.spool, self.pa_pa, self.pb_pa, self.x_m, self.v_m_s, self.stuck
+
+    def load_state(self, state: Sequence[float]) -> None:
+        """Continue from ``state``, in the order of :meth:`state` (``stuck`` as a truth value)."""
+        self.spool, self.pa_pa, self.pb_pa, self.x_m, self.v_m_s = state[:5]
+        self.stuck = bool(state[5])
+        self._publish()
 
     def _publish(self) -> None:
         self.position_mm = self.x_m * 1e3

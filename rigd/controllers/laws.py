@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from math import cosh, exp, tanh
+from typing import NamedTuple
 
 from hal.physics import FrictionParams
 from rigd.controllers.params import FssOptions, LoopOptions, PIDGains, TNPIDParams
@@ -79,6 +80,35 @@ class Terms:
 
     def as_dict(self) -> dict[str, float]:
         return {k: getattr(self, k) for k in self.__slots__}
+
+
+class LawState(NamedTuple):
+    """What one :meth:`PositionController.update` leaves for the next: the controller's whole
+    state (:meth:`PositionController.state`, :meth:`PositionController.load_state`)."""
+
+    integral_v: float
+    derivative_filtered: float  # the low-pass filtered derivative (V/s; 0 unfiltered)
+    v_hat_mm_s: float  # the velocity estimate of +Fss
+    y_prev_v: float | None  # the last measurement (None: the next update seeds it)
+    e_prev_v: float | None  # the last error (None: likewise)
+    saturation_v: float  # u - u_unsat of the last update, for back-calculation
+    pending_u0_v: float | None  # the output the next update is made to give (bumpless)
+    gains_abs_e: float  # the |e| the T-NPID gains were last computed for (NaN: none yet)
+    gains: tuple[float, float, float]  # those gains, K_P, K_I, K_D
+
+
+# The PositionController attribute that holds each LawState field, in the fields' order.
+_STATE_ATTRIBUTES = (
+    "_i",
+    "_d_f",
+    "_v_hat",
+    "_y_prev",
+    "_e_prev",
+    "_sat_err",
+    "_pending_u0",
+    "_gains_ae",
+    "_gains",
+)
 
 
 class PositionController:
@@ -218,6 +248,30 @@ class PositionController:
     def integral_v(self) -> float:
         """The integral term's current value in volts."""
         return self._i
+
+    def state(self) -> LawState:
+        """The state the next update starts from (the last terms are :attr:`terms`)."""
+        return LawState(*(getattr(self, a) for a in _STATE_ATTRIBUTES))
+
+    def load_state(self, state: LawState) -> None:
+        """Continue from ``state`` (one :meth:`state` gave, here or on a copy of this law)."""
+        for attribute, value in zip(_STATE_ATTRIBUTES, state, strict=True):
+            setattr(self, attribute, value)
+
+    @property
+    def derivative_tau_s(self) -> float:
+        """The derivative filter's time constant (s; 0: unfiltered)."""
+        return self._d_tau
+
+    @property
+    def velocity_tau_s(self) -> float:
+        """The time constant of +Fss's velocity filter (s)."""
+        return self._v_tau
+
+    @property
+    def derivative_on_measurement(self) -> bool:
+        """Whether the D term differentiates the measurement (else the error)."""
+        return self._d_on_meas
 
     # -- the law ------------------------------------------------------------------------------
     def update(self, reference_v: float, measurement_v: float, dt: float) -> float:

@@ -331,8 +331,9 @@ def step_pneumatic(pp: Any, st: Any, valve_v: float) -> Any:
 
 @_inline
 def adc(lp: Any, signal_v: float, noisy: bool, noise_v: float) -> float:
-    """SimBackend._adc; ``noise_v`` is the draw the backend's random stream gave this reading
-    (added only where that channel has noise, as the backend adds it)."""
+    """The simulated backend's ADC (hal/sim/backend.py); ``noise_v`` is the draw the backend's
+    random stream gave this reading (added only where that channel has noise, as the backend
+    adds it)."""
     if noisy:
         signal_v += noise_v
     lo, hi = lp[L_ADC_LO], lp[L_ADC_HI]
@@ -590,21 +591,23 @@ def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarra
         cp[C_FC : C_KF + 1] = (fr.fc_n, fr.fs_n, fr.vs_mm_s, fr.fv_n_s_per_mm, fr.kf_v_per_n)
     cp[C_WIDTH] = ctrl.fss_options.sign_width_mm_s
     cp[C_MM_PER_V] = ctrl.mm_per_v
-    cp[C_V_TAU] = ctrl._v_tau
-    cp[C_D_TAU] = ctrl._d_tau
-    cp[C_D_ON_MEAS] = 1.0 if ctrl._d_on_meas else 0.0
+    cp[C_V_TAU] = ctrl.velocity_tau_s
+    cp[C_D_TAU] = ctrl.derivative_tau_s
+    cp[C_D_ON_MEAS] = 1.0 if ctrl.derivative_on_measurement else 0.0
     cp[C_AW] = {"none": 0.0, "clamping": 1.0, "back_calculation": 2.0}[o.anti_windup]
     cp[C_KT] = o.back_calculation_gain
     if o.output_limit_v is not None:
         cp[C_HAS_LIM], cp[C_LIM] = 1.0, o.output_limit_v
+    st = ctrl.state()
     cs = np.zeros(S_N)
-    cs[S_I], cs[S_DF], cs[S_VHAT], cs[S_SAT] = ctrl._i, ctrl._d_f, ctrl._v_hat, ctrl._sat_err
-    cs[S_GAE] = ctrl._gains_ae
-    cs[S_KPG], cs[S_KIG], cs[S_KDG] = ctrl._gains
+    cs[S_I], cs[S_DF], cs[S_VHAT] = st.integral_v, st.derivative_filtered, st.v_hat_mm_s
+    cs[S_SAT] = st.saturation_v
+    cs[S_GAE] = st.gains_abs_e
+    cs[S_KPG], cs[S_KIG], cs[S_KDG] = st.gains
     for slot, has, value in (
-        (S_YPREV, S_HAS_YPREV, ctrl._y_prev),
-        (S_EPREV, S_HAS_EPREV, ctrl._e_prev),
-        (S_PEND, S_HAS_PEND, ctrl._pending_u0),
+        (S_YPREV, S_HAS_YPREV, st.y_prev_v),
+        (S_EPREV, S_HAS_EPREV, st.e_prev_v),
+        (S_PEND, S_HAS_PEND, st.pending_u0_v),
     ):
         if value is not None:
             cs[slot], cs[has] = value, 1.0
@@ -617,13 +620,22 @@ def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarra
 
 def _write_back_controller(ctrl: PositionController, cs: np.ndarray, terms: np.ndarray) -> None:
     """Leave the controller as the pure path would (its state and last terms)."""
+    from rigd.controllers.laws import LawState
+
     c = cs.tolist()  # Python floats
-    ctrl._i, ctrl._d_f, ctrl._v_hat, ctrl._sat_err = c[S_I], c[S_DF], c[S_VHAT], c[S_SAT]
-    ctrl._y_prev = c[S_YPREV] if c[S_HAS_YPREV] else None
-    ctrl._e_prev = c[S_EPREV] if c[S_HAS_EPREV] else None
-    ctrl._pending_u0 = c[S_PEND] if c[S_HAS_PEND] else None
-    ctrl._gains_ae = c[S_GAE]
-    ctrl._gains = (c[S_KPG], c[S_KIG], c[S_KDG])
+    ctrl.load_state(
+        LawState(
+            integral_v=c[S_I],
+            derivative_filtered=c[S_DF],
+            v_hat_mm_s=c[S_VHAT],
+            y_prev_v=c[S_YPREV] if c[S_HAS_YPREV] else None,
+            e_prev_v=c[S_EPREV] if c[S_HAS_EPREV] else None,
+            saturation_v=c[S_SAT],
+            pending_u0_v=c[S_PEND] if c[S_HAS_PEND] else None,
+            gains_abs_e=c[S_GAE],
+            gains=(c[S_KPG], c[S_KIG], c[S_KDG]),
+        )
+    )
     t = ctrl.terms
     (t.e, t.p, t.i, t.d, t.fss, t.kp_gain, t.ki_gain, t.kd_gain, t.v_hat_mm_s, t.u_unsat,
      t.u) = terms.tolist()  # fmt: skip
@@ -644,10 +656,10 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
 
     if type(plant) is IdentifiedPlant:
         pp = np.zeros(_PP_N)
-        pp[0:9] = [v for row in plant._ad for v in row]
-        pp[9:12] = plant._bd
-        pp[12:15] = plant._c
-        pp[I_D] = plant._d
+        pp[0:9] = plant.ad.ravel()
+        pp[9:12] = plant.bd
+        pp[12:15] = plant.params.c
+        pp[I_D] = plant.params.d
         fr = plant.friction
         if fr is not None:
             pp[I_HAS_FR] = 1.0
@@ -655,9 +667,7 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
         pp[I_MM_PER_V], pp[I_POL], pp[I_NULL], pp[I_DT] = (
             plant.mm_per_v, plant.polarity, plant.null_v, plant.dt_s
         )  # fmt: skip
-        st = np.array([plant.x0, plant.x1, plant.x2, plant.y_v, plant.offset_v, plant.u_plant_v,
-                       plant.position_mm, plant.velocity_mm_s])  # fmt: skip
-        return 0, pp, st
+        return 0, pp, np.array(plant.state(), dtype=float)
     if type(plant) is PneumaticPlant:
         p, fr = plant.params, plant.friction
         pp = np.zeros(_PP_N)
@@ -683,21 +693,13 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
         pp[P_SUBSTEPS] = p.substeps
         pp[P_LIM_MIN] = _NAN if p.limit_min_mm is None else p.limit_min_mm
         pp[P_LIM_MAX] = _NAN if p.limit_max_mm is None else p.limit_max_mm
-        st = np.array([plant.spool, plant.pa_pa, plant.pb_pa, plant.x_m, plant.v_m_s,
-                       1.0 if plant.stuck else 0.0, 0.0, 0.0])  # fmt: skip
-        return 1, pp, st
+        return 1, pp, np.array([*plant.state(), 0.0, 0.0], dtype=float)
     return None
 
 
 def _write_back_plant(plant: Any, kind: int, st: np.ndarray) -> None:
     v = st.tolist()  # Python floats
-    if kind == 0:
-        (plant.x0, plant.x1, plant.x2, plant.y_v, plant.offset_v, plant.u_plant_v,
-         plant.position_mm, plant.velocity_mm_s) = v  # fmt: skip
-    else:
-        plant.spool, plant.pa_pa, plant.pb_pa, plant.x_m, plant.v_m_s = v[:5]
-        plant.stuck = bool(v[5])
-        plant._publish()
+    plant.load_state(v if kind == 0 else v[:6])
 
 
 def unsupported_reason(backend: Backend) -> str | None:
@@ -806,7 +808,7 @@ def _sensor_noise(
     no_stream = np.zeros(3)
     if sigma_pos <= 0.0 and sigma_pr <= 0.0:
         return _NO_NOISE, _NO_WORDS, no_stream, None
-    rng = backend._rng
+    rng = backend.noise_rng
     version, internal, kept = rng.getstate()
     if type(rng) is not random.Random or version != 3 or len(internal) != _MT_N + 1:
         noise = np.zeros((n, 3))
@@ -908,7 +910,7 @@ def _loop_vector(
     lp[L_DT] = dt
     lp[L_ENCODER] = 1.0 if s.position_sensor == "encoder" else 0.0
     lp[L_CPM] = s.encoder_counts_per_mm
-    lp[L_ADC_LO], lp[L_ADC_HI], lp[L_LSB] = s.adc_min_v, s.adc_max_v, backend._lsb_v
+    lp[L_ADC_LO], lp[L_ADC_HI], lp[L_LSB] = s.adc_min_v, s.adc_max_v, backend.lsb_v
     lp[L_PR_OFF], lp[L_PR_KPA_PER_V] = pr.offset_kpa, pr.kpa_per_v
     name = controller.name
     lp[L_CTRL] = CONTROLLER_NAMES.index(name) if name in CONTROLLER_NAMES else -1
@@ -958,9 +960,7 @@ def run_closed_loop_fast(
     _write_back_plant(plant, kind, pst)
     _write_back_controller(controller, cs, terms)
     # The backend's clock as the pure path leaves it: n - 1 waits on.
-    backend.start()
-    backend._sim_t_s = float(fault[6])
-    backend.pacer.tick = max(n - 1, 0)
+    backend.load_clock(max(n - 1, 0), float(fault[6]))
     backend.safe()
     columns = dict(zip(TRACE_COLUMNS, out, strict=True))  # the block's rows: contiguous
     if fault[7] >= 0.0:

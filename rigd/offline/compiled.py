@@ -972,22 +972,11 @@ def run_closed_loop_fast(
     return Trace(controller.name, dt, columns, meta)
 
 
-def run_offline(
-    backend: Backend,
-    controller: PositionController,
-    profile: Profile,
-    duration_s: float,
-    rig: RigParams,
-) -> Trace:
-    """The compiled path when it can run this case, else :func:`rigd.offline.runner.run_closed_loop`
-    (the same trace either way); ``RIGD_PURE=1`` in the environment forces the pure path."""
-    import os
+def __getattr__(name: str) -> Any:
+    # run_offline is rigd.offline.runner's; callers that import it from here keep working
+    # until the next release (docs/performance.md says where it is).
+    if name == "run_offline":
+        from rigd.offline import runner
 
-    from rigd.offline.runner import run_closed_loop
-
-    if os.environ.get("RIGD_PURE", "") not in ("", "0"):
-        return run_closed_loop(backend, controller, profile, duration_s, rig)
-    trace = run_closed_loop_fast(backend, controller, profile, duration_s, rig)
-    if trace is None:
-        return run_closed_loop(backend, controller, profile, duration_s, rig)
-    return trace
+        return runner.run_offline
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from array import array
 
 import numpy as np
@@ -17,7 +18,7 @@ from rigd.trace import TRACE_COLUMNS, Trace
 
 # Trace and its columns are rigd.trace's (the analysis reads traces without the runner), named
 # here as well: rigd.offline.runner.Trace is how callers of run_closed_loop name its result.
-__all__ = ["TRACE_COLUMNS", "Trace", "run_closed_loop"]
+__all__ = ["TRACE_COLUMNS", "Trace", "run_closed_loop", "run_offline"]
 
 _WIDTH = len(TRACE_COLUMNS)
 
@@ -111,3 +112,23 @@ def run_closed_loop(
         meta["fault"] = loop.fault_reason or "fault"
         meta["fault_t_s"] = repr(loop.fault_t_s)
     return Trace(controller.name, dt, arrays, meta)
+
+
+def run_offline(
+    backend: Backend,
+    controller: PositionController,
+    profile: Profile,
+    duration_s: float,
+    rig: RigParams,
+) -> Trace:
+    """:func:`run_closed_loop`, compiled (:func:`rigd.offline.compiled.run_closed_loop_fast`)
+    when that path can run this case, else this pure one: the same trace either way.
+    ``RIGD_PURE=1`` in the environment forces the pure path."""
+    if os.environ.get("RIGD_PURE", "") not in ("", "0"):
+        return run_closed_loop(backend, controller, profile, duration_s, rig)
+    from rigd.offline.compiled import run_closed_loop_fast  # numba: imported when first used
+
+    trace = run_closed_loop_fast(backend, controller, profile, duration_s, rig)
+    if trace is None:
+        return run_closed_loop(backend, controller, profile, duration_s, rig)
+    return trace

@@ -276,10 +276,10 @@ def simulate_profile(
     duration_s: float,
 ) -> Trace:
     """One offline closed loop on the simulated ``kind`` plant, from rest at ``start_mm``
-    (compiled when numba is installed, :func:`rigd.offline.compiled.run_offline`)."""
+    (compiled when numba is installed, :func:`rigd.offline.runner.run_offline`)."""
     from rigd.controllers import make_controller
     from rigd.offline.backends import make_sim_backend
-    from rigd.offline.compiled import run_offline
+    from rigd.offline.runner import run_offline
 
     backend = make_sim_backend(cfg, kind)
     backend.plant.reset(start_mm)

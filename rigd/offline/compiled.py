@@ -95,34 +95,35 @@ def available() -> bool:
 
 
 # Layouts of the parameter and state vectors handed to the kernel (float64 arrays).
-# Controller parameters.
+# Controller parameters (law_params).
 (
     C_KP, C_KI, C_KD, C_HAS_TN, C_TF, C_TG, C_TEP, C_TP, C_TQ, C_TR, C_TEI, C_TA, C_TB, C_TED,
     C_HAS_FR, C_FC, C_FS, C_VS, C_FV, C_KF, C_WIDTH, C_MM_PER_V, C_V_TAU, C_D_TAU, C_D_ON_MEAS,
     C_AW, C_KT, C_HAS_LIM, C_LIM, C_N,
 ) = range(30)  # fmt: skip
-# Controller state.
+# Controller state (law_state).
 # S_GAE: the |e| the T-NPID gains S_KPG, S_KIG, S_KDG were computed for (NaN: none yet).
 (
     S_I, S_DF, S_VHAT, S_YPREV, S_HAS_YPREV, S_EPREV, S_HAS_EPREV, S_SAT, S_PEND, S_HAS_PEND,
     S_GAE, S_KPG, S_KIG, S_KDG, S_N,
 ) = range(15)  # fmt: skip
-# Loop, rig and sensor parameters.
+# Loop, rig and sensor parameters (the kernel's rig_params).
 (
     L_OFFSET, L_MM_PER_V, L_NULL, L_POL, L_VMIN, L_VMAX, L_MARGIN, L_STROKE, L_HAS_P, L_PLO, L_PHI,
     L_DT, L_ENCODER, L_CPM, L_ADC_LO, L_ADC_HI, L_LSB, L_PR_OFF, L_PR_KPA_PER_V, L_CTRL,
     L_NOISE_POS, L_NOISE_PR, L_FE_ON, L_FE_STATIC, L_FE_TICKS, L_DRAW, L_SIG_POS, L_SIG_PR, L_N,
 ) = range(29)  # fmt: skip
-# Plants: 0 identified, 1 pneumatic. Identified parameters: ad (9), bd (3), c (3), then these.
+# Plants (plant_kind): 0 identified, 1 pneumatic. Identified parameters (plant_params): ad (9),
+# bd (3), c (3), then these.
 I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_N = range(15, 27)
-# Identified state: x0, x1, x2, y_v, offset_v, u_plant_v, position_mm, velocity_mm_s.
+# Identified state (plant_state): hal.sim.identified.STATE.
 # Pneumatic parameters.
 (
     P_POL, P_NULL, P_INV_HALF, P_B, P_LAM_R, P_LAM_S, P_H, P_ALPHA, P_OV, P_KOPEN, P_KLEAK, P_PS,
     P_PE, P_AA, P_AB, P_V0A, P_V0B, P_STROKE, P_RT, P_NH, P_FSTAT, P_INV_M_H, P_FS, P_FC, P_INV_VS,
     P_FV, P_SUBSTEPS, P_LIM_MIN, P_LIM_MAX, P_N,
 ) = range(30)  # fmt: skip
-# Pneumatic state: spool, pa, pb, x, v, stuck (and two unused: one state type for both).
+# Pneumatic state: PneumaticPlant.state() (and two unused: one state type for both).
 # Both parameter vectors have _PP_N entries: the kernel takes either as one tuple type.
 _PP_N = max(I_N, P_N)
 
@@ -159,51 +160,56 @@ def stribeck(v: float, fc: float, fs: float, vs: float, fv: float, width: float)
 
 
 @_inline
-def update(cp: Any, cs: Any, r_v: float, y_v: float, dt: float) -> tuple[float, Any, Any]:
+def update(params: Any, state: Any, r_v: float, y_v: float, dt: float) -> tuple[float, Any, Any]:
     """PositionController.update (rigd/controllers/laws.py), the same operations: (u, the
-    state after it, its terms). cp: the parameters (C_*), cs: the state (S_*), as tuples."""
-    i_acc, d_f, v_hat, y_prev, has_y, e_prev, has_e, sat, pend, has_pend = cs[:10]
-    g_ae, kp_c, ki_c, kd_c = cs[10:]
+    state after it, its terms). ``params``: the law's parameters (C_*), ``state``: its state
+    (S_*), as tuples."""
+    i_acc, d_f, v_hat, y_prev, has_y, e_prev, has_e, sat, pend, has_pend = state[:10]
+    g_ae, kp_c, ki_c, kd_c = state[10:]
     e = r_v - y_v
     if has_y == 0.0:
         y_prev = y_v
     if has_e == 0.0:
         e_prev = e
-    if cp[C_HAS_TN] != 0.0:
+    if params[C_HAS_TN] != 0.0:
         ae = -e if e < 0.0 else e
         if ae != g_ae:  # as the law: else the gains of the same |e| (sech is even in e)
-            kp_c = 1.0 + cp[C_TF] * (1.0 - sech(cp[C_TG] * clip(e, cp[C_TEP])))
-            ki_c = 1.0 / (cp[C_TP] + cp[C_TQ] * (1.0 - sech(cp[C_TR] * clip(e, cp[C_TEI]))))
-            kd_c = 1.0 + cp[C_TA] * (1.0 - sech(cp[C_TB] * clip(e, cp[C_TED])))
+            kp_c = 1.0 + params[C_TF] * (1.0 - sech(params[C_TG] * clip(e, params[C_TEP])))
+            ki_c = 1.0 / (
+                params[C_TP] + params[C_TQ] * (1.0 - sech(params[C_TR] * clip(e, params[C_TEI])))
+            )
+            kd_c = 1.0 + params[C_TA] * (1.0 - sech(params[C_TB] * clip(e, params[C_TED])))
             g_ae = ae
         kp_g, ki_g, kd_g = kp_c, ki_c, kd_c
     else:
         kp_g = ki_g = kd_g = 1.0
-    p = cp[C_KP] * kp_g * e
-    raw = -(y_v - y_prev) / dt if cp[C_D_ON_MEAS] != 0.0 else (e - e_prev) / dt
-    d_tau = cp[C_D_TAU]
+    p = params[C_KP] * kp_g * e
+    raw = -(y_v - y_prev) / dt if params[C_D_ON_MEAS] != 0.0 else (e - e_prev) / dt
+    d_tau = params[C_D_TAU]
     if d_tau > 0.0:
         d_f = d_f + dt / (dt + d_tau) * (raw - d_f)
         de = d_f
     else:
         de = raw
-    d = cp[C_KD] * kd_g * de
-    if cp[C_HAS_FR] != 0.0:
-        v_raw = cp[C_MM_PER_V] * (y_v - y_prev) / dt
-        v_hat = v_hat + dt / (dt + cp[C_V_TAU]) * (v_raw - v_hat)
-        force = stribeck(v_hat, cp[C_FC], cp[C_FS], cp[C_VS], cp[C_FV], cp[C_WIDTH])
-        fss = -cp[C_KF] * force
+    d = params[C_KD] * kd_g * de
+    if params[C_HAS_FR] != 0.0:
+        v_raw = params[C_MM_PER_V] * (y_v - y_prev) / dt
+        v_hat = v_hat + dt / (dt + params[C_V_TAU]) * (v_raw - v_hat)
+        force = stribeck(
+            v_hat, params[C_FC], params[C_FS], params[C_VS], params[C_FV], params[C_WIDTH]
+        )
+        fss = -params[C_KF] * force
     else:
         fss = 0.0
-    inc = cp[C_KI] * ki_g * e * dt
-    has_lim = cp[C_HAS_LIM] != 0.0
-    lim = cp[C_LIM]
+    inc = params[C_KI] * ki_g * e * dt
+    has_lim = params[C_HAS_LIM] != 0.0
+    lim = params[C_LIM]
     if has_pend != 0.0:
         i_acc = pend - p - d - fss
         has_pend = 0.0
-    elif cp[C_AW] == 2.0:
-        i_acc += inc + cp[C_KT] * sat * dt
-    elif cp[C_AW] == 1.0:
+    elif params[C_AW] == 2.0:
+        i_acc += inc + params[C_KT] * sat * dt
+    elif params[C_AW] == 1.0:
         trial = p + d + fss + i_acc + inc
         if (not has_lim) or -lim <= trial <= lim or (trial > lim) != (e > 0.0):
             i_acc += inc
@@ -217,23 +223,25 @@ def update(cp: Any, cs: Any, r_v: float, y_v: float, dt: float) -> tuple[float, 
     else:
         u = u_unsat
     sat = u - u_unsat
-    state = (i_acc, d_f, v_hat, y_v, 1.0, e, 1.0, sat, pend, has_pend, g_ae, kp_c, ki_c, kd_c)
-    return u, state, (e, p, i_acc, d, fss, kp_g, ki_g, kd_g, v_hat, u_unsat, u)
+    after = (i_acc, d_f, v_hat, y_v, 1.0, e, 1.0, sat, pend, has_pend, g_ae, kp_c, ki_c, kd_c)
+    return u, after, (e, p, i_acc, d, fss, kp_g, ki_g, kd_g, v_hat, u_unsat, u)
 
 
 @_inline
-def step_identified(pp: Any, ps: Any, valve_v: float) -> Any:
+def step_identified(params: Any, state: Any, valve_v: float) -> Any:
     """IdentifiedPlant.step (hal/sim/identified.py): the state after it."""
-    x0, x1, x2, y_v, offset_v, _, _, vel = ps
-    u = pp[I_POL] * (valve_v - pp[I_NULL])
-    if pp[I_HAS_FR] != 0.0:
-        u += pp[I_KF] * stribeck(vel, pp[I_FC], pp[I_FS], pp[I_VS], pp[I_FV], 0.0)
-    n0 = pp[0] * x0 + pp[1] * x1 + pp[2] * x2 + pp[9] * u
-    n1 = pp[3] * x0 + pp[4] * x1 + pp[5] * x2 + pp[10] * u
-    n2 = pp[6] * x0 + pp[7] * x1 + pp[8] * x2 + pp[11] * u
-    y = pp[12] * n0 + pp[13] * n1 + pp[14] * n2 + pp[I_D] * u + offset_v
-    vel = pp[I_MM_PER_V] * (y - y_v) / pp[I_DT]
-    return (n0, n1, n2, y, offset_v, u, pp[I_MM_PER_V] * y, vel)
+    x0, x1, x2, y_v, offset_v, _, _, vel = state
+    u = params[I_POL] * (valve_v - params[I_NULL])
+    if params[I_HAS_FR] != 0.0:
+        u += params[I_KF] * stribeck(
+            vel, params[I_FC], params[I_FS], params[I_VS], params[I_FV], 0.0
+        )
+    n0 = params[0] * x0 + params[1] * x1 + params[2] * x2 + params[9] * u
+    n1 = params[3] * x0 + params[4] * x1 + params[5] * x2 + params[10] * u
+    n2 = params[6] * x0 + params[7] * x1 + params[8] * x2 + params[11] * u
+    y = params[12] * n0 + params[13] * n1 + params[14] * n2 + params[I_D] * u + offset_v
+    vel = params[I_MM_PER_V] * (y - y_v) / params[I_DT]
+    return (n0, n1, n2, y, offset_v, u, params[I_MM_PER_V] * y, vel)
 
 
 @_njit
@@ -257,28 +265,28 @@ def flow(k: float, p1: float, p2: float, b: float, lam_r: float, lam_s: float) -
 
 
 @_inline
-def step_pneumatic(pp: Any, st: Any, valve_v: float) -> Any:
+def step_pneumatic(params: Any, state: Any, valve_v: float) -> Any:
     """PneumaticPlant.step (hal/sim/pneumatic.py), the same operations in the same order: the
     state after it (the last two of the 8 unused)."""
-    cmd = pp[P_POL] * (valve_v - pp[P_NULL]) * pp[P_INV_HALF]
+    cmd = params[P_POL] * (valve_v - params[P_NULL]) * params[P_INV_HALF]
     if cmd > 1.0:
         cmd = 1.0
     elif cmd < -1.0:
         cmd = -1.0
-    b, lam_r, lam_s = pp[P_B], pp[P_LAM_R], pp[P_LAM_S]
-    h, alpha, ov = pp[P_H], pp[P_ALPHA], pp[P_OV]
+    b, lam_r, lam_s = params[P_B], params[P_LAM_R], params[P_LAM_S]
+    h, alpha, ov = params[P_H], params[P_ALPHA], params[P_OV]
     inv_open = 1.0 / (1.0 - ov)
-    k_open, k_leak = pp[P_KOPEN], pp[P_KLEAK]
-    ps, pe = pp[P_PS], pp[P_PE]
-    aa, ab = pp[P_AA], pp[P_AB]
-    v0a, v0b, stroke = pp[P_V0A], pp[P_V0B], pp[P_STROKE]
-    rt, n_h, f_static, inv_m_h = pp[P_RT], pp[P_NH], pp[P_FSTAT], pp[P_INV_M_H]
-    fs, fc = pp[P_FS], pp[P_FC]
+    k_open, k_leak = params[P_KOPEN], params[P_KLEAK]
+    ps, pe = params[P_PS], params[P_PE]
+    aa, ab = params[P_AA], params[P_AB]
+    v0a, v0b, stroke = params[P_V0A], params[P_V0B], params[P_STROKE]
+    rt, n_h, f_static, inv_m_h = params[P_RT], params[P_NH], params[P_FSTAT], params[P_INV_M_H]
+    fs, fc = params[P_FS], params[P_FC]
     dfs = fs - fc
-    inv_vs, fv = pp[P_INV_VS], pp[P_FV]
-    xs, pa, pb, x, v = st[0], st[1], st[2], st[3], st[4]
-    stuck = st[5] != 0.0
-    for _ in range(int(pp[P_SUBSTEPS])):
+    inv_vs, fv = params[P_INV_VS], params[P_FV]
+    xs, pa, pb, x, v = state[0], state[1], state[2], state[3], state[4]
+    stuck = state[5] != 0.0
+    for _ in range(int(params[P_SUBSTEPS])):
         xs += alpha * (cmd - xs)
         if xs > ov:
             k_big = k_leak + k_open * (xs - ov) * inv_open
@@ -330,18 +338,18 @@ def step_pneumatic(pp: Any, st: Any, valve_v: float) -> Any:
 
 
 @_inline
-def adc(lp: Any, signal_v: float, noisy: bool, noise_v: float) -> float:
+def adc(rig_params: Any, signal_v: float, noisy: bool, noise_v: float) -> float:
     """The simulated backend's ADC (hal/sim/backend.py); ``noise_v`` is the draw the backend's
     random stream gave this reading (added only where that channel has noise, as the backend
     adds it)."""
     if noisy:
         signal_v += noise_v
-    lo, hi = lp[L_ADC_LO], lp[L_ADC_HI]
+    lo, hi = rig_params[L_ADC_LO], rig_params[L_ADC_HI]
     if signal_v < lo:
         signal_v = lo
     elif signal_v > hi:
         signal_v = hi
-    lsb = lp[L_LSB]
+    lsb = rig_params[L_LSB]
     if lsb > 0.0:
         signal_v = lo + np.rint((signal_v - lo) / lsb) * lsb
     return signal_v
@@ -349,65 +357,77 @@ def adc(lp: Any, signal_v: float, noisy: bool, noise_v: float) -> float:
 
 @_njit
 def loop(
-    kind: int,
-    pp: Any,
-    pst: Any,
-    cp: Any,
-    cs: Any,
-    lp: Any,
-    ref: Any,
+    plant_kind: int,
+    plant_params: Any,
+    plant_state: Any,
+    law_params: Any,
+    law_state: Any,
+    rig_params: Any,
+    setpoints: Any,
     noise: Any,
-    mt: Any,
-    rng: Any,
-    fe_ring: Any,
+    words: Any,
+    stream: Any,
+    following_window: Any,
     terms: Any,
-    out: Any,
-    fault: Any,
+    trace: Any,
+    outcome: Any,
 ) -> None:
-    """n ticks of ControlLoop.step on a SimBackend (rigd/loop/tick.py, hal/sim/backend.py).
+    """n ticks of ControlLoop.step on a SimBackend (rigd/loop/tick.py, hal/sim/backend.py), one
+    per setpoint.
+
+    ``plant_kind``: 0 the identified plant, 1 the pneumatic one; ``plant_params`` its
+    parameters (I_* or P_*) and ``plant_state`` its state (8 floats, left as the run leaves
+    the plant); ``law_params`` and ``law_state`` the controller's (C_*, S_*; the state left
+    likewise); ``rig_params`` the loop's, rig's and sensors' (L_*); ``setpoints`` one a tick.
 
     The sensor noise of each tick's reading (position, pressure a, b), in the order the
-    backend's reads draw it: with ``lp[L_DRAW]`` drawn here from the backend's stream, the
-    Mersenne Twister words ``mt`` and ``rng`` = [position in mt, 1.0 if a second Gaussian is
-    kept, that Gaussian] (left where the draws leave them); else ``noise``: (n, 3) drawn
-    beforehand by another generator, or (1, 3) of zeros when no channel has noise.
-    fe_ring: the following-error window, ``window_s / dt`` zeros (one when the check is off):
-    rigd.loop.safety.FollowingError.beyond, operation for operation.
-    out: (16, n) in TRACE_COLUMNS order; fault: [code, a, b, c, tick, t_s] (code 0: none), the
-    sim clock at the end and the first tick whose position is not finite (-1: none).
+    backend's reads draw it: with ``rig_params[L_DRAW]`` drawn here from the backend's stream,
+    the Mersenne Twister ``words`` and ``stream`` = [position in the words, 1.0 if a second
+    Gaussian is kept, that Gaussian] (left where the draws leave them); else ``noise``: (n, 3)
+    drawn beforehand by another generator, or (1, 3) of zeros when no channel has noise.
+    ``following_window``: ``window_s / dt`` zeros (one when the check is off), the window of
+    rigd.loop.safety.FollowingError.beyond, operation for operation. ``terms``: the law's last
+    terms (11, TERM_FIELDS then u_unsat and u), left as the last update leaves them.
+    ``trace``: (16, n), written in TRACE_COLUMNS order; ``outcome``: [code, a, b, c, tick, t_s]
+    of the fault (code 0: none), the sim clock at the end and the first tick whose position is
+    not finite (-1: none).
     """
-    n = ref.shape[0]
-    dt = lp[L_DT]
-    offset, mm_per_v, null_v, pol = lp[L_OFFSET], lp[L_MM_PER_V], lp[L_NULL], lp[L_POL]
-    vmin, vmax = lp[L_VMIN], lp[L_VMAX]
-    has_p = lp[L_HAS_P] != 0.0
-    noisy_pos, noisy_pr = lp[L_NOISE_POS] != 0.0, lp[L_NOISE_PR] != 0.0
+    n = setpoints.shape[0]
+    dt = rig_params[L_DT]
+    offset, mm_per_v = rig_params[L_OFFSET], rig_params[L_MM_PER_V]
+    null_v, pol = rig_params[L_NULL], rig_params[L_POL]
+    vmin, vmax = rig_params[L_VMIN], rig_params[L_VMAX]
+    has_p = rig_params[L_HAS_P] != 0.0
+    noisy_pos, noisy_pr = rig_params[L_NOISE_POS] != 0.0, rig_params[L_NOISE_PR] != 0.0
     # Without noise ``noise`` is one row of zeros (no n x 3 array to allocate and touch).
     one_row = noise.shape[0] < n
-    draw = lp[L_DRAW] != 0.0
-    sig_pos, sig_pr = lp[L_SIG_POS], lp[L_SIG_PR]
-    mt_pos, kept, z2 = int(rng[0]), rng[1] != 0.0, rng[2]
+    draw = rig_params[L_DRAW] != 0.0
+    sig_pos, sig_pr = rig_params[L_SIG_POS], rig_params[L_SIG_PR]
+    mt_pos, kept, z2 = int(stream[0]), stream[1] != 0.0, stream[2]
     batch = np.empty((_NOISE_BATCH if draw else 1, 3))
     batch_start = batch_end = 0
     first_bad = -1
     valve_held = null_v  # the backend's valve_v: what the plant steps with
     sim_t = 0.0
     faulted = False
-    setpoint = ref[0] if n > 0 else _NAN
+    setpoint = setpoints[0] if n > 0 else _NAN
     u_v = 0.0
     valve_v = null_v
-    fe_on = lp[L_FE_ON] != 0.0
-    fe_static, fe_ticks = lp[L_FE_STATIC], lp[L_FE_TICKS]
-    fe_n = fe_ring.shape[0]
+    fe_on = rig_params[L_FE_ON] != 0.0
+    fe_static, fe_ticks = rig_params[L_FE_STATIC], rig_params[L_FE_TICKS]
+    fe_n = following_window.shape[0]
     fe_pos = 0
     fe_travel = 0.0
     fe_prev = _NAN  # FollowingError.start(sample.position_mm) before the first reading
     fe_count = 0
-    ps = (pst[0], pst[1], pst[2], pst[3], pst[4], pst[5], pst[6], pst[7])
-    cst = (cs[0], cs[1], cs[2], cs[3], cs[4], cs[5], cs[6], cs[7], cs[8], cs[9], cs[10],
-           cs[11], cs[12], cs[13])  # fmt: skip
-    tm = (terms[0], terms[1], terms[2], terms[3], terms[4], terms[5], terms[6], terms[7],
-          terms[8], terms[9], terms[10])  # fmt: skip
+    # The states and terms as tuples, in registers through the run.
+    plant_now = (plant_state[0], plant_state[1], plant_state[2], plant_state[3], plant_state[4],
+                 plant_state[5], plant_state[6], plant_state[7])  # fmt: skip
+    law_now = (law_state[0], law_state[1], law_state[2], law_state[3], law_state[4], law_state[5],
+               law_state[6], law_state[7], law_state[8], law_state[9], law_state[10],
+               law_state[11], law_state[12], law_state[13])  # fmt: skip
+    terms_now = (terms[0], terms[1], terms[2], terms[3], terms[4], terms[5], terms[6], terms[7],
+                 terms[8], terms[9], terms[10])  # fmt: skip
     for k in range(n):
         if draw:
             if k >= batch_end:
@@ -418,10 +438,10 @@ def loop(
                 for j in range(m):
                     d_pos = d_a = d_b = 0.0
                     if sig_pos > 0.0:
-                        d_pos, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pos)
+                        d_pos, mt_pos, kept, z2 = _gauss(words, mt_pos, kept, z2, sig_pos)
                     if sig_pr > 0.0:
-                        d_a, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
-                        d_b, mt_pos, kept, z2 = _gauss(mt, mt_pos, kept, z2, sig_pr)
+                        d_a, mt_pos, kept, z2 = _gauss(words, mt_pos, kept, z2, sig_pr)
+                        d_b, mt_pos, kept, z2 = _gauss(words, mt_pos, kept, z2, sig_pr)
                     batch[j, 0], batch[j, 1], batch[j, 2] = d_pos, d_a, d_b
                 batch_start, batch_end = k, k + m
             j = k - batch_start
@@ -430,35 +450,37 @@ def loop(
             kn = 0 if one_row else k
             n_pos, n_a, n_b = noise[kn, 0], noise[kn, 1], noise[kn, 2]
         if k > 0:
-            if kind == 0:
-                ps = step_identified(pp, ps, valve_held)
+            if plant_kind == 0:
+                plant_now = step_identified(plant_params, plant_now, valve_held)
             else:
-                ps = step_pneumatic(pp, ps, valve_held)
+                plant_now = step_pneumatic(plant_params, plant_now, valve_held)
             sim_t += dt
         # read
-        true_mm = ps[6] if kind == 0 else ps[3] * 1e3
-        if lp[L_ENCODER] != 0.0:
+        true_mm = plant_now[6] if plant_kind == 0 else plant_now[3] * 1e3
+        if rig_params[L_ENCODER] != 0.0:
             # A float floor: math.floor gives an int64 here, which wraps beyond 2**63 counts.
-            pos = np.floor(true_mm * lp[L_CPM]) / lp[L_CPM]
+            pos = np.floor(true_mm * rig_params[L_CPM]) / rig_params[L_CPM]
         else:
-            pos = offset + mm_per_v * adc(lp, (true_mm - offset) / mm_per_v, noisy_pos, n_pos)
+            pos = offset + mm_per_v * adc(
+                rig_params, (true_mm - offset) / mm_per_v, noisy_pos, n_pos
+            )
         if has_p:
-            pe = pp[P_PE]
-            pr_a = (ps[1] - pe) * 1e-3
-            pr_b = (ps[2] - pe) * 1e-3
-            off_k, kpv = lp[L_PR_OFF], lp[L_PR_KPA_PER_V]
-            pr_a = off_k + kpv * adc(lp, (pr_a - off_k) / kpv, noisy_pr, n_a)
-            pr_b = off_k + kpv * adc(lp, (pr_b - off_k) / kpv, noisy_pr, n_b)
+            pe = plant_params[P_PE]
+            pr_a = (plant_now[1] - pe) * 1e-3
+            pr_b = (plant_now[2] - pe) * 1e-3
+            off_k, kpv = rig_params[L_PR_OFF], rig_params[L_PR_KPA_PER_V]
+            pr_a = off_k + kpv * adc(rig_params, (pr_a - off_k) / kpv, noisy_pr, n_a)
+            pr_b = off_k + kpv * adc(rig_params, (pr_b - off_k) / kpv, noisy_pr, n_b)
         else:
             pr_a = pr_b = _NAN
         limit = False
-        if kind == 1:
-            lmin, lmax = pp[P_LIM_MIN], pp[P_LIM_MAX]
+        if plant_kind == 1:
+            lmin, lmax = plant_params[P_LIM_MIN], plant_params[P_LIM_MAX]
             limit = (lmin == lmin and true_mm <= lmin) or (lmax == lmax and true_mm >= lmax)
         # checks (rigd.loop.safety.sample_fault_code)
         code = 0
         fa = fb = fc = 0.0
-        margin, stroke = lp[L_MARGIN], lp[L_STROKE]
+        margin, stroke = rig_params[L_MARGIN], rig_params[L_STROKE]
         if limit:
             code = F_LIMIT
         elif pos != pos:
@@ -466,7 +488,7 @@ def loop(
         elif pos < -margin or pos > stroke + margin:
             code, fa, fb, fc = F_POS_RANGE, pos, stroke, margin
         elif has_p:
-            lo, hi = lp[L_PLO], lp[L_PHI]
+            lo, hi = rig_params[L_PLO], rig_params[L_PHI]
             if not (lo <= pr_a <= hi and lo <= pr_b <= hi):
                 if pr_a != pr_a:
                     code = F_PRESSURE_NAN
@@ -482,9 +504,9 @@ def loop(
             if d < 0.0:
                 d = -d
             fe_prev = setpoint
-            travel = fe_travel + d - fe_ring[fe_pos]
+            travel = fe_travel + d - following_window[fe_pos]
             fe_travel = travel if travel > 0.0 else 0.0
-            fe_ring[fe_pos] = d
+            following_window[fe_pos] = d
             fe_pos = fe_pos + 1 if fe_pos + 1 < fe_n else 0
             e = setpoint - pos
             if e < 0.0:
@@ -498,9 +520,9 @@ def loop(
                 fe_count = 0
         if code == 0 and not faulted:
             r_v = (setpoint - offset) / mm_per_v
-            u, cst, tm = update(cp, cst, r_v, (pos - offset) / mm_per_v, dt)
+            u, law_now, terms_now = update(law_params, law_now, r_v, (pos - offset) / mm_per_v, dt)
             if u - u != 0.0:
-                code, fa, fb = F_NOT_FINITE, u, lp[L_CTRL]
+                code, fa, fb = F_NOT_FINITE, u, rig_params[L_CTRL]
             else:
                 vv = null_v + pol * u
                 if vv != vv:
@@ -519,49 +541,59 @@ def loop(
             setpoint = _NAN
             if not faulted:
                 faulted = True
-                fault[0], fault[1], fault[2], fault[3] = code, fa, fb, fc
-                fault[4], fault[5] = k + 1, sim_t
+                outcome[0], outcome[1], outcome[2], outcome[3] = code, fa, fb, fc
+                outcome[4], outcome[5] = k + 1, sim_t
         elif faulted:
             valve_held = null_v
             valve_v = null_v
             u_v = 0.0
-        out[COL_T_S, k] = k * dt
-        out[COL_SETPOINT_MM, k] = setpoint
-        out[COL_POSITION_MM, k] = pos
+        trace[COL_T_S, k] = k * dt
+        trace[COL_SETPOINT_MM, k] = setpoint
+        trace[COL_POSITION_MM, k] = pos
         if pos - pos != 0.0 and first_bad < 0:
             first_bad = k
-        out[COL_U_V, k] = u_v
-        out[COL_VALVE_V, k] = valve_v
+        trace[COL_U_V, k] = u_v
+        trace[COL_VALVE_V, k] = valve_v
         if faulted:  # the loop is not active: no terms (rigd.trace's rule)
             for j in range(COL_E_V, COL_V_HAT_MM_S + 1):
-                out[j, k] = _NAN
-        else:  # tm holds the terms in TERM_FIELDS order
-            out[COL_E_V, k], out[COL_P_V, k], out[COL_I_V, k] = tm[0], tm[1], tm[2]
-            out[COL_D_V, k], out[COL_FSS_V, k] = tm[3], tm[4]
-            out[COL_KP_GAIN, k], out[COL_KI_GAIN, k], out[COL_KD_GAIN, k] = tm[5], tm[6], tm[7]
-            out[COL_V_HAT_MM_S, k] = tm[8]
-        out[COL_PRESSURE_A_KPA, k] = pr_a
-        out[COL_PRESSURE_B_KPA, k] = pr_b
+                trace[j, k] = _NAN
+        else:  # terms_now holds the terms in TERM_FIELDS order
+            trace[COL_E_V, k] = terms_now[0]
+            trace[COL_P_V, k] = terms_now[1]
+            trace[COL_I_V, k] = terms_now[2]
+            trace[COL_D_V, k] = terms_now[3]
+            trace[COL_FSS_V, k] = terms_now[4]
+            trace[COL_KP_GAIN, k] = terms_now[5]
+            trace[COL_KI_GAIN, k] = terms_now[6]
+            trace[COL_KD_GAIN, k] = terms_now[7]
+            trace[COL_V_HAT_MM_S, k] = terms_now[8]
+        trace[COL_PRESSURE_A_KPA, k] = pr_a
+        trace[COL_PRESSURE_B_KPA, k] = pr_b
         if not faulted and k + 1 < n:
-            setpoint = ref[k + 1]
-    fault[6] = sim_t
-    fault[7] = first_bad
+            setpoint = setpoints[k + 1]
+    outcome[6] = sim_t
+    outcome[7] = first_bad
     for j in range(8):
-        pst[j] = ps[j]
+        plant_state[j] = plant_now[j]
     for j in range(S_N):
-        cs[j] = cst[j]
+        law_state[j] = law_now[j]
     for j in range(11):
-        terms[j] = tm[j]
-    rng[0], rng[1], rng[2] = mt_pos, 1.0 if kept else 0.0, z2
+        terms[j] = terms_now[j]
+    stream[0], stream[1], stream[2] = mt_pos, 1.0 if kept else 0.0, z2
 
 
 @_njit
-def _drive(kind: int, pp: Any, pst: Any, valve: Any) -> None:
-    ps = (pst[0], pst[1], pst[2], pst[3], pst[4], pst[5], pst[6], pst[7])
-    for k in range(valve.shape[0]):
-        ps = step_identified(pp, ps, valve[k]) if kind == 0 else step_pneumatic(pp, ps, valve[k])
+def _drive(plant_kind: int, plant_params: Any, plant_state: Any, valve_v: Any) -> None:
+    plant_now = (plant_state[0], plant_state[1], plant_state[2], plant_state[3], plant_state[4],
+                 plant_state[5], plant_state[6], plant_state[7])  # fmt: skip
+    for k in range(valve_v.shape[0]):
+        plant_now = (
+            step_identified(plant_params, plant_now, valve_v[k])
+            if plant_kind == 0
+            else step_pneumatic(plant_params, plant_now, valve_v[k])
+        )
     for j in range(8):
-        pst[j] = ps[j]
+        plant_state[j] = plant_now[j]
 
 
 def step_plant_through(plant: Any, valve_v: np.ndarray) -> None:
@@ -571,58 +603,60 @@ def step_plant_through(plant: Any, valve_v: np.ndarray) -> None:
     vectors = _plant_vectors(plant)
     if vectors is None or not _HAVE_NUMBA:
         raise ValueError(f"no compiled step for a {type(plant).__name__} here")
-    kind, pp, pst = vectors
-    _drive(kind, tuple(pp.tolist()), pst, np.ascontiguousarray(valve_v, dtype=float))
-    _write_back_plant(plant, kind, pst)
+    kind, plant_params, plant_state = vectors
+    _drive(
+        kind, tuple(plant_params.tolist()), plant_state, np.ascontiguousarray(valve_v, dtype=float)
+    )
+    _write_back_plant(plant, kind, plant_state)
 
 
 def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    cp = np.zeros(C_N)
+    params = np.zeros(C_N)
     g, o = ctrl.gains, ctrl.options
-    cp[C_KP], cp[C_KI], cp[C_KD] = g.kp, g.ki, g.kd
+    params[C_KP], params[C_KI], params[C_KD] = g.kp, g.ki, g.kd
     tn = ctrl.tnpid
     if tn is not None:
-        cp[C_HAS_TN] = 1.0
-        cp[C_TF : C_TED + 1] = (tn.f, tn.g, tn.e_max_p, tn.p, tn.q, tn.r, tn.e_max_i, tn.a, tn.b,
-                                tn.e_max_d)  # fmt: skip
+        params[C_HAS_TN] = 1.0
+        params[C_TF : C_TED + 1] = (tn.f, tn.g, tn.e_max_p, tn.p, tn.q, tn.r, tn.e_max_i, tn.a,
+                                    tn.b, tn.e_max_d)  # fmt: skip
     fr = ctrl.friction
     if fr is not None:
-        cp[C_HAS_FR] = 1.0
-        cp[C_FC : C_KF + 1] = (fr.fc_n, fr.fs_n, fr.vs_mm_s, fr.fv_n_s_per_mm, fr.kf_v_per_n)
-    cp[C_WIDTH] = ctrl.fss_options.sign_width_mm_s
-    cp[C_MM_PER_V] = ctrl.mm_per_v
-    cp[C_V_TAU] = ctrl.velocity_tau_s
-    cp[C_D_TAU] = ctrl.derivative_tau_s
-    cp[C_D_ON_MEAS] = 1.0 if ctrl.derivative_on_measurement else 0.0
-    cp[C_AW] = {"none": 0.0, "clamping": 1.0, "back_calculation": 2.0}[o.anti_windup]
-    cp[C_KT] = o.back_calculation_gain
+        params[C_HAS_FR] = 1.0
+        params[C_FC : C_KF + 1] = (fr.fc_n, fr.fs_n, fr.vs_mm_s, fr.fv_n_s_per_mm, fr.kf_v_per_n)
+    params[C_WIDTH] = ctrl.fss_options.sign_width_mm_s
+    params[C_MM_PER_V] = ctrl.mm_per_v
+    params[C_V_TAU] = ctrl.velocity_tau_s
+    params[C_D_TAU] = ctrl.derivative_tau_s
+    params[C_D_ON_MEAS] = 1.0 if ctrl.derivative_on_measurement else 0.0
+    params[C_AW] = {"none": 0.0, "clamping": 1.0, "back_calculation": 2.0}[o.anti_windup]
+    params[C_KT] = o.back_calculation_gain
     if o.output_limit_v is not None:
-        cp[C_HAS_LIM], cp[C_LIM] = 1.0, o.output_limit_v
+        params[C_HAS_LIM], params[C_LIM] = 1.0, o.output_limit_v
     st = ctrl.state()
-    cs = np.zeros(S_N)
-    cs[S_I], cs[S_DF], cs[S_VHAT] = st.integral_v, st.derivative_filtered, st.v_hat_mm_s
-    cs[S_SAT] = st.saturation_v
-    cs[S_GAE] = st.gains_abs_e
-    cs[S_KPG], cs[S_KIG], cs[S_KDG] = st.gains
+    state = np.zeros(S_N)
+    state[S_I], state[S_DF], state[S_VHAT] = st.integral_v, st.derivative_filtered, st.v_hat_mm_s
+    state[S_SAT] = st.saturation_v
+    state[S_GAE] = st.gains_abs_e
+    state[S_KPG], state[S_KIG], state[S_KDG] = st.gains
     for slot, has, value in (
         (S_YPREV, S_HAS_YPREV, st.y_prev_v),
         (S_EPREV, S_HAS_EPREV, st.e_prev_v),
         (S_PEND, S_HAS_PEND, st.pending_u0_v),
     ):
         if value is not None:
-            cs[slot], cs[has] = value, 1.0
+            state[slot], state[has] = value, 1.0
     t = ctrl.terms
     terms = np.array(
         [t.e, t.p, t.i, t.d, t.fss, t.kp_gain, t.ki_gain, t.kd_gain, t.v_hat_mm_s, t.u_unsat, t.u]
     )
-    return cp, cs, terms
+    return params, state, terms
 
 
-def _write_back_controller(ctrl: PositionController, cs: np.ndarray, terms: np.ndarray) -> None:
+def _write_back_controller(ctrl: PositionController, state: np.ndarray, terms: np.ndarray) -> None:
     """Leave the controller as the pure path would (its state and last terms)."""
     from rigd.controllers.laws import LawState
 
-    c = cs.tolist()  # Python floats
+    c = state.tolist()  # Python floats
     ctrl.load_state(
         LawState(
             integral_v=c[S_I],
@@ -655,50 +689,52 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
     from hal.sim.pneumatic import R_AIR_J_KG_K, PneumaticPlant
 
     if type(plant) is IdentifiedPlant:
-        pp = np.zeros(_PP_N)
-        pp[0:9] = plant.ad.ravel()
-        pp[9:12] = plant.bd
-        pp[12:15] = plant.params.c
-        pp[I_D] = plant.params.d
+        params = np.zeros(_PP_N)
+        params[0:9] = plant.ad.ravel()
+        params[9:12] = plant.bd
+        params[12:15] = plant.params.c
+        params[I_D] = plant.params.d
         fr = plant.friction
         if fr is not None:
-            pp[I_HAS_FR] = 1.0
-            pp[I_FC : I_KF + 1] = (fr.fc_n, fr.fs_n, fr.vs_mm_s, fr.fv_n_s_per_mm, fr.kf_v_per_n)
-        pp[I_MM_PER_V], pp[I_POL], pp[I_NULL], pp[I_DT] = (
+            params[I_HAS_FR] = 1.0
+            friction = (fr.fc_n, fr.fs_n, fr.vs_mm_s, fr.fv_n_s_per_mm, fr.kf_v_per_n)
+            params[I_FC : I_KF + 1] = friction
+        params[I_MM_PER_V], params[I_POL], params[I_NULL], params[I_DT] = (
             plant.mm_per_v, plant.polarity, plant.null_v, plant.dt_s
         )  # fmt: skip
-        return 0, pp, np.array(plant.state(), dtype=float)
+        return 0, params, np.array(plant.state(), dtype=float)
     if type(plant) is PneumaticPlant:
         p, fr = plant.params, plant.friction
-        pp = np.zeros(_PP_N)
-        pp[P_POL], pp[P_NULL], pp[P_INV_HALF] = (
+        params = np.zeros(_PP_N)
+        params[P_POL], params[P_NULL], params[P_INV_HALF] = (
             plant.polarity,
             plant.null_v,
             plant.inv_half_range_per_v,
         )
-        pp[P_B], pp[P_LAM_R], pp[P_LAM_S] = p.valve_b, p.laminar_ratio, plant.lam_slope
-        pp[P_H], pp[P_ALPHA], pp[P_OV] = plant.h_s, plant.spool_alpha, p.overlap
-        pp[P_KOPEN], pp[P_KLEAK] = plant.k_open, plant.k_leak
-        pp[P_PS], pp[P_PE] = plant.supply_pa, plant.atmosphere_pa
-        pp[P_AA], pp[P_AB] = plant.area_a_m2, plant.area_b_m2
-        pp[P_V0A], pp[P_V0B], pp[P_STROKE] = plant.v0_a_m3, plant.v0_b_m3, plant.stroke_m
-        pp[P_RT] = R_AIR_J_KG_K * p.temperature_k
-        pp[P_NH] = p.polytropic_n * plant.h_s
-        pp[P_FSTAT] = (
+        params[P_B], params[P_LAM_R], params[P_LAM_S] = p.valve_b, p.laminar_ratio, plant.lam_slope
+        params[P_H], params[P_ALPHA], params[P_OV] = plant.h_s, plant.spool_alpha, p.overlap
+        params[P_KOPEN], params[P_KLEAK] = plant.k_open, plant.k_leak
+        params[P_PS], params[P_PE] = plant.supply_pa, plant.atmosphere_pa
+        params[P_AA], params[P_AB] = plant.area_a_m2, plant.area_b_m2
+        params[P_V0A], params[P_V0B] = plant.v0_a_m3, plant.v0_b_m3
+        params[P_STROKE] = plant.stroke_m
+        params[P_RT] = R_AIR_J_KG_K * p.temperature_k
+        params[P_NH] = p.polytropic_n * plant.h_s
+        params[P_FSTAT] = (
             plant.atmosphere_pa * (plant.area_b_m2 - plant.area_a_m2) + plant.external_force_n
         )
-        pp[P_INV_M_H] = plant.h_s / p.moving_mass_kg
-        pp[P_FS], pp[P_FC] = fr.fs_n, fr.fc_n
-        pp[P_INV_VS], pp[P_FV] = 1e3 / fr.vs_mm_s, fr.fv_n_s_per_mm * 1e3
-        pp[P_SUBSTEPS] = p.substeps
-        pp[P_LIM_MIN] = _NAN if p.limit_min_mm is None else p.limit_min_mm
-        pp[P_LIM_MAX] = _NAN if p.limit_max_mm is None else p.limit_max_mm
-        return 1, pp, np.array([*plant.state(), 0.0, 0.0], dtype=float)
+        params[P_INV_M_H] = plant.h_s / p.moving_mass_kg
+        params[P_FS], params[P_FC] = fr.fs_n, fr.fc_n
+        params[P_INV_VS], params[P_FV] = 1e3 / fr.vs_mm_s, fr.fv_n_s_per_mm * 1e3
+        params[P_SUBSTEPS] = p.substeps
+        params[P_LIM_MIN] = _NAN if p.limit_min_mm is None else p.limit_min_mm
+        params[P_LIM_MAX] = _NAN if p.limit_max_mm is None else p.limit_max_mm
+        return 1, params, np.array([*plant.state(), 0.0, 0.0], dtype=float)
     return None
 
 
-def _write_back_plant(plant: Any, kind: int, st: np.ndarray) -> None:
-    v = st.tolist()  # Python floats
+def _write_back_plant(plant: Any, kind: int, state: np.ndarray) -> None:
+    v = state.tolist()  # Python floats
     plant.load_state(v if kind == 0 else v[:6])
 
 
@@ -736,26 +772,26 @@ _TWOPI = 2.0 * math.pi
 
 
 @_njit
-def _twist(mt: Any) -> None:
+def _twist(words: Any) -> None:
     """The next 624 words in place (genrand_uint32's refill, the loop split as CPython's)."""
     for kk in range(_MT_N - _MT_M):
-        y = (mt[kk] & 0x80000000) | (mt[kk + 1] & 0x7FFFFFFF)
-        mt[kk] = mt[kk + _MT_M] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
+        y = (words[kk] & 0x80000000) | (words[kk + 1] & 0x7FFFFFFF)
+        words[kk] = words[kk + _MT_M] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
     for kk in range(_MT_N - _MT_M, _MT_N - 1):
-        y = (mt[kk] & 0x80000000) | (mt[kk + 1] & 0x7FFFFFFF)
-        mt[kk] = mt[kk + _MT_M - _MT_N] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
-    y = (mt[_MT_N - 1] & 0x80000000) | (mt[0] & 0x7FFFFFFF)
-    mt[_MT_N - 1] = mt[_MT_M - 1] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
+        y = (words[kk] & 0x80000000) | (words[kk + 1] & 0x7FFFFFFF)
+        words[kk] = words[kk + _MT_M - _MT_N] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
+    y = (words[_MT_N - 1] & 0x80000000) | (words[0] & 0x7FFFFFFF)
+    words[_MT_N - 1] = words[_MT_M - 1] ^ (y >> 1) ^ (0x9908B0DF if y & 1 else 0)
 
 
 @_inline
-def _word(mt: Any, pos: int) -> tuple[int, int]:
-    """genrand_uint32: (the next tempered word, the position after it); ``mt`` holds the
+def _word(words: Any, pos: int) -> tuple[int, int]:
+    """genrand_uint32: (the next tempered word, the position after it); ``words`` holds the
     words as int64 (all below 2**32, so no operation here overflows or changes sign)."""
     if pos >= _MT_N:
-        _twist(mt)
+        _twist(words)
         pos = 0
-    y = mt[pos]
+    y = words[pos]
     y ^= y >> 11
     y ^= (y << 7) & 0x9D2C5680
     y ^= (y << 15) & 0xEFC60000
@@ -764,23 +800,23 @@ def _word(mt: Any, pos: int) -> tuple[int, int]:
 
 
 @_inline
-def _uniform(mt: Any, pos: int) -> tuple[float, int]:
+def _uniform(words: Any, pos: int) -> tuple[float, int]:
     """Random.random()."""
-    a, pos = _word(mt, pos)
-    b, pos = _word(mt, pos)
+    a, pos = _word(words, pos)
+    b, pos = _word(words, pos)
     return ((a >> 5) * 67108864.0 + (b >> 6)) * (1.0 / 9007199254740992.0), pos
 
 
 @_inline
 def _gauss(
-    mt: Any, pos: int, kept: bool, z2: float, sigma: float
+    words: Any, pos: int, kept: bool, z2: float, sigma: float
 ) -> tuple[float, int, bool, float]:
     """Random.gauss(0.0, sigma), with ``z2`` the second value kept (if ``kept``): (the draw,
     and the stream's position, kept flag and kept value after it)."""
     if kept:
         return 0.0 + z2 * sigma, pos, False, 0.0
-    u1, pos = _uniform(mt, pos)
-    u2, pos = _uniform(mt, pos)
+    u1, pos = _uniform(words, pos)
+    u2, pos = _uniform(words, pos)
     x2pi = u1 * _TWOPI
     g2rad = math.sqrt(-2.0 * math.log(1.0 - u2))
     return 0.0 + math.cos(x2pi) * g2rad * sigma, pos, True, math.sin(x2pi) * g2rad
@@ -792,19 +828,20 @@ _NO_WORDS = np.zeros(1, dtype=np.int64)
 
 
 def _sensor_noise(
-    backend: Any, n: int, lp: np.ndarray
+    backend: Any, n: int, rig_params: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, Any]:
-    """The kernel's noise inputs (``noise``, ``mt``, ``rng``; see :func:`loop`) and how to give
-    the stream back: None, or (random.Random, version) when the kernel draws from that
-    generator's words (:func:`_give_back_stream`). Sets the noise flags and sigmas in ``lp``.
+    """The kernel's noise inputs (``noise``, ``words``, ``stream``; see :func:`loop`) and how to
+    give the stream back: None, or (random.Random, version) when the kernel draws from that
+    generator's words (:func:`_give_back_stream`). Sets the noise flags and sigmas in
+    ``rig_params``.
 
     A generator other than a plain ``random.Random`` (a subclass, another state format) gives
     its own draws now, one by one, in the order ``SimBackend.read`` draws them: (n, 3)."""
     s = backend.sensors
     sigma_pos = s.position_noise_v if s.position_sensor != "encoder" else 0.0
     sigma_pr = s.pressure_noise_v if backend.has_pressure else 0.0
-    lp[L_NOISE_POS] = 1.0 if sigma_pos > 0.0 else 0.0
-    lp[L_NOISE_PR] = 1.0 if sigma_pr > 0.0 else 0.0
+    rig_params[L_NOISE_POS] = 1.0 if sigma_pos > 0.0 else 0.0
+    rig_params[L_NOISE_PR] = 1.0 if sigma_pr > 0.0 else 0.0
     no_stream = np.zeros(3)
     if sigma_pos <= 0.0 and sigma_pr <= 0.0:
         return _NO_NOISE, _NO_WORDS, no_stream, None
@@ -819,18 +856,18 @@ def _sensor_noise(
                 noise[k, 1] = rng.gauss(0.0, sigma_pr)
                 noise[k, 2] = rng.gauss(0.0, sigma_pr)
         return noise, _NO_WORDS, no_stream, None
-    lp[L_DRAW], lp[L_SIG_POS], lp[L_SIG_PR] = 1.0, sigma_pos, sigma_pr
-    mt = np.array(internal[:_MT_N], dtype=np.int64)
+    rig_params[L_DRAW], rig_params[L_SIG_POS], rig_params[L_SIG_PR] = 1.0, sigma_pos, sigma_pr
+    words = np.array(internal[:_MT_N], dtype=np.int64)
     stream = np.array([internal[_MT_N], 0.0 if kept is None else 1.0, kept or 0.0])
-    return _NO_NOISE, mt, stream, (rng, version)
+    return _NO_NOISE, words, stream, (rng, version)
 
 
-def _give_back_stream(given: Any, mt: np.ndarray, stream: np.ndarray) -> None:
+def _give_back_stream(given: Any, words: np.ndarray, stream: np.ndarray) -> None:
     """Leave the backend's generator where the kernel's draws left it (where the pure path's
     reads would have)."""
     rng, version = given
     kept = float(stream[2]) if stream[1] else None
-    rng.setstate((version, (*mt.tolist(), int(stream[0])), kept))
+    rng.setstate((version, (*words.tolist(), int(stream[0])), kept))
 
 
 # Trace blocks of earlier runs, reused once nothing refers to them any more. A new block's
@@ -894,33 +931,34 @@ def _reference(profile: Profile, n: int, dt: float) -> np.ndarray:
 def _loop_vector(
     backend: SimBackend, controller: PositionController, rig: RigParams, dt: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """The kernel's loop, rig and sensor parameters (``lp``, noise left to
+    """The kernel's loop, rig and sensor parameters (``rig_params``, noise left to
     :func:`_sensor_noise`) and the following-error window."""
     from rigd.controllers import CONTROLLER_NAMES
     from rigd.offline.runner import plant_kind
 
     s, pos, pr = backend.sensors, rig.position, rig.pressure
-    lp = [0.0] * L_N
-    lp[L_OFFSET], lp[L_MM_PER_V] = pos.offset_mm, pos.mm_per_v
-    lp[L_NULL], lp[L_POL] = backend.null_v, rig.valve.polarity
-    lp[L_VMIN], lp[L_VMAX] = backend.valve_min_v, backend.valve_max_v
-    lp[L_MARGIN], lp[L_STROKE] = rig.position_fault_margin_mm, rig.stroke_mm
-    lp[L_HAS_P] = 1.0 if backend.has_pressure else 0.0
-    lp[L_PLO], lp[L_PHI] = pr.valid_min_kpa, pr.valid_max_kpa
-    lp[L_DT] = dt
-    lp[L_ENCODER] = 1.0 if s.position_sensor == "encoder" else 0.0
-    lp[L_CPM] = s.encoder_counts_per_mm
-    lp[L_ADC_LO], lp[L_ADC_HI], lp[L_LSB] = s.adc_min_v, s.adc_max_v, backend.lsb_v
-    lp[L_PR_OFF], lp[L_PR_KPA_PER_V] = pr.offset_kpa, pr.kpa_per_v
+    params = [0.0] * L_N
+    params[L_OFFSET], params[L_MM_PER_V] = pos.offset_mm, pos.mm_per_v
+    params[L_NULL], params[L_POL] = backend.null_v, rig.valve.polarity
+    params[L_VMIN], params[L_VMAX] = backend.valve_min_v, backend.valve_max_v
+    params[L_MARGIN], params[L_STROKE] = rig.position_fault_margin_mm, rig.stroke_mm
+    params[L_HAS_P] = 1.0 if backend.has_pressure else 0.0
+    params[L_PLO], params[L_PHI] = pr.valid_min_kpa, pr.valid_max_kpa
+    params[L_DT] = dt
+    params[L_ENCODER] = 1.0 if s.position_sensor == "encoder" else 0.0
+    params[L_CPM] = s.encoder_counts_per_mm
+    params[L_ADC_LO], params[L_ADC_HI], params[L_LSB] = s.adc_min_v, s.adc_max_v, backend.lsb_v
+    params[L_PR_OFF], params[L_PR_KPA_PER_V] = pr.offset_kpa, pr.kpa_per_v
     name = controller.name
-    lp[L_CTRL] = CONTROLLER_NAMES.index(name) if name in CONTROLLER_NAMES else -1
+    params[L_CTRL] = CONTROLLER_NAMES.index(name) if name in CONTROLLER_NAMES else -1
     limits = rig.following_error.for_plant(plant_kind(backend))
     if limits is not None:
-        lp[L_FE_ON], lp[L_FE_STATIC], lp[L_FE_TICKS] = 1.0, limits.static_mm, limits.ticks
-        fe_ring = np.zeros(max(1, round(limits.window_s / dt)))  # FollowingError's window
+        params[L_FE_ON] = 1.0
+        params[L_FE_STATIC], params[L_FE_TICKS] = limits.static_mm, limits.ticks
+        window = np.zeros(max(1, round(limits.window_s / dt)))  # FollowingError's window
     else:
-        fe_ring = np.zeros(1)
-    return np.array(lp), fe_ring
+        window = np.zeros(1)
+    return np.array(params), window
 
 
 def run_closed_loop_fast(
@@ -943,32 +981,33 @@ def run_closed_loop_fast(
     plant = backend.plant
     vectors = _plant_vectors(plant)
     assert vectors is not None
-    kind, pp, pst = vectors
+    kind, plant_params, plant_state = vectors
     dt = backend.dt_s
     n = round(duration_s / dt) + 1
-    ref = _reference(profile, n, dt)
-    cp, cs, terms = _controller_vectors(controller)
-    lp, fe_ring = _loop_vector(backend, controller, rig, dt)
-    noise, mt, stream, given = _sensor_noise(backend, n, lp)
-    out = _trace_block(len(TRACE_COLUMNS), n)
-    fault = np.zeros(8)
+    setpoints = _reference(profile, n, dt)
+    law_params, law_state, terms = _controller_vectors(controller)
+    rig_params, window = _loop_vector(backend, controller, rig, dt)
+    noise, words, stream, given = _sensor_noise(backend, n, rig_params)
+    block = _trace_block(len(TRACE_COLUMNS), n)
+    outcome = np.zeros(8)
     # Parameters as tuples: constants to the kernel, held in registers, never reloaded.
-    pt, ct, lt = tuple(pp.tolist()), tuple(cp.tolist()), tuple(lp.tolist())
-    loop(kind, pt, pst, ct, cs, lt, ref, noise, mt, stream, fe_ring, terms, out, fault)
+    plant_t, law_t, rig_t = (tuple(v.tolist()) for v in (plant_params, law_params, rig_params))
+    loop(kind, plant_t, plant_state, law_t, law_state, rig_t, setpoints, noise, words, stream,
+         window, terms, block, outcome)  # fmt: skip
     if given is not None:
-        _give_back_stream(given, mt, stream)
-    _write_back_plant(plant, kind, pst)
-    _write_back_controller(controller, cs, terms)
+        _give_back_stream(given, words, stream)
+    _write_back_plant(plant, kind, plant_state)
+    _write_back_controller(controller, law_state, terms)
     # The backend's clock as the pure path leaves it: n - 1 waits on.
-    backend.load_clock(max(n - 1, 0), float(fault[6]))
+    backend.load_clock(max(n - 1, 0), float(outcome[6]))
     backend.safe()
-    columns = dict(zip(TRACE_COLUMNS, out, strict=True))  # the block's rows: contiguous
-    if fault[7] >= 0.0:
+    columns = dict(zip(TRACE_COLUMNS, block, strict=True))  # the block's rows: contiguous
+    if outcome[7] >= 0.0:
         check_position_finite(columns, dt)  # raises, naming when
     meta = {}
-    if fault[0]:
-        meta["fault"] = fault_text(rig, int(fault[0]), fault[1], fault[2], fault[3], None)
-        meta["fault_t_s"] = repr(float(fault[5]))
+    if outcome[0]:
+        meta["fault"] = fault_text(rig, int(outcome[0]), outcome[1], outcome[2], outcome[3], None)
+        meta["fault_t_s"] = repr(float(outcome[5]))
     return Trace(controller.name, dt, columns, meta)
 
 

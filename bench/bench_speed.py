@@ -481,7 +481,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                           capture_output=True, text=True, check=False).stdout.strip()  # fmt: skip
     print(f"measured on commit {head or '?'}")
     laws = load_at(OLD_LAWS_COMMIT, "rigd/controllers/laws.py", "_bench_old_laws")
-    old_runner = load_at(OLD_RUNNER_COMMIT, "rigd/offline/runner.py", "_bench_old_runner")
+    old_runner = load_at(OLD_RUNNER_COMMIT, "rigd/runner.py", "_bench_old_runner")
     sections: list[Callable[[], str]] = [
         lambda: bench_updates(cfg, laws, rounds=5 if quick else 21, seconds=5.0 if quick else 20.0),
         lambda: bench_offline(

@@ -8,6 +8,7 @@ null (the caller adds the null and polarity and clamps to the valve range).
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable
 from math import cosh, exp, tanh
 from typing import NamedTuple
@@ -109,6 +110,7 @@ _STATE_ATTRIBUTES = (
     "_gains_ae",
     "_gains",
 )
+_get_state = operator.attrgetter(*_STATE_ATTRIBUTES)
 
 
 class PositionController:
@@ -251,7 +253,7 @@ class PositionController:
 
     def state(self) -> LawState:
         """The state the next update starts from (the last terms are :attr:`terms`)."""
-        return LawState(*(getattr(self, a) for a in _STATE_ATTRIBUTES))
+        return LawState._make(_get_state(self))
 
     def load_state(self, state: LawState) -> None:
         """Continue from ``state`` (one :meth:`state` gave, here or on a copy of this law)."""

@@ -128,6 +128,11 @@ I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_
 _PP_N = max(I_N, P_N)
 
 
+# The tick's parts below are copies of the Python they name, in numba form (the kernel cannot
+# call Python), the same operations in the same order; each says which test holds it equal.
+
+
+# Copy of rigd.controllers.laws.sech; tests/offline/test_fastpath.py holds the law's columns equal.
 @_njit
 def sech(x: float) -> float:
     ax = -x if x < 0.0 else x
@@ -136,6 +141,7 @@ def sech(x: float) -> float:
     return 1.0 / math.cosh(ax)
 
 
+# Copy of rigd.controllers.laws.clip; tests/offline/test_fastpath.py holds the law's columns equal.
 @_njit
 def clip(e: float, e_max: float) -> float:
     if e > e_max:
@@ -145,6 +151,7 @@ def clip(e: float, e_max: float) -> float:
     return e
 
 
+# Copy of hal.physics.stribeck_force_n; tests/offline/test_fastpath.py holds it equal.
 @_njit
 def stribeck(v: float, fc: float, fs: float, vs: float, fv: float, width: float) -> float:
     if width > 0.0:
@@ -159,6 +166,7 @@ def stribeck(v: float, fc: float, fs: float, vs: float, fv: float, width: float)
     return sgn * (fc + (fs - fc) * math.exp(-r * r)) + fv * v
 
 
+# Copy of PositionController.update; tests/offline/test_fastpath.py holds every term equal.
 @_inline
 def update(params: Any, state: Any, r_v: float, y_v: float, dt: float) -> tuple[float, Any, Any]:
     """PositionController.update (rigd/controllers/laws.py), the same operations: (u, the
@@ -227,6 +235,7 @@ def update(params: Any, state: Any, r_v: float, y_v: float, dt: float) -> tuple[
     return u, after, (e, p, i_acc, d, fss, kp_g, ki_g, kd_g, v_hat, u_unsat, u)
 
 
+# Copy of IdentifiedPlant.step; test_the_plant_alone_steps_as_the_plant holds it float for float.
 @_inline
 def step_identified(params: Any, state: Any, valve_v: float) -> Any:
     """IdentifiedPlant.step (hal/sim/identified.py): the state after it."""
@@ -244,6 +253,7 @@ def step_identified(params: Any, state: Any, valve_v: float) -> Any:
     return (n0, n1, n2, y, offset_v, u, params[I_MM_PER_V] * y, vel)
 
 
+# Copy of hal.sim.pneumatic.edge_flow_kg_s; test_the_plant_alone_steps_as_the_plant holds it equal.
 @_njit
 def flow(k: float, p1: float, p2: float, b: float, lam_r: float, lam_s: float) -> float:
     """edge_flow_kg_s (hal/sim/pneumatic.py)."""
@@ -264,6 +274,7 @@ def flow(k: float, p1: float, p2: float, b: float, lam_r: float, lam_s: float) -
     return -k * lam_s * (p2 - p1)
 
 
+# Copy of PneumaticPlant.step; test_the_plant_alone_steps_as_the_plant holds it float for float.
 @_inline
 def step_pneumatic(params: Any, state: Any, valve_v: float) -> Any:
     """PneumaticPlant.step (hal/sim/pneumatic.py), the same operations in the same order: the
@@ -337,6 +348,7 @@ def step_pneumatic(params: Any, state: Any, valve_v: float) -> Any:
     return (xs, pa, pb, x, v, 1.0 if stuck else 0.0, 0.0, 0.0)
 
 
+# Copy of SimBackend's ADC; tests/offline/test_fastpath.py holds the readings equal.
 @_inline
 def adc(rig_params: Any, signal_v: float, noisy: bool, noise_v: float) -> float:
     """The simulated backend's ADC (hal/sim/backend.py); ``noise_v`` is the draw the backend's
@@ -554,23 +566,26 @@ def loop(
             first_bad = k
         trace[COL_U_V, k] = u_v
         trace[COL_VALVE_V, k] = valve_v
-        if faulted:  # the loop is not active: no terms (rigd.trace's rule)
-            for j in range(COL_E_V, COL_V_HAT_MM_S + 1):
-                trace[j, k] = _NAN
-        else:  # terms_now holds the terms in TERM_FIELDS order
-            trace[COL_E_V, k] = terms_now[0]
-            trace[COL_P_V, k] = terms_now[1]
-            trace[COL_I_V, k] = terms_now[2]
-            trace[COL_D_V, k] = terms_now[3]
-            trace[COL_FSS_V, k] = terms_now[4]
-            trace[COL_KP_GAIN, k] = terms_now[5]
-            trace[COL_KI_GAIN, k] = terms_now[6]
-            trace[COL_KD_GAIN, k] = terms_now[7]
-            trace[COL_V_HAT_MM_S, k] = terms_now[8]
+        # The terms in TERM_FIELDS order (those of ticks that faulted are overwritten below).
+        trace[COL_E_V, k] = terms_now[0]
+        trace[COL_P_V, k] = terms_now[1]
+        trace[COL_I_V, k] = terms_now[2]
+        trace[COL_D_V, k] = terms_now[3]
+        trace[COL_FSS_V, k] = terms_now[4]
+        trace[COL_KP_GAIN, k] = terms_now[5]
+        trace[COL_KI_GAIN, k] = terms_now[6]
+        trace[COL_KD_GAIN, k] = terms_now[7]
+        trace[COL_V_HAT_MM_S, k] = terms_now[8]
         trace[COL_PRESSURE_A_KPA, k] = pr_a
         trace[COL_PRESSURE_B_KPA, k] = pr_b
         if not faulted and k + 1 < n:
             setpoint = setpoints[k + 1]
+    if faulted:
+        # From the tick that faulted on the loop is not active: no terms (rigd.trace's rule).
+        # Here, once, rather than a branch in every tick.
+        for k in range(int(outcome[4]) - 1, n):
+            for j in range(COL_E_V, COL_V_HAT_MM_S + 1):
+                trace[j, k] = _NAN
     outcome[6] = sim_t
     outcome[7] = first_bad
     for j in range(8):

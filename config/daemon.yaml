@@ -13,6 +13,9 @@ daemon:
                                 # long after its last one (or its accept) is closed; blank
                                 # lines do not count (docs/protocol.md)
   reply_timeout_s: 2.0          # s, how long the socket side waits for the loop's answer
+  max_commands_in_flight: 4     # commands one connection may have waiting for the loop (its own
+                                # queue; the server hands the loop one command at a time, the
+                                # connections in turn); one more is answered with an error, not run
   state_dir: /var/lib/rigd      # where rigd keeps runs and state
   metrics_port: null            # TCP port of `rigd exporter` (Prometheus metrics, e.g. 9477;
                                 # --port overrides); null: off (docs/metrics.md)

@@ -36,3 +36,25 @@ rig:
       static_mm: 5.0            # hold up to 2 mm off the setpoint against stiction)
       window_s: 2.0
       ticks: 100
+  motion:                       # what a request may ask of the piston; beyond it, refused naming
+                                # the limit (a stop is always taken). Derived from the plants with
+                                # the valve fully open (docs/rig-config.md#motion-limits has the
+                                # runs): a setpoint faster or harder than that cannot be followed.
+    # The real rig: the identified model is the only measure of it, so its limits are its.
+    max_velocity_mm_s: 53.0     # mm/s, move/ramp speed and a sine's 2πfA; the identified plant at
+                                # full valve reaches 53.0 mm/s
+    max_acceleration_mm_s2: 20.0  # mm/s², a sine's (2πf)²A; the identified plant's 20.7 mm/s²
+    max_step_mm: 150.0          # mm, largest setpoint step (setpoint, move --profile step, a
+                                # sine's start): a decision, half the stroke; a step opens the
+                                # valve fully, a longer way goes by a profiled move
+    creep_velocity_mm_s: 5.0    # mm/s, `rigd reset --off-limit`'s jog off a tripped switch
+    identified:                 # the simulated identified plant: the rig's numbers
+      max_velocity_mm_s: 53.0
+      max_acceleration_mm_s2: 20.0
+      max_step_mm: 150.0
+      creep_velocity_mm_s: 5.0
+    pneumatic:                  # the simulated pneumatic plant at full valve: 504 mm/s retracting
+      max_velocity_mm_s: 500.0  # (630 extending), 34,700 mm/s² (10 ms mean; 36,900 retracting)
+      max_acceleration_mm_s2: 34000.0
+      max_step_mm: 150.0
+      creep_velocity_mm_s: 5.0

@@ -89,6 +89,61 @@ class FollowingErrorParams(FollowingErrorLimits):
 
 
 @dataclass(frozen=True)
+class MotionLimits:
+    """What a request may ask of the piston: a setpoint faster or harder than the plant can
+    follow is refused, not tracked with a growing error (docs/rig-config.md#motion-limits)."""
+
+    max_velocity_mm_s: float = num(
+        53.0, unit="mm/s", gt=0.0, doc="fastest a move, ramp or sine (2 pi f A) may ask"
+    )
+    max_acceleration_mm_s2: float = num(
+        20.0, unit="mm/s²", gt=0.0, doc="hardest a sine ((2 pi f)^2 A) may ask"
+    )
+    max_step_mm: float = num(
+        150.0,
+        unit="mm",
+        gt=0.0,
+        doc="largest setpoint step: setpoint, a step move, a sine's start",
+    )
+    creep_velocity_mm_s: float = num(
+        5.0, unit="mm/s", gt=0.0, doc="speed of the jog off a tripped limit switch"
+    )
+
+    def validate(self) -> Iterator[tuple[str, str, str]]:
+        if not self.creep_velocity_mm_s <= self.max_velocity_mm_s:
+            yield (
+                "creep_velocity_mm_s",
+                f"a number <= max_velocity_mm_s ({self.max_velocity_mm_s})",
+                repr(self.creep_velocity_mm_s),
+            )
+
+
+@dataclass(frozen=True)
+class MotionParams(MotionLimits):
+    """The motion limits of the real rig, then of each simulated plant."""
+
+    identified: MotionLimits = field(default_factory=MotionLimits)
+    pneumatic: MotionLimits = field(
+        default_factory=lambda: MotionLimits(
+            max_velocity_mm_s=500.0, max_acceleration_mm_s2=34000.0, creep_velocity_mm_s=5.0
+        )
+    )
+
+    def for_plant(self, plant: str) -> MotionLimits:
+        """The limits on ``plant`` ("rig", "identified", "pneumatic")."""
+        if plant == "identified":
+            return self.identified
+        if plant == "pneumatic":
+            return self.pneumatic
+        return MotionLimits(
+            self.max_velocity_mm_s,
+            self.max_acceleration_mm_s2,
+            self.max_step_mm,
+            self.creep_velocity_mm_s,
+        )
+
+
+@dataclass(frozen=True)
 class RigParams:
     """The rig section of the config."""
 
@@ -103,6 +158,7 @@ class RigParams:
     position: PositionSensorParams = field(default_factory=PositionSensorParams)
     pressure: PressureSensorParams = field(default_factory=PressureSensorParams)
     following_error: FollowingErrorParams = field(default_factory=FollowingErrorParams)
+    motion: MotionParams = field(default_factory=MotionParams)
 
     def validate(self) -> Iterator[tuple[str, str, str]]:
         if not 0.0 <= self.soft_min_mm < self.soft_max_mm <= self.stroke_mm:

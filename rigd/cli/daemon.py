@@ -219,10 +219,18 @@ def reset(
     stats: Annotated[
         bool, typer.Option("--stats", help="Also reset the timing statistics.")
     ] = False,
+    off_limit: Annotated[
+        bool,
+        typer.Option(
+            "--off-limit",
+            help="On a tripped limit switch: clear the fault and jog the piston off it, away "
+            "from the tripped end, at rig.motion's creep velocity, to the nearest soft limit.",
+        ),
+    ] = False,
     socket: SocketOption = None,
 ) -> None:
     """Clear a latched fault (refused while its cause persists)."""
-    quick.reset(stats, socket)
+    quick.reset(stats, socket, off_limit)
 
 
 @app.command()

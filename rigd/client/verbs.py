@@ -235,11 +235,18 @@ def simple(verb: str, done: str, socket: Path | None) -> None:
     echo(r.get("message") or f"{done}" + (f" ({r['state']})" if "state" in r else ""))
 
 
-def reset(stats: bool, socket: Path | None) -> None:
+def reset(stats: bool, socket: Path | None, off_limit: bool = False) -> None:
     # The daemon resets the statistics before it looks at the fault, so also when it says no.
     done = "; timing statistics reset" if stats else ""
-    r = ask(socket, "reset", refused_note=done, stats=stats)
+    args = {"stats": stats, **({"off_limit": True} if off_limit else {})}
+    r = ask(socket, "reset", refused_note=done, **args)
     head = f"fault cleared ({r['cleared']})" if r.get("cleared") else r.get("message", "ok")
+    jog = r.get("off_limit")
+    if jog:
+        head += (
+            f"; jogging off the limit switch from {jog['from_mm']:.2f} to {jog['to_mm']:.2f} mm "
+            f"at {jog['velocity_mm_s']:g} mm/s"
+        )
     echo(f"{head}{done}; state {r['state']}")
 
 
@@ -365,7 +372,12 @@ _VERBS: dict[str, _Spec] = {
     ),
     "setpoint": ((("mm", _FLOAT),), dict(_SOCKET), {}, {}),
     "stop": ((), dict(_SOCKET), {}, {}),
-    "reset": ((), {"--stats": ("stats", _FLAG), **_SOCKET}, {}, {"stats": False}),
+    "reset": (
+        (),
+        {"--stats": ("stats", _FLAG), "--off-limit": ("off_limit", _FLAG), **_SOCKET},
+        {},
+        {"stats": False, "off_limit": False},
+    ),
     "reload": ((), dict(_SOCKET), {}, {}),
     "shutdown": ((), dict(_SOCKET), {}, {}),
     "sim-fault": ((("fault", _STR),), {"--kpa": ("kpa", _FLOAT), **_SOCKET}, {}, {"kpa": None}),

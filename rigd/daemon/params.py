@@ -47,6 +47,13 @@ class DaemonConfig:
     reply_timeout_s: float = num(
         2.0, unit="s", gt=0.0, doc="how long the socket side waits for the loop's answer"
     )
+    max_commands_in_flight: int = num(
+        4,
+        ge=1,
+        le=64,
+        doc="commands one connection may have waiting for the loop; one more is answered with "
+        "an error, not executed",
+    )
     state_dir: Path = field(
         default=Path("/var/lib/rigd"), metadata={"doc": "where rigd keeps runs and state"}
     )

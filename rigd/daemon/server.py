@@ -12,6 +12,13 @@ most ``daemon.max_clients_per_uid`` from one uid (root excepted); a connection t
 completed a request line within ``daemon.request_timeout_s`` of its last one (or its accept) is
 closed. Every refusal is one error line, then the connection closes.
 
+No client waits behind another's commands: a command (a verb that waits for the loop) runs on
+the server's one command thread, which takes the connections' commands in turn, one at a time;
+the server's thread never waits for the loop, so ``status`` (read from the loop's shared status
+block) answers at once. Each connection keeps its own queue in order: its lines after a command
+are answered after that command's reply, and a command beyond ``daemon.max_commands_in_flight``
+waiting on that connection is answered with an error and not executed.
+
 Extending: add a handler to :attr:`ApiServer.verbs` (verb -> ``handler(server, request) ->
 reply``) and a provider to :attr:`ApiServer.status_extras` (key -> callable returning JSON-able
 data, shown in ``status``).
@@ -34,6 +41,7 @@ import struct
 import sys
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -58,6 +66,16 @@ _BOMS = (
     (b"\xff\xfe", "UTF-16"),
     (b"\xef\xbb\xbf", "UTF-8"),
 )
+# Verbs answered on the server's thread at once, never counted as commands in flight.
+IMMEDIATE_VERBS = frozenset({"status"})
+# Lines one connection may have waiting behind its commands (their replies are kept in order);
+# beyond this the client is not reading its replies or floods without end: the connection closes.
+MAX_WAITING_LINES = 65536
+# Lines of one connection taken in one turn of the server's loop: a flood's lines are taken a few
+# at a time, every other connection's between them (status waits for a few lines' work at most).
+LINES_PER_TURN = 16
+# Bytes of unread lines one connection may hold here; beyond, its data waits in the kernel.
+MAX_INBUF = 1 << 18
 # A JSON string (perhaps unterminated) or a bracket: what the nesting scan steps through.
 _STRING_OR_BRACKET = re.compile(r'"(?:[^"\\]|\\.)*"?|[\[\]{}]', re.S)
 
@@ -220,7 +238,8 @@ def admission_refusal(cfg: DaemonConfig, uid: int, open_total: int, open_by_uid:
 
 
 class _Conn:
-    __slots__ = ("closing", "inbuf", "last_s", "outbuf", "peer", "pending", "sock")
+    __slots__ = ("closing", "commands", "inbuf", "last_s", "outbuf", "peer", "pending",
+                 "pending_counted", "sock", "waiting")  # fmt: skip
 
     def __init__(self, sock: socket.socket, peer: tuple[int, int, int]) -> None:
         self.sock = sock
@@ -230,6 +249,10 @@ class _Conn:
         self.last_s = time.monotonic()  # the accept, then the end of each request
         self.closing = False  # refused or timed out: only the reply still goes out
         self.pending = False  # a deferred request is being worked on
+        self.pending_counted = False  # ... and it is one of the commands counted below
+        # The lines after the deferred one, in order: (line, counted) or (None, reply ready).
+        self.waiting: deque[tuple[bytes | None, Any]] = deque()
+        self.commands = 0  # commands accepted on this connection and not yet answered
 
     @property
     def uid(self) -> int:
@@ -310,6 +333,10 @@ class ApiServer:
         self._sock: socket.socket | None = None
         self._wake_r, self._wake_w = socket.socketpair()
         self._done: queue.SimpleQueue[tuple[_Conn, Reply]] = queue.SimpleQueue()
+        self._jobs: queue.SimpleQueue[tuple[_Conn, Deferred] | None] = queue.SimpleQueue()
+        self._commander: threading.Thread | None = None
+        self.over_bound = 0  # commands answered with an error: too many in flight
+        self._more: dict[int, _Conn] = {}  # connections with complete lines left for next turn
         self._wake_r.setblocking(False)
         self._stop = False
         self._thread: threading.Thread | None = None
@@ -323,6 +350,7 @@ class ApiServer:
             "refused": self.refused,
             "internal_errors": self.internal_errors,
             "last_internal_error": self.last_internal_error,
+            "over_bound": self.over_bound,
         }
 
     def bind(self) -> None:
@@ -339,6 +367,10 @@ class ApiServer:
     def start(self) -> None:
         """Bind (unless done) and serve in a new thread."""
         self.bind()
+        self._commander = threading.Thread(
+            target=self._command_thread, name="rigd-api-commands", daemon=True
+        )
+        self._commander.start()
         self._thread = threading.Thread(target=self._serve, name="rigd-api", daemon=True)
         self._thread.start()
 
@@ -349,6 +381,7 @@ class ApiServer:
 
     def stop(self) -> None:
         self._stop = True
+        self._jobs.put(None)
         with contextlib.suppress(OSError):
             self._wake_w.send(b"x")
         if self._thread is not None:
@@ -370,7 +403,7 @@ class ApiServer:
         # Sweep often enough that a short request timeout (tests) is kept roughly.
         wait_s = min(1.0, max(0.01, self.cfg.request_timeout_s / 4.0))
         while not self._stop:
-            for key, events in self._sel.select(timeout=wait_s):
+            for key, events in self._sel.select(timeout=0.0 if self._more else wait_s):
                 obj = key.fileobj
                 if obj is self._sock:
                     self._accept()
@@ -380,7 +413,19 @@ class ApiServer:
                     self._deliver()
                 else:
                     self._service(key.data, events)
+            self._next_turn()
             self._sweep_idle()
+
+    def _next_turn(self) -> None:
+        """The connections whose lines were left for this turn: a few lines more of each."""
+        more, self._more = self._more, {}
+        for conn in more.values():
+            if conn.sock.fileno() < 0:
+                continue
+            try:
+                self._process(conn)
+            except BaseException as exc:
+                self._abandon(conn.sock, exc)
 
     def _internal_error(self, exc: BaseException) -> None:
         self.internal_errors += 1
@@ -446,6 +491,8 @@ class ApiServer:
         self._send(conn, self._error(message), close=True)
 
     def _read(self, conn: _Conn) -> None:
+        if len(conn.inbuf) >= MAX_INBUF:
+            return  # its lines are taken a few a turn; the rest waits in the kernel
         try:
             data = conn.sock.recv(65536)
         except (BlockingIOError, InterruptedError):
@@ -462,10 +509,17 @@ class ApiServer:
         self._process(conn)
 
     def _process(self, conn: _Conn) -> None:
-        """Answer the complete lines in the connection's buffer, in order; a deferred one holds
-        the lines after it until its reply has gone out."""
+        """Take the complete lines in the connection's buffer, in order: answered at once while
+        nothing of this connection is being worked on, else queued behind it (a command beyond
+        the connection's bound is answered with an error there and then, in its turn)."""
         limit = self.cfg.max_request_bytes
-        while not conn.closing and not conn.pending:
+        budget = LINES_PER_TURN
+        while not conn.closing:
+            if budget == 0:
+                if b"\n" in conn.inbuf:
+                    self._more[id(conn)] = conn
+                return
+            budget -= 1
             nl = conn.inbuf.find(b"\n")
             if nl < 0:
                 if len(conn.inbuf) > limit:
@@ -476,30 +530,115 @@ class ApiServer:
             if len(line) > limit:
                 self._refuse(conn, f"request larger than {limit} bytes")
                 return
-            if line.strip():  # a blank line is no request: no reply, and no activity
-                reply = self.handle_line(line, defer=True)
-                if isinstance(reply, Deferred):
-                    self._defer(conn, reply)
-                    return
-                self._send(conn, reply)
-                conn.last_s = time.monotonic()
+            if not line.strip():  # a blank line is no request: no reply, and no activity
+                continue
+            counted = False
+            verb, rid = self._command_of(line)
+            if verb is not None:
+                if conn.commands >= self.cfg.max_commands_in_flight:
+                    self._queue_or_send(conn, None, self._over_bound(conn, verb, rid))
+                    continue
+                conn.commands += 1
+                counted = True
+            if conn.pending or conn.waiting:
+                self._queue_or_send(conn, line, counted)
+            else:
+                self._answer(conn, line, counted)
+
+    def _command_of(self, line: bytes) -> tuple[str | None, Any]:
+        """``(verb, id)`` when the line is a command (a known verb that may wait for the loop),
+        else ``(None, None)``: its error or its answer comes in its turn."""
+        try:
+            req = parse_request(line)
+        except RequestError:
+            return None, None
+        if not isinstance(req, dict) or req.get("v") != PROTOCOL_VERSION:
+            return None, None
+        verb = req.get("verb")
+        if not isinstance(verb, str) or verb in IMMEDIATE_VERBS or verb not in self.verbs:
+            return None, None
+        rid = req.get("id")
+        ok_id = isinstance(rid, str | int) and not isinstance(rid, bool)
+        return verb, rid if ok_id else None
+
+    def _over_bound(self, conn: _Conn, verb: str, rid: Any) -> Reply:
+        self.requests += 1
+        self.over_bound += 1
+        bound = self.cfg.max_commands_in_flight
+        return self._finish(
+            self._error(
+                f"{verb} not executed: this connection has {conn.commands} commands waiting for "
+                f"the loop (daemon.max_commands_in_flight is {bound}); wait for their replies"
+            ),
+            rid,
+        )
+
+    def _queue_or_send(self, conn: _Conn, line: bytes | None, x: Any) -> None:
+        """Keep a line (or a reply ready, ``line`` None) in the connection's turn."""
+        if not (conn.pending or conn.waiting):
+            self._send(conn, x)  # a reply ready, nothing ahead of it
+            return
+        if len(conn.waiting) >= MAX_WAITING_LINES:
+            self._refuse(
+                conn,
+                f"more than {MAX_WAITING_LINES} requests waiting on this connection (it does "
+                "not read its replies); closing",
+            )
+            return
+        conn.waiting.append((line, x))
+
+    def _answer(self, conn: _Conn, line: bytes, counted: bool) -> None:
+        reply = self.handle_line(line, defer=True)
+        if isinstance(reply, Deferred):
+            conn.pending_counted = counted
+            self._defer(conn, reply)
+            return
+        if counted:
+            conn.commands -= 1
+        self._send(conn, reply)
+        conn.last_s = time.monotonic()
+
+    def _resume(self, conn: _Conn) -> None:
+        """After a deferred reply went out: the lines that waited behind it, in order."""
+        while conn.waiting and not conn.pending and not conn.closing:
+            line, x = conn.waiting.popleft()
+            if line is None:
+                self._send(conn, x)
+            else:
+                self._answer(conn, line, x)
+        self._process(conn)
 
     def _defer(self, conn: _Conn, job: Deferred) -> None:
         conn.pending = True
+        if job.core:
+            self._jobs.put((conn, job))
+        else:
+            threading.Thread(
+                target=self._run_job, args=(conn, job), name="rigd-api-deferred", daemon=True
+            ).start()
 
-        def run() -> None:
-            try:
-                reply = job.work()
-            except BaseException as exc:
-                if _fatal(exc):
-                    raise
-                self._internal_error(exc)
-                reply = self._error(f"internal error: {exc!r:.300}")
-            self._done.put((conn, self._finish(reply, job.rid)))
-            with contextlib.suppress(OSError):
-                self._wake_w.send(b"d")
+    def _command_thread(self) -> None:
+        """The commands, one at a time: each connection has at most one here at a time (the
+        next waits in its own queue), so the connections take turns."""
+        while True:
+            item = self._jobs.get()
+            if item is None:
+                return
+            self._run_job(*item)
 
-        threading.Thread(target=run, name="rigd-api-deferred", daemon=True).start()
+    def _run_job(self, conn: _Conn, job: Deferred) -> None:
+        try:
+            reply = job.work()
+        except RequestError as exc:
+            reply = self._error(str(exc))
+        except BaseException as exc:
+            if _fatal(exc):
+                raise
+            self._internal_error(exc)
+            reply = self._error(f"internal error: {exc!r:.300}")
+        self._done.put((conn, self._finish(reply, job.rid)))
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"d")
 
     def _deliver(self) -> None:
         """Send the replies of finished deferred requests (server thread)."""
@@ -509,12 +648,15 @@ class ApiServer:
             except queue.Empty:
                 return
             conn.pending = False
+            if conn.pending_counted:
+                conn.pending_counted = False
+                conn.commands -= 1
             if conn.sock.fileno() < 0:
                 continue  # the client went away meanwhile
             try:
                 self._send(conn, reply)
                 conn.last_s = time.monotonic()
-                self._process(conn)
+                self._resume(conn)
             except BaseException as exc:
                 self._abandon(conn.sock, exc)
 
@@ -633,7 +775,7 @@ class ApiServer:
         now = time.monotonic()
         limit = self.cfg.request_timeout_s
         for conn in list(self.conns.values()):
-            if now - conn.last_s <= limit or conn.pending:
+            if now - conn.last_s <= limit or conn.pending or conn.waiting:
                 continue
             try:
                 if not conn.closing:

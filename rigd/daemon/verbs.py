@@ -31,14 +31,19 @@ MAX_EXACT_INT = 2**53
 
 
 class Deferred:
-    """What a verb returns when its answer takes long (a reload: YAML and stability checks):
-    ``work`` runs in a thread of its own, so the server goes on serving every other client; the
-    connection that asked gets its reply when ``work`` returns, and its next lines after that."""
+    """What a verb returns when its answer takes long: ``work`` runs off the server's thread, so
+    the server goes on serving every other client (``status`` among them); the connection that
+    asked gets its reply when ``work`` returns, and its next lines' replies after that.
 
-    __slots__ = ("rid", "work")
+    ``core``: the work waits for the loop (a command): it runs on the server's one command
+    thread, which takes the connections' commands in turn; otherwise (a reload: YAML and
+    stability checks) in a thread of its own."""
 
-    def __init__(self, work: Callable[[], Reply]) -> None:
+    __slots__ = ("core", "rid", "work")
+
+    def __init__(self, work: Callable[[], Reply], core: bool = False) -> None:
         self.work = work
+        self.core = core
         self.rid: Any = None
 
 
@@ -113,6 +118,12 @@ def _target(server: ApiServer, req: Mapping[str, Any]) -> float:
 
 
 def _ask(server: ApiServer, verb: str, args: Mapping[str, Any] | None = None) -> Reply:
+    """The command for the loop, validated: run on the server's command thread (a reply
+    that waits for the loop never holds up the server's other clients)."""
+    return Deferred(lambda: _ask_now(server, verb, args), core=True)  # type: ignore[return-value]
+
+
+def _ask_now(server: ApiServer, verb: str, args: Mapping[str, Any] | None) -> Reply:
     timeout = server.cfg.reply_timeout_s
     reply = server.port.ask(verb, args or {}, timeout)
     if reply is None:
@@ -199,8 +210,9 @@ def verb_stop(server: ApiServer, req: dict[str, Any]) -> Reply:
 
 
 def verb_reset(server: ApiServer, req: dict[str, Any]) -> Reply:
-    _only(req, "stats")
-    return _ask(server, "reset", {"stats": _bool(req, "stats")})
+    _only(req, "stats", "off_limit")
+    args = {"stats": _bool(req, "stats"), "off_limit": _bool(req, "off_limit")}
+    return _ask(server, "reset", args)
 
 
 def verb_reload(server: ApiServer, req: dict[str, Any]) -> Reply:
@@ -265,7 +277,8 @@ def install_record(
     def handler(s: ApiServer, req: dict[str, Any]) -> Reply:
         if recorder is None:
             raise RequestError(f"recording is disabled in this daemon ({why})")
-        return verb_record(recorder, s, req)
+        # It waits for the loop and for the run folder: a command, off the server's thread.
+        return Deferred(lambda: verb_record(recorder, s, req), core=True)  # type: ignore[return-value]
 
     server.verbs["record"] = handler
     server.status_extras["recording"] = (

@@ -54,6 +54,8 @@ E_STOPPED = 11  # v0: valve V
 E_SINK_ERROR = 12  # in-process sinks only
 E_RECORD = 13  # v0: segment started (0: none)
 E_INSTALL_ERROR = 14  # the core could not build the new gains (text: why)
+E_OFF_LIMIT = 15  # v0: from mm, v1: to mm, v2: creep mm/s, v3: 1 high end / -1 low end
+E_OFF_LIMIT_CLEAR = 16  # v0: position mm where the switch read clear
 
 EVENT_NAMES: dict[int, str] = {
     E_READY: "ready",
@@ -70,6 +72,8 @@ EVENT_NAMES: dict[int, str] = {
     E_SINK_ERROR: "sink_error",
     E_RECORD: "record",
     E_INSTALL_ERROR: "install_error",
+    E_OFF_LIMIT: "off_limit",
+    E_OFF_LIMIT_CLEAR: "off_limit_clear",
 }
 
 # -- commands --------------------------------------------------------------------------------
@@ -110,4 +114,9 @@ R_INTERNAL = 15  # text
 R_NO_SINK = 16
 R_INSTALL_FAILED = 17  # text
 R_SWITCH_TOO_SOON = 18  # a: seconds until the next switch is allowed, b: min interval
+R_STEP_TOO_LARGE = 19  # a: the step mm, b: rig.motion max_step_mm
+R_TOO_FAST = 20  # a: the peak speed asked, b: max_velocity_mm_s, c: KIND_* of the profile
+R_TOO_HARD = 21  # a: the peak acceleration asked, b: max_acceleration_mm_s2, c: KIND_*
+R_OFF_LIMIT = 22  # jogging off a limit switch: only stop until the switch reads clear
+R_NOT_AT_LIMIT = 23  # reset off_limit: a: the fault code (not a tripped limit switch)
 F_CORE_DIED = 16  # supervisor only: text: how the core ended

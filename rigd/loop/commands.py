@@ -53,7 +53,7 @@ def encode(verb: str, args: Mapping[str, Any]) -> list[float]:
             _f(args.get("cycles")),
         ]
     if verb == "reset":
-        return [_f(args.get("stats"), 0.0)]
+        return [_f(args.get("stats"), 0.0), _f(args.get("off_limit"), 0.0)]
     if verb == "switch":
         name = args.get("controller")
         return [float(CONTROLLER_NAMES.index(name)) if name in CONTROLLER_NAMES else -1.0]

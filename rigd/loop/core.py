@@ -243,6 +243,7 @@ def main(argv: list[str]) -> int:
             commands_in=ShmCommands(ch, spec),
             following=spec.following,
             switch_min_interval_s=spec.switch_min_interval_s,
+            motion=spec.motion,
         )
         loop.rows = rows
         from rigd.platform.rt import apply_realtime

@@ -14,13 +14,20 @@ from typing import TYPE_CHECKING, Any
 from rigd.controllers import CONTROLLER_NAMES, PositionController
 from rigd.loop import codes
 from rigd.loop.commands import NumericReply
-from rigd.loop.safety import sample_fault_code, setpoint_refusal
+from rigd.loop.safety import (
+    sample_fault_code,
+    setpoint_refusal,
+    sine_peaks,
+    speed_refusal,
+    step_refusal,
+)
 from rigd.loop.shm import T_FAULT, T_IO, T_LAST_FAULT
 from rigd.loop.trajectory import move_profile
-from rigd.profiles import SineCycles
+from rigd.profiles import Ramp, SineCycles
 
 if TYPE_CHECKING:
     from hal.base import Backend, Sample
+    from hal.rig import MotionLimits
     from rigd.loop.bump import SwitchBump
     from rigd.loop.params import MoveDefaults
     from rigd.loop.safety import FollowingError
@@ -30,6 +37,12 @@ if TYPE_CHECKING:
 _NAN = math.nan
 _INDEX = {name: k for k, name in enumerate(CONTROLLER_NAMES)}
 _STATE_CODE = {name: k for k, name in enumerate(codes.STATES)}
+# While jogging off a tripped switch, the position may pass the one it started from toward the
+# tripped end by this much before it is a fault: the law's first swings against the end stop
+# (the pneumatic sim's pid swings by 0.6 mm there, its end stop 1 mm past the switch).
+OFF_LIMIT_TOLERANCE_MM = 1.0
+# The jog's speed when the loop has no motion limits (in-process loops built without them).
+DEFAULT_CREEP_MM_S = 5.0
 
 
 class CommandHandlers:
@@ -53,6 +66,9 @@ class CommandHandlers:
         trajectory: Trajectory
         bump: SwitchBump
         following: FollowingError | None
+        motion: MotionLimits | None
+        _off_limit_dir: int
+        _off_limit_from_mm: float
         rules: OverrunRules
         fault_code: int
         fault_values: tuple[float, float, float]
@@ -80,10 +96,28 @@ class CommandHandlers:
         return code, (float(self.fault_code), a, b, c), self._texts[T_FAULT]
 
     def _refuse_target(self, mm: float) -> NumericReply | None:
-        """Why a new target is refused (in fault, outside the soft limits), or None."""
+        """Why a new target is refused (in fault, jogging off a limit switch, outside the soft
+        limits), or None."""
         if self.state == "fault":
             return self._fault_reply(codes.R_FAULTED)
+        if self._off_limit_dir:
+            return codes.R_OFF_LIMIT, (), None
         why = setpoint_refusal(self.rig, mm)
+        return (why[0], why[1:], None) if why[0] else None
+
+    def _step_from(self) -> float:
+        """Where a step of the setpoint starts: the setpoint while active, else the position."""
+        return self.setpoint_mm if self.state == "active" else self.sample.position_mm
+
+    def _refuse_step(self, mm: float) -> NumericReply | None:
+        start = self._step_from()
+        if start != start:  # not known yet: nothing to measure the step by
+            return None
+        why = step_refusal(self.motion, mm - start)
+        return (why[0], why[1:], None) if why[0] else None
+
+    def _refuse_speed(self, kind: int, v: float, a: float) -> NumericReply | None:
+        why = speed_refusal(self.motion, kind, v, a)
         return (why[0], why[1:], None) if why[0] else None
 
     def _activate(self) -> None:
@@ -110,7 +144,7 @@ class CommandHandlers:
 
     def _cmd_setpoint(self, args: Sequence[float], obj: Any) -> NumericReply:
         mm = args[0]
-        why = self._refuse_target(mm)
+        why = self._refuse_target(mm) or self._refuse_step(mm)
         if why is not None:
             return why
         self.trajectory.clear()
@@ -133,10 +167,20 @@ class CommandHandlers:
             vmax = self.move_defaults.max_velocity_mm_s
         if not vmax > 0.0:
             return codes.R_BAD_VMAX, (vmax,), None
-        start = self.setpoint_mm if self.state == "active" else self.sample.position_mm
+        start = self._step_from()
         if start != start:
             return codes.R_POSITION_UNKNOWN, (), None
-        profile = move_profile(int(kind_f), start, mm, vmax)
+        kind = int(kind_f)
+        # A step asks the valve for all it has (its speed is the plant's): its size is bounded;
+        # a ramp or a minimum-jerk move peaks at vmax.
+        why = (
+            self._refuse_step(mm)
+            if kind == codes.KIND_STEP
+            else self._refuse_speed(kind, vmax, _NAN)
+        )
+        if why is not None:
+            return why
+        profile = move_profile(kind, start, mm, vmax)
         # A step reports the time a ramp at vmax would take (what ``move`` has always said).
         duration = profile.duration_s if profile is not None else abs(mm - start) / vmax
         if profile is None:
@@ -162,6 +206,10 @@ class CommandHandlers:
             why = self._refuse_target(mm)
             if why is not None:
                 return why
+        v_peak, a_peak = sine_peaks(amp, freq)
+        why = self._refuse_speed(codes.KIND_SINE, v_peak, a_peak) or self._refuse_step(centre)
+        if why is not None:
+            return why
         profile = SineCycles(centre, amp, freq, int(cycles_f))
         self.trajectory.start(profile)
         if self.state == "idle":
@@ -182,13 +230,23 @@ class CommandHandlers:
     def _cmd_reset(self, args: Sequence[float], obj: Any) -> NumericReply:
         if args and args[0]:
             self.reset_stats()
+        off_limit = len(args) > 1 and args[1] == 1.0
+        if off_limit and not (self.state == "fault" and self.fault_code == codes.F_LIMIT):
+            return codes.R_NOT_AT_LIMIT, (float(self.fault_code),), None
         if self.state != "fault":
             return codes.R_OK, (_STATE_CODE[self.state], 0.0), None
         if self.io_code:
             return codes.R_CANNOT_RESET, (float(self.io_code), 0.0, 0.0, 0.0), self._texts[T_IO]
-        still = sample_fault_code(self.rig, self.sample, self.backend.has_pressure)
+        sample = self.sample
+        still = sample_fault_code(self.rig, sample, self.backend.has_pressure, limit=not off_limit)
         if still[0]:
             return codes.R_CANNOT_RESET, (float(still[0]), *still[1:]), None
+        if off_limit and sample.limit_tripped:
+            return self._jog_off_limit(sample.position_mm)
+        return self._clear_fault()
+
+    def _clear_fault(self) -> NumericReply:
+        """Fault -> idle (the cause is gone): the reply says what was cleared."""
         a, b, c = self.fault_values
         cleared: NumericReply = codes.R_OK, (codes.IDLE, 1.0, self.fault_code, a, b, c), None
         self.last_fault = (self.fault_code, self.fault_values, self.fault_tick)
@@ -200,6 +258,48 @@ class CommandHandlers:
         self.rules.clear_history()
         self._emit(codes.E_STATE, codes.IDLE, _INDEX.get(self.controller.name, -1), 1.0)
         return cleared
+
+    def _jog_off_limit(self, position_mm: float) -> NumericReply:
+        """``reset`` with ``off_limit`` on a tripped switch: clear the fault and ramp the setpoint
+        at the creep speed from the position to the nearest soft limit, away from the tripped
+        end (the end nearer the position). Until the jog ends only ``stop`` is taken, the piston
+        passing its start toward that end is the limit fault again, and so is the switch still
+        made at the jog's end."""
+        rig = self.rig
+        if position_mm != position_mm:
+            return codes.R_POSITION_UNKNOWN, (), None
+        high = position_mm > 0.5 * (rig.soft_min_mm + rig.soft_max_mm)
+        target = rig.soft_max_mm if high else rig.soft_min_mm
+        creep = self.motion.creep_velocity_mm_s if self.motion is not None else DEFAULT_CREEP_MM_S
+        cleared = self._clear_fault()
+        self.setpoint_mm = position_mm
+        self._activate()
+        self.trajectory.start(Ramp(position_mm, target, abs(target - position_mm) / creep))
+        self._off_limit_dir = 1 if high else -1
+        self._off_limit_from_mm = position_mm
+        self._emit(codes.E_OFF_LIMIT, position_mm, target, creep, float(self._off_limit_dir))
+        values = (codes.ACTIVE, *cleared[1][1:6], position_mm, target, creep)
+        return codes.R_OK, values, cleared[2]
+
+    def _off_limit_fault(
+        self, sample: Sample, fault: tuple[int, float, float, float]
+    ) -> tuple[int, float, float, float]:
+        """The tick's fault while jogging off a switch: a tripped switch is no fault while the
+        jog runs and the piston has not passed its start toward the tripped end (the setpoint
+        starts on the switch, so the piston may make it again on the way); at the jog's end the
+        switch must read clear."""
+        if self.state != "active" or not self.trajectory.moving:
+            self._off_limit_dir = 0  # stopped, or the jog ended: the switch counts again
+            if not sample.limit_tripped:
+                self._emit(codes.E_OFF_LIMIT_CLEAR, sample.position_mm)
+            return fault
+        if not sample.limit_tripped:
+            return fault
+        toward = (sample.position_mm - self._off_limit_from_mm) * self._off_limit_dir
+        if toward > OFF_LIMIT_TOLERANCE_MM:
+            self._off_limit_dir = 0  # the wrong way: the limit fault again
+            return fault
+        return sample_fault_code(self.rig, sample, self.backend.has_pressure, limit=False)
 
     def _cmd_switch(self, args: Sequence[float], obj: Any) -> NumericReply:
         k = int(args[0])

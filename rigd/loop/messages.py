@@ -133,12 +133,44 @@ def reply(
         return refused("no such sink")
     if code == codes.R_INSTALL_FAILED:
         return refused(f"cannot build the controllers, nothing changed: {text}")
+    if code == codes.R_STEP_TOO_LARGE:
+        return refused(
+            f"a step of {v[0]:g} mm is larger than the rig allows ({v[1]:g} mm, "
+            "rig.motion max_step_mm); use move with a ramp or min_jerk profile"
+        )
+    if code in (codes.R_TOO_FAST, codes.R_TOO_HARD):
+        what = _PROFILE_WORDS.get(int(v[2]), "the request")
+        if code == codes.R_TOO_FAST:
+            return refused(
+                f"{what} asks {v[0]:.4g} mm/s, faster than the rig can follow "
+                f"({v[1]:g} mm/s, rig.motion max_velocity_mm_s)"
+            )
+        return refused(
+            f"{what} asks {v[0]:.4g} mm/s², a harder acceleration than the rig can follow "
+            f"({v[1]:g} mm/s², rig.motion max_acceleration_mm_s2)"
+        )
+    if code == codes.R_OFF_LIMIT:
+        return refused(
+            "jogging off the tripped limit switch: only stop is taken until the jog has ended"
+        )
+    if code == codes.R_NOT_AT_LIMIT:
+        return refused(
+            "reset --off-limit is for a tripped limit switch; the loop is not in that fault "
+            "(use reset)"
+        )
     if code == codes.R_SWITCH_TOO_SOON:
         return refused(
             f"switch refused: the last switch was less than daemon.switch.min_interval_s "
             f"({v[1]:g} s) ago; the next is allowed in {v[0]:.2f} s"
         )
     return refused(f"refused (code {code})")
+
+
+_PROFILE_WORDS = {
+    codes.KIND_RAMP: "the ramp",
+    codes.KIND_MIN_JERK: "the min_jerk move",
+    codes.KIND_SINE: "the sine (2πfA; (2πf)²A)",
+}
 
 
 def _state(x: float) -> str:
@@ -173,6 +205,9 @@ def _ok(verb: str, args: Mapping[str, Any], v: list[float], text: str | None, ri
         if v[1] != 1.0:
             return {"ok": True, "state": _state(v[0]), "message": "not in fault"}
         cleared = fault_text(rig, int(v[2]), v[3], v[4], v[5], text)
+        if v[0] == codes.ACTIVE:  # off_limit: the jog off the switch has begun
+            jog = {"from_mm": v[6], "to_mm": v[7], "velocity_mm_s": v[8]}
+            return {"ok": True, "state": "active", "cleared": cleared, "off_limit": jog}
         return {"ok": True, "state": "idle", "cleared": cleared}
     if verb == "switch":
         out: Reply = {"ok": True, "controller": controller_name(v[0]), "changed": v[1] == 1.0}
@@ -242,6 +277,11 @@ def event(
         return name, _switch_record(v[0], v[1], v[2], 1.0, v[3], v[4], v[5], v[6], v[7])
     if code == codes.E_STOPPED:
         return name, {"tick": tick, "valve_v": v[0]}
+    if code == codes.E_OFF_LIMIT:
+        end = "high" if v[3] > 0 else "low"
+        return name, {"from_mm": v[0], "to_mm": v[1], "velocity_mm_s": v[2], "end": end}
+    if code == codes.E_OFF_LIMIT_CLEAR:
+        return name, {"position_mm": v[0], "tick": tick}
     return name, {"tick": tick, "values": [x for x in values if x == x]}
 
 

@@ -12,7 +12,7 @@ from typing import Literal
 from hal.base import Backend, Pacer, VirtualPacer, WallPacer
 from hal.nidaq.params import DaqParams
 from hal.physics import FrictionParams
-from hal.rig import FollowingErrorLimits, RigParams
+from hal.rig import FollowingErrorLimits, MotionLimits, RigParams
 from hal.sim.backend import Plant, SensorParams, SimBackend
 from hal.sim.identified import IdentifiedPlant, IdentifiedPlantParams
 from hal.sim.pneumatic import PneumaticPlant, PneumaticPlantParams
@@ -56,6 +56,7 @@ class CoreSpec:
     row_capacity: int
     following: FollowingErrorLimits | None = None
     switch_min_interval_s: float = 0.0
+    motion: MotionLimits | None = None
 
 
 def make_plant(

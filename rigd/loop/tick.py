@@ -17,14 +17,14 @@ from time import perf_counter
 from typing import Any, Protocol
 
 from hal.base import Backend, BackendError, Sample
-from hal.rig import FollowingErrorLimits
+from hal.rig import FollowingErrorLimits, MotionLimits
 from rigd.controllers import CONTROLLER_NAMES, PositionController
 from rigd.loop import codes
 from rigd.loop.bump import SwitchBump
 from rigd.loop.commands import Command, NumericReply
 from rigd.loop.handlers import CommandHandlers
 from rigd.loop.params import MoveDefaults, OverrunPolicy
-from rigd.loop.safety import FollowingError, sample_fault_code
+from rigd.loop.safety import FollowingError, following_cap_mm, sample_fault_code
 from rigd.loop.shm import NSTATUS, T_FAULT, T_IO, S
 from rigd.loop.timing import Histogram, OverrunRules
 from rigd.loop.trajectory import Trajectory
@@ -82,6 +82,7 @@ class ControlLoop(CommandHandlers):
         commands_in: Any = None,
         following: FollowingErrorLimits | None = None,
         switch_min_interval_s: float = 0.0,
+        motion: MotionLimits | None = None,
         observe: bool = True,
     ) -> None:
         if controller not in controllers:
@@ -154,7 +155,15 @@ class ControlLoop(CommandHandlers):
 
         self.trajectory = Trajectory()
         self.bump = SwitchBump(backend.null_v)
-        self.following = FollowingError(following, self.dt_s) if following is not None else None
+        # What a request may ask of the piston (None: not checked, as offline references are).
+        self.motion = motion
+        self.following = (
+            FollowingError(following, self.dt_s, following_cap_mm(rig, following, motion))
+            if following is not None
+            else None
+        )
+        self._off_limit_dir = 0  # jogging off a tripped switch: 1 the high end, -1 the low
+        self._off_limit_from_mm = _NAN
         self._switch_min_ticks = round(switch_min_interval_s / self.dt_s)
         self._last_switch_tick = -(1 << 62)
         self._armed = False
@@ -282,6 +291,8 @@ class ControlLoop(CommandHandlers):
         self._y_v = y_v
         self._track_velocity(pos_mm)
         fault = sample_fault_code(self.rig, sample, backend.has_pressure)
+        if self._off_limit_dir:
+            fault = self._off_limit_fault(sample, fault)
         if fault[0]:
             self._fault(*fault)
             self._mark_ready()  # the rig answers; what it says is a fault to show, not a hang

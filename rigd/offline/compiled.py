@@ -78,8 +78,9 @@ def available() -> bool:
 (
     L_OFFSET, L_MM_PER_V, L_NULL, L_POL, L_VMIN, L_VMAX, L_MARGIN, L_STROKE, L_HAS_P, L_PLO, L_PHI,
     L_DT, L_ENCODER, L_CPM, L_ADC_LO, L_ADC_HI, L_LSB, L_PR_OFF, L_PR_KPA_PER_V, L_CTRL,
-    L_NOISE_POS, L_NOISE_PR, L_FE_ON, L_FE_STATIC, L_FE_TICKS, L_DRAW, L_SIG_POS, L_SIG_PR, L_N,
-) = range(29)  # fmt: skip
+    L_NOISE_POS, L_NOISE_PR, L_FE_ON, L_FE_STATIC, L_FE_TICKS, L_DRAW, L_SIG_POS, L_SIG_PR,
+    L_FE_CAP, L_N,
+) = range(30)  # fmt: skip
 # Plants: 0 identified, 1 pneumatic. Identified parameters: ad (9), bd (3), c (3), then these.
 I_D, I_HAS_FR, I_FC, I_FS, I_VS, I_FV, I_KF, I_MM_PER_V, I_POL, I_NULL, I_DT, I_N = range(15, 27)
 # Identified state: x0, x1, x2, y_v, offset_v, u_plant_v, position_mm, velocity_mm_s.
@@ -370,7 +371,7 @@ def loop(
     u_v = 0.0
     valve_v = null_v
     fe_on = lp[L_FE_ON] != 0.0
-    fe_static, fe_ticks = lp[L_FE_STATIC], lp[L_FE_TICKS]
+    fe_static, fe_ticks, fe_cap = lp[L_FE_STATIC], lp[L_FE_TICKS], lp[L_FE_CAP]
     fe_n = fe_ring.shape[0]
     fe_pos = 0
     fe_travel = 0.0
@@ -463,6 +464,8 @@ def loop(
             if e < 0.0:
                 e = -e
             fe_limit = fe_static + fe_travel
+            if fe_limit > fe_cap:
+                fe_limit = fe_cap
             if e > fe_limit:
                 fe_count += 1
                 if fe_count > fe_ticks:
@@ -863,6 +866,7 @@ def _loop_vector(
     """The kernel's loop, rig and sensor parameters (``lp``, noise left to
     :func:`_sensor_noise`) and the following-error window."""
     from rigd.controllers import CONTROLLER_NAMES
+    from rigd.loop.safety import following_cap_mm
     from rigd.offline.runner import plant_kind
 
     s, pos, pr = backend.sensors, rig.position, rig.pressure
@@ -880,9 +884,11 @@ def _loop_vector(
     lp[L_PR_OFF], lp[L_PR_KPA_PER_V] = pr.offset_kpa, pr.kpa_per_v
     name = controller.name
     lp[L_CTRL] = CONTROLLER_NAMES.index(name) if name in CONTROLLER_NAMES else -1
-    limits = rig.following_error.for_plant(plant_kind(backend))
+    kind = plant_kind(backend)
+    limits = rig.following_error.for_plant(kind)
     if limits is not None:
         lp[L_FE_ON], lp[L_FE_STATIC], lp[L_FE_TICKS] = 1.0, limits.static_mm, limits.ticks
+        lp[L_FE_CAP] = following_cap_mm(rig, limits, rig.motion.for_plant(kind))
         fe_ring = np.zeros(max(1, round(limits.window_s / dt)))  # FollowingError's window
     else:
         fe_ring = np.zeros(1)

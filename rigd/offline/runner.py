@@ -152,6 +152,7 @@ def run_closed_loop(
         controller.name,
         policy=_OFFLINE_POLICY,
         following=rig.following_error.for_plant(plant_kind(backend)),
+        motion=rig.motion.for_plant(plant_kind(backend)),
         observe=False,
     )
     loop.sinks.append(sink)

@@ -1,0 +1,124 @@
+"""No head-of-line blocking: each connection has its own queue of commands with a small bound,
+and status answers whatever the loop or another client is doing."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from rigd.client.connection import Client
+from rigd.config.load import Config
+from rigd.daemon.params import DaemonConfig
+from tests.daemon.socket.test_requests import Running
+from tests.daemon.socket.test_server import raw
+
+# A bound on each wait so that a broken server fails the test rather than hangs it (the tests
+# assert what comes, never how fast).
+DEADLINE_S = 30.0
+
+
+def lines(verb: str, n: int) -> bytes:
+    return b"".join(json.dumps({"v": 1, "verb": verb, "id": k}).encode() + b"\n" for k in range(n))
+
+
+def replies(sock: socket.socket, n: int) -> list[dict[str, Any]]:
+    f = sock.makefile("rb")
+    return [json.loads(f.readline()) for _ in range(n)]
+
+
+def wait_for(what: str, fn: Any) -> Any:
+    end = time.monotonic() + DEADLINE_S
+    while time.monotonic() < end:
+        x = fn()
+        if x:
+            return x
+        time.sleep(0.01)
+    raise AssertionError(f"no {what} within {DEADLINE_S} s")
+
+
+def test_status_answers_while_another_clients_commands_wait_and_the_bound_holds(
+    cfg: Config, tmp_path: Path
+) -> None:
+    # The loop does not tick until the end: every command waits for it (the reply timeout is
+    # long, so none gives up meanwhile).
+    dcfg = DaemonConfig(max_clients_per_uid=64, reply_timeout_s=DEADLINE_S)
+    bound = dcfg.max_commands_in_flight
+    path = tmp_path / "q.sock"
+    with Running(cfg, path, dcfg, run_loop=False) as r:
+        flood = raw(path)
+        flood.sendall(lines("stop", bound + 6))
+        with Client(path, timeout_s=DEADLINE_S) as other:
+            status = wait_for(
+                "over-bound count",
+                lambda: (s := other.request("status"))["status"]["api"]["over_bound"] == 6 and s,
+            )
+            assert status["ok"] and status["status"]["state"] == "idle"
+            # Another client's command waits its turn; its status does not.
+            assert other.request("status")["ok"]
+        r.thread.start()  # the loop ticks: the queued commands are taken, in order
+        got = replies(flood, bound + 6)
+    assert [g["id"] for g in got] == list(range(bound + 6))
+    assert all(g["ok"] and g["state"] == "idle" for g in got[:bound]), got[:bound]
+    for g in got[bound:]:
+        assert not g["ok"]
+        assert "not executed" in g["error"] and "daemon.max_commands_in_flight" in g["error"]
+
+
+def test_lines_after_a_command_are_answered_after_it(cfg: Config, tmp_path: Path) -> None:
+    dcfg = DaemonConfig(max_clients_per_uid=64, reply_timeout_s=DEADLINE_S)
+    path = tmp_path / "o.sock"
+    with Running(cfg, path, dcfg, run_loop=False) as r:
+        s = raw(path)
+        s.sendall(
+            b'{"v": 1, "verb": "setpoint", "mm": 40, "id": "a"}\n'
+            b'{"v": 1, "verb": "status", "id": "b"}\n'
+            b"not json\n"
+            b'{"v": 1, "verb": "stop", "id": "c"}\n'
+        )
+        with Client(path, timeout_s=DEADLINE_S) as other:
+            wait_for("the lines read", lambda: other.request("status")["status"]["api"]["requests"])
+        r.thread.start()
+        a, b, bad, c = replies(s, 4)
+    assert a["id"] == "a" and a["ok"] and a["state"] == "active"
+    # The status after the setpoint shows it applied: a connection's own order is kept.
+    assert b["id"] == "b" and b["status"]["setpoint_mm"] == 40.0
+    assert "bad JSON" in bad["error"]
+    assert c["id"] == "c" and c["ok"] and c["state"] == "idle"
+
+
+@pytest.mark.slow
+def test_status_answers_while_the_core_is_stopped(tmp_path: Path) -> None:
+    from tests.daemon.test_daemon import DaemonProcess, cli
+
+    d = DaemonProcess(tmp_path)
+    try:
+        with Client(d.socket, timeout_s=DEADLINE_S) as c:
+            core = c.request("status")["status"]["core"]["pid"]
+        os.kill(core, signal.SIGSTOP)
+        try:
+            flood = raw(d.socket)
+            flood.sendall(lines("stop", 20))  # the first waits for the stopped core
+            with Client(d.socket, timeout_s=DEADLINE_S) as other:
+                s = wait_for(
+                    "status showing the stall",
+                    lambda: (
+                        (x := other.request("status"))["status"]["core"]["ticking"] is False and x
+                    ),
+                )
+                assert s["ok"] and s["status"]["api"]["over_bound"] >= 20 - 4
+            code, out = cli(d, "status")
+            assert code == 0, out
+        finally:
+            os.kill(core, signal.SIGCONT)
+        got = replies(flood, 20)
+        assert [g["id"] for g in got] == list(range(20))
+        assert sum(1 for g in got if "not executed" in g.get("error", "")) >= 16
+    finally:
+        d.stop()

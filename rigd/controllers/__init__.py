@@ -4,9 +4,7 @@ from __future__ import annotations
 
 from hal.physics import FrictionParams
 from rigd.controllers.laws import PositionController, Terms, gain_d, gain_i, gain_p
-from rigd.controllers.params import ControllersConfig
-
-CONTROLLER_NAMES: tuple[str, ...] = ("pid", "pid+fss", "tnpid", "tnpid+fss")
+from rigd.controllers.params import CONTROLLER_NAMES, ControllersConfig
 
 __all__ = [
     "CONTROLLER_NAMES",

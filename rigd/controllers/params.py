@@ -10,6 +10,8 @@ from typing import Literal
 from hal.params import num
 from rigd.schema import FrozenMap
 
+CONTROLLER_NAMES: tuple[str, ...] = ("pid", "pid+fss", "tnpid", "tnpid+fss")
+
 
 @dataclass(frozen=True)
 class PIDGains:

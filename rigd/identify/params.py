@@ -7,8 +7,12 @@ from dataclasses import dataclass, field
 from typing import Literal
 
 from hal.params import num
-from rigd.controllers import CONTROLLER_NAMES
-from rigd.controllers.params import PLANT_TARGETS, ControllersConfig, ControllersOverride
+from rigd.controllers.params import (
+    CONTROLLER_NAMES,
+    PLANT_TARGETS,
+    ControllersConfig,
+    ControllersOverride,
+)
 from rigd.schema import FrozenMap
 
 

@@ -2,9 +2,9 @@
 
 One ``rigd run --sim``; a measuring client asks ``status`` back to back on one connection and
 times each reply. Rounds alternate, in one run: quiet (nobody else), then flood (a process of its
-own pipelines 10,000 ``stop`` lines on one connection and reads its replies). Prints the status
-latency's p50/p99 per round kind and the ratio flood/quiet of the p99 (docs/daemon.md's
-acceptance: at most 2). Figures only, never pass/fail.
+own pipelines 10,000 ``stop`` lines on one connection and reads its replies; status is timed
+only while the flood lasts). Prints the status latency's p50/p99 per round kind and the ratio
+flood/quiet of the p99 (docs/daemon.md's acceptance: at most 2). Figures only, never pass/fail.
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from bench.common import parse_args, percentile, print_machine, table
 from bench.daemon import Daemon
@@ -49,11 +50,12 @@ def flood(path: Path, n: int) -> None:
     print(json.dumps({"ok": ok, "refused": refused, "lost": n - ok - refused}), flush=True)
 
 
-def status_round(path: Path, seconds: float) -> list[float]:
+def status_round(path: Path, seconds: float, until: threading.Event | None = None) -> list[float]:
+    """``status`` back to back for ``seconds`` (or, with ``until``, until it is set)."""
     out: list[float] = []
     with Client(path, timeout_s=30.0) as c:
         end = time.perf_counter() + seconds
-        while time.perf_counter() < end:
+        while not until.is_set() if until is not None else time.perf_counter() < end:
             t0 = time.perf_counter()
             r = c.request("status")
             out.append(time.perf_counter() - t0)
@@ -61,7 +63,7 @@ def status_round(path: Path, seconds: float) -> list[float]:
     return out
 
 
-def flood_round(path: Path, seconds: float) -> tuple[list[float], dict[str, int]]:
+def flood_round(path: Path, seconds: float) -> tuple[list[float], dict[str, Any]]:
     proc = subprocess.Popen(
         [sys.executable, "-m", "bench.bench_flood", "--flood", str(path)],
         stdin=subprocess.PIPE,
@@ -70,10 +72,23 @@ def flood_round(path: Path, seconds: float) -> tuple[list[float], dict[str, int]
     )
     assert proc.stdin is not None and proc.stdout is not None
     assert proc.stdout.readline().strip() == "ready"
+    done = threading.Event()
+    result: list[str] = []
+
+    def read_result() -> None:
+        assert proc.stdout is not None
+        result.append(proc.stdout.readline())
+        done.set()
+
+    reader = threading.Thread(target=read_result, daemon=True)
+    reader.start()
+    t0 = time.perf_counter()
     proc.stdin.write("go\n")
     proc.stdin.flush()
-    times = status_round(path, seconds)
-    counts: dict[str, int] = json.loads(proc.stdout.readline())
+    times = status_round(path, seconds, until=done)  # only while the flood lasts
+    reader.join(60)
+    counts: dict[str, Any] = json.loads(result[0])
+    counts["seconds"] = time.perf_counter() - t0
     proc.wait(60)
     return times, counts
 
@@ -88,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     print_machine()
     quiet: list[float] = []
     flooded: list[float] = []
-    floods: list[dict[str, int]] = []
+    floods: list[dict[str, Any]] = []
     with Daemon() as d:
         for _ in range(rounds):  # interleaved: quiet, flood, quiet, flood, ...
             quiet += status_round(d.socket_path, seconds)
@@ -104,7 +119,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(table("another client's status (ms)", ["round", "n", "p50", "p99"], rows))
     for k, c in enumerate(floods):
         print(
-            f"flood {k + 1}: {FLOOD_LINES} stop lines: {c['ok']} ok, {c['refused']} refused "
+            f"flood {k + 1}: {FLOOD_LINES} stop lines in {c['seconds']:.2f} s: {c['ok']} ok, "
+            f"{c['refused']} refused "
             f"(over daemon.max_commands_in_flight), {c['lost']} without a reply"
         )
     p99q, p99f = percentile(sorted(quiet), 99), percentile(sorted(flooded), 99)

@@ -224,7 +224,7 @@ def reset(
         typer.Option(
             "--off-limit",
             help="On a tripped limit switch: clear the fault and jog the piston off it, away "
-            "from the tripped end, at rig.motion's creep velocity, to the nearest soft limit.",
+            "from the tripped end only, at rig.motion's creep velocity (docs/safety.md).",
         ),
     ] = False,
     socket: SocketOption = None,

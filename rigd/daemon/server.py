@@ -73,7 +73,7 @@ IMMEDIATE_VERBS = frozenset({"status"})
 MAX_WAITING_LINES = 65536
 # Lines of one connection taken in one turn of the server's loop: a flood's lines are taken a few
 # at a time, every other connection's between them (status waits for a few lines' work at most).
-LINES_PER_TURN = 16
+LINES_PER_TURN = 4
 # Bytes of unread lines one connection may hold here; beyond, its data waits in the kernel.
 MAX_INBUF = 1 << 18
 # A JSON string (perhaps unterminated) or a bracket: what the nesting scan steps through.
@@ -337,6 +337,7 @@ class ApiServer:
         self._commander: threading.Thread | None = None
         self.over_bound = 0  # commands answered with an error: too many in flight
         self._more: dict[int, _Conn] = {}  # connections with complete lines left for next turn
+        self._batch = False  # in a connection's turn (server thread): replies sent at its end
         self._wake_r.setblocking(False)
         self._stop = False
         self._thread: threading.Thread | None = None
@@ -509,11 +510,32 @@ class ApiServer:
         self._process(conn)
 
     def _process(self, conn: _Conn) -> None:
-        """Take the complete lines in the connection's buffer, in order: answered at once while
-        nothing of this connection is being worked on, else queued behind it (a command beyond
-        the connection's bound is answered with an error there and then, in its turn)."""
+        """This connection's turn: a few of its lines, their replies sent together."""
+        self._batch = True
+        try:
+            self._take(conn)
+        finally:
+            self._batch = False
+            if conn.sock.fileno() >= 0:
+                self._flush(conn)
+
+    def _take(self, conn: _Conn) -> None:
+        """Up to ``LINES_PER_TURN`` lines, in order: first those that waited behind a deferred
+        one, then the complete lines in the buffer, each answered at once while nothing of this
+        connection is being worked on, else queued behind it (a command beyond the connection's
+        bound is answered with an error there and then, in its turn)."""
         limit = self.cfg.max_request_bytes
         budget = LINES_PER_TURN
+        while conn.waiting and not conn.pending and not conn.closing:
+            if budget == 0:
+                self._more[id(conn)] = conn
+                return
+            budget -= 1
+            line, x = conn.waiting.popleft()
+            if line is None:
+                self._send(conn, x)
+            else:
+                self._answer(conn, line, x)
         while not conn.closing:
             if budget == 0:
                 if b"\n" in conn.inbuf:
@@ -598,16 +620,6 @@ class ApiServer:
         self._send(conn, reply)
         conn.last_s = time.monotonic()
 
-    def _resume(self, conn: _Conn) -> None:
-        """After a deferred reply went out: the lines that waited behind it, in order."""
-        while conn.waiting and not conn.pending and not conn.closing:
-            line, x = conn.waiting.popleft()
-            if line is None:
-                self._send(conn, x)
-            else:
-                self._answer(conn, line, x)
-        self._process(conn)
-
     def _defer(self, conn: _Conn, job: Deferred) -> None:
         conn.pending = True
         if job.core:
@@ -656,7 +668,7 @@ class ApiServer:
             try:
                 self._send(conn, reply)
                 conn.last_s = time.monotonic()
-                self._resume(conn)
+                self._process(conn)  # the lines that waited behind it
             except BaseException as exc:
                 self._abandon(conn.sock, exc)
 
@@ -734,7 +746,8 @@ class ApiServer:
         if close:
             conn.closing = True
             conn.last_s = time.monotonic()  # from now, the reason has this long to go out
-        self._flush(conn)
+        if not self._batch:  # in a connection's turn its replies go out together at its end
+            self._flush(conn)
 
     def _flush(self, conn: _Conn) -> None:
         try:

@@ -43,6 +43,9 @@ _STATE_CODE = {name: k for k, name in enumerate(codes.STATES)}
 OFF_LIMIT_TOLERANCE_MM = 1.0
 # The jog's speed when the loop has no motion limits (in-process loops built without them).
 DEFAULT_CREEP_MM_S = 5.0
+# How far the jog goes when the piston is already inside the soft limits (a switch made there is
+# stuck or misplaced): far enough to leave a switch's travel, short of anything else.
+OFF_LIMIT_JOG_MM = 5.0
 
 
 class CommandHandlers:
@@ -261,15 +264,20 @@ class CommandHandlers:
 
     def _jog_off_limit(self, position_mm: float) -> NumericReply:
         """``reset`` with ``off_limit`` on a tripped switch: clear the fault and ramp the setpoint
-        at the creep speed from the position to the nearest soft limit, away from the tripped
-        end (the end nearer the position). Until the jog ends only ``stop`` is taken, the piston
+        at the creep speed from the position away from the tripped end (the end nearer the
+        position) to that end's soft limit, or by ``OFF_LIMIT_JOG_MM`` when the piston is
+        inside the soft limits already. Until the jog ends only ``stop`` is taken, the piston
         passing its start toward that end is the limit fault again, and so is the switch still
         made at the jog's end."""
         rig = self.rig
         if position_mm != position_mm:
             return codes.R_POSITION_UNKNOWN, (), None
-        high = position_mm > 0.5 * (rig.soft_min_mm + rig.soft_max_mm)
-        target = rig.soft_max_mm if high else rig.soft_min_mm
+        lo, hi = rig.soft_min_mm, rig.soft_max_mm
+        high = position_mm > 0.5 * (lo + hi)
+        if high:
+            target = hi if position_mm > hi else max(lo, position_mm - OFF_LIMIT_JOG_MM)
+        else:
+            target = lo if position_mm < lo else min(hi, position_mm + OFF_LIMIT_JOG_MM)
         creep = self.motion.creep_velocity_mm_s if self.motion is not None else DEFAULT_CREEP_MM_S
         cleared = self._clear_fault()
         self.setpoint_mm = position_mm

@@ -178,6 +178,12 @@ def test_reset_stats_says_the_statistics_were_reset(
         assert code == 1
         assert out == "rigd: cannot reset: limit switch tripped; timing statistics reset\n"
 
+        # The way back without a restart: the jog off the switch (at the low end, upward).
+        code, out = invoke("reset", "--off-limit", "--socket", str(sock))
+        assert code == 0, out
+        assert out.startswith("fault cleared (limit switch tripped); jogging off the limit switch")
+        assert out.endswith("at 5 mm/s; state active\n")
+
 
 # -- 5. a piston at rest shows 0, not -0.00 or 5e-224 -----------------------------------------
 

@@ -58,6 +58,7 @@ SERVED = [
     ["stop", "-s", SOCK],
     ["reset"],
     ["reset", "--stats"],
+    ["reset", "--off-limit", "--stats"],
     ["reload"],
     ["shutdown", "--socket", SOCK],
     ["sim-fault", "limit"],

@@ -12,7 +12,7 @@ import pytest
 from hal.rig import MotionLimits
 from rigd.config.load import Config
 from rigd.controllers import build_controllers
-from rigd.loop.handlers import OFF_LIMIT_TOLERANCE_MM
+from rigd.loop.handlers import OFF_LIMIT_JOG_MM, OFF_LIMIT_TOLERANCE_MM
 from rigd.loop.safety import sine_peaks
 from rigd.loop.tick import ControlLoop
 from rigd.offline.backends import make_sim_backend
@@ -218,3 +218,38 @@ def test_reset_off_limit_is_refused_for_other_faults(cfg: Config) -> None:
     assert loop.state == "fault"
     r = ask(loop, "reset", off_limit=True)
     assert not r["ok"] and "not in that fault" in r["error"]
+
+
+def test_off_limit_jog_the_wrong_way_is_the_limit_fault_again(cfg: Config) -> None:
+    # A valve wired the other way round: the jog's law drives the piston toward the tripped end.
+    # The identified plant has no end stop to hide it; the switch is forced made at 280 mm.
+    loop = bounded_loop(cfg, "identified", start_mm=280.0)
+    reversed_rig = dataclasses.replace(
+        cfg.rig, valve=dataclasses.replace(cfg.rig.valve, polarity=-cfg.rig.valve.polarity)
+    )
+    loop.backend = make_sim_backend(
+        dataclasses.replace(
+            cfg, rig=reversed_rig, sim=dataclasses.replace(cfg.sim, initial_position_mm=280.0)
+        ),
+        plant="identified",
+    )
+    loop.start()
+    loop.step()
+    assert ask(loop, "sim", fault="limit")["ok"]
+    ticks(loop, 2)
+    assert loop.state == "fault"
+    start = loop.sample.position_mm
+    r = ask(loop, "reset", off_limit=True)
+    # Inside the soft limits already: a short jog away from the high end.
+    assert r["ok"] and r["off_limit"]["to_mm"] == pytest.approx(start - OFF_LIMIT_JOG_MM)
+    positions = []
+    for _ in range(round(10.0 / loop.dt_s)):
+        loop.step()
+        positions.append(loop.sample.position_mm)
+        if loop.state != "active":
+            break
+    assert loop.state == "fault" and "limit switch" in (loop.fault_reason or "")
+    assert loop.valve_v == loop.backend.null_v
+    # Caught once the piston had passed its start toward the tripped end by the tolerance.
+    assert positions[-1] - start > OFF_LIMIT_TOLERANCE_MM
+    assert loop.trajectory.moving is False

@@ -21,8 +21,8 @@ _LAZY = {
     "Trial": "rigd.studies.trials",
     "Reference": "rigd.studies.trials",
     "evaluate": "rigd.studies.trials",
-    "tune": "rigd.studies.tuning",
-    "TuneResult": "rigd.studies.tuning",
+    "tune": "rigd.studies.tuning.run",
+    "TuneResult": "rigd.studies.tuning.run",
 }
 
 __all__ = ["__version__", *_LAZY]

@@ -196,19 +196,16 @@ def tune(
 
     from rigd.config.load import ConfigError
     from rigd.studies.trials import parse_reference
-    from rigd.studies.tuning import (
+    from rigd.studies.tuning.drivers import require_samplers
+    from rigd.studies.tuning.objective import (
         Constraints,
-        ParamError,
-        StudyFileError,
-        TuneSpec,
         default_holdout_references,
         default_tuning_references,
-        parse_laws,
         parse_objective,
-        parse_space,
-        require_samplers,
-        run_tuning,
     )
+    from rigd.studies.tuning.run import TuneSpec, run_tuning
+    from rigd.studies.tuning.space import ParamError, parse_laws, parse_space
+    from rigd.studies.tuning.storage import StudyFileError
 
     try:
         controller = parse_laws(controller)
@@ -285,7 +282,7 @@ def tune(
     from rigd.progress import progress_bar
 
     command = spec.command(config or ())
-    from rigd.studies.tuning_report import report_markdown, source_commit, summary, write_report
+    from rigd.studies.tuning.report import report_markdown, source_commit, summary, write_report
 
     commit = source_commit()  # of the code this run loads, before anything can change it
     if compare is not None:
@@ -341,8 +338,8 @@ def _compare(
 ) -> None:
     import json
 
-    from rigd.studies.tuning import TuneSpec, compare_samplers
-    from rigd.studies.tuning_report import compare_markdown
+    from rigd.studies.tuning.report import compare_markdown
+    from rigd.studies.tuning.run import TuneSpec, compare_samplers
 
     assert isinstance(spec, TuneSpec)
     names = [s.strip() for s in compare.split(",") if s.strip()]

@@ -12,8 +12,8 @@ import pytest
 import rigd
 from rigd.config.load import Config, ConfigError, config_with, load_config
 from rigd.studies.trials import Reference, Trial, evaluate, plant_key, run_trial, simulate_profile
-from rigd.studies.tuning import ParamError, current_values, parse_param
-from rigd.studies.tuning_report import overlay_tree
+from rigd.studies.tuning.report import overlay_tree
+from rigd.studies.tuning.space import ParamError, current_values, parse_param
 
 REFS = (Reference.step(0.0, 30.0, 1.5), Reference.step(150.0, -5.0, 1.5))
 

@@ -11,17 +11,13 @@ from typing import Any
 import optuna
 import pytest
 
-from rigd.studies.tuning import (
-    PENALTY,
-    SAMPLERS,
-    Outcome,
+from rigd.studies.tuning.drivers import PENALTY, SAMPLERS, Outcome, optimise, told_value
+from rigd.studies.tuning.space import parse_space
+from rigd.studies.tuning.storage import (
     StudyFileError,
     best_trial,
     convergence,
     open_storage,
-    optimise,
-    parse_space,
-    told_value,
     trial_info,
 )
 

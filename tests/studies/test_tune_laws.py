@@ -13,15 +13,11 @@ from typer.testing import CliRunner
 import rigd
 from rigd.cli import app
 from rigd.config.load import Config
-from rigd.studies.tuning import (
-    Constraints,
-    ParamError,
-    TuneResult,
-    parse_laws,
-    pneumatic_behaviours,
-    trial_info,
-)
-from rigd.studies.tuning_report import report_markdown, summary
+from rigd.studies.tuning.objective import Constraints, pneumatic_behaviours
+from rigd.studies.tuning.report import report_markdown, summary
+from rigd.studies.tuning.run import TuneResult
+from rigd.studies.tuning.space import ParamError, parse_laws
+from rigd.studies.tuning.storage import trial_info
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 REFS = ["step:0:30:1", "step:150:-20:1"]

@@ -14,8 +14,10 @@ from typer.testing import CliRunner
 import rigd
 from rigd.cli import app
 from rigd.config.load import Config, load_config
-from rigd.studies.tuning import TuneResult, pneumatic_behaviours, trial_info
-from rigd.studies.tuning_report import write_report
+from rigd.studies.tuning.objective import pneumatic_behaviours
+from rigd.studies.tuning.report import write_report
+from rigd.studies.tuning.run import TuneResult
+from rigd.studies.tuning.storage import trial_info
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 

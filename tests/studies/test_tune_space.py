@@ -9,12 +9,11 @@ import pytest
 
 from rigd.config.load import Config
 from rigd.studies.trials import Reference
-from rigd.studies.tuning import (
-    Constraints,
+from rigd.studies.tuning.objective import Constraints, parse_objective
+from rigd.studies.tuning.space import (
     ParamError,
     check_space,
     current_values,
-    parse_objective,
     parse_param,
     parse_space,
 )

@@ -1,4 +1,4 @@
-"""Stability checks of the four controllers on the identified plant (docs/model.md §2, §7).
+"""The stability criteria of the four controllers on the identified plant (docs/model.md §2, §7).
 
 For each law: the closed-loop poles of the linear loop (PID, and T-NPID with its gains frozen at
 K(0) and at K(e_max)), gain and phase margins, the Nyquist encirclement count of -1 with the
@@ -15,7 +15,6 @@ linear part, the Popov frequency condition alone cannot prove absolute stability
 from __future__ import annotations
 
 import math
-import textwrap
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any
@@ -30,20 +29,6 @@ if TYPE_CHECKING:
     from hal.sim.identified import IdentifiedPlantParams
     from rigd.config.load import Config
 
-__all__ = [
-    "ChecksConfig",
-    "ControllerStability",
-    "LoopCheck",
-    "Margins",
-    "Nyquist",
-    "PlantFacts",
-    "PopovTerm",
-    "StabilityReport",
-    "analyse",
-    "enforce",
-    "format_report",
-    "plant_polynomials",
-]
 
 Poly = np.ndarray  # coefficients, highest power first (numpy.polyval order)
 
@@ -74,7 +59,7 @@ def plant_polynomials(ident: IdentifiedPlantParams) -> tuple[Poly, Poly]:
     return num, den
 
 
-def _pmul(*polys: Poly) -> Poly:
+def _poly_product(*polys: Poly) -> Poly:
     out = np.ones(1)
     for p in polys:
         out = np.polymul(out, p)
@@ -89,6 +74,13 @@ def _roots(p: Poly) -> np.ndarray:
 def _rhp(roots: np.ndarray) -> np.ndarray:
     scale = max(1.0, float(np.max(np.abs(roots)))) if roots.size else 1.0
     return np.sort_complex(roots[roots.real > _AXIS_TOL * scale])
+
+
+def root_text(p: complex) -> str:
+    """A root as the messages and the report write it: real, or real and imaginary parts."""
+    if abs(p.imag) < 1e-12 * max(1.0, abs(p.real)):
+        return f"{p.real:+.6g}"
+    return f"{p.real:+.6g}{p.imag:+.6g}j"
 
 
 @dataclass(frozen=True)
@@ -139,10 +131,10 @@ def _terms(kp: float, ki: float, kd: float, d_tau_s: float) -> list[_Term]:
 
 def _controller_poly(terms: Sequence[_Term]) -> tuple[Poly, Poly]:
     """``C(s) = Nc/Dc`` with ``Dc = prod b`` (no cancellation: every controller state is a mode)."""
-    dc = _pmul(*(t.b for t in terms))
+    dc = _poly_product(*(t.b for t in terms))
     nc: Poly = np.zeros(1)
     for t in terms:
-        nc = np.polyadd(nc, t.gain * _pmul(t.a, *(u.b for u in terms if u is not t)))
+        nc = np.polyadd(nc, t.gain * _poly_product(t.a, *(u.b for u in terms if u is not t)))
     return nc, dc
 
 
@@ -255,7 +247,7 @@ def nyquist(num: Poly, den: Poly, closed_loop_poles: np.ndarray) -> Nyquist:
     if np.any(np.abs(on_axis) > _AXIS_TOL * scale):
         raise ValueError(
             "open-loop poles on the imaginary axis away from s = 0 are not supported: "
-            + ", ".join(_fmt_root(p) for p in on_axis)
+            + ", ".join(root_text(p) for p in on_axis)
         )
     p_rhp = int(np.sum(ol_poles.real > _AXIS_TOL * scale))
     nonzero = np.abs(np.concatenate([ol_poles, _roots(num), closed_loop_poles]))
@@ -267,7 +259,7 @@ def nyquist(num: Poly, den: Poly, closed_loop_poles: np.ndarray) -> Nyquist:
     f = 1.0 + np.polyval(num, s) / np.polyval(den, s)
     ang = np.unwrap(np.angle(f))
     step = np.max(np.abs(np.diff(ang)))
-    if step > 0.5:  # pragma: no cover - the grid is dense enough for any loop seen so far
+    if step > 0.5:  # pragma: no cover - a guard: a loop whose poles outrun the contour
         raise RuntimeError(f"Nyquist contour too coarse: a phase step of {step:.2f} rad")
     winding_ccw = (ang[-1] - ang[0]) / (2 * math.pi)
     n_cw = round(-winding_ccw)
@@ -436,7 +428,7 @@ def popov_terms(num: Poly, den: Poly, ctrl: ControllersConfig, d_tau_s: float) -
             rest = [t for t in allk if t.name != term]
             nr, dr = _controller_poly(rest) if rest else (np.zeros(1), np.ones(1))
             char_rest = np.polyadd(np.polymul(den, dr), np.polymul(num, nr))
-            h_num = this.gain * _pmul(this.a, num, dr)
+            h_num = this.gain * _poly_product(this.a, num, dr)
             h_den = np.polymul(this.b, char_rest)
             # The D gain multiplies de/dt but depends on e: a time-varying gain for the signal
             # it scales, for which only q = 0 (the circle criterion) is valid.
@@ -490,7 +482,7 @@ class StabilityReport:
     gains_for: str = "identified"  # whose gains: cfg.controllers_for(gains_for)
 
     def as_dict(self) -> dict[str, Any]:
-        doc: dict[str, Any] = _jsonable(asdict(self))
+        doc: dict[str, Any] = _json_safe(asdict(self))
         # The derived verdicts, spelled out for readers of the JSON.
         for c, cd in zip(self.controllers, doc["controllers"], strict=True):
             for loop, ld in zip(c.loops, cd["loops"], strict=True):
@@ -501,13 +493,13 @@ class StabilityReport:
         return doc
 
 
-def _jsonable(x: Any) -> Any:
+def _json_safe(x: Any) -> Any:
     if isinstance(x, complex):
         return {"re": x.real, "im": x.imag}
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
+        return {k: _json_safe(v) for k, v in x.items()}
     if isinstance(x, list | tuple):
-        return [_jsonable(v) for v in x]
+        return [_json_safe(v) for v in x]
     if isinstance(x, float) and not math.isfinite(x):
         return None
     return x
@@ -569,220 +561,3 @@ def analyse(
             notes.insert(0, FSS_NOTE)
         out.append(ControllerStability(name, base, comp == "fss", loops, pop, tuple(notes)))
     return StabilityReport(plant_facts(num, den), tuple(out), cfg.checks, gains_for)
-
-
-def failures(report: StabilityReport) -> list[str]:
-    """The configured checks that fail, one message each (empty: all pass)."""
-    return _findings(report)[0]
-
-
-def _findings(report: StabilityReport) -> tuple[list[str], list[str]]:
-    """(failures of enforced checks, failures of checks the config does not enforce)."""
-    chk = report.checks
-    msgs: list[str] = []
-    info: list[str] = []
-    for c in report.controllers:
-        for loop in c.loops:
-            if loop.rhp_poles and not chk.allow_rhp_poles:
-                msgs.append(
-                    f"{c.name}: {loop.label}: closed-loop pole(s) in the right half plane at "
-                    + ", ".join(_fmt_root(p) for p in loop.rhp_poles)
-                    + " s^-1 (checks.allow_rhp_poles is false)"
-                )
-            if not loop.nyquist.consistent:
-                msgs.append(
-                    f"{c.name}: {loop.label}: Nyquist count Z = {loop.nyquist.closed_loop_rhp} "
-                    f"disagrees with the poles ({loop.nyquist.rhp_from_poles} in the RHP); "
-                    "the check cannot be trusted"
-                )
-            m = loop.margins
-            if chk.min_phase_margin_deg is not None and (
-                m.phase_margin_deg is None or m.phase_margin_deg < chk.min_phase_margin_deg
-            ):
-                msgs.append(
-                    f"{c.name}: {loop.label}: phase margin "
-                    + ("none" if m.phase_margin_deg is None else f"{m.phase_margin_deg:.1f}")
-                    + " deg "
-                    f"< checks.min_phase_margin_deg {chk.min_phase_margin_deg:g}"
-                )
-            if (
-                chk.min_gain_margin_db is not None
-                and m.gain_margin_db is not None
-                and m.gain_margin_db < chk.min_gain_margin_db
-            ):
-                msgs.append(
-                    f"{c.name}: {loop.label}: gain margin {m.gain_margin_db:.1f} dB "
-                    f"< checks.min_gain_margin_db {chk.min_gain_margin_db:g}"
-                )
-        for p in c.popov:
-            enforced = chk.require_popov and (chk.popov_strict or p.rest_at == "K(0)")
-            if not p.inside:
-                (msgs if enforced else info).append(
-                    f"{c.name}: Popov, {p.term} term (rest at {p.rest_at}): K over "
-                    f"[{p.k_range[0]:.5g}, {p.k_range[1]:.5g}] is not inside the sector "
-                    f"(0, {_fmt_opt(p.k_max if p.term != 'D' else p.k_max_circle, 5)})"
-                    + (
-                        " (checks.require_popov)"
-                        if enforced
-                        else " (not enforced: checks.require_popov / popov_strict)"
-                    )
-                )
-            if p.linear_part_rhp and enforced and not chk.allow_rhp_poles:
-                msgs.append(
-                    f"{c.name}: Popov, {p.term} term (rest at {p.rest_at}): the linear part "
-                    "has RHP pole(s) at "
-                    + ", ".join(_fmt_root(r) for r in p.linear_part_rhp)
-                    + ", so the criterion does not apply (checks.allow_rhp_poles is false)"
-                )
-    return msgs, info
-
-
-def enforce(
-    cfg: Config, names: Sequence[str] = CONTROLLER_NAMES, gains_for: str = "identified"
-) -> list[str]:
-    """Failure messages of the checks the ``checks`` section enforces (empty: may run).
-
-    ``gains_for`` is the plant the run drives ("identified", "pneumatic" or "rig"): its gains
-    are the ones checked, always on the identified model."""
-    return failures(analyse(cfg, names, gains_for))
-
-
-# -- text ------------------------------------------------------------------------------------
-
-
-def _fmt_root(p: complex) -> str:
-    if abs(p.imag) < 1e-12 * max(1.0, abs(p.real)):
-        return f"{p.real:+.6g}"
-    return f"{p.real:+.6g}{p.imag:+.6g}j"
-
-
-def _fmt_opt(x: float | None, digits: int, none: str = "inf") -> str:
-    return none if x is None else f"{x:.{digits}g}"
-
-
-def _time_constant(p: complex) -> str:
-    return f"time constant {1.0 / p.real:.1f} s" if p.real > 0 else ""
-
-
-def format_report(rep: StabilityReport) -> str:
-    pf = rep.plant
-    lines = [
-        f"Identified plant G(s) = N(s)/D(s) (cfg.sim.identified); gains: "
-        f"controllers_for({rep.gains_for!r})",
-        "  poles " + ", ".join(_fmt_root(p) for p in pf.poles),
-        "  zeros " + ", ".join(_fmt_root(z) + (" (RHP)" if z.real > 0 else "") for z in pf.zeros),
-        f"  DC gain {_fmt_opt(pf.dc_gain, 5)}, high-frequency gain sign "
-        f"{'+' if pf.hf_gain > 0 else '-'}",
-    ]
-    done: dict[str, str] = {}
-    for c in rep.controllers:
-        lines.append("")
-        lines.append(f"== {c.name}")
-        for n in c.notes[:-1] if c.fss else ():
-            lines.append(f"  {n}")
-        if c.base in done:
-            lines.append(f"  linear part: the same as {done[c.base]} (above)")
-            continue
-        done[c.base] = c.name
-        for loop in c.loops:
-            lines.extend(_format_loop(loop))
-        if c.popov:
-            lines.extend(_format_popov(c.popov))
-        lines.append(f"  note: {c.notes[-1]}")
-    fails, info = _findings(rep)
-    chk = rep.checks
-    lines.append("")
-    lines.append(
-        f"Checks (require_popov {str(chk.require_popov).lower()}, popov_strict "
-        f"{str(chk.popov_strict).lower()}, allow_rhp_poles "
-        f"{str(chk.allow_rhp_poles).lower()}, min_phase_margin_deg "
-        f"{_fmt_opt(chk.min_phase_margin_deg, 3, 'null')}, min_gain_margin_db "
-        f"{_fmt_opt(chk.min_gain_margin_db, 3, 'null')})"
-    )
-    if chk.allow_rhp_poles and any(loop.rhp_poles for c in rep.controllers for loop in c.loops):
-        lines.append(f"  RHP poles accepted: {chk.rhp_reason.strip()}")
-    lines.extend(f"  note {m}" for m in info)
-    if fails:
-        lines.extend(f"  FAIL {m}" for m in fails)
-    else:
-        lines.append("  all configured checks pass")
-    return "\n".join(_wrap(line) for line in lines)
-
-
-def _wrap(line: str, width: int = 100) -> str:
-    """Wrap a long prose line under its own indent (tables are kept on one line)."""
-    if len(line) <= width or "  " in line.strip():
-        return line
-    indent = " " * (len(line) - len(line.lstrip()))
-    return textwrap.fill(
-        line.strip(), width, initial_indent=indent, subsequent_indent=indent + "  "
-    )
-
-
-def _format_loop(loop: LoopCheck) -> list[str]:
-    m, ny = loop.margins, loop.nyquist
-    out = [
-        f"  {loop.label}: Kp {loop.kp:.6g}, Ki {loop.ki:.6g}, Kd {loop.kd:.6g}"
-        + (f", D filter tau {loop.derivative_tau_s:.4g} s" if loop.derivative_tau_s else ""),
-        "    closed-loop poles " + ", ".join(_fmt_root(p) for p in loop.poles),
-    ]
-    if loop.rhp_poles:
-        out.append(
-            "    UNSTABLE: right-half-plane pole "
-            + ", ".join(f"{_fmt_root(p)} s^-1 ({_time_constant(p)})" for p in loop.rhp_poles)
-            + " (docs/model.md §2: the model's RHP zero and negative DC gain)"
-        )
-    else:
-        out.append("    stable: every closed-loop pole in the left half plane")
-    gm = (
-        f"{m.gain_margin_db:.2f} dB (x{m.gain_margin:.4g}) at {m.phase_crossover_rad_s:.4g} rad/s"
-        if m.gain_margin is not None and m.gain_margin_db is not None
-        else "inf (L(jw) never crosses the negative real axis for w > 0)"
-    )
-    pm = (
-        f"{m.phase_margin_deg:.2f} deg at {m.gain_crossover_rad_s:.4g} rad/s"
-        if m.phase_margin_deg is not None
-        else "none (|L(jw)| never crosses 1)"
-    )
-    out.append(f"    gain margin {gm}; phase margin {pm}")
-    out.append(
-        f"    Nyquist: P = {ny.open_loop_rhp_poles} open-loop RHP pole(s) "
-        f"({ny.open_loop_axis_poles} on the axis, indented), N = {ny.encirclements_cw} "
-        f"clockwise encirclement(s) of -1, Z = N + P = {ny.closed_loop_rhp}; "
-        f"poles give {ny.rhp_from_poles}: " + ("consistent" if ny.consistent else "INCONSISTENT")
-    )
-    if loop.rhp_poles and m.phase_margin_deg is not None and m.phase_margin_deg > 0:
-        out.append(
-            "    (the margins on w > 0 look healthy; the encirclement comes from the indentation "
-            "around s = 0, where the negative DC gain under integral action sends L to -inf)"
-            if ny.open_loop_axis_poles
-            else "    (positive margins, yet unstable: margins alone do not show it)"
-        )
-    return out
-
-
-def _format_popov(terms: Sequence[PopovTerm]) -> list[str]:
-    out = [
-        "  Popov sector test per T-NPID term (the rest of the loop frozen; sector [0, k] in units",
-        "  of K; k x nominal in units of nominal gain x K; H = the linear part the term sees):",
-        "    term rest at  K over clipped range  k_max (q)           k_max q=0  k x nominal"
-        "  inside  RHP pole of H",
-    ]
-    for p in terms:
-        kq = f"{_fmt_opt(p.k_max, 6)} (q={p.q:.4g})"
-        rng = f"[{p.k_range[0]:.5g}, {p.k_range[1]:.5g}]"
-        rhp = ", ".join(_fmt_root(r) for r in p.linear_part_rhp) or "none"
-        out.append(
-            f"    {p.term:<4} {p.rest_at:<8} {rng:<20}  {kq:<18}  "
-            f"{_fmt_opt(p.k_max_circle, 6):<9}  {_fmt_opt(p.k_max_effective, 6):<11}  "
-            f"{'yes' if p.inside else 'NO':<6}  {rhp}"
-        )
-    if any(p.linear_part_rhp for p in terms):
-        out.append(
-            "    the linear parts have a RHP pole (the loop without that term is already "
-            "unstable), so the Popov criterion's premise fails: the sectors above are the "
-            "frequency condition only and do not prove absolute stability"
-        )
-    notes = sorted({p.note for p in terms if p.note})
-    out.extend(f"    {n}" for n in notes)
-    return out

@@ -14,10 +14,12 @@ from typing import Any
 
 import yaml
 
-from rigd.studies.tuning import Evaluated, TuneResult, TuneSpec, convergence
+from rigd.studies.tuning.run import Evaluated, TuneResult, TuneSpec
+from rigd.studies.tuning.space import COMPENSATOR_FRICTION
+from rigd.studies.tuning.storage import convergence, counted_trials, trial_info
 
 SUMMARY_SCHEMA = "rigd.tune/1"
-SETS = {"tuning": "tuning references", "holdout": "held-out references"}
+REFERENCE_SETS = {"tuning": "tuning references", "holdout": "held-out references"}
 
 
 def source_commit() -> str:
@@ -47,7 +49,6 @@ def overlay_tree(cfg: Any, spec: TuneSpec, params: Mapping[str, Any]) -> dict[st
     values the tuning ran with); tuned compensator friction keys as
     ``compensator.by_plant.<plant>.friction`` (laid over key by key: those keys only)."""
     from rigd.config.load import config_tree
-    from rigd.studies.tuning import COMPENSATOR_FRICTION
 
     kind = plant_kind(spec.plant)
     ctrl = cfg.controllers_for(kind)
@@ -69,10 +70,10 @@ def overlay_tree(cfg: Any, spec: TuneSpec, params: Mapping[str, Any]) -> dict[st
 
 
 def _fmt_params(params: Mapping[str, Any]) -> str:
-    return ", ".join(f"{k.split('.', 1)[1]} {_num(v)}" for k, v in params.items())
+    return ", ".join(f"{k.split('.', 1)[1]} {_value_text(v)}" for k, v in params.items())
 
 
-def _num(v: Any, digits: int = 4) -> str:
+def _value_text(v: Any, digits: int = 4) -> str:
     if isinstance(v, float):
         return f"{v:.{digits}g}"
     return "null" if v is None else str(v)
@@ -116,7 +117,7 @@ def overlay_text(result: TuneResult, cfg: Any, command: str, commit: str) -> str
 
 # -- tables ---------------------------------------------------------------------------------
 
-_COLUMNS = (
+_MEASURE_COLUMNS = (
     ("IAE mm·s", "iae_mm_s", 4),
     ("%OS", "overshoot_pct", 3),
     ("T_S s", "settling_time_s", 3),
@@ -125,7 +126,7 @@ _COLUMNS = (
 )
 
 
-def _cell(row: Mapping[str, Any], key: str, digits: int, i: int | None = None) -> str:
+def _measure_cell(row: Mapping[str, Any], key: str, digits: int, i: int | None = None) -> str:
     p = f"ref{i}." if i is not None else ""
     if i is not None and row.get(p + "fault"):
         return "fault"
@@ -142,18 +143,20 @@ def _cell(row: Mapping[str, Any], key: str, digits: int, i: int | None = None) -
 def set_table(spec: TuneSpec, which: str, before: Evaluated, after: Evaluated | None) -> str:
     """Markdown: one line per reference and one for the whole set, each measure before → after."""
     refs = spec.references if which == "tuning" else spec.holdout
-    head = "| reference | " + " | ".join(c for c, _, _ in _COLUMNS) + " |"
-    lines = [head, "|---" * (len(_COLUMNS) + 1) + "|"]
+    head = "| reference | " + " | ".join(c for c, _, _ in _MEASURE_COLUMNS) + " |"
+    lines = [head, "|---" * (len(_MEASURE_COLUMNS) + 1) + "|"]
 
     def pair(key: str, digits: int, i: int | None) -> str:
-        b = _cell(before.row, key, digits, i)
-        return b if after is None else f"{b} → {_cell(after.row, key, digits, i)}"
+        b = _measure_cell(before.row, key, digits, i)
+        return b if after is None else f"{b} → {_measure_cell(after.row, key, digits, i)}"
 
     for i, ref in enumerate(refs):
-        lines.append(f"| {ref.spec} | " + " | ".join(pair(k, d, i) for _, k, d in _COLUMNS) + " |")
+        lines.append(
+            f"| {ref.spec} | " + " | ".join(pair(k, d, i) for _, k, d in _MEASURE_COLUMNS) + " |"
+        )
     lines.append(
         "| all (IAE: sum; %OS, T_S, SSE: worst step; valve: share of ticks) | "
-        + " | ".join(pair(k, d, None) for _, k, d in _COLUMNS)
+        + " | ".join(pair(k, d, None) for _, k, d in _MEASURE_COLUMNS)
         + " |"
     )
     obj = f"{before.objective:.5g}" + ("" if after is None else f" → {after.objective:.5g}")
@@ -199,8 +202,8 @@ def report_markdown(result: TuneResult, command: str, commit: str) -> str:
         "",
         "Parameters: "
         + "; ".join(
-            f"`{p.spec()}`: {_num(result.baseline[p.key])}"
-            + ("" if result.best is None else f" → {_num(result.best[p.key])}")
+            f"`{p.spec()}`: {_value_text(result.baseline[p.key])}"
+            + ("" if result.best is None else f" → {_value_text(result.best[p.key])}")
             for p in spec.space
         ),
         "",
@@ -215,7 +218,7 @@ def report_markdown(result: TuneResult, command: str, commit: str) -> str:
             + ", and every constraint holds for each law.",
             "",
         ]
-    for which, title in SETS.items():
+    for which, title in REFERENCE_SETS.items():
         if which not in result.before:
             continue
         head = f"## {title[0].upper() + title[1:]} (config's values → tuned)"
@@ -286,17 +289,17 @@ def behaviours_table(by_law: Mapping[str, Mapping[str, Mapping[str, Any]]]) -> s
 # -- JSON -----------------------------------------------------------------------------------
 
 
-def _clean(v: Any) -> Any:
+def _json_safe(v: Any) -> Any:
     if isinstance(v, float) and not math.isfinite(v):
         return None
     if isinstance(v, Mapping):
-        return {str(k): _clean(x) for k, x in v.items()}
+        return {str(k): _json_safe(x) for k, x in v.items()}
     if isinstance(v, list | tuple):
-        return [_clean(x) for x in v]
+        return [_json_safe(x) for x in v]
     return v
 
 
-def _evaluated(ev: Evaluated) -> dict[str, Any]:
+def _evaluated_doc(ev: Evaluated) -> dict[str, Any]:
     out: dict[str, Any] = {
         "objective": ev.objective,
         "feasible": ev.feasible,
@@ -304,14 +307,14 @@ def _evaluated(ev: Evaluated) -> dict[str, Any]:
         "measures": ev.row,
     }
     if ev.laws:
-        out["laws"] = {law: _evaluated(e) for law, e in ev.laws.items()}
+        out["laws"] = {law: _evaluated_doc(e) for law, e in ev.laws.items()}
     return out
 
 
 def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
     spec = result.spec
     c = spec.constraints
-    return _clean(
+    return _json_safe(
         {
             "schema": SUMMARY_SCHEMA,
             "command": command,
@@ -340,19 +343,19 @@ def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
             "interrupted": result.interrupted,
             "wall_s": result.wall_s,
             "executor": result.executor,
-            "fastpath": _fastpath(),
+            "fastpath": _compiled_available(),
             "behaviours": result.behaviours,
             "law_behaviours": result.law_behaviours,
             "baseline": result.baseline,
             "best": result.best,
-            "before": {k: _evaluated(v) for k, v in result.before.items()},
-            "after": {k: _evaluated(v) for k, v in result.after.items()},
+            "before": {k: _evaluated_doc(v) for k, v in result.before.items()},
+            "after": {k: _evaluated_doc(v) for k, v in result.after.items()},
             "convergence": [b for _, b in convergence(result.study)],
         }
     )
 
 
-def _fastpath() -> bool:
+def _compiled_available() -> bool:
     from rigd.offline.compiled import available
 
     return available()
@@ -373,7 +376,7 @@ def write_trials_csv(result: TuneResult, path: Path) -> None:
 # -- figures --------------------------------------------------------------------------------
 
 
-def _traces(
+def _reference_traces(
     spec: TuneSpec, cfg: Any, params: Mapping[str, Any], refs: Sequence[Any], law: str
 ) -> list[Any]:
     from rigd.studies.trials import Trial, simulate_profile, trial_config
@@ -404,14 +407,18 @@ def plot_responses(
 ) -> Path:
     """One panel per reference (tuning, then held out): the setpoint, the config's values and
     the tuned ones, with ``law`` (default: the tuning's first)."""
-    from rigd.analysis.report import _pyplot
+    from rigd.analysis.report.figures import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     spec = result.spec
     law = law or spec.laws[0]
     refs = [("tuning", r) for r in spec.references] + [("held out", r) for r in spec.holdout]
-    before = _traces(spec, cfg, result.baseline, [r for _, r in refs], law)
-    after = _traces(spec, cfg, result.best, [r for _, r in refs], law) if result.best else None
+    before = _reference_traces(spec, cfg, result.baseline, [r for _, r in refs], law)
+    after = (
+        _reference_traces(spec, cfg, result.best, [r for _, r in refs], law)
+        if result.best
+        else None
+    )
     cols = 2
     rows = math.ceil(len(refs) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(9, 1.2 + 2.2 * rows), squeeze=False)
@@ -451,10 +458,9 @@ def plot_responses(
 
 def plot_convergence(result: TuneResult, path: Path, commit: str) -> Path:
     """Every trial's objective (feasible dots, infeasible crosses) and the best feasible so far."""
-    from rigd.analysis.report import _pyplot
-    from rigd.studies.tuning import counted_trials, trial_info
+    from rigd.analysis.report.figures import pyplot
 
-    plt = _pyplot()
+    plt = pyplot()
     spec = result.spec
     fig, ax = plt.subplots(figsize=(8, 4.2))
     xs_f: list[int] = []
@@ -514,7 +520,7 @@ def write_report(
     ``summary.json``, ``trials.csv`` and, with matplotlib, ``responses.png`` and
     ``convergence.png``. Returns what was written by name. ``commit``: of the code that ran
     the study (default: the checkout's now)."""
-    from rigd.analysis.report import PlotUnavailableError
+    from rigd.analysis.report.figures import PlotUnavailableError
 
     commit = commit or source_commit()
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -206,7 +206,8 @@ def _write_parquet(table: Table, path: Path) -> None:
     arrays = [pa.array(v) for v in table.columns.values()]
     floats = [c for c, v in table.columns.items() if v.dtype.kind == "f"]
     # Float columns byte-stream-split (the Parquet encoding for floats): zstd then finds the
-    # slowly changing exponent bytes, a fifth of the size of the dictionary-encoded default.
+    # slowly changing exponent bytes, where a dictionary of values that rarely repeat finds
+    # nothing (docs/recording.md has the sizes).
     pq.write_table(
         pa.Table.from_arrays(arrays, schema=schema),
         path,

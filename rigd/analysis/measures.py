@@ -263,7 +263,7 @@ def improvements(
 # -- tables ------------------------------------------------------------------------------------
 
 
-def _fmt(value: float | None, digits: int, missing: str) -> str:
+def _fixed_or(value: float | None, digits: int, missing: str) -> str:
     if value is None:
         return missing
     return f"{value:.{digits}f}"
@@ -290,14 +290,14 @@ def format_table(title: str, header: Sequence[str], rows: Sequence[Sequence[str]
     return "\n".join(out)
 
 
-BELOW = "below resolution"
+BELOW_RESOLUTION = "below resolution"
 
 
-def _cell(m: StepMeasures | TrackingMeasures, key: str, digits: int, missing: str) -> str:
+def _table_cell(m: StepMeasures | TrackingMeasures, key: str, digits: int, missing: str) -> str:
     value = getattr(m, key)
     if key in m.below_resolution():
-        return BELOW
-    return _fmt(value, digits, missing)
+        return BELOW_RESOLUTION
+    return _fixed_or(value, digits, missing)
 
 
 def comparison_tables(
@@ -311,25 +311,25 @@ def comparison_tables(
     steady = [
         [
             n,
-            _fmt(m.target_mm, 3, ""),
-            _fmt(m.final_mm, 3, ""),
-            _cell(m, "sse_mm", 4, ""),
-            _cell(m, "sse_pct", 3, "n/a"),
+            _fixed_or(m.target_mm, 3, ""),
+            _fixed_or(m.final_mm, 3, ""),
+            _table_cell(m, "sse_mm", 4, ""),
+            _table_cell(m, "sse_pct", 3, "n/a"),
         ]
         for n, m in results.items()
     ]
     transient = [
         [
             n,
-            _fmt(m.rise_time_s, 3, "not reached"),
-            "no overshoot" if m.peak_time_s is None else _cell(m, "overshoot_pct", 2, ""),
-            _fmt(m.peak_mm, 3, ""),
-            _fmt(m.peak_time_s, 3, "no overshoot"),
-            _fmt(m.settling_time_s, 3, "not settled"),
+            _fixed_or(m.rise_time_s, 3, "not reached"),
+            "no overshoot" if m.peak_time_s is None else _table_cell(m, "overshoot_pct", 2, ""),
+            _fixed_or(m.peak_mm, 3, ""),
+            _fixed_or(m.peak_time_s, 3, "no overshoot"),
+            _fixed_or(m.settling_time_s, 3, "not settled"),
         ]
         for n, m in results.items()
     ]
-    iae = [[n, _fmt(m.iae_mm_s, 3, "")] for n, m in results.items()]
+    iae = [[n, _fixed_or(m.iae_mm_s, 3, "")] for n, m in results.items()]
     parts = []
     resolutions = {m.resolution_mm for m in results.values() if m.resolution_mm is not None}
     if resolutions:
@@ -353,7 +353,7 @@ def comparison_tables(
         imp_notes: list[str] = []
         imp = improvements(results, baseline, imp_notes)
         rows = [
-            [n, *(_fmt(v.get(k), 2, "n/a") for k, _ in IMPROVEMENT_MEASURES)]
+            [n, *(_fixed_or(v.get(k), 2, "n/a") for k, _ in IMPROVEMENT_MEASURES)]
             for n, v in imp.items()
         ]
         parts.append(
@@ -374,11 +374,11 @@ def tracking_table(results: Mapping[str, TrackingMeasures]) -> str:
     rows = [
         [
             n,
-            _cell(m, "rmse_mm", 4, ""),
-            _cell(m, "mte_mm", 4, ""),
-            _fmt(m.iae_mm_s, 3, ""),
-            _cell(m, "mean_abs_error_at_rest_mm", 4, "never at rest"),
-            _fmt(m.rest_s, 2, ""),
+            _table_cell(m, "rmse_mm", 4, ""),
+            _table_cell(m, "mte_mm", 4, ""),
+            _fixed_or(m.iae_mm_s, 3, ""),
+            _table_cell(m, "mean_abs_error_at_rest_mm", 4, "never at rest"),
+            _fixed_or(m.rest_s, 2, ""),
         ]
         for n, m in results.items()
     ]

@@ -264,11 +264,11 @@ def friction(
 
 
 def _plot(draw: Callable[[], None], path: Path, output: Output) -> None:
-    from rigd.identify.plots import PlotUnavailable, drawn
+    from rigd.identify.plots import PlotUnavailable, draw_with_warnings
 
     output.doc["figure"] = None
     try:
-        problems = drawn(draw)
+        problems = draw_with_warnings(draw)
     except PlotUnavailable as exc:
         typer.echo(f"rigd: no figure: {exc}", err=True)
         output.doc["figure_problems"] = [str(exc)]

@@ -103,7 +103,7 @@ def _step_rise_time(pos: np.ndarray, start: float, target: float, dt: float) -> 
     return max(float(i90[0] - i10[0]) * dt, dt)
 
 
-class _Loop:
+class _SessionLoop:
     """The closed loop on the session: the law's update, an added valve excitation, one tick."""
 
     def __init__(self, session: Session, controller: PositionController, mm_per_v: float):
@@ -176,7 +176,7 @@ def design_and_run(
     try:
         if abs(session.position_mm - start) > ident.move.tolerance_mm:
             session.move_to(start)
-        loop = _Loop(session, controller, mm_per_v)
+        loop = _SessionLoop(session, controller, mm_per_v)
         loop.hold(start, ident.settle_s)
         # The loop's bandwidth from a step: 0.35 / rise time (a first-order-like response).
         step_to = (
@@ -382,7 +382,7 @@ def _decimate(
     return dec, y, rec.setpoint_v[sl][::dec], block(rec.excitation_v), block(rec.valve_v)
 
 
-def _starts(order: int) -> list[np.ndarray]:
+def _start_points(order: int) -> list[np.ndarray]:
     """Physical starting points over a grid: an integrator of gain K (V/s per V: 30 mm/s to
     3 m/s per volt) with a lag tau (valve and chambers), and for order 3 a fast pole."""
     out = []
@@ -453,7 +453,7 @@ def fit_closed_loop(
                 ysim,
             )
         )
-    chosen = _choose(results)
+    chosen = _choose_order(results)
     base = best_fit_pct(r_v[val], y_v[val])
     if chosen.fit_validation_pct < 90.0:
         notes.append(
@@ -491,7 +491,7 @@ def _search(residuals: Callable[[np.ndarray], np.ndarray], n: int) -> np.ndarray
         r = residuals(_to_params(q, n))
         return float(np.dot(r, r))
 
-    q0 = min((_to_search(p, n) for p in _starts(n)), key=cost)
+    q0 = min((_to_search(p, n) for p in _start_points(n)), key=cost)
     dim = len(q0)
     simplex = np.vstack([q0] + [q0 + 0.5 * np.eye(dim)[i] for i in range(dim)])
     sol = minimize(
@@ -517,7 +517,7 @@ def _jacobian(
     return np.column_stack(cols)
 
 
-def _choose(results: list[OrderResult]) -> OrderResult:
+def _choose_order(results: list[OrderResult]) -> OrderResult:
     """The lowest order within 1 point of the best validation fit, without a cancellation."""
     top = max(r.fit_validation_pct for r in results)
     for r in sorted(results, key=lambda r: r.order):
@@ -529,8 +529,8 @@ def _choose(results: list[OrderResult]) -> OrderResult:
 # -- the model's step against the plant's own (sim) -------------------------------------------
 
 
-# The acceptance's tolerance on IAE and on overshoot (issue 17): the model's within 20 % of the
-# plant's.
+# How close the model's step must come to the plant's for the model to pass (docs/identification.md,
+# "Acceptance at a glance"): IAE and overshoot each within 20 % of the plant's.
 STEP_TOLERANCE = 0.2
 # How far the plant's own step target is nudged to see how well-conditioned its overshoot is: a
 # thousandth of the step (0.1 mm of 100), far below any model error.

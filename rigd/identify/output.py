@@ -24,7 +24,7 @@ from rigd.identify.linear import Interval, LinearModel
 from rigd.identify.plant import PlantExperiment, PlantFit, format_poles
 
 
-def _pm(value: float, half: float, digits: int) -> str:
+def _plus_minus(value: float, half: float, digits: int) -> str:
     if not math.isfinite(half):
         return f"{value:.{digits}f} ± inf (not identifiable from these data)"
     return f"{value:.{digits}f} ± {half:.{digits}f}"
@@ -49,12 +49,12 @@ def friction_report(exp: FrictionExperiment, fit: FrictionFit, prior: FrictionPa
         "",
         f"fit of docs/model.md §3 (bounded, robust loss), 95 % confidence intervals, "
         f"{fit.points} points, robust residual sd {fit.rms_residual_n:.3f} N:",
-        f"  fc_n           {_pm(fit.fc_n, ci['fc_n'], 3)} N",
-        f"  fs_n           {_pm(fit.fs_n, ci['fs_n'], 3)} N",
-        f"  fv_n_s_per_mm  {_pm(fit.fv_n_s_per_mm, ci['fv_n_s_per_mm'], 5)} N·s/mm",
+        f"  fc_n           {_plus_minus(fit.fc_n, ci['fc_n'], 3)} N",
+        f"  fs_n           {_plus_minus(fit.fs_n, ci['fs_n'], 3)} N",
+        f"  fv_n_s_per_mm  {_plus_minus(fit.fv_n_s_per_mm, ci['fv_n_s_per_mm'], 5)} N·s/mm",
     ]
     if fit.vs_resolved:
-        lines.append(f"  vs_mm_s        {_pm(fit.vs_mm_s, ci['vs_mm_s'], 3)} mm/s")
+        lines.append(f"  vs_mm_s        {_plus_minus(fit.vs_mm_s, ci['vs_mm_s'], 3)} mm/s")
     else:
         written = fit.vs_to_write(prior.vs_mm_s)
         why = (
@@ -253,8 +253,8 @@ def step_report(rows: list[StepComparison], from_mm: float, to_mm: float) -> str
         lines.append(
             f"  {r.controller:<10} {r.plant.iae_mm_s:10.3f} {r.model.iae_mm_s:10.3f} "
             f"{r.iae_error_pct:+6.1f}% {r.plant.overshoot_pct:9.3f} {r.model.overshoot_pct:9.3f} "
-            f"{f'{ose:+.0f}%' if ose is not None else '-':>6} {_os_mm(r.plant):>13} "
-            f"{_os_mm(r.model):>13}  {spread}"
+            f"{f'{ose:+.0f}%' if ose is not None else '-':>6} {_overshoot_text(r.plant):>13} "
+            f"{_overshoot_text(r.model):>13}  {spread}"
         )
     tol = 100 * STEP_TOLERANCE
     lines.append(
@@ -265,7 +265,7 @@ def step_report(rows: list[StepComparison], from_mm: float, to_mm: float) -> str
     return "\n".join(lines)
 
 
-def _os_mm(m: StepMeasures) -> str:
+def _overshoot_text(m: StepMeasures) -> str:
     res = m.resolution_mm
     steps = f" ({m.overshoot_mm / res:.1f})" if res else ""
     return f"{m.overshoot_mm:.3f}{steps}"

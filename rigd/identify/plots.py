@@ -60,7 +60,7 @@ def friction_plot(
     plt.close(fig)
 
 
-def drawn(draw: Callable[[], None]) -> list[str]:
+def draw_with_warnings(draw: Callable[[], None]) -> list[str]:
     """Run ``draw`` and return the warnings matplotlib raised in it as one line each, for the
     command to print as its own warnings instead of leaking Python's warning lines."""
     with warnings.catch_warnings(record=True) as caught:

@@ -149,7 +149,7 @@ def read_sets(path: Path) -> list[dict[str, Any]]:
     return [{str(k): v for k, v in d.items()} for d in data]
 
 
-def _split(
+def _grid_and_distributions(
     specs: Mapping[str, list[Any] | Distribution],
 ) -> tuple[dict[str, list[Any]], dict[str, Distribution]]:
     grid = {k: v for k, v in specs.items() if not isinstance(v, Distribution)}
@@ -157,7 +157,7 @@ def _split(
     return grid, dists
 
 
-def _product(axes: Mapping[str, list[Any]]) -> list[dict[str, Any]]:
+def _grid_points(axes: Mapping[str, list[Any]]) -> list[dict[str, Any]]:
     keys = list(axes)
     return [dict(zip(keys, combo, strict=True)) for combo in itertools.product(*axes.values())]
 
@@ -182,8 +182,8 @@ def build_trials(
     draw with its own noise seed ``seed + draw``."""
     import numpy as np
 
-    grid_axes, grid_dists = _split(grid or {})
-    pert_axes, pert_dists = _split(perturb or {})
+    grid_axes, grid_dists = _grid_and_distributions(grid or {})
+    pert_axes, pert_dists = _grid_and_distributions(perturb or {})
     both = (set(grid_axes) | set(grid_dists)) & (set(pert_axes) | set(pert_dists))
     if both:
         raise ValueError(f"keys both swept and perturbed: {sorted(both)}")
@@ -210,9 +210,9 @@ def build_trials(
     trials = []
     for plant, controller in itertools.product(plants, controllers):
         for base, point, (noise_seed, p_draw, q_draw) in itertools.product(
-            param_sets, _product(grid_axes), draws
+            param_sets, _grid_points(grid_axes), draws
         ):
-            for q_point in _product(pert_axes):
+            for q_point in _grid_points(pert_axes):
                 trials.append(
                     Trial(
                         controller,
@@ -227,7 +227,9 @@ def build_trials(
     return trials
 
 
-def _row(bases: Mapping[str, Config], checks: bool, indexed: tuple[int, Trial]) -> dict[str, Any]:
+def _trial_row(
+    bases: Mapping[str, Config], checks: bool, indexed: tuple[int, Trial]
+) -> dict[str, Any]:
     """One trial's row with its index first (module level: it is sent to worker processes).
     ``bases``: the config of each plant, plant files already read (a worker on another
     machine has none of the files)."""
@@ -352,7 +354,7 @@ def run_sweep(
     cfg = config_source if isinstance(config_source, Config) else load_config(config_source)
     bases = check_trials(cfg, trials)
     t0 = time.perf_counter()
-    fn = functools.partial(_row, bases, checks)
+    fn = functools.partial(_trial_row, bases, checks)
     indexed = list(enumerate(trials))
     rows = map_trials(fn, indexed, workers=workers, scheduler=scheduler, progress=progress)
     return SweepResult(

@@ -168,7 +168,7 @@ def default_references() -> tuple[Reference, ...]:
     )
 
 
-def _frozen(m: Mapping[str, Any] | None) -> FrozenMap[str, Any]:
+def _frozen_map(m: Mapping[str, Any] | None) -> FrozenMap[str, Any]:
     return m if isinstance(m, FrozenMap) else FrozenMap(dict(m or {}))
 
 
@@ -190,8 +190,8 @@ class Trial:
     rate_hz: float | None = None
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "params", _frozen(self.params))
-        object.__setattr__(self, "perturb", _frozen(self.perturb))
+        object.__setattr__(self, "params", _frozen_map(self.params))
+        object.__setattr__(self, "perturb", _frozen_map(self.perturb))
         object.__setattr__(self, "references", tuple(self.references))
         both = set(self.params) & set(self.perturb)
         if both:
@@ -336,7 +336,7 @@ REFERENCE_MEASURES: Mapping[str, tuple[str, ...]] = FrozenMap(
 )
 
 
-def _measure(
+def _reference_measures(
     ref: Reference,
     trace: Trace,
     vmin: float,
@@ -378,7 +378,7 @@ def _measure(
     return out
 
 
-def _combine(
+def _aggregate(
     ms: Sequence[Mapping[str, Any]],
     key: str,
     how: Callable[[list[float]], float],
@@ -489,7 +489,7 @@ def run_trial(
             trace = simulate_profile(
                 run_cfg, kind, trial.controller, gains, ref.start_mm, ref.profile(), ref.duration_s
             )
-            m = _measure(ref, trace, valve.min_v, valve.max_v, limits)
+            m = _reference_measures(ref, trace, valve.min_v, valve.max_v, limits)
             fault = trace.meta.get("fault")
             traces.append(trace)
         except FloatingPointError as exc:
@@ -505,14 +505,14 @@ def run_trial(
     n_ticks = [m["ticks"] or 0 for m in per]
     row.update(
         {
-            "iae_mm_s": _combine(per, "iae_mm_s", sum),
-            "itae_mm_s2": _combine(per, "itae_mm_s2", sum),
-            "overshoot_pct": _combine(steps, "overshoot_pct", max),
-            "settling_time_s": _combine(steps, "settling_time_s", max),
-            "sse_mm": _combine(steps, "sse_mm", max),
-            "valve_saturation": _combine(per, "valve_saturation", _mean_by(n_ticks)),
-            "max_abs_error_mm": _combine(per, "max_abs_error_mm", max),
-            "following_margin_mm": _combine(per, "following_margin_mm", min),
+            "iae_mm_s": _aggregate(per, "iae_mm_s", sum),
+            "itae_mm_s2": _aggregate(per, "itae_mm_s2", sum),
+            "overshoot_pct": _aggregate(steps, "overshoot_pct", max),
+            "settling_time_s": _aggregate(steps, "settling_time_s", max),
+            "sse_mm": _aggregate(steps, "sse_mm", max),
+            "valve_saturation": _aggregate(per, "valve_saturation", _mean_by(n_ticks)),
+            "max_abs_error_mm": _aggregate(per, "max_abs_error_mm", max),
+            "following_margin_mm": _aggregate(per, "following_margin_mm", min),
             "following_error_tripped": any("following error" in f for f in faults),
             "fault": "; ".join(faults) if faults else None,
         }

@@ -244,7 +244,7 @@ def test_plant_plot_without_validation_says_so_and_leaks_no_warning(tmp_path: Pa
 
     from matplotlib.figure import Figure
 
-    from rigd.identify.plots import drawn, plant_plot
+    from rigd.identify.plots import draw_with_warnings, plant_plot
 
     exp = _plant_experiment(500, 900)  # ended early: the split was never reached
     fit = SimpleNamespace(fit_validation_pct=None)
@@ -259,7 +259,9 @@ def test_plant_plot_without_validation_says_so_and_leaks_no_warning(tmp_path: Pa
     with pytest.MonkeyPatch.context() as mp, warnings.catch_warnings():
         warnings.simplefilter("error")  # any warning that escapes fails the test
         mp.setattr(Figure, "savefig", spy)
-        got = drawn(lambda: plant_plot(exp, fit, exp.record.position_mm, tmp_path / "p.png"))
+        got = draw_with_warnings(
+            lambda: plant_plot(exp, fit, exp.record.position_mm, tmp_path / "p.png")
+        )
     assert got == ["a figure warning"]
     assert "validation" not in labels[-1].replace("no validation part", "")
     assert "no validation part was recorded" in labels[-1]

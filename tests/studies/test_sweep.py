@@ -20,7 +20,7 @@ from rigd.config.load import Config, ConfigError
 from rigd.studies.parallel import describe_executor, map_trials
 from rigd.studies.sweeps import (
     Distribution,
-    _row,
+    _trial_row,
     build_trials,
     parse_assignment,
     parse_spec,
@@ -322,7 +322,7 @@ def test_a_plant_file_is_read_once_here_not_by_the_workers(cfg: Config, tmp_path
     assert result.rows[0]["iae_mm_s"] != result.rows[1]["iae_mm_s"]
     bases = plant_bases(cfg, trials)
     plant.unlink()  # what a worker on another machine sees
-    assert _row(bases, False, (0, trials[0])) == result.rows[0]
+    assert _trial_row(bases, False, (0, trials[0])) == result.rows[0]
 
 
 def test_parameter_sets_read_from_csv_and_yaml(tmp_path: Path) -> None:

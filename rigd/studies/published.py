@@ -101,46 +101,54 @@ def _measures(
 STUDY_RUNS = 3 * len(NAMES)
 
 
-def _num(v: float | None, digits: int) -> str:
+def _decimals(v: float | None, digits: int) -> str:
     return "—" if v is None else f"{v:.{digits}f}"
 
 
-def _rows(
+def _paired_rows(
     label: str,
     published: Sequence[float],
     computed: Sequence[str],
+    sources: tuple[str, str] = ("study", "rigd"),
 ) -> list[str]:
+    """Two rows of one measure: the published values, then the ones beside them."""
+    first, second = sources
     return [
-        f"| {label}, study | " + " | ".join(f"{v:g}" for v in published) + " |",
-        f"| {label}, rigd | " + " | ".join(computed) + " |",
+        f"| {label}, {first} | " + " | ".join(f"{v:g}" for v in published) + " |",
+        f"| {label}, {second} | " + " | ".join(computed) + " |",
     ]
 
 
-def _table(title: str, header: str, rows: list[str]) -> str:
-    cols = "| measure | " + " | ".join(NAMES) + " |"
-    return "\n".join([f"**{title}** {header}", "", cols, "|---" * (len(NAMES) + 1) + "|", *rows])
+def _study_table(title: str, header: str, rows: list[str], names: Sequence[str] = NAMES) -> str:
+    cols = "| measure | " + " | ".join(names) + " |"
+    return "\n".join([f"**{title}** {header}", "", cols, "|---" * (len(names) + 1) + "|", *rows])
 
 
 def _transient_rows(
     ms: dict[str, StepMeasures], pub: Mapping[str, Sequence[float]], scale: float, unit: str
 ) -> list[str]:
     m = [ms[n] for n in NAMES]
-    rows = _rows("T_R (s)", pub["rise_time_s"], [_num(x.rise_time_s, 3) for x in m])
-    rows += _rows(
+    rows = _paired_rows("T_R (s)", pub["rise_time_s"], [_decimals(x.rise_time_s, 3) for x in m])
+    rows += _paired_rows(
         "%OS",
         pub["overshoot_pct"],
-        ["no overshoot" if x.peak_time_s is None else _num(x.overshoot_pct, 2) for x in m],
+        ["no overshoot" if x.peak_time_s is None else _decimals(x.overshoot_pct, 2) for x in m],
     )
-    rows += _rows(f"C_MAX ({unit})", pub["peak"], [_num(x.peak_mm / scale, 3) for x in m])
-    rows += _rows(
+    rows += _paired_rows(
+        f"C_MAX ({unit})", pub["peak"], [_decimals(x.peak_mm / scale, 3) for x in m]
+    )
+    rows += _paired_rows(
         "T_P (s)",
         pub["peak_time_s"],
-        [_num(x.peak_time_s, 3) if x.peak_time_s is not None else "no overshoot" for x in m],
+        [_decimals(x.peak_time_s, 3) if x.peak_time_s is not None else "no overshoot" for x in m],
     )
-    rows += _rows(
+    rows += _paired_rows(
         "T_S (s)",
         pub["settling_time_s"],
-        [_num(x.settling_time_s, 3) if x.settling_time_s is not None else "not settled" for x in m],
+        [
+            _decimals(x.settling_time_s, 3) if x.settling_time_s is not None else "not settled"
+            for x in m
+        ],
     )
     return rows
 
@@ -149,9 +157,11 @@ def _steady_rows(
     ms: dict[str, StepMeasures], pub: Mapping[str, Sequence[float]], scale: float, unit: str
 ) -> list[str]:
     m = [ms[n] for n in NAMES]
-    rows = _rows(f"final ({unit})", pub["final"], [_num(x.final_mm / scale, 3) for x in m])
-    rows += _rows(f"SSE ({unit})", pub["sse"], [_num(x.sse_mm / scale, 4) for x in m])
-    rows += _rows("%SSE", pub["sse_pct"], [_num(x.sse_pct, 2) for x in m])
+    rows = _paired_rows(
+        f"final ({unit})", pub["final"], [_decimals(x.final_mm / scale, 3) for x in m]
+    )
+    rows += _paired_rows(f"SSE ({unit})", pub["sse"], [_decimals(x.sse_mm / scale, 4) for x in m])
+    rows += _paired_rows("%SSE", pub["sse_pct"], [_decimals(x.sse_pct, 2) for x in m])
     return rows
 
 
@@ -168,7 +178,7 @@ def compare_study(
     ]
     sim = _measures(cfg, Case("sim", "identified", "study", 0.0, mm_per_v), duration_s, done)
     parts.append(
-        _table(
+        _study_table(
             "Table 6 — simulation, steady state",
             "(identified model with friction feedback, study gains, step 0 → 1 V = "
             f"{mm_per_v:g} mm; volts = mm / {mm_per_v:g})",
@@ -176,7 +186,7 @@ def compare_study(
         )
     )
     parts.append(
-        _table(
+        _study_table(
             "Table 7 — simulation, transient", "", _transient_rows(sim, SIM_TABLE_7, mm_per_v, "V")
         )
     )
@@ -189,29 +199,30 @@ def compare_study(
         )
         what = f"(pneumatic plant, {which}, step 0 → 100 mm)"
         parts.append(
-            _table(
+            _study_table(
                 "Table 8 — experiment, steady state",
                 what,
                 _steady_rows(exp, EXP_TABLE_8, 1.0, "mm"),
             )
         )
         parts.append(
-            _table(
+            _study_table(
                 "Table 9 — experiment, transient",
                 what,
                 _transient_rows(exp, EXP_TABLE_9, 1.0, "mm"),
             )
         )
-        rows = _rows("IAE (mm·s)", EXP_TABLE_10_IAE, [_num(exp[n].iae_mm_s, 2) for n in NAMES])
-        parts.append(_table("Table 10 — IAE", what, rows))
+        rows = _paired_rows(
+            "IAE (mm·s)", EXP_TABLE_10_IAE, [_decimals(exp[n].iae_mm_s, 2) for n in NAMES]
+        )
+        parts.append(_study_table("Table 10 — IAE", what, rows))
         imp = improvements(exp, "pid")
-        lines = ["| measure | " + " | ".join(NAMES[1:]) + " |", "|---" * len(NAMES) + "|"]
-        for key, pub in EXP_TABLE_11.items():
-            lines.append(f"| {key}, study | " + " | ".join(f"{v:g}" for v in pub) + " |")
-            lines.append(
-                f"| {key}, rigd | " + " | ".join(_num(imp[n][key], 2) for n in NAMES[1:]) + " |"
-            )
-        parts.append(f"**Table 11 — improvement over PID, %** {what}\n\n" + "\n".join(lines))
+        rows = [
+            row
+            for key, pub in EXP_TABLE_11.items()
+            for row in _paired_rows(key, pub, [_decimals(imp[n][key], 2) for n in NAMES[1:]])
+        ]
+        parts.append(_study_table("Table 11 — improvement over PID, %", what, rows, NAMES[1:]))
     parts.append(published_consistency())
     return "\n\n".join(parts) + "\n"
 
@@ -226,13 +237,14 @@ def published_consistency() -> str:
         "overshoot_pct": EXP_TABLE_9["overshoot_pct"],
         "settling_time_s": EXP_TABLE_9["settling_time_s"],
     }
-    lines = ["| measure | " + " | ".join(NAMES[1:]) + " |", "|---" * len(NAMES) + "|"]
+    rows = []
     for key, printed in EXP_TABLE_11.items():
         base = source[key][0]
-        again = [100.0 * (base - v) / base for v in source[key][1:]]
-        lines.append(f"| {key}, printed | " + " | ".join(f"{v:g}" for v in printed) + " |")
-        lines.append(f"| {key}, from Tables 8-10 | " + " | ".join(f"{v:.2f}" for v in again) + " |")
-    return (
-        "**Table 11 printed vs recomputed from the study's own Tables 8-10** (no rigd run)\n\n"
-        + "\n".join(lines)
+        again = [f"{100.0 * (base - v) / base:.2f}" for v in source[key][1:]]
+        rows += _paired_rows(key, printed, again, ("printed", "from Tables 8-10"))
+    return _study_table(
+        "Table 11 printed vs recomputed from the study's own Tables 8-10",
+        "(no rigd run)",
+        rows,
+        NAMES[1:],
     )

@@ -166,7 +166,8 @@ class PositionController:
         """With the study's loop options (no limit, no anti-windup, an unfiltered D on the
         error, the exact sign), ``update`` is :meth:`_study_update`'s closure: the same
         operations without the branches for the other options and with the constants in
-        cells, about 13 % less per call. Every other configuration keeps the method."""
+        cells, as this configuration (the study's and the shipped config's) is the one run most
+        often (docs/performance.md §1). Every other configuration keeps the method."""
         o = self.options
         if (
             o.output_limit_v is None
@@ -251,7 +252,7 @@ class PositionController:
                 kd_g = gain_d(e, self.tnpid)
                 p = self._kp * kp_g * e
         else:
-            # K_P(e) = 1 + f [1 - sech(g e_c)] etc. (SPEC §4). As g, r, b >= 0,
+            # K_P(e) = 1 + f [1 - sech(g e_c)] etc. (docs/model.md §4). As g, r, b >= 0,
             # |g clip(e, e_max)| = g min(|e|, e_max) exactly (rounding is symmetric in sign),
             # and cosh is even: sech's argument is g min(|e|, e_max), as sech() computes it.
             # _tn is set only when g e_max <= 700, so sech's overflow guard never applies.

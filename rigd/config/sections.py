@@ -1,7 +1,10 @@
-"""Parameters of the config sections that have no module of their own: ``sim``, ``recorder``,
-``checks`` and ``compensator``.
+"""The dataclasses of the config sections that live apart from the code they configure:
+``sim``, ``recorder``, ``checks`` and ``compensator``.
 
-They live here, not beside the code that uses them (``hal.sim``, ``rigd.daemon.recorder``,
+A section is one top-level key of the config (``rig``, ``controllers``, ``daemon``, ``sim``, ...).
+Most sections' dataclasses sit beside the code they configure (``hal.rig``, ``hal.nidaq.params``,
+``rigd.controllers.params``, ``rigd.daemon.params``, ...: see :class:`rigd.config.load.Config`).
+These four are here, not beside the code that uses them (``hal.sim``, ``rigd.daemon.recorder``,
 ``rigd.analysis.stability``), so that loading or unpickling a config imports none of that code: the
 daemon's real-time core receives the config's sections by pickle, and ``rigd.config.load`` stays
 free of scipy and of the recorder's threads.
@@ -68,14 +71,12 @@ class RecorderConfig:
         16, unit="rows", ge=1, doc="rows formatted per GIL hold (keeps the loop's wake-up short)"
     )
     # fsync at every flush, so a power cut also loses at most one interval (a crashed process
-    # loses nothing the kernel already has). It runs without the GIL; on this machine its effect
-    # on the loop was within the noise of bench/bench_recording.py.
+    # loses nothing the kernel already has). It runs without the GIL, so the loop does not wait
+    # for the disk (docs/recording.md has its measured cost).
     fsync: bool = True
     # With realtime enabled, the writer thread runs at the loop's policy, one priority below:
-    # a writer preempted by ordinary processes while it holds the GIL stalls the loop. Measured
-    # on a shared 2-core machine (bench/bench_recording.py, 3-10 s runs): worst lateness with
-    # recording on 0.7-75 ms (6 of 15 runs over 10 ms) with an ordinary writer, 0.3-11.5 ms
-    # (1 of 9) with this one.
+    # a writer preempted by ordinary processes while it holds the GIL stalls the loop
+    # (docs/recording.md has the lateness with and without it).
     writer_realtime: bool = True
 
 

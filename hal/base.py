@@ -85,8 +85,8 @@ class WallPacer(Pacer):
     it tracks the ``SPIN_QUANTILE`` of the oversleep (a stochastic quantile estimate, steps of
     ``SPIN_STEP_S``) and spins that plus ``SPIN_FLOOR_S``, never more than ``SPIN_MAX_FRACTION``
     of the period. A rarer, longer delay (the thread not scheduled at all) is not one a spin
-    can absorb, so the spin does not grow to the worst case. A fixed ``spin_s`` is still there
-    for whoever wants one.
+    can absorb, so the spin does not grow to the worst case. A fixed ``spin_s`` given instead
+    turns the tracking off.
 
     A wait that begins past its deadline skips the deadlines already gone, except that the
     latest one runs at once if it passed less than ``late_run_fraction`` of a period ago: a
@@ -99,7 +99,7 @@ class WallPacer(Pacer):
     SPIN_QUANTILE = 0.95
     SPIN_STEP_S = 1e-6
     SPIN_FLOOR_S = 20e-6
-    SPIN_MAX_FRACTION = 0.2  # at 1 kHz: the old fixed spin, 200 µs
+    SPIN_MAX_FRACTION = 0.2  # 200 µs at 1 kHz: most of every period is slept, not spun
     SPIN_START_S = 100e-6  # until the first wake-ups are measured
     LATE_RUN_FRACTION = 0.5
 

@@ -8,11 +8,12 @@ priority as the rigd loop it is compared with, with ``-m`` (mlockall), ``-i 1000
 clock_nanosleep by default. While it runs cyclictest sets /dev/cpu_dma_latency to 0, for
 itself and rigd alike.
 
-Then the load scenarios (:mod:`bench.loop_load`, issue 10), without cyclictest: on the same
+Then the load scenarios (:mod:`bench.loop_load`), without cyclictest: on the same
 daemon, quiet rounds interleaved with rounds under one load (16 clients polling ``status`` at
 20 Hz each, ``reload`` every 2 s, recording every tick, the bad-input corpus), and per load the
 ratio loaded/quiet of the medians of the core's missed periods, lateness p99 and compute p99,
-against the issue's target of 1.2. ``--load-only`` runs just those, ``--no-load`` skips them.
+against the target of 1.2 (:data:`bench.loop_load.TARGET`). ``--load-only`` runs just those,
+``--no-load`` skips them.
 
 Setup: ``apt-get install rt-tests`` (cyclictest), ``pip install -e '.[bench]'``.
 """

@@ -1,4 +1,4 @@
-"""Issue 14 (speed), every figure old against new in the same run.
+"""Speed (docs/performance.md, "Speed"): every figure old against new in the same run.
 
 1. One ``update`` of each law against simple-pid's ``__call__``: today's laws and the laws of
    ``OLD_LAWS_COMMIT`` (loaded from git), interleaved rounds, CPU time of this thread.
@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import gc
+import itertools
 import os
 import resource
 import subprocess
@@ -42,8 +43,9 @@ from rigd.offline.backends import make_sim_backend
 from rigd.offline.runner import run_closed_loop
 from rigd.profiles import Step
 
-OLD_LAWS_COMMIT = "e18331f"  # main before issue 14's laws
-OLD_RUNNER_COMMIT = "4bccb5e"  # the runner before it drove the daemon's tick
+# The baselines "old" is loaded from (git show): the speed goals are ratios to these.
+OLD_LAWS_COMMIT = "e18331f"  # main when the speed goals were set: its laws
+OLD_RUNNER_COMMIT = "4bccb5e"  # the bare-loop runner, before it drove the daemon's tick
 STEP_MM = 30.48
 
 
@@ -96,7 +98,7 @@ def bench_updates(cfg: Config, laws: types.ModuleType, rounds: int, seconds: flo
     g = cfg.controllers_for("identified").pid
 
     # The same readings each moved by a different nanovolt: no reading repeats the one before
-    # (the sensor's quantisation repeats 72 % of them), so no law can reuse a gain.
+    # (the sensor's quantisation repeats most of them), so no law can reuse a gain.
     distinct = [y + 1e-9 * (k % 1000) for k, y in enumerate(ys)]
 
     def timed(update: Callable[..., float], seq: list[float] = ys) -> float:
@@ -143,12 +145,13 @@ def bench_updates(cfg: Config, laws: types.ModuleType, rounds: int, seconds: flo
     rows = [
         (label, median(ns[label]), min(ns[label]), median(ratio[label])) for label, _ in entries
     ]
+    repeated = sum(b == a for a, b in itertools.pairwise(ys)) / max(1, len(ys) - 1)
     title = (
         f"1. update() vs simple-pid __call__: {len(ys)} updates per round (the study's step), "
         f"{rounds} rounds, order rotated, GC off, thread CPU time\n"
         f"'old' = rigd/controllers/laws.py at {OLD_LAWS_COMMIT} (from git); 'no repeated "
-        "reading': every reading moved by k nV so none repeats (72 % repeat the one before in "
-        "the step: the 16-bit ADC)"
+        "reading': every reading moved by k nV so none repeats "
+        f"({100 * repeated:.0f} % repeat the one before in the step: the 16-bit ADC)"
     )
     return table(title, ("law", "ns median", "ns best", "÷ simple-pid (median of rounds)"), rows)
 

@@ -1,4 +1,4 @@
-"""Issue 13 (sweeps): where a sweep's trials run, and what it costs.
+"""Sweeps: where a sweep's trials run, and what it costs.
 
 1. A fixed sweep (the four controllers x three PID gains x three moving masses on the pneumatic
    plant, over docs/studies.md's four default steps; --quick: two gains, one mass) serially, on

@@ -43,7 +43,7 @@ def require_daemon() -> None:
     missing = [v for v in ("run", "status") if not has_verb(v)]
     if missing:
         raise BenchUnavailable(
-            f"this build's rigd has no {' / '.join(missing)} verb (the daemon, issue #3)"
+            f"this build's rigd has no {' / '.join(missing)} verb (no daemon to benchmark)"
         )
 
 

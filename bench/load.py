@@ -1,6 +1,6 @@
 """Load on a daemon's control socket, from a process of its own: ``python -m bench.load KIND``.
 
-Kinds (``bench loop``'s load scenarios, issue 10):
+Kinds (``bench loop``'s load scenarios, :mod:`bench.loop_load`):
 
 - ``status``: ``--clients`` connections, each asking ``status`` ``--hz`` times a second;
 - ``reload``: one connection asking ``reload`` (a real reload of the daemon's config) every

@@ -1,11 +1,12 @@
-"""``bench loop``'s load scenarios (issue 10): does work in the supervisor delay the core's tick?
+"""``bench loop``'s load scenarios: does work in the supervisor delay the core's tick?
 
 Each scenario runs on one daemon in rounds, quiet and loaded interleaved (quiet, loaded, quiet,
 loaded ...), each round the same length. A round: start the load (or not), let it settle, reset
 the core's statistics (``reset`` with ``stats``), wait, read ``status``: missed periods,
 wake-up lateness p99 and compute p99, from the core's own histograms in shared memory. Per
 figure the ratio is median over the loaded rounds / median over the quiet rounds, held against
-the issue's target (:data:`TARGET`): printed, never tuned for.
+the target (:data:`TARGET`; docs/performance.md, "Real-time core under load"): printed, never
+tuned for.
 
 The loads (:mod:`bench.load` runs the socket ones in a process of their own):
 
@@ -32,7 +33,7 @@ from bench.common import BenchUnavailable, median, table
 from bench.daemon import Daemon
 from bench.load import LoadSummary
 
-TARGET = 1.2  # the issue's target: every ratio loaded/quiet at most this
+TARGET = 1.2  # isolation's goal: every ratio loaded/quiet at most this
 FIGURES = ("missed periods", "lateness p99", "compute p99")
 
 
@@ -328,6 +329,6 @@ def summary_table(comparisons: Sequence[Comparison], target: float = TARGET) -> 
     )
     title = (
         "Core under load: medians over rounds (q = quiet, l = loaded), ratio = median loaded / "
-        f"median quiet (0/0 = 1); target: every ratio <= {target:g} (issue 10), not tuned for"
+        f"median quiet (0/0 = 1); target: every ratio <= {target:g}, not tuned for"
     )
     return table(title, headers, rows)

@@ -1,11 +1,12 @@
-"""Issue 14 goal 5, the wall pacer, old against new in the same run (section 4 of bench_speed).
+"""The wall pacer, old against new in the same run (section 4 of bench_speed, docs/performance.md).
 
-"old" is the pacer as the issue found it: a fixed 200 µs spin before each deadline, the kernel's
-timer slack (50 µs for SCHED_OTHER) and every passed deadline skipped. "new" is what rigd ships:
-the adaptive spin (:class:`hal.base.WallPacer`), ``realtime.timer_slack_ns: 1`` and
-``realtime.pacer_late_run: 0.5``. Both run with each scheduling policy the daemon may get:
-SCHED_FIFO 80 (the shipped ``realtime.policy``, where permitted) and SCHED_OTHER (where it is
-not); the bare tick also runs new with one setting as it was (what each change does alone).
+"old" is the baseline the pacer's goals are held against: a fixed 200 µs spin before each
+deadline, the kernel's timer slack (50 µs for SCHED_OTHER) and every passed deadline skipped.
+"new" is what rigd ships: the adaptive spin (:class:`hal.base.WallPacer`),
+``realtime.timer_slack_ns: 1`` and ``realtime.pacer_late_run: 0.5``. Both run with each
+scheduling policy the daemon may get: SCHED_FIFO 80 (the shipped ``realtime.policy``, where
+permitted) and SCHED_OTHER (where it is not); the bare tick also runs new with one setting as
+old has it (what each change does alone).
 
 1. A bare read / pid / write tick on the identified sim, one child process per row (so that
    each gets its scheduler and slack from :func:`rigd.platform.rt.apply_realtime`, as the daemon's
@@ -39,7 +40,7 @@ from bench.common import REPO, BenchUnavailable, machine_line, median, parse_arg
 
 RATES_HZ = (1000.0, 5000.0)
 POLICIES = ("fifo", "other")
-OLD_SPIN_US = 200.0  # the pacer's fixed spin when the issue was filed
+OLD_SPIN_US = 200.0  # the baseline's fixed spin
 NEW_LATE_RUN = 0.5  # the shipped realtime.pacer_late_run
 SETPOINT_MM = 100.0
 # The classes of the wake-up before a missed period, in periods of lateness.
@@ -72,7 +73,7 @@ class Pacing:
         return f"{self.hz:g} Hz {self.policy}, {which}"
 
     def old(self) -> Pacing:
-        """This rate and policy with the pacer as the issue found it."""
+        """This rate and policy with the baseline pacer (fixed spin, kernel slack, skip)."""
         return Pacing(self.hz, self.policy, OLD_SPIN_US, None, 0.0)
 
     def new(self) -> Pacing:
@@ -106,7 +107,7 @@ def extras() -> list[Pacing]:
 
 
 def ablations() -> list[Pacing]:
-    """New with one setting as it was: what each change does on its own."""
+    """New with one setting as old has it: what each change does on its own."""
     rows = []
     for hz in RATES_HZ:
         for pol in POLICIES:

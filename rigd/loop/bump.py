@@ -15,7 +15,8 @@ class SwitchBump:
     Bumpless: the switch tick changes the valve no more than the largest ordinary tick, and the
     new law's first own tick no more than twice that. (While tracking a ramp the ordinary
     changes are all nearly equal, so the first one tops the window's largest by a hair about
-    half the time; a switch that is not bumpless jumps 8x to 180x the ordinary change.)
+    half the time; a switch without the carried-over output jumps many times past either bound,
+    docs/daemon.md, so the margin of two does not blur the verdict.)
     """
 
     __slots__ = (

@@ -32,7 +32,7 @@ class IdentifiedPlantParams:
 
 def zoh_discretise(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Exact ZOH: expm([[A, B], [0, 0]] dt) = [[Ad, Bd], [0, I]]."""
-    from scipy.linalg import expm  # lazy: scipy costs the client verbs ~0.2 s at start
+    from scipy.linalg import expm  # lazy: importing scipy would slow every client verb's start
 
     n = a.shape[0]
     m = np.zeros((n + 1, n + 1))

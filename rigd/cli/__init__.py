@@ -53,7 +53,7 @@ class _Package(types.ModuleType):
 
     The name is also the submodule ``rigd.cli.app`` (where the app is declared), which the import
     system binds here when it loads it: that binding is ignored, so ``from rigd.cli import app``
-    gives the typer app whichever was imported first, as it did when this module built it at once.
+    gives the typer app whichever of the two was imported first.
     """
 
     @property

@@ -79,14 +79,14 @@ def percentile(bins: Any, q: float, top: float) -> float | None:
 
 
 def summary(bins: Any, last: float, top: float, count: float) -> dict[str, float | int | None]:
-    def f(x: float) -> float | None:
+    def none_if_nan(x: float) -> float | None:
         return None if x != x else x
 
     return {
-        "last": f(last),
+        "last": none_if_nan(last),
         "p50": percentile(bins, 50.0, top),
         "p99": percentile(bins, 99.0, top),
-        "max": f(top),
+        "max": none_if_nan(top),
         "count": int(count),
     }
 

@@ -95,27 +95,27 @@ class Session:
     def status(self) -> dict[str, Any]:
         """The daemon's status; aborts on a fault, or if its clock stops (every wait is in
         daemon time, so a loop that no longer ticks would otherwise be waited for forever)."""
-        s: dict[str, Any] = self.ask("status")["status"]
-        if s["state"] == "fault":
-            reason = (s.get("fault") or {}).get("reason")
+        status: dict[str, Any] = self.ask("status")["status"]
+        if status["state"] == "fault":
+            reason = (status.get("fault") or {}).get("reason")
             fail(f"the daemon faulted ({reason}); experiment aborted", EXIT_REFUSED)
         now = time.monotonic()
-        if s["t_s"] != self._last_t:
-            self._last_t, self._last_t_wall = s["t_s"], now
+        if status["t_s"] != self._last_t:
+            self._last_t, self._last_t_wall = status["t_s"], now
         elif now - self._last_t_wall > STALL_S:
             fail(f"the daemon's loop has not ticked for {STALL_S:g} s", EXIT_REFUSED)
-        return s
+        return status
 
     def abort(self) -> None:
         """Ctrl-C: end the recording (the run keeps what it has), leave the loop as it is."""
         # A fresh connection: the interrupted request may have left half a line on the old one.
-        s: dict[str, Any] = {}
+        status: dict[str, Any] = {}
         with contextlib.suppress(Exception), Client(self.client.path) as client:
             client.request("record", on=False)
-            s = client.request("status").get("status", {})
+            status = client.request("status").get("status", {})
         typer.echo(
-            f"aborted; recording stopped, the loop is {s.get('state')} with "
-            f"{s.get('controller')} (setpoint {s.get('setpoint_mm')} mm)",
+            f"aborted; recording stopped, the loop is {status.get('state')} with "
+            f"{status.get('controller')} (setpoint {status.get('setpoint_mm')} mm)",
             err=True,
         )
         raise typer.Exit(130)
@@ -146,8 +146,8 @@ class Session:
         seen: deque[tuple[float, float]] = deque()
         t_first: float | None = None
         while True:
-            s = self.status()
-            t, y = float(s["t_s"]), float(s["position_mm"])
+            status = self.status()
+            t, y = float(status["t_s"]), float(status["position_mm"])
             t_first = t if t_first is None else t_first
             seen.append((t, y))
             while seen and seen[0][0] < t - window_s:
@@ -155,8 +155,8 @@ class Session:
             span = max(p for _, p in seen) - min(p for _, p in seen)
             self.progress(f"{what}: position {y:.3f} mm, moved {span:.3f} mm in {window_s:g} s")
             covered = t - seen[0][0] >= window_s * 0.9 and t - t_first >= window_s
-            if not s.get("moving") and covered and span < threshold_mm:
-                return s
+            if not status.get("moving") and covered and span < threshold_mm:
+                return status
             if t - t_first > timeout_s:
                 fail(
                     f"{what}: the piston did not come to rest within {timeout_s:g} s "
@@ -167,11 +167,11 @@ class Session:
 
     def wait_until(self, what: str, t_end_s: float, target_mm: float) -> None:
         while True:
-            s = self.status()
-            t = float(s["t_s"])
+            status = self.status()
+            t = float(status["t_s"])
             left = max(0.0, t_end_s - t)
             self.progress(
-                f"{what}: position {float(s['position_mm']):.3f} mm "
+                f"{what}: position {float(status['position_mm']):.3f} mm "
                 f"(target {target_mm:g}), {left:.1f} s left"
             )
             if t >= t_end_s:
@@ -188,11 +188,11 @@ class Run:
     dropped: int
 
 
-def _start_position(s: dict[str, Any], from_mm: float | None) -> float:
+def _start_position(status: dict[str, Any], from_mm: float | None) -> float:
     if from_mm is not None:
         return from_mm
-    y = round(float(s["position_mm"]), 1)
-    limits = s.get("soft_limits_mm")
+    y = round(float(status["position_mm"]), 1)
+    limits = status.get("soft_limits_mm")
     if limits:  # the piston at rest on an end stop: start just inside the soft limits
         y = min(max(y, float(limits[0])), float(limits[1]))
     return y
@@ -213,12 +213,16 @@ def _prepare(
     window, threshold, timeout = settle
     sess.ask("switch", controller=approach)
     sess.ask("move", mm=start_mm)
-    s = sess.status()
-    while s.get("moving"):
-        sess.progress(f"{label}: moving to {start_mm:g} mm, at {float(s['position_mm']):.3f} mm")
+    status = sess.status()
+    while status.get("moving"):
+        sess.progress(
+            f"{label}: moving to {start_mm:g} mm, at {float(status['position_mm']):.3f} mm"
+        )
         time.sleep(POLL_S)
-        s = sess.status()
-    sess.wait_until(f"{label}: settling at {start_mm:g} mm", float(s["t_s"]) + window, start_mm)
+        status = sess.status()
+    sess.wait_until(
+        f"{label}: settling at {start_mm:g} mm", float(status["t_s"]) + window, start_mm
+    )
     sess.ask("stop")
     sess.wait_still(f"{label}: at rest near {start_mm:g} mm", window, threshold, timeout)
     sess.ask("switch", controller=name)
@@ -274,7 +278,7 @@ def print_results(
     notes: list[str] = []
     measured = measure_runs(runs, notes)
     if as_json:
-        s = sess.ask("status")["status"]
+        status = sess.ask("status")["status"]
         doc = report_dict(
             measured,
             None,
@@ -292,7 +296,7 @@ def print_results(
             }
             for r in runs
         ]
-        doc["loop"] = {k: s.get(k) for k in ("state", "controller", "setpoint_mm")}
+        doc["loop"] = {k: status.get(k) for k in ("state", "controller", "setpoint_mm")}
         typer.echo(json.dumps(doc, indent=2))
         return
     for note in notes:
@@ -388,8 +392,8 @@ def step(
     settle = _settle_options(still_window, still_mm, settle_timeout)
     sess = Session(socket)
     sess.quiet = as_json
-    s = sess.status()
-    start_mm = _start_position(s, from_mm)
+    status = sess.status()
+    start_mm = _start_position(status, from_mm)
     if start_mm == mm:
         fail(f"the step starts and ends at {mm:g} mm; give --from", EXIT_USAGE)
     sess.echo(
@@ -443,8 +447,8 @@ def sine(
     settle = _settle_options(still_window, still_mm, settle_timeout)
     sess = Session(socket)
     sess.quiet = as_json
-    s = sess.status()
-    centre_mm = _start_position(s, centre)
+    status = sess.status()
+    centre_mm = _start_position(status, centre)
     duration = cycles / freq_hz
     sess.echo(
         f"sine {centre_mm:g} ± {amplitude_mm:g} mm at {freq_hz:g} Hz, {cycles} cycles "

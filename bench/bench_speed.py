@@ -360,18 +360,18 @@ def bench_peers(cfg: Config, repeats: int) -> str:
     x0 = np.array([0.0, 0.0, 0.0, 0.0, r_v[0]])
     sys_ct = control.ss(a, b, c, d, dt)
 
-    def rigd(run: Callable[..., Any]) -> Callable[[], Any]:
-        def go() -> Any:
+    def rigd_run(run: Callable[..., Any]) -> Callable[[], Any]:
+        def one_run() -> Any:
             # Built afresh each call; the backend's construction is the same for both paths.
             backend = make_sim_backend(lin, "identified")
             ctrl = make_controller("pid", gains, lin.friction, lin.rig.position.mm_per_v)
             return run(backend, ctrl, Step(0.0, LINEAR_STEP_MM), duration_s, lin.rig)
 
-        return go
+        return one_run
 
     runs: list[tuple[str, Callable[[], Any]]] = [
-        ("rigd fast path (numba)", rigd(run_closed_loop_fast)),
-        ("rigd pure path", rigd(run_closed_loop)),
+        ("rigd fast path (numba)", rigd_run(run_closed_loop_fast)),
+        ("rigd pure path", rigd_run(run_closed_loop)),
         ("scipy.signal.dlsim", lambda: signal.dlsim((a, b, c, d, dt), r_v, t, x0)),
         ("control.forced_response", lambda: control.forced_response(sys_ct, T=t, U=r_v, X0=x0)),
     ]

@@ -348,7 +348,7 @@ def test_load_scenarios_drive_a_real_daemon() -> None:
         assert st["core"]["ticking"] and st["state"] == "active"
 
 
-# -- bench/pacer.py (issue 14 goal 5) ------------------------------------------------------------
+# -- bench/pacer.py --------------------------------------------------------------------------------
 def test_cyclictest_floor_counts_whole_periods_lost_per_wake_up() -> None:
     from bench.pacer import cyclictest_lost
 

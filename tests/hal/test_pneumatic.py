@@ -24,10 +24,10 @@ from rigd.profiles import Step
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
 # Convergence: the largest difference over a 10 s run between the shipped 10 sub-steps per 1 ms
-# tick and 20 must stay below these (docs/plants.md, "Convergence"; measured 0.023 mm, 0.89 kPa).
+# tick and 20 must stay below these (docs/plants.md, "Convergence", has the measured ones).
 CONVERGENCE_TOL_MM = 0.05
 CONVERGENCE_TOL_KPA = 2.0
-# Drift criterion of issue #5 (mm): mean of the last 10 s against the 10 s before.
+# Drift criterion (mm): the mean of the hold's last 10 s against the 10 s before (no creep).
 DRIFT_TOL_MM = 0.2
 
 

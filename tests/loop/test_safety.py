@@ -61,7 +61,7 @@ def test_a_non_finite_controller_output_faults_with_valve_at_null(
     events(loop)
     loop.controller.update = lambda r, y, dt: u_bad  # type: ignore[method-assign]
     loop.step()
-    # NaN used to clamp silently to the null with the state still "active"; inf to full open.
+    # Not clamped: NaN would land on the null with the state still "active", inf on full open.
     assert loop.state == "fault"
     assert "output is not finite" in (loop.fault_reason or "")
     assert backend.valve_v == backend.null_v
@@ -416,7 +416,7 @@ def test_sighup_with_a_non_utf8_config_is_refused_and_the_daemon_goes_on(
 
     def reload_then_stop(via: str = "socket") -> dict[str, Any]:
         try:
-            replies.append(reload(via))  # used to raise UnicodeDecodeError in the main thread
+            replies.append(reload(via))  # refused, not a UnicodeDecodeError in the main thread
         finally:
             os.kill(os.getpid(), signal.SIGTERM)
         return replies[-1]

@@ -57,7 +57,8 @@ def test_systemd_analyze_verify_and_security() -> None:
     assert "Overall exposure level for rigd-exporter.service" in out.stdout
     assert out.stdout.count("ok: exit 0, nothing on stderr") == 2
     levels = dict(re.findall(r"Overall exposure level for (\S+): ([0-9.]+)", out.stdout))
-    assert float(levels["rigd.service"]) <= 1.5, levels  # issue 16: no worse than before
+    # The shipped unit's exposure (docs/service.md): a change to the unit must not loosen it.
+    assert float(levels["rigd.service"]) <= 1.5, levels
 
 
 def test_reload_is_synchronous_and_memory_has_a_ceiling() -> None:

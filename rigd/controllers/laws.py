@@ -167,7 +167,8 @@ class PositionController:
         error, the exact sign), ``update`` is :meth:`_study_update`'s closure: the same
         operations without the branches for the other options and with the constants in
         cells, as this configuration (the study's and the shipped config's) is the one run most
-        often (docs/performance.md §1). Every other configuration keeps the method."""
+        often (docs/performance.md, "One update against simple-pid"). Every other configuration
+        keeps the method."""
         o = self.options
         if (
             o.output_limit_v is None

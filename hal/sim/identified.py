@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import operator
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
@@ -45,6 +46,7 @@ def zoh_discretise(a: np.ndarray, b: np.ndarray, dt: float) -> tuple[np.ndarray,
 # The plant's state (IdentifiedPlant.state, load_state): the model's x, its output, the output
 # offset of the start position, the input of the last step and the readings.
 STATE = ("x0", "x1", "x2", "y_v", "offset_v", "u_plant_v", "position_mm", "velocity_mm_s")
+_get_state = operator.attrgetter(*STATE)
 
 
 class IdentifiedPlant(Plant):
@@ -91,7 +93,7 @@ class IdentifiedPlant(Plant):
 
     def state(self) -> tuple[float, ...]:
         """Everything a step reads and writes, in the order of :data:`STATE`."""
-        return tuple(getattr(self, name) for name in STATE)
+        return _get_state(self)
 
     def load_state(self, state: Sequence[float]) -> None:
         """Continue from ``state``, in the order of :data:`STATE`."""

@@ -27,6 +27,7 @@ import numpy as np
 # file alone, so a change to one of these in its own module needs this file's cache cleared
 # (delete rigd/offline/__pycache__/compiled.*.nb[ci]).
 from hal.sim.pneumatic import P_FLOOR_PA
+from rigd.controllers.laws import LawState
 from rigd.loop.codes import (
     F_FOLLOWING,
     F_LIMIT,
@@ -570,7 +571,7 @@ def loop(
             first_bad = k
         trace[COL_U_V, k] = u_v
         trace[COL_VALVE_V, k] = valve_v
-        # The terms in TERM_FIELDS order (those of ticks that faulted are overwritten below).
+        # The terms in TERM_FIELDS order (from a fault on, run_closed_loop_fast makes them NaN).
         trace[COL_E_V, k] = terms_now[0]
         trace[COL_P_V, k] = terms_now[1]
         trace[COL_I_V, k] = terms_now[2]
@@ -584,12 +585,6 @@ def loop(
         trace[COL_PRESSURE_B_KPA, k] = pr_b
         if not faulted and k + 1 < n:
             setpoint = setpoints[k + 1]
-    if faulted:
-        # From the tick that faulted on the loop is not active: no terms (rigd.trace's rule).
-        # Here, once, rather than a branch in every tick.
-        for k in range(int(outcome[4]) - 1, n):
-            for j in range(COL_E_V, COL_V_HAT_MM_S + 1):
-                trace[j, k] = _NAN
     outcome[6] = sim_t
     outcome[7] = first_bad
     for j in range(8):
@@ -673,8 +668,6 @@ def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarra
 
 def _write_back_controller(ctrl: PositionController, state: np.ndarray, terms: np.ndarray) -> None:
     """Leave the controller as the pure path would (its state and last terms)."""
-    from rigd.controllers.laws import LawState
-
     c = state.tolist()  # Python floats
     ctrl.load_state(
         LawState(
@@ -1023,6 +1016,10 @@ def run_closed_loop_fast(
     # The backend's clock as the pure path leaves it: n - 1 waits on.
     backend.load_clock(max(n - 1, 0), float(outcome[6]))
     backend.safe()
+    if outcome[0]:
+        # From the tick that faulted on the loop is not active: no terms (rigd.trace's rule).
+        # Here, once, rather than a branch in every tick of the kernel.
+        block[COL_E_V : COL_V_HAT_MM_S + 1, int(outcome[4]) - 1 :] = _NAN
     columns = dict(zip(TRACE_COLUMNS, block, strict=True))  # the block's rows: contiguous
     if outcome[7] >= 0.0:
         check_position_finite(columns, dt)  # raises, naming when

@@ -53,6 +53,7 @@ from rigd.loop.shm import (
 )
 from rigd.loop.spec import CoreSpec, make_backend
 from rigd.loop.tick import ControlLoop
+from rigd.loop.transport import Transport
 
 PR_SET_PDEATHSIG = 1
 PARENT_DEATH_SIGNAL = signal.SIGUSR1
@@ -234,15 +235,17 @@ def main(argv: list[str]) -> int:
             policy=spec.policy,
             move=spec.move,
             velocity_filter_hz=spec.velocity_filter_hz,
-            sinks=[rows],
-            status=ch.status,
-            hist_bins=ch.hists,
-            outbox=ShmOutbox(ch),
-            set_text=set_text,
-            seq=ch.header,
-            commands_in=ShmCommands(ch, spec),
             following=spec.following,
             switch_min_interval_s=spec.switch_min_interval_s,
+            transport=Transport(
+                status=ch.status,
+                hists=ch.hists,
+                outbox=ShmOutbox(ch),
+                set_text=set_text,
+                seq=ch.header,
+                commands=ShmCommands(ch, spec),
+                sinks=[rows],
+            ),
         )
         loop.rows = rows
         from rigd.platform.rt import apply_realtime

@@ -14,39 +14,25 @@ from array import array
 from collections.abc import Callable, Mapping, Sequence
 from queue import SimpleQueue
 from time import perf_counter
-from typing import Any, Protocol
+from typing import Any, ClassVar
 
 from hal.base import Backend, BackendError, Sample
 from hal.rig import FollowingErrorLimits
-from rigd.controllers import CONTROLLER_NAMES, PositionController
+from rigd.controllers import PositionController
 from rigd.loop import codes
 from rigd.loop.bump import SwitchBump
 from rigd.loop.commands import Command, NumericReply
 from rigd.loop.handlers import CommandHandlers
 from rigd.loop.params import MoveDefaults, OverrunPolicy
 from rigd.loop.safety import FollowingError, sample_fault_code
-from rigd.loop.shm import NSTATUS, T_FAULT, T_IO, S
+from rigd.loop.shm import NSTATUS, T_FAULT, T_IO
 from rigd.loop.timing import Histogram, OverrunRules
 from rigd.loop.trajectory import Trajectory
+from rigd.loop.transport import CONTROLLER_INDEX, Outbox, TickSink, Transport, status_writer
 
 # Speeds of the filtered velocity estimate below this are rest (far below any sensor's step).
 V_REST_MM_S = 1e-12
 _NAN = math.nan
-_INDEX = {name: k for k, name in enumerate(CONTROLLER_NAMES)}
-_STATE_CODE = {name: k for k, name in enumerate(codes.STATES)}
-
-
-class TickSink(Protocol):
-    """Something that sees every tick (the recorder's producer). Called once per tick after the
-    valve write; it reads the loop's public per-tick fields and must never block."""
-
-    def push(self, loop: ControlLoop) -> None: ...
-
-
-class Outbox(Protocol):
-    """Where the loop's events go: a code, the tick and up to eight numbers. Must not block."""
-
-    def event(self, code: int, tick: int, values: tuple[float, ...]) -> None: ...
 
 
 class ControlLoop(CommandHandlers):
@@ -57,9 +43,9 @@ class ControlLoop(CommandHandlers):
     relative to the null), ``valve_v`` (the command written), ``state``, ``lateness_s``,
     ``missed`` (periods the last wait skipped), ``v_hat_mm_s`` (filtered velocity).
 
-    ``status``/``hist_bins``: where the status words and the timing bins live (shared memory in
-    the core; local arrays by default). ``outbox``: where events go; ``events`` (a queue) gets
-    them as ``(name, fields)`` documents instead, for in-process users.
+    The constructor takes the control inputs and one :class:`~rigd.loop.transport.Transport`:
+    where the status words, timing bins, events and texts go and where outside commands come
+    from (shared memory in the core; local arrays and an in-process queue by default).
     """
 
     def __init__(
@@ -71,44 +57,37 @@ class ControlLoop(CommandHandlers):
         policy: OverrunPolicy | None = None,
         move: MoveDefaults | None = None,
         velocity_filter_hz: float = 20.0,
-        sinks: list[TickSink] | None = None,
-        events: SimpleQueue[Any] | None = None,
-        on_ready: Callable[[], object] | None = None,
-        status: Any = None,
-        hist_bins: Sequence[Any] | None = None,
-        outbox: Outbox | None = None,
-        set_text: Callable[[int, str | None], None] | None = None,
-        seq: Any = None,
-        commands_in: Any = None,
         following: FollowingErrorLimits | None = None,
         switch_min_interval_s: float = 0.0,
-        observe: bool = True,
+        transport: Transport | None = None,
     ) -> None:
         if controller not in controllers:
             raise KeyError(controller)
+        tr = transport if transport is not None else Transport()
+        self.transport = tr
         self.backend = backend
         self.rig = rig
         self.controllers: dict[str, PositionController] = dict(controllers)
         self.controller = self.controllers[controller]
         self.policy = policy or OverrunPolicy()
         self.move_defaults = move or MoveDefaults()
-        self.sinks: list[TickSink] = sinks if sinks is not None else []
-        self.events = events
-        if outbox is None and events is not None:
+        self.sinks: list[TickSink] = tr.sinks
+        self.events = tr.events
+        outbox = tr.outbox
+        if outbox is None and tr.events is not None:
             from rigd.loop.messages import QueueOutbox
 
-            outbox = QueueOutbox(events, self)
+            outbox = QueueOutbox(tr.events, self)
         self.outbox = outbox
-        self.on_ready = on_ready
+        self.on_ready = tr.on_ready
         self.commands: SimpleQueue[Command] = SimpleQueue()
         self.max_commands_per_tick = 4
         # The core's shared command ring (``drain(loop)``); in-process: the queue above.
-        self.commands_in = commands_in
+        self.commands_in = tr.commands
         self.rows: Any = None  # the recorder's RowProducer, for ``record`` and the status
-        self._seq = seq  # the status sequence lock word (the shared header), or None
-        # Offline runs read the loop's fields directly: no status words, no timing statistics
-        # (wall-clock times of a virtual pacer mean nothing). Control is the same either way.
-        self._observe = observe
+        self._seq = tr.seq  # the status sequence lock word (the shared header), or None
+        # Offline runs read the loop's fields directly: control is the same either way.
+        self._observe = tr.observe
 
         self.dt_s = backend.dt_s
         self._mm_per_v = rig.position.mm_per_v
@@ -142,9 +121,9 @@ class ControlLoop(CommandHandlers):
         self.io_code = codes.F_NONE  # the last read/write error, until one goes through
         self.last_fault: tuple[int, tuple[float, float, float], int] | None = None
         self._texts: list[str | None] = [None, None, None]
-        self._set_text_out = set_text
+        self._set_text_out = tr.set_text
 
-        bins = hist_bins or (None, None, None)
+        bins = tr.hists or (None, None, None)
         self.period = Histogram(bins[0])
         self.lateness = Histogram(bins[1])
         self.compute = Histogram(bins[2])
@@ -158,7 +137,7 @@ class ControlLoop(CommandHandlers):
         self._switch_min_ticks = round(switch_min_interval_s / self.dt_s)
         self._last_switch_tick = -(1 << 62)
         self._armed = False
-        self.status = status if status is not None else array("d", [_NAN] * NSTATUS)
+        self.status = tr.status if tr.status is not None else array("d", [_NAN] * NSTATUS)
         self.late_ticks = 0
 
         self._running = True  # until request_stop (which may come before run)
@@ -300,7 +279,7 @@ class ControlLoop(CommandHandlers):
             self._r_v = r_v
             u = self.controller.update(r_v, y_v, self.dt_s)
             if u - u != 0.0:  # NaN or inf: NaN would clamp to the null unseen, inf to full open
-                self._fault(codes.F_NOT_FINITE, u, _INDEX.get(self.controller.name, -1))
+                self._fault(codes.F_NOT_FINITE, u, CONTROLLER_INDEX.get(self.controller.name, -1))
                 return
             valve_v = backend.clamp_valve(self._null_v + self._polarity * u)
             self.u_v = u
@@ -500,117 +479,9 @@ class ControlLoop(CommandHandlers):
         if self.outbox is not None:
             self.outbox.event(code, self.tick, values)
 
-    def _publish(self) -> None:
-        """Rewrite the status words (the core's caller wraps this in the sequence lock)."""
-        seq = self._seq
-        if seq is not None:
-            seq[2] += 1  # odd: being written (shm.H_SEQ)
-        st = self.status
-        s = self.sample
-        t = self.controller.terms
-        st[0] = _STATE_CODE[self.state]
-        st[1] = _INDEX.get(self.controller.name, -1)
-        st[2] = self.tick
-        st[3] = self.t_s
-        st[4] = self.setpoint_mm
-        st[5] = 1.0 if self.trajectory.moving else 0.0
-        st[6] = self.trajectory.target_mm if self.trajectory.moving else self.setpoint_mm
-        st[7] = s.position_mm
-        st[8] = self.v_hat_mm_s
-        st[9] = s.pressure_a_kpa
-        st[10] = s.pressure_b_kpa
-        st[11] = 1.0 if s.limit_tripped else 0.0
-        st[12] = self.u_v
-        st[13] = self.valve_v
-        st[14] = self._null_v
-        st[15] = t.e
-        st[16] = t.p
-        st[17] = t.i
-        st[18] = t.d
-        st[19] = t.fss
-        st[20] = t.kp_gain
-        st[21] = t.ki_gain
-        st[22] = t.kd_gain
-        st[23] = t.v_hat_mm_s
-        st[24] = t.u
-        st[25] = t.u_unsat
-        st[26] = self.fault_code if self.state == "fault" else 0
-        fa, fb, fc = self.fault_values
-        st[27] = fa
-        st[28] = fb
-        st[29] = fc
-        st[30] = self.fault_tick
-        st[31] = self.fault_t_s
-        st[32] = self.faults_total
-        lf = self.last_fault
-        if lf is not None:
-            st[33] = lf[0]
-            st[34], st[35], st[36] = lf[1]
-            st[37] = lf[2]
-        else:
-            st[33] = 0
-        st[38] = self.io_code
-        p, la, co = self.period, self.lateness, self.compute
-        st[39] = p.last
-        st[40] = p.max
-        st[41] = p.count
-        st[42] = la.last
-        st[43] = la.max
-        st[44] = la.count
-        st[45] = co.last
-        st[46] = co.max
-        st[47] = co.count
-        pacer = self.backend.pacer
-        st[48] = pacer.period_s
-        r = self.rules
-        st[49] = r.overruns
-        st[50] = r.missed_periods
-        st[51] = r.consecutive
-        b = self.bump
-        st[52] = b.from_index
-        st[53] = b.to_index
-        st[54] = b.tick
-        st[55] = 1.0 if b.complete else 0.0
-        st[56] = b.bump_v
-        st[57] = b.first_v
-        st[58] = b.before_v
-        st[59] = b.after_v
-        st[60] = 1.0 if b.bumpless else 0.0
-        st[61] = 1.0 if self.ready else 0.0
-        st[62] = 1.0 if self._running else 0.0
-        st[67] = pacer.tick
-        st[68] = self.late_ticks
-        st[69] = getattr(self.backend, "late_warnings", _NAN)
-        fe = self.following
-        if fe is not None:
-            st[70] = fe.error_mm
-            st[71] = fe.limit_mm
-        rows = self.rows
-        if rows is not None:
-            st[63] = 1.0 if rows.open else 0.0
-            st[64] = rows.segment
-            st[65] = 1.0 if rows.manual else 0.0
-            st[66] = rows.seg_dropped
-        if seq is not None:
-            seq[2] += 1  # even: whole again
+    # Rewrites every status word (the sequence lock around it when ``seq`` is set): generated
+    # from the layout, rigd.loop.transport.STATUS_WRITES.
+    _publish: ClassVar[Callable[[ControlLoop], None]] = status_writer()
 
 
-def _check_layout() -> None:
-    # The indices above are the layout's; a field added to shm.STATUS_FIELDS must be written here.
-    expect = {
-        "state": 0, "controller": 1, "tick": 2, "t_s": 3, "setpoint_mm": 4, "moving": 5,
-        "target_mm": 6, "position_mm": 7, "velocity_mm_s": 8, "pressure_a_kpa": 9,
-        "pressure_b_kpa": 10, "limit_tripped": 11, "u_v": 12, "valve_v": 13, "null_v": 14,
-        "term_e": 15, "term_u_unsat": 25, "fault_code": 26, "fault_t_s": 31,
-        "faults_total": 32, "last_fault_code": 33, "last_fault_tick": 37, "io_error": 38,
-        "period_last": 39, "compute_count": 47, "nominal_period_s": 48, "overruns": 49,
-        "consecutive_overruns": 51, "sw_from": 52, "sw_bumpless": 60, "ready": 61,
-        "running": 62, "rec_open": 63, "rec_dropped": 66, "pacer_tick": 67, "late_ticks": 68,
-        "backend_late": 69, "ferr_mm": 70, "ferr_limit_mm": 71,
-    }  # fmt: skip
-    for name, k in expect.items():
-        if S[name] != k:
-            raise AssertionError(f"status field {name} is at {S[name]}, the tick writes {k}")
-
-
-_check_layout()
+__all__ = ["ControlLoop", "Outbox", "TickSink", "Transport"]

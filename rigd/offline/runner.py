@@ -14,6 +14,7 @@ from rigd.controllers import PositionController
 from rigd.loop.params import OverrunPolicy
 from rigd.loop.rows import TRACE_COLUMNS
 from rigd.loop.tick import ControlLoop
+from rigd.loop.transport import Transport
 from rigd.profiles import Profile
 
 # Columns of a trace, in CSV order (the recorder's, from t_s to pressure_b_kpa). ``u_v`` is the
@@ -152,9 +153,8 @@ def run_closed_loop(
         controller.name,
         policy=_OFFLINE_POLICY,
         following=rig.following_error.for_plant(plant_kind(backend)),
-        observe=False,
+        transport=Transport(sinks=[sink], observe=False),
     )
-    loop.sinks.append(sink)
     loop.start()
     loop.run_reference(ref_mm)
     for _ in range(n):

@@ -16,6 +16,7 @@ from rigd.controllers import CONTROLLER_NAMES, build_controllers, make_controlle
 from rigd.loop.params import OverrunPolicy
 from rigd.loop.shm import S
 from rigd.loop.tick import ControlLoop
+from rigd.loop.transport import Transport
 from rigd.offline.backends import make_sim_backend
 from rigd.offline.runner import run_closed_loop
 from rigd.profiles import MinJerk, Sine, Step
@@ -39,7 +40,7 @@ def loop_on(
         policy=SIM_OVERRUN_OFF,
         following=cfg.rig.following_error.for_plant(plant),
         switch_min_interval_s=interval_s,
-        events=SimpleQueue(),
+        transport=Transport(events=SimpleQueue()),
     )
     loop.start()
     ticks(loop, 200)

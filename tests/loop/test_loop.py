@@ -19,6 +19,7 @@ from rigd.loop.messages import Event, sample_fault, summarise
 from rigd.loop.params import OverrunPolicy
 from rigd.loop.tick import ControlLoop
 from rigd.loop.timing import Histogram
+from rigd.loop.transport import Transport
 from rigd.offline.backends import make_plant, make_sim_backend
 
 NO_OVERRUN_POLICY = OverrunPolicy(max_consecutive=None, budget_count=None, max_stall_s=None)
@@ -39,7 +40,7 @@ def make_loop(
         controller,
         policy=policy,
         move=cfg.daemon.move,
-        events=SimpleQueue(),
+        transport=Transport(events=SimpleQueue()),
     )
     loop.start()
     return loop
@@ -635,7 +636,7 @@ def test_ready_after_the_first_good_tick_only(cfg: Config) -> None:
         cfg.rig,
         build_controllers(cfg.controllers_for("identified"), cfg.friction, 30.48),
         "pid",
-        on_ready=lambda: calls.append(loop.tick),
+        transport=Transport(on_ready=lambda: calls.append(loop.tick)),
     )
     loop.start()
     ticks(loop, 5)

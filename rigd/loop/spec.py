@@ -61,6 +61,7 @@ class CoreSpec:
 def make_plant(
     sim: SimSpec, rig: RigParams, friction: FrictionParams, plant: str | None = None
 ) -> Plant:
+    """The simulated plant ``plant`` (default: the spec's), reset to the spec's start."""
     kind = plant or sim.plant
     if kind == "identified":
         p: Plant = IdentifiedPlant(
@@ -83,7 +84,7 @@ def make_sim_backend(
     sim: SimSpec,
     rig: RigParams,
     friction: FrictionParams,
-    realtime: bool,
+    realtime: bool = False,
     plant: str | None = None,
 ) -> SimBackend:
     """A simulated rig. ``realtime`` paces on the wall clock (``time_scale`` x faster); otherwise
@@ -93,17 +94,28 @@ def make_sim_backend(
     return SimBackend(make_plant(sim, rig, friction, plant), rig, sim.sensors, pacer)
 
 
+def make_hw_backend(daq: DaqParams, rig: RigParams) -> Backend:
+    """The real rig on the NI card, not opened yet.
+
+    Raises ``DriverNotFoundError`` (a one-line message: install NI-DAQmx or use --sim) where
+    NI-DAQmx is not installed, so a caller can refuse before it sets anything else up.
+    """
+    # Imported here, not at the top: nidaqmx takes a few hundred ms to import, and only the
+    # hardware path needs it.
+    from hal.nidaq.backend import NidaqBackend
+    from hal.nidaq.system import driver_version
+
+    driver_version()
+    return NidaqBackend(daq, rig)
+
+
 def make_backend(spec: CoreSpec) -> Backend:
     """The core's backend, not opened yet."""
     backend: Backend
     if isinstance(spec.backend, SimSpec):
         backend = make_sim_backend(spec.backend, spec.rig, spec.friction, realtime=True)
     else:
-        from hal.nidaq.backend import NidaqBackend
-        from hal.nidaq.system import driver_version
-
-        driver_version()
-        backend = NidaqBackend(spec.backend.daq, spec.rig)
+        backend = make_hw_backend(spec.backend.daq, spec.rig)
     rt = spec.realtime
     if type(backend.pacer) is WallPacer:  # the sample clock's pacer has neither setting
         spin_s = None if rt.pacer_spin_us is None else 1e-6 * rt.pacer_spin_us

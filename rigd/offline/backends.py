@@ -1,4 +1,7 @@
-"""Builds a backend from the config: the simulated rig (any plant) or the NI DAQ card."""
+"""The configuration's side of the backend builders: a :class:`~rigd.config.load.Config` turned
+into the arguments of :mod:`rigd.loop.spec`'s builders, which build everything (the core process
+uses the same ones).
+"""
 
 from __future__ import annotations
 
@@ -18,6 +21,7 @@ def sim_spec(cfg: Config, time_scale: float = 1.0) -> SimSpec:
 
 
 def make_plant(cfg: Config, plant: PlantKind | None = None) -> Plant:
+    """:func:`rigd.loop.spec.make_plant` of the config's ``sim``, ``rig`` and ``friction``."""
     return spec.make_plant(sim_spec(cfg), cfg.rig, cfg.friction, plant)
 
 
@@ -27,23 +31,11 @@ def make_sim_backend(
     realtime: bool = False,
     time_scale: float = 1.0,
 ) -> SimBackend:
-    """A simulated rig. ``realtime`` paces on the wall clock (``time_scale`` x faster); otherwise
-    lockstep virtual time, as fast as the CPU allows."""
-    return spec.make_sim_backend(
-        sim_spec(cfg, time_scale), cfg.rig, cfg.friction, realtime=realtime, plant=plant
-    )
+    """:func:`rigd.loop.spec.make_sim_backend` of the config: wall-clock paced when
+    ``realtime`` (``time_scale`` x faster), else lockstep virtual time."""
+    return spec.make_sim_backend(sim_spec(cfg, time_scale), cfg.rig, cfg.friction, realtime, plant)
 
 
 def make_hw_backend(cfg: Config) -> Backend:
-    """The real rig on the NI card of the ``daq`` section, not opened yet.
-
-    Raises ``DriverNotFoundError`` (a one-line message: install NI-DAQmx or use --sim) where
-    NI-DAQmx is not installed, so a caller can refuse before it sets anything else up.
-    """
-    # Imported here, not at the top: nidaqmx takes a few hundred ms to import, and only the
-    # hardware path needs it.
-    from hal.nidaq.backend import NidaqBackend
-    from hal.nidaq.system import driver_version
-
-    driver_version()
-    return NidaqBackend(cfg.daq, cfg.rig)
+    """:func:`rigd.loop.spec.make_hw_backend` of the config's ``daq`` and ``rig``."""
+    return spec.make_hw_backend(cfg.daq, cfg.rig)

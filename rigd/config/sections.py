@@ -34,9 +34,16 @@ __all__ = [
     "PlantKind",
     "RecorderConfig",
     "SimConfig",
+    "plant_kind",
 ]
 
 PlantKind = Literal["identified", "pneumatic"]
+
+
+def plant_kind(plant: str) -> PlantKind:
+    """The simulated plant whose config (gains, compensator, limits) a study's ``plant`` uses:
+    the pneumatic one by that name, the identified one for any other."""
+    return "pneumatic" if plant == "pneumatic" else "identified"
 
 
 @dataclass(frozen=True)

@@ -597,7 +597,7 @@ def _write_back_controller(ctrl: PositionController, cs: np.ndarray, terms: np.n
      t.u) = terms.tolist()  # fmt: skip
 
 
-def _plant_kind(plant: Any) -> int | None:
+def _kernel_plant_code(plant: Any) -> int | None:
     """0: the identified plant, 1: the pneumatic one, None: a plant the kernel does not know."""
     from hal.sim.identified import IdentifiedPlant
     from hal.sim.pneumatic import PneumaticPlant
@@ -688,7 +688,7 @@ def unsupported_reason(backend: Backend) -> str | None:
         or f.write_error
     ):
         return "a simulated fault is forced"
-    if _plant_kind(backend.plant) is None:
+    if _kernel_plant_code(backend.plant) is None:
         return f"the plant is a {type(backend.plant).__name__}"
     return None
 
@@ -863,7 +863,7 @@ def _loop_vector(
     """The kernel's loop, rig and sensor parameters (``lp``, noise left to
     :func:`_sensor_noise`) and the following-error window."""
     from rigd.controllers import CONTROLLER_NAMES
-    from rigd.offline.runner import plant_kind
+    from rigd.offline.runner import backend_plant
 
     s, pos, pr = backend.sensors, rig.position, rig.pressure
     lp = [0.0] * L_N
@@ -880,7 +880,7 @@ def _loop_vector(
     lp[L_PR_OFF], lp[L_PR_KPA_PER_V] = pr.offset_kpa, pr.kpa_per_v
     name = controller.name
     lp[L_CTRL] = CONTROLLER_NAMES.index(name) if name in CONTROLLER_NAMES else -1
-    limits = rig.following_error.for_plant(plant_kind(backend))
+    limits = rig.following_error.for_plant(backend_plant(backend))
     if limits is not None:
         lp[L_FE_ON], lp[L_FE_STATIC], lp[L_FE_TICKS] = 1.0, limits.static_mm, limits.ticks
         fe_ring = np.zeros(max(1, round(limits.window_s / dt)))  # FollowingError's window

@@ -101,8 +101,9 @@ class _TraceSink:
         self.k = k + 1
 
 
-def plant_kind(backend: Backend) -> str:
-    """Which following-error limits apply: the simulated plant's, else the rig's."""
+def backend_plant(backend: Backend) -> str:
+    """The simulated plant a backend drives (``identified``, ``pneumatic``), else ``rig``:
+    whose following-error limits apply."""
     from hal.sim.identified import IdentifiedPlant
     from hal.sim.pneumatic import PneumaticPlant
 
@@ -152,7 +153,7 @@ def run_closed_loop(
         {controller.name: controller},
         controller.name,
         policy=_OFFLINE_POLICY,
-        following=rig.following_error.for_plant(plant_kind(backend)),
+        following=rig.following_error.for_plant(backend_plant(backend)),
         transport=Transport(sinks=[sink], observe=False),
     )
     loop.start()

@@ -19,6 +19,7 @@ import numpy as np
 
 from rigd.analysis.measures import position_resolution_mm, step_measures, tracking_measures
 from rigd.config.load import Config, ConfigSource, PlantKind, config_with, load_config
+from rigd.config.sections import plant_kind
 from rigd.schema import FrozenMap
 
 if TYPE_CHECKING:
@@ -203,7 +204,7 @@ class Trial:
 
     @property
     def plant_kind(self) -> PlantKind:
-        return "pneumatic" if self.plant == "pneumatic" else "identified"
+        return plant_kind(self.plant)
 
 
 def plant_key(cfg: Config, plant: str, key: str) -> str:

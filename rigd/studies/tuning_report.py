@@ -14,6 +14,7 @@ from typing import Any
 
 import yaml
 
+from rigd.config.sections import plant_kind
 from rigd.studies.tuning import Evaluated, TuneResult, TuneSpec, convergence
 
 SUMMARY_SCHEMA = "rigd.tune/1"
@@ -35,10 +36,6 @@ def source_commit() -> str:
     except (OSError, subprocess.SubprocessError):
         return "unknown"
     return out.stdout.strip() or "unknown"
-
-
-def plant_kind(plant: str) -> str:
-    return "pneumatic" if plant == "pneumatic" else "identified"
 
 
 def overlay_tree(cfg: Any, spec: TuneSpec, params: Mapping[str, Any]) -> dict[str, Any]:
@@ -381,12 +378,12 @@ def _traces(
     out: list[Any] = []
     for ref in refs:
         tcfg = trial_config(cfg, Trial(law, params, spec.plant, (ref,), rate_hz=spec.rate_hz))
-        kind = "pneumatic" if spec.plant == "pneumatic" else "identified"
+        kind = plant_kind(spec.plant)
         try:
             out.append(
                 simulate_profile(
                     tcfg,
-                    kind,  # type: ignore[arg-type]
+                    kind,
                     law,
                     tcfg.controllers_for(kind),
                     ref.start_mm,

@@ -33,9 +33,12 @@ _live: list[Progress] = []
 class Bar:
     """One bar. Calling it advances it; every method does nothing when the bar is not drawn."""
 
-    def __init__(self, progress: Progress | None = None, task: TaskID | None = None) -> None:
+    def __init__(
+        self, progress: Progress | None = None, task: TaskID | None = None, title: str = ""
+    ) -> None:
         self._progress = progress
         self._task = task
+        self.title = title
 
     @property
     def enabled(self) -> bool:
@@ -70,6 +73,11 @@ class Bar:
         """The ``(done, total)`` callback shape, for code that counts its own steps."""
         self.update(done, total=total)
 
+    def stage(self, k: int, n: int, text: str) -> None:
+        """Step ``k`` of ``n`` is under way (``k - 1`` done), described by ``text`` after the
+        bar's title."""
+        self.update(k - 1, total=n, description=f"{self.title}: {text}" if self.title else text)
+
 
 def stderr_is_terminal(stream: IO[str] | None = None) -> bool:
     s = sys.stderr if stream is None else stream
@@ -91,13 +99,13 @@ def progress_bar(
         task = outer.add_task(description, total=total)
         outer.refresh()  # drawn now, however short it lives
         try:
-            yield Bar(outer, task)
+            yield Bar(outer, task, description)
         finally:
             outer.refresh()  # its last state, before it goes
             outer.remove_task(task)
         return
     if not (stderr_is_terminal() if enabled is None else enabled):
-        yield Bar()
+        yield Bar(title=description)
         return
     from rich.console import Console
     from rich.file_proxy import FileProxy
@@ -144,7 +152,7 @@ def progress_bar(
         sys.stderr = Proxy(progress.console, sys.stderr)
         _live.append(progress)
         try:
-            yield Bar(progress, progress.add_task(description, total=total))
+            yield Bar(progress, progress.add_task(description, total=total), description)
         finally:
             _live.remove(progress)
             for proxy in (sys.stdout, sys.stderr):

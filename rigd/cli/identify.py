@@ -3,8 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -23,10 +22,10 @@ from rigd.cli.app import (
     writable_dir_or_exit,
 )
 from rigd.cli.jsondoc import echo_json, plain
+from rigd.progress import progress_bar
 
 if TYPE_CHECKING:
     from rigd.config.load import Config
-    from rigd.identify.session import Progress
 
 identify_app = typer.Typer(
     help="Identify friction and the plant model (docs/model.md §6), on the sim or the rig.",
@@ -113,28 +112,6 @@ def _backend(cfg: Config, sim: bool) -> Backend:
     except DriverNotFoundError as exc:
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     return backend
-
-
-@contextmanager
-def _progress(title: str) -> Iterator[Progress]:
-    """The experiment's "run k of n" on a progress bar (stderr, a terminal only), drawn by
-    rigd.progress in place of the identification's own rewritten line."""
-    from rigd.identify.session import Progress
-    from rigd.progress import Bar, progress_bar
-
-    class BarProgress(Progress):
-        def __init__(self, bar: Bar) -> None:
-            super().__init__(enabled=bar.enabled)
-            self.bar = bar
-
-        def show(self, k: int, n: int, text: str) -> None:
-            self.bar.update(k - 1, total=n, description=f"{title}: {text}")
-
-        def done(self) -> None:
-            pass  # the bar goes when the block ends
-
-    with progress_bar(None, title) as bar:
-        yield BarProgress(bar)
 
 
 def _first_line(exc: Exception, default: str) -> str:
@@ -237,7 +214,7 @@ def friction(
     )
     session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
     try:
-        with backend, _progress("friction") as progress:
+        with backend, progress_bar(None, "friction") as progress:
             exp = run_friction_experiment(session, ident, areas, progress)
         fit = fit_friction(exp, ident)
     except DriverNotFoundError as exc:
@@ -366,7 +343,7 @@ def _plant_closed_loop(
 
     session = Session(backend, ident, rig.valve.polarity, rig.position.mm_per_v)
     try:
-        with backend, _progress("plant") as progress:
+        with backend, progress_bar(None, "plant") as progress:
             rec = design_and_run(session, ident, make_law(), rig.stroke_mm, announce, progress)
         output.say(f"fitting orders {', '.join(str(n) for n in ex.orders)} ...")
         fit = fit_closed_loop(
@@ -432,7 +409,7 @@ def _plant_open_loop(
     session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
     rig = cfg.rig
     try:
-        with backend, _progress("plant") as progress:
+        with backend, progress_bar(None, "plant") as progress:
             exp = run_plant_experiment(session, ident, progress)
         fit = fit_plant(
             exp,

@@ -37,9 +37,10 @@ from rigd.identify.linear import (
     whiteness,
 )
 from rigd.identify.params import IdentifyConfig
-from rigd.identify.session import IdentifyError, Progress, Session
+from rigd.identify.session import IdentifyError, Session
 from rigd.identify.signals import best_fit_pct, multisine, prbs
 from rigd.profiles import Step
+from rigd.progress import Bar
 
 ControllerFactory = Callable[[], PositionController]
 
@@ -157,7 +158,7 @@ def design_and_run(
     controller: PositionController,
     stroke_mm: float,
     announce: Callable[[Design], None] | None = None,
-    progress: Progress | None = None,
+    progress: Bar | None = None,
 ) -> ClosedLoopRecord:
     """Move, measure the loop's bandwidth with a step, design the excitation, record it.
 
@@ -171,7 +172,7 @@ def design_and_run(
     hi = ident.window_max_mm - ident.stop_margin_mm
     start = ex.start_mm if ex.start_mm is not None else 0.5 * (lo + hi)
     start = min(max(start, lo), hi)
-    progress = progress or Progress(False)
+    progress = progress or Bar()
     session.start()
     try:
         if abs(session.position_mm - start) > ident.move.tolerance_mm:
@@ -184,7 +185,7 @@ def design_and_run(
             if start + ex.bandwidth_step_mm <= hi
             else (start - ex.bandwidth_step_mm)
         )
-        progress.show(1, 2, f"bandwidth step {start:.1f} -> {step_to:.1f} mm")
+        progress.stage(1, 2, f"bandwidth step {start:.1f} -> {step_to:.1f} mm")
         pos = loop.hold(step_to, max(2.0, 4 * ident.settle_s))
         loop.hold(start, max(2.0, 4 * ident.settle_s))
         rise = _step_rise_time(pos, start, step_to, dt)
@@ -252,12 +253,11 @@ def design_and_run(
             if j < 0:
                 bias.append(u)
             if progress.enabled and k % 1000 == 0:
-                progress.show(
+                progress.stage(
                     2, 2, f"{ex.signal} on the {ex.inject}, {k * dt:.0f} of {total * dt:g} s"
                 )
     finally:
         session.close()
-        progress.done()
     arrays = [np.frombuffer(a, dtype=float).copy() for a in rec]
     return ClosedLoopRecord(
         dt,

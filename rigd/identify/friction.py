@@ -12,8 +12,9 @@ from scipy.stats import t as student_t
 
 from hal.physics import FrictionParams
 from rigd.identify.params import IdentifyConfig
-from rigd.identify.session import IdentifyError, Progress, Record, Session
+from rigd.identify.session import IdentifyError, Record, Session
 from rigd.identify.signals import derivative, longest_steady
+from rigd.progress import Bar
 
 # kPa * mm^2 = 1e3 Pa * 1e-6 m^2 = 1e-3 N
 _N_PER_KPA_MM2 = 1e-3
@@ -284,7 +285,7 @@ def _jacobian(fun: Callable[[np.ndarray], np.ndarray], p: np.ndarray) -> np.ndar
 
 
 def run_friction_experiment(
-    session: Session, ident: IdentifyConfig, areas: Areas, progress: Progress | None = None
+    session: Session, ident: IdentifyConfig, areas: Areas, progress: Bar | None = None
 ) -> FrictionExperiment:
     """Sliding runs at ±each voltage (slow to fast, alternating direction), then breakaway ramps.
 
@@ -299,13 +300,13 @@ def run_friction_experiment(
     for mag in sorted(fp.voltages_v):
         plan += [("run", mag), ("run", -mag)]
     plan += [("ramp", d) for _ in range(fp.ramps_per_direction) for d in (1.0, -1.0)]
-    progress = progress or Progress(False)
+    progress = progress or Bar()
     session.start()
     try:
         for k, (kind, u) in enumerate(plan, start=1):
             start = lo if u > 0 else hi
             what = f"u = {u:+.3f} V" if kind == "run" else f"breakaway ramp {'+' if u > 0 else '-'}"
-            progress.show(k, len(plan), f"{what} at {session.position_mm:.1f} mm")
+            progress.stage(k, len(plan), f"{what} at {session.position_mm:.1f} mm")
             if abs(session.position_mm - start) > ident.move.tolerance_mm:
                 session.move_to(start)
             if kind == "run":
@@ -318,7 +319,6 @@ def run_friction_experiment(
                 exp.breakaways.append(_breakaway_ramp(session, ident, areas, direction, limit))
     finally:
         session.close()
-        progress.done()
         exp.min_position_mm = session.min_seen_mm
         exp.max_position_mm = session.max_seen_mm
     return exp

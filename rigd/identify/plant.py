@@ -16,8 +16,9 @@ from hal.physics import FrictionParams
 from hal.sim.identified import IdentifiedPlant, IdentifiedPlantParams, zoh_discretise
 from rigd.identify.linear import Interval, LinearModel, covariance, intervals
 from rigd.identify.params import IdentifyConfig
-from rigd.identify.session import IdentifyError, Progress, Record, Session
+from rigd.identify.session import IdentifyError, Record, Session
 from rigd.identify.signals import best_fit_pct, multisine
+from rigd.progress import Bar
 
 ACCEPT_PCT = 90.0  # the study's acceptance threshold (docs/model.md §5)
 
@@ -41,7 +42,7 @@ class PlantExperiment:
 
 
 def run_plant_experiment(
-    session: Session, ident: IdentifyConfig, progress: Progress | None = None
+    session: Session, ident: IdentifyConfig, progress: Bar | None = None
 ) -> PlantExperiment:
     """Multi-sine excitation, open loop, from rest at the start position.
 
@@ -64,17 +65,17 @@ def run_plant_experiment(
         for seed in (ex.seed, ex.seed + 1)
     ]
     u = np.concatenate((np.zeros(pre_n), *(np.repeat(p, hold_n) for p in parts)))
-    progress = progress or Progress(False)
+    progress = progress or Bar()
     session.start()
     total_s = len(u) * dt
     try:
-        progress.show(1, 1, f"multi-sine {ex.f_min_hz:g}-{ex.f_max_hz:g} Hz, {total_s:g} s")
+        progress.stage(1, 1, f"multi-sine {ex.f_min_hz:g}-{ex.f_max_hz:g} Hz, {total_s:g} s")
         if abs(session.position_mm - start) > ident.move.tolerance_mm:
             session.move_to(start)
 
         def stop(k: int) -> bool:
             if progress.enabled and k % 1000 == 0:
-                progress.show(1, 1, f"multi-sine, {k * dt:.0f} of {total_s:g} s")
+                progress.stage(1, 1, f"multi-sine, {k * dt:.0f} of {total_s:g} s")
             return not lo <= session.position_mm <= hi
 
         session.begin()
@@ -83,7 +84,6 @@ def run_plant_experiment(
         session.hold(ident.settle_s)
     finally:
         session.close()
-        progress.done()
     # Whole hold periods only, so the record stays on the fit's sample grid.
     n = (n // hold_n) * hold_n
     rec = Record(

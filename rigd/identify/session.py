@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import math
-import sys
-import time
 from array import array
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,31 +33,6 @@ class Record:
 
     def __len__(self) -> int:
         return len(self.t_s)
-
-
-class Progress:
-    """One status line, rewritten in place; silent unless stdout is a terminal."""
-
-    def __init__(self, enabled: bool | None = None) -> None:
-        self.enabled = sys.stdout.isatty() if enabled is None else enabled
-        self._t0 = time.monotonic()
-        self._width = 0
-
-    def show(self, k: int, n: int, text: str) -> None:
-        if not self.enabled:
-            return
-        elapsed = time.monotonic() - self._t0
-        left = elapsed / max(k - 1, 1) * (n - k + 1) if k > 1 else math.nan
-        eta = f", ~{left:.0f} s left" if left == left else ""
-        line = f"run {k} of {n}: {text}{eta}"
-        sys.stdout.write("\r" + line.ljust(self._width))
-        sys.stdout.flush()
-        self._width = len(line)
-
-    def done(self) -> None:
-        if self.enabled and self._width:
-            sys.stdout.write("\r" + " " * self._width + "\r")
-            sys.stdout.flush()
 
 
 class Session:

@@ -83,19 +83,19 @@ def test_sim_only_options_are_refused_on_the_rig(conf: Path) -> None:
     assert res.exit_code == 2
 
 
-def test_progress_only_on_a_terminal(capsys: pytest.CaptureFixture[str]) -> None:
-    from rigd.identify.session import Progress
+def test_identification_progress_is_silent_off_a_terminal(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from rigd.progress import progress_bar
 
-    p = Progress()  # stdout is captured, not a tty
-    p.show(1, 4, "run u = +0.500 V")
-    p.done()
-    assert capsys.readouterr().out == ""
-    p = Progress(enabled=True)
-    p.show(1, 4, "u = +0.500 V")
-    p.show(2, 4, "u = -0.500 V")
-    p.done()
-    out = capsys.readouterr().out
-    assert "run 1 of 4: u = +0.500 V" in out and "run 2 of 4" in out and "s left" in out
+    with progress_bar(None, "friction") as bar:  # stderr is captured, not a tty
+        bar.stage(1, 4, "u = +0.500 V at 10.0 mm")
+    assert capsys.readouterr() == ("", "")
+    with progress_bar(None, "friction", enabled=True) as bar:
+        bar.stage(1, 4, "u = +0.500 V")
+        bar.stage(2, 4, "u = -0.500 V")
+    err = capsys.readouterr().err
+    assert "friction: u = -0.500 V" in err and "1/4" in err
 
 
 def test_closed_loop_on_the_pneumatic_sim_writes_a_stable_model(

@@ -21,8 +21,8 @@ from typing import Any
 
 from rigd.loop import codes, messages
 from rigd.loop.commands import encode
-from rigd.loop.core import TEXT_LEN, read_message
-from rigd.loop.rows import STRIDE, RowRing
+from rigd.loop.core import read_message
+from rigd.loop.rows import RowRing, core_layout
 from rigd.loop.shm import (
     BLOB_BYTES,
     CMD_ARGS,
@@ -36,18 +36,12 @@ from rigd.loop.shm import (
     H_EV_HEAD,
     H_EV_LOST,
     H_EV_TAIL,
-    H_ROW_DROPPED,
-    H_ROW_HEAD,
-    H_ROW_TAIL,
     H_SEQ,
-    H_TEXT_LEN,
     NSTATUS,
     REPLY_VALUES,
     REPLY_WORDS,
-    TEXT_BYTES,
     TEXTS,
     Channels,
-    Layout,
     S,
 )
 from rigd.loop.spec import CoreSpec
@@ -65,12 +59,9 @@ class CoreLink:
 
     def __init__(self, spec: CoreSpec, start_timeout_s: float = 60.0) -> None:
         self.spec = spec
-        self.layout = Layout(spec.row_capacity, STRIDE)
+        self.layout = core_layout(spec.row_capacity)
         self.ch, self._shm_fd = Channels.create(self.layout)
-        h = self.ch.header
-        self.rows = RowRing(
-            spec.row_capacity, self.ch.rows, h, H_ROW_HEAD, H_ROW_TAIL, H_ROW_DROPPED
-        )
+        self.rows = RowRing.shared(self.ch)
         self._cmd_lock = threading.Lock()
         self._seq = 0
         self._last_words: list[float] = [_NAN] * NSTATUS
@@ -149,19 +140,12 @@ class CoreLink:
                 time.sleep(0)
                 continue
             words: list[float] = [float(x) for x in st.tolist()]
-            texts = [self._text(k) for k in range(TEXTS)]
+            texts = [self.ch.get_text(k) or None for k in range(TEXTS)]
             if h[H_SEQ] == s1:
                 self._last_words, self._last_texts = words, texts
                 return words, texts, True
         self.torn_reads += 1
         return list(self._last_words), list(self._last_texts), False
-
-    def _text(self, slot: int) -> str | None:
-        n = self.ch.header[H_TEXT_LEN + slot]
-        if n <= 0:
-            return None
-        base = slot * TEXT_BYTES
-        return bytes(self.ch.texts[base : base + min(n, TEXT_BYTES)]).decode("utf-8", "replace")
 
     def word(self, name: str) -> float:
         """One status word, read without the lock (a single word is always whole)."""
@@ -225,16 +209,7 @@ class CoreLink:
             pause = min(pause * 1.5, 0.005)
         code = int(r[k + 1])
         values = tuple(r[k + 2 + j] for j in range(REPLY_VALUES))
-        base = slot * TEXT_BYTES
-        (n,) = TEXT_LEN.unpack(bytes(self.ch.reply_texts[base : base + 4]))
-        text = (
-            bytes(self.ch.reply_texts[base + 4 : base + 4 + min(n, TEXT_BYTES - 4)]).decode(
-                "utf-8", "replace"
-            )
-            if n
-            else None
-        )
-        return code, values, text
+        return code, values, self.ch.get_reply_text(slot)
 
     # -- events -----------------------------------------------------------------------------
     def events(self) -> list[tuple[int, int, tuple[float, ...]]]:

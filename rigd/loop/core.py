@@ -24,7 +24,7 @@ from typing import Any
 
 from rigd.controllers import build_controllers
 from rigd.loop import codes
-from rigd.loop.rows import STRIDE, RowProducer, RowRing
+from rigd.loop.rows import RowProducer, RowRing, core_layout
 from rigd.loop.shm import (
     BLOB_BYTES,
     CMD_ARGS,
@@ -40,16 +40,11 @@ from rigd.loop.shm import (
     H_EV_HEAD,
     H_EV_LOST,
     H_EV_TAIL,
-    H_ROW_DROPPED,
-    H_ROW_HEAD,
-    H_ROW_TAIL,
     H_SEQ,
     H_STOP,
     REPLY_VALUES,
     REPLY_WORDS,
-    TEXT_BYTES,
     Channels,
-    Layout,
 )
 from rigd.loop.spec import CoreSpec, make_backend
 from rigd.loop.tick import ControlLoop
@@ -58,7 +53,7 @@ from rigd.loop.transport import Transport
 PR_SET_PDEATHSIG = 1
 PARENT_DEATH_SIGNAL = signal.SIGUSR1
 PARENT_CHECK_TICKS = 1000  # also look at the parent this often (a missed signal, a race)
-_LEN = TEXT_LEN = struct.Struct("<I")  # message and reply-text length prefix
+_LEN = struct.Struct("<I")  # the start-up message's length prefix
 
 
 def send_message(fd: int, message: Any) -> None:
@@ -166,10 +161,7 @@ class ShmCommands:
         n = len(values)
         for j in range(REPLY_VALUES):
             r[k + 2 + j] = values[j] if j < n else 0.0
-        base = slot * TEXT_BYTES
-        data = (text or "").encode("utf-8", "replace")[: TEXT_BYTES - 4]
-        self.ch.reply_texts[base : base + 4] = _LEN.pack(len(data))
-        self.ch.reply_texts[base + 4 : base + 4 + len(data)] = data
+        self.ch.set_reply_text(slot, text)
         r[k] = seq  # last: the reply is whole before the supervisor sees its number
 
 
@@ -189,7 +181,7 @@ def main(argv: list[str]) -> int:
     _set_pdeathsig(PARENT_DEATH_SIGNAL)
     if os.getppid() != spec.parent_pid:  # the supervisor died before the signal was set
         return 1
-    ch = Channels.attach(shm_fd, Layout(spec.row_capacity, STRIDE))
+    ch = Channels.attach(shm_fd, core_layout(spec.row_capacity))
     ch.header[H_CORE_PID] = os.getpid()
 
     def set_text(slot: int, text: str | None) -> None:
@@ -225,8 +217,7 @@ def main(argv: list[str]) -> int:
     try:
         comp = spec.compensator_friction
         controllers = build_controllers(spec.gains, comp, spec.rig.position.mm_per_v)
-        ring = RowRing(spec.row_capacity, ch.rows, ch.header, H_ROW_HEAD, H_ROW_TAIL, H_ROW_DROPPED)
-        rows = RowProducer(ring)
+        rows = RowProducer(RowRing.shared(ch))
         loop = ControlLoop(
             backend,
             spec.rig,

@@ -20,7 +20,18 @@ from typing import Any
 
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.loop import codes
-from rigd.loop.shm import END_FAULT, END_RECORD_OFF, END_RECORD_ON, END_SHUTDOWN, END_STOP
+from rigd.loop.shm import (
+    END_FAULT,
+    END_RECORD_OFF,
+    END_RECORD_ON,
+    END_SHUTDOWN,
+    END_STOP,
+    H_ROW_DROPPED,
+    H_ROW_HEAD,
+    H_ROW_TAIL,
+    Channels,
+    Layout,
+)
 
 # CSV columns of a recording, in order. The names shared with the offline trace are spelled the
 # same so ``rigd report`` reads offline traces and recordings alike. ``controller`` and ``state``
@@ -90,6 +101,18 @@ class RowRing:
     def release(self, upto: int) -> None:
         """Consumer: rows before ``upto`` are read; their slots may be reused."""
         self.counters[self.i_tail] = upto
+
+    @classmethod
+    def shared(cls, ch: Channels) -> RowRing:
+        """The ring in the core's shared memory, its counters in the header: the same view for
+        the core (the producer) and the supervisor (the consumer)."""
+        rows = ch.layout.row_capacity
+        return cls(rows, ch.rows, ch.header, H_ROW_HEAD, H_ROW_TAIL, H_ROW_DROPPED)
+
+
+def core_layout(row_capacity: int) -> Layout:
+    """The shared memory's layout for a ring of ``row_capacity`` rows (both processes)."""
+    return Layout(row_capacity, STRIDE)
 
 
 class RowProducer:

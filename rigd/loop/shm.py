@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import struct
 from dataclasses import dataclass
 from typing import Any
 
@@ -156,6 +157,7 @@ EV_SLOTS = 1024
 EV_WORDS = 10  # code, tick, v0..v7
 EV_VALUES = 8
 BLOB_BYTES = 1 << 18
+REPLY_TEXT_LEN = struct.Struct("<I")  # the length before each reply's text
 
 # The recorder's rows: its columns, then the segment number. A row whose tick is -1 marks the end
 # of its segment: column 1 holds the end reason code (END_*), column 2 the rows dropped in it.
@@ -296,6 +298,22 @@ class Channels:
         base = slot * TEXT_BYTES
         self.texts[base : base + len(data)] = data
         self.header[H_TEXT_LEN + slot] = len(data)
+
+    def set_reply_text(self, slot: int, text: str | None) -> None:
+        """A reply's text (core, before the reply's sequence number): length-prefixed."""
+        data = (text or "").encode("utf-8", "replace")[: TEXT_BYTES - 4]
+        base = slot * TEXT_BYTES
+        self.reply_texts[base : base + 4] = REPLY_TEXT_LEN.pack(len(data))
+        self.reply_texts[base + 4 : base + 4 + len(data)] = data
+
+    def get_reply_text(self, slot: int) -> str | None:
+        """The supervisor's side of :meth:`set_reply_text` (None: no text)."""
+        base = slot * TEXT_BYTES
+        (n,) = REPLY_TEXT_LEN.unpack(bytes(self.reply_texts[base : base + 4]))
+        if not n:
+            return None
+        data = bytes(self.reply_texts[base + 4 : base + 4 + min(n, TEXT_BYTES - 4)])
+        return data.decode("utf-8", "replace")
 
     def get_text(self, slot: int) -> str:
         n = self.header[H_TEXT_LEN + slot]

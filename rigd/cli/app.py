@@ -15,7 +15,6 @@ import typer
 
 from hal.rig import RigParams
 from rigd import __version__
-from rigd.controllers import CONTROLLER_NAMES
 
 if TYPE_CHECKING:
     from rigd.config.load import Config, ConfigError
@@ -55,43 +54,6 @@ def complete_from(*values: str, lists: bool = False) -> Callable[[str], list[str
 
 check_app = typer.Typer(help="Validate the config and the controllers.", no_args_is_help=True)
 app.add_typer(check_app, name="check")
-
-ConfigOption = Annotated[
-    list[Path] | None,
-    typer.Option(
-        "--config",
-        "-c",
-        help="Config directory or file (default: $RIGD_CONFIG, /etc/rigd, the shipped config/). "
-        "Repeat to lay files over it, later ones key by key; a lone file without every section "
-        "(a tuned overlay) is laid over the default.",
-        show_default=False,
-    ),
-]
-
-# ``--controller NAME|LIST|all`` of the verbs that run several laws (simulate, sweep, check
-# stability, experiment step|sine); read with rigd.cli.simulate.parse_controllers.
-ControllersOption = Annotated[
-    str,
-    typer.Option(
-        "--controller",
-        help="Controller name, comma list, or all.",
-        autocompletion=complete_from(*CONTROLLER_NAMES, lists=True),
-    ),
-]
-# Where a study's trials run (rigd.studies.parallel.map_trials): rigd sweep, rigd tune.
-WorkersOption = Annotated[
-    int | None,
-    typer.Option(
-        "--workers", help="Local worker processes (default: every core; 1: this process)."
-    ),
-]
-SchedulerOption = Annotated[
-    str | None,
-    typer.Option(
-        "--scheduler",
-        help="A Dask scheduler's address (tcp://host:8786); default $DASK_SCHEDULER_ADDRESS.",
-    ),
-]
 
 
 def fail(message: str, code: int) -> NoReturn:

@@ -8,34 +8,12 @@ from typing import Annotated
 
 import typer
 
-from rigd.cli.app import (
-    EXIT_REFUSED,
-    EXIT_USAGE,
-    ConfigOption,
-    app,
-    complete_from,
-    fail,
-    load_or_exit,
-)
+from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, app, complete_from, fail, load_or_exit
+from rigd.cli.options import ConfigOption, SocketOption
 from rigd.client import verbs as quick
 from rigd.client.verbs import socket_path as _socket
 from rigd.controllers import CONTROLLER_NAMES
-from rigd.daemon.params import DaemonConfig
 from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
-
-SocketOption = Annotated[
-    Path | None,
-    typer.Option(
-        "--socket",
-        "-s",
-        envvar="RIGD_SOCKET",
-        help=f"Control socket (default: $RIGD_SOCKET, else {DaemonConfig().socket_path}).",
-        show_default=False,
-        # Not click's readable check: connecting tells (exit 3, one line) why it cannot.
-        readable=False,
-    ),
-]
-
 
 # -- rigd run ----------------------------------------------------------------------------------
 

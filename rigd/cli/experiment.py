@@ -20,15 +20,8 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from rigd.cli.app import (
-    EXIT_REFUSED,
-    EXIT_UNREACHABLE,
-    EXIT_USAGE,
-    ControllersOption,
-    app,
-    fail,
-)
-from rigd.cli.daemon import SocketOption
+from rigd.cli.app import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE, app, fail
+from rigd.cli.options import ControllersOption, SocketOption
 from rigd.cli.simulate import parse_controllers
 from rigd.client import verbs as quick
 from rigd.client.connection import Client, DaemonUnreachableError

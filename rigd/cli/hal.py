@@ -14,8 +14,9 @@ from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 import typer
 
 from hal.base import BackendError, DriverNotFoundError, Sample
-from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, ConfigOption, app, fail, load_or_exit
+from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, app, fail, load_or_exit
 from rigd.cli.jsondoc import echo_json
+from rigd.cli.options import ConfigOption
 
 if TYPE_CHECKING:
     from hal.nidaq.backend import NidaqBackend

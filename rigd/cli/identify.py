@@ -13,7 +13,6 @@ from hal.base import Backend, BackendError, DriverNotFoundError
 from rigd.cli.app import (
     EXIT_REFUSED,
     EXIT_USAGE,
-    ConfigOption,
     PlantChoice,
     app,
     fail,
@@ -22,6 +21,7 @@ from rigd.cli.app import (
     writable_dir_or_exit,
 )
 from rigd.cli.jsondoc import echo_json, plain
+from rigd.cli.options import ConfigOption
 from rigd.progress import progress_bar
 
 if TYPE_CHECKING:
@@ -44,7 +44,7 @@ PlantOption = Annotated[
     PlantChoice | None,
     typer.Option("--plant", help="Simulated plant with --sim (default: sim.plant of the config)."),
 ]
-RateOption = Annotated[
+SimRateOption = Annotated[
     float | None,
     typer.Option("--rate", help="Loop rate in Hz with --sim (default: the rig config)."),
 ]
@@ -175,7 +175,7 @@ def friction(
     out: OutOption = None,
     sim: SimOption = False,
     plant: PlantOption = None,
-    rate: RateOption = None,
+    rate: SimRateOption = None,
     plot: PlotOption = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -272,7 +272,7 @@ def plant_cmd(
     out: OutOption = None,
     sim: SimOption = False,
     plant: PlantOption = None,
-    rate: RateOption = None,
+    rate: SimRateOption = None,
     plot: PlotOption = None,
     mode: ModeOption = None,
     as_json: JsonOption = False,

@@ -9,8 +9,8 @@ from typing import Annotated, Any
 
 import typer
 
-from rigd.cli.app import EXIT_USAGE, ConfigOption, app, fail, load_or_exit
-from rigd.cli.daemon import SocketOption
+from rigd.cli.app import EXIT_USAGE, app, fail, load_or_exit
+from rigd.cli.options import ConfigOption, SocketOption
 from rigd.client.connection import Client, DaemonUnreachableError
 
 

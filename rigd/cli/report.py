@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 
 from rigd.cli.app import EXIT_USAGE, app, fail
+from rigd.cli.options import ReportJsonOption
 
 
 @app.command()
@@ -39,9 +40,7 @@ def report(
             help="Position sensor step (default: read off the recorded positions).",
         ),
     ] = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Print the report as JSON (schema rigd.report/1).")
-    ] = False,
+    as_json: ReportJsonOption = False,
 ) -> None:
     """Steady-state, transient, IAE and improvement tables for step runs; RMSE, MTE, IAE and
     the mean error at rest for runs whose setpoint moves. Runs are grouped by experiment.

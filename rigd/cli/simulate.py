@@ -12,8 +12,6 @@ import typer
 
 from rigd.cli.app import (
     EXIT_USAGE,
-    ConfigOption,
-    ControllersOption,
     PlantChoice,
     app,
     fail,
@@ -21,6 +19,7 @@ from rigd.cli.app import (
     with_rate_or_exit,
     writable_dir_or_exit,
 )
+from rigd.cli.options import ConfigOption, ControllersOption, RateOption, ReportJsonOption
 from rigd.controllers import CONTROLLER_NAMES
 
 if TYPE_CHECKING:
@@ -68,16 +67,12 @@ def simulate(
     duration: Annotated[
         float, typer.Option("--duration", help="Run length in s.", min=0.01)
     ] = 50.0,
-    rate: Annotated[
-        float | None, typer.Option("--rate", help="Loop rate in Hz (default: the rig config).")
-    ] = None,
+    rate: RateOption = None,
     out: Annotated[
         Path | None,
         typer.Option("--out", help="Write DIR/<controller>.csv and .json for each run."),
     ] = None,
-    as_json: Annotated[
-        bool, typer.Option("--json", help="Print the report as JSON (schema rigd.report/1).")
-    ] = False,
+    as_json: ReportJsonOption = False,
     study: Annotated[
         bool,
         typer.Option(

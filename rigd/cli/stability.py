@@ -7,15 +7,8 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from rigd.cli.app import (
-    EXIT_REFUSED,
-    EXIT_USAGE,
-    ConfigOption,
-    ControllersOption,
-    check_app,
-    fail,
-    load_or_exit,
-)
+from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, check_app, fail, load_or_exit
+from rigd.cli.options import ConfigOption, ControllersOption
 from rigd.cli.simulate import parse_controllers
 
 if TYPE_CHECKING:

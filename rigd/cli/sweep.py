@@ -9,14 +9,13 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from rigd.cli.app import (
-    EXIT_USAGE,
+from rigd.cli.app import EXIT_USAGE, app, exit_config_errors, fail, load_or_exit
+from rigd.cli.options import (
     ConfigOption,
     ControllersOption,
-    app,
-    exit_config_errors,
-    fail,
-    load_or_exit,
+    RateOption,
+    SchedulerOption,
+    WorkersOption,
 )
 from rigd.cli.simulate import parse_controllers
 
@@ -77,28 +76,15 @@ def sweep(
             "(mm, Hz, s). Repeatable (default: docs/studies.md's four steps).",
         ),
     ] = None,
-    rate: Annotated[
-        float | None, typer.Option("--rate", help="Loop rate in Hz (default: the rig config).")
-    ] = None,
+    rate: RateOption = None,
     checks: Annotated[
         bool,
         typer.Option(
             "--checks", help="Add the stability checks' verdicts (checks.* columns) to each row."
         ),
     ] = False,
-    workers: Annotated[
-        int | None,
-        typer.Option(
-            "--workers", help="Local worker processes (default: every core; 1: this process)."
-        ),
-    ] = None,
-    scheduler: Annotated[
-        str | None,
-        typer.Option(
-            "--scheduler",
-            help="A Dask scheduler's address (tcp://host:8786); default $DASK_SCHEDULER_ADDRESS.",
-        ),
-    ] = None,
+    workers: WorkersOption = None,
+    scheduler: SchedulerOption = None,
     out: Annotated[
         Path,
         typer.Option(

@@ -9,9 +9,6 @@ import typer
 
 from rigd.cli.app import (
     EXIT_USAGE,
-    ConfigOption,
-    SchedulerOption,
-    WorkersOption,
     app,
     complete_from,
     exit_config_errors,
@@ -19,6 +16,7 @@ from rigd.cli.app import (
     load_or_exit,
     writable_dir_or_exit,
 )
+from rigd.cli.options import ConfigOption, SchedulerOption, WorkersOption
 from rigd.controllers import CONTROLLER_NAMES
 
 SAMPLER_NAMES = ("ga", "pymoo", "cmaes", "tpe", "random")

@@ -69,21 +69,21 @@ sys.modules[__name__].__class__ = _Package
 
 
 def main() -> None:
-    from rigd.client import verbs as quick
+    from rigd.client import verbs as client_verbs
 
     argv = sys.argv[1:]
-    code = quick.run(argv)
+    code = client_verbs.run(argv)
     if code is not None:
         raise SystemExit(code)
-    page = quick.help_cache_path(argv) if quick.is_help(argv) else None
+    page = client_verbs.help_cache_path(argv) if client_verbs.is_help(argv) else None
     if page is None:
         build_app()()
         return
-    code = quick.cached_help(page)
+    code = client_verbs.cached_help(page)
     if code is not None:
         raise SystemExit(code)
     # Render it with typer, into the real streams and a copy kept for next time.
-    out, err = quick.Tee(sys.stdout), quick.Tee(sys.stderr)
+    out, err = client_verbs.Tee(sys.stdout), client_verbs.Tee(sys.stderr)
     sys.stdout, sys.stderr = out, err
     try:
         build_app()()
@@ -91,7 +91,7 @@ def main() -> None:
         # 0: the page; 2: rigd alone, or no such command. Not 1: a reader that went away (EPIPE)
         # may have cut the page short.
         if exc.code in (None, 0, 2):
-            quick.keep_help(page, exc.code or 0, "".join(out.parts), "".join(err.parts))
+            client_verbs.keep_help(page, exc.code or 0, "".join(out.parts), "".join(err.parts))
         raise
     finally:
         sys.stdout, sys.stderr = out.wrapped, err.wrapped

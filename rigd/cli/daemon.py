@@ -10,8 +10,7 @@ import typer
 
 from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, app, complete_from, fail, load_or_exit
 from rigd.cli.options import ConfigOption, SocketOption
-from rigd.client import verbs as quick
-from rigd.client.verbs import socket_path as _socket
+from rigd.client import verbs as client_verbs
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
 
@@ -131,11 +130,11 @@ def status(
         from rigd.daemon.metrics import MetricsUnavailableError, render
 
         try:
-            typer.echo(render(fetch_status(_socket(socket))), nl=False)
+            typer.echo(render(fetch_status(client_verbs.socket_path(socket))), nl=False)
         except MetricsUnavailableError as exc:
             fail(str(exc), EXIT_USAGE)
         return
-    quick.status(as_json, fmt, socket)
+    client_verbs.status(as_json, fmt, socket)
 
 
 @app.command()
@@ -150,7 +149,7 @@ def switch(
     socket: SocketOption = None,
 ) -> None:
     """Switch the running controller, bumplessly, at a tick boundary."""
-    quick.switch(name, socket)
+    client_verbs.switch(name, socket)
 
 
 @app.command()
@@ -174,7 +173,7 @@ def move(
     socket: SocketOption = None,
 ) -> None:
     """Move to MM along a profile (starts the closed loop if idle)."""
-    quick.move(mm, profile, max_velocity, socket)
+    client_verbs.move(mm, profile, max_velocity, socket)
 
 
 @app.command()
@@ -183,13 +182,13 @@ def setpoint(
     socket: SocketOption = None,
 ) -> None:
     """Step the setpoint to MM (starts the closed loop if idle)."""
-    quick.setpoint(mm, socket)
+    client_verbs.setpoint(mm, socket)
 
 
 @app.command()
 def stop(socket: SocketOption = None) -> None:
     """Stop closed-loop control: valve to null, state idle."""
-    quick.simple("stop", "stopped", socket)
+    client_verbs.acknowledge("stop", "stopped", socket)
 
 
 @app.command()
@@ -200,7 +199,7 @@ def reset(
     socket: SocketOption = None,
 ) -> None:
     """Clear a latched fault (refused while its cause persists)."""
-    quick.reset(stats, socket)
+    client_verbs.reset(stats, socket)
 
 
 @app.command()
@@ -209,13 +208,13 @@ def reload(socket: SocketOption = None) -> None:
 
     Waits for the answer (the stability checks take seconds): exits 0 when reloaded, 1 when
     refused (what systemd's ``ExecReload=`` reports)."""
-    quick.reload(socket)
+    client_verbs.reload(socket)
 
 
 @app.command()
 def shutdown(socket: SocketOption = None) -> None:
     """Stop the daemon: valve to null, clean exit."""
-    quick.simple("shutdown", "shutting down", socket)
+    client_verbs.acknowledge("shutdown", "shutting down", socket)
 
 
 @app.command("sim-fault")
@@ -232,7 +231,7 @@ def sim_fault(
     socket: SocketOption = None,
 ) -> None:
     """Force a fault on the simulated rig (refused on hardware); 'clear' removes them all."""
-    quick.sim_fault(fault, kpa, socket)
+    client_verbs.sim_fault(fault, kpa, socket)
 
 
 @app.command()
@@ -252,4 +251,4 @@ def watch(
     socket: SocketOption = None,
 ) -> None:
     """A live status line: state, controller, setpoint, position, valve, lateness p99, overruns."""
-    quick.watch(interval, count, as_json, socket)
+    client_verbs.watch(interval, count, as_json, socket)

@@ -23,9 +23,8 @@ import typer
 from rigd.cli.app import EXIT_REFUSED, EXIT_UNREACHABLE, EXIT_USAGE, app, fail
 from rigd.cli.options import ControllersOption, SocketOption
 from rigd.cli.simulate import parse_controllers
-from rigd.client import verbs as quick
+from rigd.client import verbs as client_verbs
 from rigd.client.connection import Client, DaemonUnreachableError
-from rigd.client.verbs import socket_path as _socket
 from rigd.progress import Bar, progress_bar
 
 if TYPE_CHECKING:
@@ -55,7 +54,7 @@ def record(
     While the loop is active every tick is recorded anyway, one run folder per activation;
     ``on`` starts a new folder at once, ``off`` ends it (an active loop goes on in a new one).
     """
-    quick.record(what, label, as_json, socket)
+    client_verbs.record(what, label, as_json, socket)
 
 
 # -- talking to the daemon ---------------------------------------------------------------------
@@ -66,7 +65,7 @@ class Session:
 
     def __init__(self, socket: Path | None) -> None:
         self._unreachable = DaemonUnreachableError
-        self.client = Client(_socket(socket), timeout_s=10.0)
+        self.client = Client(client_verbs.socket_path(socket), timeout_s=10.0)
         try:
             self.client.connect()
         except DaemonUnreachableError as exc:

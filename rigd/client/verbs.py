@@ -229,8 +229,9 @@ def setpoint(mm: float, socket: Path | None) -> None:
     echo(f"setpoint {r['setpoint_mm']:.3f} mm ({r['state']})")
 
 
-def simple(verb: str, done: str, socket: Path | None) -> None:
-    """``stop`` and ``shutdown``: the daemon's message, else ``done`` and the state."""
+def acknowledge(verb: str, done: str, socket: Path | None) -> None:
+    """Ask ``verb`` (``stop``, ``shutdown``) and print the daemon's message, else ``done`` and
+    the state."""
     r = ask(socket, verb)
     echo(r.get("message") or f"{done}" + (f" ({r['state']})" if "state" in r else ""))
 
@@ -346,10 +347,10 @@ _SOCKET = {"--socket": ("socket", _PATH), "-s": ("socket", _PATH)}
 
 # verb -> (positional arguments (name, kind), options {spelling: (name, kind)}, the lower bounds
 # typer checks, the defaults).
-_Spec = tuple[
+_VerbSpec = tuple[
     tuple[tuple[str, str], ...], dict[str, tuple[str, str]], dict[str, float], dict[str, Any]
 ]
-_VERBS: dict[str, _Spec] = {
+_VERBS: dict[str, _VerbSpec] = {
     "status": (
         (),
         {"--json": ("as_json", _FLAG), "--format": ("fmt", _STR), **_SOCKET},
@@ -389,7 +390,7 @@ _VERBS: dict[str, _Spec] = {
 }
 
 
-class _NotMine(Exception):
+class _ForTyper(Exception):
     """The arguments are for typer to handle (help, an error it words, anything unusual)."""
 
 
@@ -401,7 +402,7 @@ def _convert(kind: str, text: str) -> Any:
         if kind == _INT:
             return int(text)
     except ValueError:
-        raise _NotMine from None
+        raise _ForTyper from None
     return Path(text) if kind == _PATH else text
 
 
@@ -426,13 +427,13 @@ def parse(argv: list[str]) -> tuple[str, dict[str, Any]] | None:
                     arg.partition("=") if arg.startswith("--") else (arg, "", "")
                 )
                 if spelling not in options:
-                    raise _NotMine  # --help, --, -5, -sPATH, a typo: typer's to answer
+                    raise _ForTyper  # --help, --, -5, -sPATH, a typo: typer's to answer
                 name, kind = options[spelling]
                 if name in given:
-                    raise _NotMine  # repeated
+                    raise _ForTyper  # repeated
                 if kind == _FLAG:
                     if eq:
-                        raise _NotMine
+                        raise _ForTyper
                     given[name] = True
                     continue
                 if eq:
@@ -441,18 +442,18 @@ def parse(argv: list[str]) -> tuple[str, dict[str, Any]] | None:
                     text = rest[i]
                     i += 1
                 else:
-                    raise _NotMine  # no value, or one that looks like an option
+                    raise _ForTyper  # no value, or one that looks like an option
                 given[name] = _convert(kind, text)
             else:
                 values.append(arg)
         if len(values) != len(positional):
-            raise _NotMine
+            raise _ForTyper
         for (name, kind), text in zip(positional, values, strict=True):
             given[name] = _convert(kind, text)
         for name, low in minimum.items():
             if name in given and not given[name] >= low:
-                raise _NotMine  # typer refuses NaN there too
-    except _NotMine:
+                raise _ForTyper  # typer refuses NaN there too
+    except _ForTyper:
         return None
     if "socket" not in given:
         env = os.environ.get(SOCKET_ENV)
@@ -479,10 +480,10 @@ def run(argv: list[str]) -> int | None:
         "switch": switch,
         "move": move,
         "setpoint": setpoint,
-        "stop": lambda socket: simple("stop", "stopped", socket),
+        "stop": lambda socket: acknowledge("stop", "stopped", socket),
         "reset": reset,
         "reload": reload,
-        "shutdown": lambda socket: simple("shutdown", "shutting down", socket),
+        "shutdown": lambda socket: acknowledge("shutdown", "shutting down", socket),
         "sim-fault": sim_fault,
         "watch": watch,
         "record": record,
@@ -493,8 +494,8 @@ def run(argv: list[str]) -> int | None:
         return 130  # as typer's main
     except BrokenPipeError:
         # As click: the reader went away; say nothing more (not even at exit's flush).
-        sys.stdout = _Pacified(sys.stdout)
-        sys.stderr = _Pacified(sys.stderr)
+        sys.stdout = _QuietOnBrokenPipe(sys.stdout)
+        sys.stderr = _QuietOnBrokenPipe(sys.stderr)
         return EXIT_REFUSED
     return EXIT_OK
 
@@ -641,7 +642,7 @@ class _TeeBuffer:
         return getattr(self._wrapped, name)
 
 
-class _Pacified:
+class _QuietOnBrokenPipe:
     """A stream whose flush ignores a broken pipe (click's PacifyFlushWrapper)."""
 
     def __init__(self, wrapped: Any) -> None:

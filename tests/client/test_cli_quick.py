@@ -23,7 +23,7 @@ import pytest
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.client import verbs as quick
+from rigd.client import verbs as client_verbs
 from rigd.config.load import Config
 from rigd.daemon.params import DaemonConfig
 from tests.daemon.socket.test_requests import Running
@@ -121,7 +121,7 @@ def _typer_call(argv: list[str]) -> tuple[int, Any]:
         def record(*args: Any, **kwargs: Any) -> None:
             bound = inspect.signature(fn).bind(*args, **kwargs)
             got = dict(bound.arguments)
-            if verb == "simple":
+            if verb == "acknowledge":
                 calls.append((got.pop("verb"), {"socket": got["socket"]}))
             else:
                 calls.append((verb, got))
@@ -138,9 +138,9 @@ def _typer_call(argv: list[str]) -> tuple[int, Any]:
         ("sim-fault", "sim_fault"),
         ("watch", "watch"),
         ("record", "record"),
-        ("simple", "simple"),
+        ("acknowledge", "acknowledge"),
     ):
-        patch.setattr(quick, name, recorder(verb, getattr(quick, name)))
+        patch.setattr(client_verbs, name, recorder(verb, getattr(client_verbs, name)))
     try:
         res = CliRunner().invoke(app, argv)
     finally:
@@ -156,7 +156,7 @@ def _comparable(call: Any) -> Any:
 
 @pytest.mark.parametrize("argv", SERVED, ids=" ".join)
 def test_what_the_quick_route_serves_typer_reads_the_same(argv: list[str]) -> None:
-    parsed = quick.parse(argv)
+    parsed = client_verbs.parse(argv)
     assert parsed is not None, argv
     code, call = _typer_call(argv)
     assert code == 0 and _comparable(call) == _comparable(parsed)
@@ -164,8 +164,8 @@ def test_what_the_quick_route_serves_typer_reads_the_same(argv: list[str]) -> No
 
 @pytest.mark.parametrize("argv", DECLINED, ids=lambda a: " ".join(a) or "(none)")
 def test_what_the_quick_route_declines_goes_to_typer(argv: list[str]) -> None:
-    assert quick.parse(argv) is None or argv == ["status", "--format", "prometheus"]
-    assert quick.run(argv) is None
+    assert client_verbs.parse(argv) is None or argv == ["status", "--format", "prometheus"]
+    assert client_verbs.run(argv) is None
 
 
 def test_the_socket_comes_from_rigd_socket_unless_given(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -175,7 +175,7 @@ def test_the_socket_comes_from_rigd_socket_unless_given(monkeypatch: pytest.Monk
         ("", ["status"]),  # empty: not set, as click reads it
     ):
         monkeypatch.setenv("RIGD_SOCKET", env)
-        parsed = quick.parse(argv)
+        parsed = client_verbs.parse(argv)
         assert parsed is not None
         code, call = _typer_call(argv)
         assert code == 0 and _comparable(call) == _comparable(parsed)
@@ -183,7 +183,7 @@ def test_the_socket_comes_from_rigd_socket_unless_given(monkeypatch: pytest.Monk
 
 def test_shell_completion_goes_to_typer(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("_RIGD_COMPLETE", "bash_complete")
-    assert quick.parse(["status"]) is None
+    assert client_verbs.parse(["status"]) is None
 
 
 def test_the_spelt_constants_are_the_packages() -> None:
@@ -192,9 +192,14 @@ def test_the_spelt_constants_are_the_packages() -> None:
     from rigd.controllers import CONTROLLER_NAMES
 
     assert isinstance(app_module, type(app))  # the package's app is the typer app
-    assert quick.CONTROLLER_NAMES == CONTROLLER_NAMES
-    assert DaemonConfig().socket_path == quick.DEFAULT_SOCKET
-    assert (quick.EXIT_OK, quick.EXIT_REFUSED, quick.EXIT_USAGE, quick.EXIT_UNREACHABLE) == (
+    assert client_verbs.CONTROLLER_NAMES == CONTROLLER_NAMES
+    assert DaemonConfig().socket_path == client_verbs.DEFAULT_SOCKET
+    assert (
+        client_verbs.EXIT_OK,
+        client_verbs.EXIT_REFUSED,
+        client_verbs.EXIT_USAGE,
+        client_verbs.EXIT_UNREACHABLE,
+    ) == (
         EXIT_OK,
         EXIT_REFUSED,
         EXIT_USAGE,
@@ -329,22 +334,26 @@ def test_without_a_cache_folder_help_is_still_typers(tmp_path: Path) -> None:
     code, out, _, heavy = _main(["--help"])  # neither HOME nor XDG_CACHE_HOME
     assert code == 0 and "Usage: rigd [OPTIONS] COMMAND" in out and "typer" in heavy
     assert not list(tmp_path.iterdir())
-    assert not quick.is_help(["move", "5"]) and not quick.is_help(["move", "--profile", "--help"])
+    assert not client_verbs.is_help(["move", "5"]) and not client_verbs.is_help(
+        ["move", "--profile", "--help"]
+    )
 
 
 def test_the_help_key_follows_the_code_and_the_terminal(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    stamped = {os.path.relpath(path, REPO) for path, _, _ in quick._code_stamp()}
+    stamped = {os.path.relpath(path, REPO) for path, _, _ in client_verbs._code_stamp()}
     assert {"rigd/cli/app.py", "rigd/cli/daemon.py", "hal/rig.py"} <= stamped
     assert any(path.endswith(os.path.join("typer", "__init__.py")) for path in stamped)
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     monkeypatch.setenv("COLUMNS", "80")
-    narrow = quick.help_cache_path(["--help"])
+    narrow = client_verbs.help_cache_path(["--help"])
     assert narrow is not None and narrow.startswith(str(tmp_path / "rigd"))
     monkeypatch.setenv("COLUMNS", "100")
-    assert quick.help_cache_path(["--help"]) != narrow
-    assert quick.help_cache_path(["move", "--help"]) != quick.help_cache_path(["--help"])
-    here = quick.help_cache_path(["--help"])
+    assert client_verbs.help_cache_path(["--help"]) != narrow
+    assert client_verbs.help_cache_path(["move", "--help"]) != client_verbs.help_cache_path(
+        ["--help"]
+    )
+    here = client_verbs.help_cache_path(["--help"])
     monkeypatch.setenv("PWD", "/elsewhere")  # changes between shell commands: not a key
-    assert quick.help_cache_path(["--help"]) == here
+    assert client_verbs.help_cache_path(["--help"]) == here

@@ -217,28 +217,31 @@ def status_source(
         "seq = self._seq",
         "if seq is not None:",
         f"    seq[{H_SEQ}] += 1  # odd: being written",
+        "st = self.status",
     ]
-    body.append("st = self.status")
 
-    def emit(line: str, indent: str = "") -> None:
-        used = set(_NAME.findall(line))
+    def emit(lines: list[str]) -> None:
+        # The locals these lines read are bound first, unindented, just before them.
+        used = set(_NAME.findall("\n".join(lines)))
         for names, binding in list(pending.items()):
             if names & used:
                 body.append(binding)
                 del pending[names]
-        body.append(indent + line)
+        body.extend(lines)
 
     done: set[str] = set()
     for k, name in enumerate(fields):
         guard = guard_of.get(name)
         if guard is None:
-            emit(f"st[{k}] = {writes[name]}")
+            emit([f"st[{k}] = {writes[name]}"])
         elif guard not in done:  # the guard's words together, where its first word is
             done.add(guard)
-            emit(f"if {guard} is not None:")
-            for j, n in enumerate(fields):
-                if guard_of.get(n) == guard:
-                    emit(f"st[{j}] = {writes[n]}", "    ")
+            block = [
+                f"    st[{j}] = {writes[n]}"
+                for j, n in enumerate(fields)
+                if guard_of.get(n) == guard
+            ]
+            emit([f"if {guard} is not None:", *block])
     body += ["if seq is not None:", f"    seq[{H_SEQ}] += 1  # even: whole again"]
     return "def _publish(self):\n" + "".join(f"    {line}\n" for line in body)
 

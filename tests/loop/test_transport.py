@@ -107,3 +107,21 @@ def test_a_traceback_through_the_writer_shows_its_line() -> None:
     with pytest.raises(ZeroDivisionError) as excinfo:
         fn(SimpleNamespace(status=[0.0]))  # type: ignore[arg-type]
     assert "st[0] = 1 / 0" in "".join(traceback.format_exception(excinfo.value))
+
+
+def test_a_guarded_word_may_read_any_local() -> None:
+    src = status_source(
+        fields=("a", "b"),
+        writes={"a": "x.v + y.w", "b": "y.w"},
+        guards={"x": ("a",)},
+        local_names={"x": "self.x", "y": "self.y"},
+    )
+    fn = status_writer(src)
+    obj = SimpleNamespace(_seq=None, status=[0.0, 0.0], x=SimpleNamespace(v=1.0), y=None)
+    obj.y = SimpleNamespace(w=2.0)
+    fn(obj)  # type: ignore[arg-type]
+    assert obj.status == [3.0, 2.0]
+    obj.x = None
+    obj.y.w = 5.0
+    fn(obj)  # type: ignore[arg-type]
+    assert obj.status == [3.0, 5.0]

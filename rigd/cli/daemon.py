@@ -9,7 +9,7 @@ from typing import Annotated
 import typer
 
 from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, app, complete_from, fail, load_or_exit
-from rigd.cli.options import ConfigOption, SocketOption
+from rigd.cli.options import ConfigOption, RunSocketOption, SocketOption
 from rigd.client import verbs as client_verbs
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
@@ -20,17 +20,7 @@ from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
 @app.command()
 def run(
     sim: Annotated[bool, typer.Option("--sim", help="Run on the simulated rig.")] = False,
-    socket_path: Annotated[
-        Path | None,
-        typer.Option(
-            "--socket",
-            "-s",
-            envvar="RIGD_SOCKET",
-            help="Control socket (default: $RIGD_SOCKET, else daemon.socket_path).",
-            show_default=False,
-            readable=False,
-        ),
-    ] = None,
+    socket_path: RunSocketOption = None,
     controller: Annotated[
         str | None,
         typer.Option(

@@ -7,7 +7,7 @@ with the same flag and help lives here, so the flag, its help and its completion
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 
@@ -27,18 +27,28 @@ ConfigOption = Annotated[
     ),
 ]
 
-# The control socket of the client verbs (status, move, ..., experiment, exporter).
-SocketOption = Annotated[
-    Path | None,
-    typer.Option(
+
+def _socket_option(help: str) -> Any:
+    return typer.Option(
         "--socket",
         "-s",
         envvar="RIGD_SOCKET",
-        help=f"Control socket (default: $RIGD_SOCKET, else {DaemonConfig().socket_path}).",
+        help=help,
         show_default=False,
         # Not click's readable check: connecting tells (exit 3, one line) why it cannot.
         readable=False,
-    ),
+    )
+
+
+# The control socket of the client verbs (status, move, ..., experiment, exporter) ...
+SocketOption = Annotated[
+    Path | None,
+    _socket_option(f"Control socket (default: $RIGD_SOCKET, else {DaemonConfig().socket_path})."),
+]
+# ... and the one rigd run binds (its default is the config's, which run reads).
+RunSocketOption = Annotated[
+    Path | None,
+    _socket_option("Control socket (default: $RIGD_SOCKET, else daemon.socket_path)."),
 ]
 
 # ``--controller NAME|LIST|all`` of the verbs that run several laws (simulate, sweep, check

@@ -190,10 +190,11 @@ def check_space(cfg: Any, space: Sequence[Param], plant: str) -> None:
     """Each end of each range, and each choice, must be a value the config accepts at that key
     (its bounds and types): raises :class:`ParamError` with the config's own message."""
     from rigd.config.load import config_with
+    from rigd.config.sections import plant_kind
     from rigd.schema import ConfigError
     from rigd.studies.trials import plant_key
 
-    kind = "pneumatic" if plant == "pneumatic" else "identified"
+    kind = plant_kind(plant)
     for p in space:
         for v in p.values():
             try:
@@ -209,7 +210,9 @@ def check_space(cfg: Any, space: Sequence[Param], plant: str) -> None:
 
 def current_values(cfg: Any, space: Sequence[Param], plant: str) -> dict[str, Any]:
     """The config's values of the tuned keys on ``plant`` (the baseline a tuning starts from)."""
-    kind = "pneumatic" if plant == "pneumatic" else "identified"
+    from rigd.config.sections import plant_kind
+
+    kind = plant_kind(plant)
     ctrl = cfg.controllers_for(kind)
     comp = cfg.compensator_friction(kind)
     return {

@@ -228,6 +228,7 @@ def main(argv: list[str]) -> int:
             velocity_filter_hz=spec.velocity_filter_hz,
             following=spec.following,
             switch_min_interval_s=spec.switch_min_interval_s,
+            motion=spec.motion,
             transport=Transport(
                 status=ch.status,
                 hists=ch.hists,

@@ -154,6 +154,7 @@ def run_closed_loop(
         controller.name,
         policy=_OFFLINE_POLICY,
         following=rig.following_error.for_plant(backend_plant(backend)),
+        motion=rig.motion.for_plant(backend_plant(backend)),
         transport=Transport(sinks=[sink], observe=False),
     )
     loop.start()

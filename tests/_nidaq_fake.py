@@ -24,11 +24,21 @@ model, see the module constants):
 - names: a physical channel the card does not have: -200170; a sample clock source terminal it
   does not have: -89120 (at commit/start). ``needs_polled``: an HWTSP AO/CI task whose channel is
   not on programmed I/O: -200769 / -200842.
-- ``gone``: every call fails with -201003 (the device cannot be accessed).
+- ``gone``: every call fails with -201003 (the device cannot be accessed). ``disappear()``
+  models a device pulled mid-run: calls on the tasks it had fail with ``gone_code`` (-50405, the
+  transfer aborted) and new tasks with -201003; ``come_back()`` returns it powered up (AO pins at
+  0 V, DO lines low), and the old tasks stay invalid (-200088) until they are cleared.
+- a task handle that was cleared or never made: -200088 (the task is invalid), as the real
+  writers get when they outlive their task.
+- ``clear_failures``: the next so many clears fail with -50405 and the task keeps what it holds
+  (its reservations, its pending value); a later clear of the same handle may succeed.
+- Read.AutoStart (``in_stream.auto_start``, default true): reading an on-demand task that does
+  not run starts and stops it around the read; with auto-start off: -200832.
 - AO pins hold their value across stop and clear (M Series); ``reset_device`` puts 0 V on them
   (and is recorded: rigd must never call it).
-- ``read_statuses`` / ``write_statuses``: a status per read / write call (then 0), raised or
-  warned through the real ``check_for_error`` (positive: a ``DaqWarning``).
+- ``read_statuses`` / ``write_statuses`` / ``di_statuses``: a status per AI or CI read / AO write /
+  DI read call (then 0), raised or warned through the real ``check_for_error`` (positive: a
+  ``DaqWarning``).
 
 The real-time functions the package does not expose are stood in for by ctypes callbacks with the
 C signatures of NIDAQmx.h (declared here independently of ``hal.nidaq.realtime``).
@@ -81,6 +91,9 @@ DRIVER_INSTALLED = sys.platform.startswith("win") or ctypes.util.find_library("n
 # The digital lines of each PCI-6221 connector variant (port: lines).
 PORT_LINES = {"PCI-6221": {0: 8, 1: 8, 2: 8}, "PCI-6221 (37-pin)": {0: 2, 1: 8}}
 INTERNAL_AI = ("_aignd_vs_aignd", "_ao0_vs_aognd", "_ao1_vs_aognd", "_calref_vs_aignd")
+READ_AUTO_START = 0x1826  # DAQmx_Read_AutoStart
+INVALID_TASK = DAQmxErrors.INVALID_TASK.value  # -200088
+TRANSFER_ABORTED = DAQmxErrors.PAL_TRANSFER_ABORTED.value  # -50405
 
 
 @dataclass
@@ -97,6 +110,8 @@ class FakeTask:
     state: str = "verified"  # verified | committed | running | cleared
     committed: bool = False  # explicitly (stop returns to committed)
     pending: float | None = None  # a clocked AO value waiting for the next edge
+    read_auto_start: bool = True  # Read.AutoStart
+    stale: bool = False  # made before the device went away: invalid once it is back
 
 
 @functools.cache
@@ -126,15 +141,19 @@ class FakeDriver:
         self.resets: list[str] = []
         self.read_statuses: list[int] = []
         self.write_statuses: list[int] = []
+        self.di_statuses: list[int] = []
         self.clock_stopped = False
         self.needs_polled = False
         self.gone = False
+        self.gone_code = TRANSFER_ABORTED  # what calls on a pulled device's tasks fail with
+        self.clear_failures = 0
         self.rt: FakeRealTime | None = None  # set by fake_driver()
         self._next = 0x1000
         self._error_text = ""
         self._last_chan = ""
         i = self.interp
         wrap = self._device_call
+        on_task = self._task_call
         i.create_task.side_effect = wrap(self._create_task)
         i.get_task_attribute_string.return_value = "rigd"
         for name, kind in (
@@ -144,23 +163,29 @@ class FakeDriver:
             ("create_di_chan", "di"),
             ("create_do_chan", "do"),
         ):
-            getattr(i, name).side_effect = wrap(functools.partial(self._add_chan, kind))
+            getattr(i, name).side_effect = on_task(functools.partial(self._add_chan, kind))
         i.internal_get_last_created_chan.side_effect = lambda: self._last_chan
         i.get_task_attribute_uint32.side_effect = self._task_uint32
-        i.cfg_samp_clk_timing.side_effect = wrap(self._cfg_clock)
-        i.set_timing_attribute_int32.side_effect = wrap(self._set_timing_int32)
-        i.get_timing_attribute_double.side_effect = wrap(self._timing_double)
-        i.set_timing_attribute_double.side_effect = wrap(self._set_timing_double)
-        i.set_chan_attribute_int32.side_effect = wrap(self._set_chan_int32)
-        i.task_control.side_effect = wrap(self._task_control)
-        i.start_task.side_effect = wrap(self._start)
-        i.stop_task.side_effect = wrap(self._stop)
+        task_calls: dict[str, Callable[..., Any]] = {
+            "cfg_samp_clk_timing": self._cfg_clock,
+            "set_timing_attribute_int32": self._set_timing_int32,
+            "get_timing_attribute_double": self._timing_double,
+            "set_timing_attribute_double": self._set_timing_double,
+            "set_chan_attribute_int32": self._set_chan_int32,
+            "task_control": self._task_control,
+            "start_task": self._start,
+            "stop_task": self._stop,
+            "set_read_attribute_bool": self._set_read_bool,
+            "get_read_attribute_bool": self._get_read_bool,
+            "read_analog_f64": self._read_ai,
+            "read_counter_f64_ex": self._read_ci,
+            "read_digital_lines": self._read_di,
+            "write_analog_f64": self._write_ao,
+            "write_digital_lines": self._write_do,
+        }
+        for name, fn in task_calls.items():
+            getattr(i, name).side_effect = on_task(fn)
         i.clear_task.side_effect = self._clear
-        i.read_analog_f64.side_effect = wrap(self._read_ai)
-        i.read_counter_f64_ex.side_effect = wrap(self._read_ci)
-        i.read_digital_lines.side_effect = wrap(self._read_di)
-        i.write_analog_f64.side_effect = wrap(self._write_ao)
-        i.write_digital_lines.side_effect = wrap(self._write_do)
         i.reset_device.side_effect = self._reset_device
         i.get_extended_error_info.side_effect = self._extended_error_info
         i.get_error_string.side_effect = lambda code: f"fake NI-DAQmx warning {code}"
@@ -200,6 +225,36 @@ class FakeDriver:
             return fn(*args)
 
         return call
+
+    def _task_call(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+        """A call on a task: an invalid handle fails -200088 first; a pulled device's task fails
+        with ``gone_code``, a new one's with -201003."""
+
+        def call(task: Any, *args: Any) -> Any:
+            t = self.tasks.get(self.key(task)) if task is not None else None
+            if t is None or t.state == "cleared" or (t.stale and not self.gone):
+                self.fail(INVALID_TASK)
+            if self.gone:
+                self.fail(self.gone_code if t.stale else DAQmxErrors.DEV_CANNOT_BE_ACCESSED.value)
+            return fn(task, *args)
+
+        return call
+
+    def disappear(self) -> None:
+        """The device is pulled (or its driver lost it) mid-run."""
+        self.gone = True
+        for t in self.tasks.values():
+            if t.state != "cleared":
+                t.stale = True
+
+    def come_back(self) -> None:
+        """The device is back, powered up afresh: AO at 0 V, DO low, nothing reserved."""
+        self.gone = False
+        self.held = {}
+        for pin in self.pins:
+            self.pins[pin] = 0.0
+        for line in self.do_pins:
+            self.do_pins[line] = False
 
     # -- names -------------------------------------------------------------------------------
     def _exists(self, kind: str, physical: str) -> bool:
@@ -340,8 +395,14 @@ class FakeDriver:
             self._release(t)
 
     def _clear(self, task: Any) -> None:
-        t = self.task(task)
-        self._release(t)
+        t = self.tasks.get(self.key(task)) if task is not None else None
+        if t is None or t.state == "cleared":
+            self.fail(INVALID_TASK)
+        if self.clear_failures and not t.stale:
+            self.clear_failures -= 1
+            self.fail(TRANSFER_ABORTED)
+        if not t.stale:
+            self._release(t)
         t.state = "cleared"
 
     def _reset_device(self, name: str) -> None:
@@ -351,8 +412,12 @@ class FakeDriver:
 
     def edge(self) -> int:
         """One AI sample clock edge: clocked AO values reach their pins. The wait's status."""
+        if self.gone:
+            self._error_text = "fake NI-DAQmx: PAL_TRANSFER_ABORTED (the device is gone)"
+            return self.gone_code
         ai_running = any(
-            t.kind == "ai" and t.hwtsp and t.state == "running" for t in self.tasks.values()
+            t.kind == "ai" and t.hwtsp and t.state == "running" and not t.stale
+            for t in self.tasks.values()
         )
         if self.clock_stopped or not ai_running:
             self._error_text = "fake NI-DAQmx: OPERATION_TIMED_OUT (no sample clock)"
@@ -386,8 +451,21 @@ class FakeDriver:
     def _read(self, task: Any) -> FakeTask:
         t = self.task(task)
         if t.state != "running":
+            if not t.read_auto_start and not t.hwtsp:
+                self.fail(
+                    DAQmxErrors.CANNOT_READ_WHEN_AUTO_START_FALSE_ON_DEMAND_AND_TASK_NOT_RUNNING.value,
+                    samps_per_chan_read=0,
+                )
             self._auto(t, written=False)
         return t
+
+    def _set_read_bool(self, task: Any, attribute: int, value: bool) -> None:
+        assert attribute == READ_AUTO_START, hex(attribute)
+        self.task(task).read_auto_start = bool(value)
+
+    def _get_read_bool(self, task: Any, attribute: int) -> bool:
+        assert attribute == READ_AUTO_START, hex(attribute)
+        return self.task(task).read_auto_start
 
     def _read_ai(
         self, task: Any, n: int, timeout: float, fill_mode: int, data: np.ndarray
@@ -413,6 +491,7 @@ class FakeDriver:
     ) -> tuple[np.ndarray, int, int]:
         self._read(task)
         data[:] = self.di_levels
+        self._status(self.di_statuses, written=False)
         return data, 1, 1
 
     def _write_ao(

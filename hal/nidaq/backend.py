@@ -25,9 +25,11 @@ by :meth:`NidaqBackend.armed` and dropped on every ``safe()``, ``null_on_demand(
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import logging
 import warnings
+from collections.abc import Callable, Iterator
 from typing import Any, NoReturn
 
 import nidaqmx
@@ -73,6 +75,7 @@ DRIVER_MISSING_ERRORS: tuple[type[Exception], ...] = (DaqNotFoundError, DaqNotSu
 # What the driver says when an HWTSP task must use programmed I/O (POLLED) data transfer:
 # -200769 (AO), -200842 (counter), -200996 (any). rigd then switches the channel and commits again.
 POLLED_REQUIRED = frozenset({-200769, -200842, -200996})
+INVALID_TASK = -200088  # the task handle is invalid (cleared, or made before the device left)
 
 _LATE = (
     "the loop is not keeping up with rig.loop_rate_hz (an overrun): lower the rate, give rigd "
@@ -82,13 +85,15 @@ _RESERVED = (
     "the card is reserved by another task (another rigd, an NI MAX test panel or another "
     "program): stop it (systemctl stop rigd, close the panel) and try again"
 )
+_GONE_REMEDY = "check that NI MAX or `rigd hal check` lists it, then restart rigd"
+_GONE = "the card cannot be reached (removed, powered off, or its driver stopped): " + _GONE_REMEDY
 OPERATOR_HINTS: dict[int, str] = {
     -50103: _RESERVED,
     -201105: _RESERVED,
-    -201003: (
-        "the card cannot be reached (removed, powered off, or its driver stopped): check that "
-        "NI MAX or `rigd hal check` lists it, then restart rigd"
-    ),
+    -201003: _GONE,
+    -50405: _GONE,
+    INVALID_TASK: "an NI-DAQmx task is no longer valid (the card went away and came back?): "
+    + _GONE_REMEDY,
     -209800: "a read finished after the next sample clock: " + _LATE,
     -209801: "a write finished after the next sample clock: " + _LATE,
     -209802: "the loop missed a sample clock: " + _LATE,
@@ -107,11 +112,29 @@ def describe(exc: BaseException) -> str:
     return one_line(exc)
 
 
-def filter_late_warnings() -> None:
-    """Make the late-read/-write warnings (+209800/+209801) exceptions the backend catches and
-    counts, instead of ``DaqWarning``s nidaqmx would print on every late tick (it installs an
-    "always" filter). The data were read or written before the warning is raised."""
-    warnings.filterwarnings("error", message=r"\s*Warning 20980[01] occurred", category=DaqWarning)
+def filter_daq_warnings() -> None:
+    """Make every NI-DAQmx warning (a positive status) an exception the backend catches and
+    counts, instead of a ``DaqWarning`` nidaqmx would print from inside the tick (it installs an
+    "always" filter). The data were read or written before the warning is raised. Calls outside
+    the tick run under :func:`counted_warnings`."""
+    warnings.filterwarnings("error", category=DaqWarning)
+
+
+@contextlib.contextmanager
+def counted_warnings(on_warning: Callable[[DaqWarning], None] | None = None) -> Iterator[None]:
+    """NI-DAQmx warnings of the calls inside recorded, logged and handed to ``on_warning``, not
+    raised: for the set-up, fallback and close paths, where a warning must not abort a call
+    that succeeded."""
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always", DaqWarning)
+        try:
+            yield
+        finally:
+            for w in seen:
+                if isinstance(w.message, DaqWarning):
+                    log.warning("NI-DAQmx warning: %s", one_line(w.message))
+                    if on_warning is not None:
+                        on_warning(w.message)
 
 
 def _new_ao_task(daq: DaqParams) -> tuple[Any, Any, Any]:
@@ -156,6 +179,15 @@ def write_null_on_demand(daq: DaqParams, rig: RigParams) -> None:
     failures: list[str] = []
     timeout = daq.io_timeout_s
     try:
+        _null_tasks(daq, rig, failures, timeout)
+    except DRIVER_MISSING_ERRORS as exc:
+        raise DriverNotFoundError(DRIVER_MISSING) from exc
+    if failures:
+        raise BackendError("; ".join(failures))
+
+
+def _null_tasks(daq: DaqParams, rig: RigParams, failures: list[str], timeout: float) -> None:
+    with counted_warnings():
         if daq.valve_enable_line is not None:
             try:
                 task, writer = _new_enable_task(daq)
@@ -174,10 +206,6 @@ def write_null_on_demand(daq: DaqParams, rig: RigParams) -> None:
             failures.append(
                 f"writing the null to {daq.valve.channel} on demand failed: {describe(exc)}"
             )
-    except DRIVER_MISSING_ERRORS as exc:
-        raise DriverNotFoundError(DRIVER_MISSING) from exc
-    if failures:
-        raise BackendError("; ".join(failures))
 
 
 READBACK_SAMPLES = 10
@@ -194,7 +222,7 @@ def read_back_ao(daq: DaqParams) -> tuple[str, float | None]:
     buf = np.zeros(1)
     total = 0.0
     try:
-        with nidaqmx.Task() as task:
+        with counted_warnings(), nidaqmx.Task() as task:
             task.ai_channels.add_ai_voltage_chan(channel, min_val=-10.0, max_val=10.0)
             reader = sr.AnalogMultiChannelReader(task.in_stream)
             reader.verify_array_shape = False  # one channel, the shape is ours
@@ -216,7 +244,10 @@ class NidaqBackend(Backend):
     writes the null clocked, waits for the clock edge, then once more on demand, and clears.
 
     Counters for status: ``late_warnings`` (late reads/writes, +209800/+209801, each also an
-    overrun through the pacer), ``driver_warnings`` (other NI warnings a read or write raised).
+    overrun through the pacer), ``driver_warnings`` (every other NI warning: of a read, a write,
+    the set-up, the fallback), ``daq_warnings`` (every positive status, the waits' included).
+    ``valve_unsure`` is why the valve may not be at null (a null that could not be written), or
+    None: set by a failed fallback, cleared by the first null that gets through.
     ``rt_library`` is where the real-time C functions come from (default: the NI library
     ``nidaqmx`` loaded); tests pass a stand-in with the same C signatures.
     """
@@ -244,6 +275,8 @@ class NidaqBackend(Backend):
         self.ai_convert_rate_hz = float("nan")  # the AI convert clock the card runs (hardware)
         self.polled: list[str] = []  # tasks the driver wanted on programmed I/O (POLLED)
         self.enabled = False  # the valve enable line is high
+        self.valve_unsure: str | None = None
+        self._uncleared: list[tuple[Any, Any]] = []  # (interpreter, handle) whose clear failed
         # Preallocated buffers the stream readers/writers fill in place.
         roles = [role for role, _ in daq.ai_channels()]
         self._ai_buf = np.zeros(len(roles), dtype=np.float64)
@@ -283,9 +316,10 @@ class NidaqBackend(Backend):
 
     # -- lifecycle ---------------------------------------------------------------------------
     def open(self) -> None:
-        filter_late_warnings()
+        filter_daq_warnings()
         try:
-            self._open_tasks()
+            with counted_warnings(self._count_warning):
+                self._open_tasks()
         except DRIVER_MISSING_ERRORS as exc:
             self._clear_tasks()
             raise DriverNotFoundError(DRIVER_MISSING) from exc
@@ -355,6 +389,12 @@ class NidaqBackend(Backend):
             self._expect_channels(di, len(daq.limit_switches), "DI")
             self._di_reader = sr.DigitalMultiChannelReader(di.in_stream)
             self._di_reader.verify_array_shape = False
+
+        # A read of a task that does not run is an error, not a start and stop around each read
+        # (a millisecond a tick, and a silent one) as Read.AutoStart's default would have it.
+        for task in (self._ai_task, self._ci_task, self._di_task):
+            if task is not None:
+                task.in_stream.auto_start = False
 
         if self.hardware:
             self._open_clocked(rate)
@@ -471,24 +511,32 @@ class NidaqBackend(Backend):
         raise BackendError(f"{what} failed with NI-DAQmx status {status}")
 
     def start(self) -> None:
+        if not self._tasks:
+            raise BackendError("start() on a closed or unopened NI DAQ backend")
         try:
-            if self._running:
-                self._stop_tasks()  # a second run on the open backend: stop, then start again
-            if self.hardware and not self._ao_clocked:
-                self._clock_ao()  # the on-demand fallback replaced the clocked AO task
-            # Followers before the clock master, so none misses the first AI sample clock.
-            self._ao_task.start()
-            self._ao_writer.auto_start = False  # from here on the tasks run, started explicitly
-            self._write_ao(self.null_v)
-            for task in (self._ci_task, self._di_task, self._ai_task):
-                if task is not None:
-                    task.start()
-        except DaqError as exc:
+            with counted_warnings(self._count_warning):
+                self._start_tasks()
+        except Exception as exc:  # whatever failed (a half-made fallback task too): null, say so
             self.safe()
             raise BackendError(f"starting the NI DAQ tasks failed: {describe(exc)}") from exc
         self._running = True
         self._clock_ok = self.hardware
         self.pacer.start()
+
+    def _start_tasks(self) -> None:
+        if self._running:
+            self._stop_tasks()  # a second run on the open backend: stop, then start again
+        if self.valve_unsure is not None or self._ao_task is None:
+            self.null_on_demand()  # a run starts from a null that got through
+        if self.hardware and not self._ao_clocked:
+            self._clock_ao()  # the on-demand fallback replaced the clocked AO task
+        # Followers before the clock master, so none misses the first AI sample clock.
+        self._ao_task.start()
+        self._ao_writer.auto_start = False  # from here on the tasks run, started explicitly
+        self._write_ao(self.null_v)
+        for task in (self._ci_task, self._di_task, self._ai_task):
+            if task is not None:
+                task.start()
 
     def _stop_tasks(self) -> None:
         self._running = False
@@ -499,25 +547,26 @@ class NidaqBackend(Backend):
     def close(self) -> None:
         """Drop the enable line; the null clocked, then (after its clock edge) on demand; clear."""
         try:
-            self._drop_enable()
-            if self._ao_clocked and self._clock_ok:
-                # The clocked null goes out on the next sample clock edge: wait for that edge.
-                try:
-                    self._write_ao(self.null_v)
-                    self.pacer.wait()
-                except Exception as exc:
-                    log.warning("the clocked null at close: %s", describe(exc))
-            if self._tasks:
-                try:
-                    self.null_on_demand()
-                except Exception as exc:
-                    log.error(
-                        "writing the valve null on demand at close failed: %s; THE VALVE MAY "
-                        "NOT BE AT NULL",
-                        describe(exc),
-                    )
+            with counted_warnings(self._count_warning):
+                self._close()
         finally:
-            self._clear_tasks()
+            with counted_warnings(self._count_warning):
+                self._clear_tasks()
+
+    def _close(self) -> None:
+        self._drop_enable()
+        if self._ao_clocked and self._clock_ok:
+            # The clocked null goes out on the next sample clock edge: wait for that edge.
+            try:
+                self._write_ao(self.null_v)
+                self.pacer.wait()
+            except Exception as exc:
+                log.warning("the clocked null at close: %s", describe(exc))
+        if self._tasks:
+            try:
+                self.null_on_demand()
+            except BackendError as exc:
+                log.error("at close: %s", exc)
 
     def _clear_tasks(self) -> None:
         # The clock master first, the valve last: the AO task is the last to let go.
@@ -525,10 +574,8 @@ class NidaqBackend(Backend):
         for task in [t for t in order if t is not None] + [
             t for t in self._tasks if all(t is not o for o in order)
         ]:
-            try:
-                task.close()
-            except Exception as exc:
-                log.error("clearing an NI-DAQmx task failed: %s", describe(exc))
+            self._clear_one(task)
+        self._retry_uncleared()
         self._tasks.clear()
         self._ai_task = self._ao_task = self._ci_task = self._di_task = self._do_task = None
         self._ai_reader = self._ao_writer = self._ci_reader = self._di_reader = None
@@ -538,12 +585,37 @@ class NidaqBackend(Backend):
 
     def _discard(self, task: Any) -> None:
         """Stop and clear one task, logging (not raising) what fails."""
-        for step in (task.stop, task.close):
-            try:
-                step()
-            except Exception as exc:
-                log.error("stopping or clearing an NI-DAQmx task failed: %s", describe(exc))
+        try:
+            task.stop()
+        except Exception as exc:
+            log.error("stopping an NI-DAQmx task failed: %s", describe(exc))
+        self._clear_one(task)
         self._tasks[:] = [t for t in self._tasks if t is not task]
+
+    def _clear_one(self, task: Any) -> None:
+        """Clear ``task``; if the clear fails, keep its handle to clear again (nidaqmx forgets
+        the handle of a task whose clear failed, and the driver may still hold what it had)."""
+        handle, interpreter = getattr(task, "_handle", None), getattr(task, "_interpreter", None)
+        try:
+            task.close()
+        except Exception as exc:
+            log.error("clearing an NI-DAQmx task failed: %s", describe(exc))
+            if handle is not None and interpreter is not None:
+                self._uncleared.append((interpreter, handle))
+
+    def _retry_uncleared(self) -> None:
+        """Clear again the tasks whose clear failed; those that fail again stay listed."""
+        left = []
+        for interpreter, handle in self._uncleared:
+            try:
+                interpreter.clear_task(handle)
+            except DaqError as exc:
+                if exc.error_code == INVALID_TASK:
+                    continue  # the driver has let it go already
+                left.append((interpreter, handle))
+            except Exception:
+                left.append((interpreter, handle))
+        self._uncleared = left
 
     # -- the tick ----------------------------------------------------------------------------
     def read(self, sample: Sample) -> None:
@@ -595,7 +667,10 @@ class NidaqBackend(Backend):
             except DaqWarning as w:
                 self._io_warning(w)
         if self._di_reader is not None:
-            self._di_reader.read_one_sample_one_line(self._di_buf, timeout)
+            try:
+                self._di_reader.read_one_sample_one_line(self._di_buf, timeout)
+            except DaqWarning as w:
+                self._io_warning(w)
 
     def _io_warning(self, w: DaqWarning) -> None:
         code = w.error_code
@@ -603,9 +678,20 @@ class NidaqBackend(Backend):
             self.late_warnings += 1
             if isinstance(self.pacer, SampleClockPacer):
                 self.pacer.io_was_late()
-        else:  # only a `-W error` filter makes other warnings exceptions
-            self.driver_warnings += 1
-            self.last_warning_code = code
+        else:
+            self._count_warning(w)
+
+    def _count_warning(self, w: DaqWarning) -> None:
+        self.driver_warnings += 1
+        self.last_warning_code = w.error_code
+
+    @property
+    def daq_warnings(self) -> int:
+        """Every positive DAQmx status seen: late reads/writes, the clock waits' warnings (late
+        or not), and every other warning."""
+        pacer = self.pacer
+        waits = pacer.positive_count if isinstance(pacer, SampleClockPacer) else 0
+        return self.late_warnings + self.driver_warnings + waits
 
     def wait_next_tick(self) -> float:
         try:
@@ -619,12 +705,14 @@ class NidaqBackend(Backend):
                     # never reach the valve. Put it out on demand (start() clocks it again).
                     try:
                         self.null_on_demand()
-                    except Exception as exc:
-                        log.error("writing the valve null on demand failed: %s", describe(exc))
+                    except BackendError as exc:
+                        log.error("%s", exc)
             raise
 
     def write(self, valve_v: float) -> None:
         v = self.clamp_valve(valve_v)
+        if self.valve_unsure is not None:
+            self.null_on_demand()  # the null first, on fresh tasks; raises until it gets through
         try:
             self._write_ao(v)
         except DaqWarning as w:
@@ -653,7 +741,7 @@ class NidaqBackend(Backend):
         if not self._tasks:
             self.valve_v = self.null_v
             return
-        if self._ao_clocked and self._clock_ok:
+        if self._ao_clocked and self._clock_ok and self.valve_unsure is None:
             try:
                 self._write_ao(self.null_v)
                 return
@@ -666,43 +754,72 @@ class NidaqBackend(Backend):
                 )
         try:
             self.null_on_demand()
-        except Exception as exc:
-            log.error(
-                "writing the valve null on a fresh on-demand AO task failed: %s; THE VALVE MAY "
-                "NOT BE AT NULL",
-                describe(exc),
-            )
+        except BackendError as exc:
+            log.error("%s", exc)
 
     def null_on_demand(self) -> None:
-        """The fallback that does not depend on the sample clock: stop and clear the clocked AO
-        task, then write the null at once through a fresh on-demand AO task (kept for later
-        writes; ``start()`` clocks it again). An on-demand AO task is reused, and replaced if
-        its write fails. Raises if the null could not be written."""
+        """The fallback that does not depend on the sample clock: drop the enable line, stop
+        and clear the clocked AO task, then write the null at once through a fresh on-demand AO
+        task (kept for later writes; ``start()`` clocks it again). An on-demand AO task is
+        reused, and replaced if its write fails.
+
+        If the null cannot be written (the clear failed and the channel is still reserved, the
+        device is gone, a fresh task cannot be made), :attr:`valve_unsure` says why and every
+        later ``safe()``, ``write()`` and ``start()`` tries again through fresh tasks (one
+        attempt a period in a faulted loop) until one gets through. Raises only
+        :class:`BackendError`."""
         self._drop_enable()
+        try:
+            with counted_warnings(self._count_warning):
+                self._null_on_demand()
+        except Exception as exc:
+            why = describe(exc)
+            if self.valve_unsure is None:
+                log.critical("THE VALVE MAY NOT BE AT NULL: %s; retrying each period", why)
+            self.valve_unsure = why
+            raise BackendError(
+                f"writing the valve null on demand failed: {why}; THE VALVE MAY NOT BE AT NULL"
+            ) from exc
+        if self.valve_unsure is not None:
+            log.warning("the valve null got through on a fresh task after: %s", self.valve_unsure)
+            self.valve_unsure = None
+
+    def _null_on_demand(self) -> None:
         ao = self._ao_task
         if ao is not None and self._ao_clocked:
-            self._ao_task = self._ao_writer = self._ao_chan = None
-            self._ao_clocked = False
+            self._forget_ao()
             self._discard(ao)
-        elif ao is not None:
+        elif ao is not None and self.valve_unsure is None:
             try:
                 self._ao_writer.auto_start = True
                 self._write_ao(self.null_v)
                 return
             except DaqError as exc:
                 log.error("the on-demand null failed: %s; on a fresh task", describe(exc))
-                self._ao_task = self._ao_writer = self._ao_chan = None
+                self._forget_ao()
                 self._discard(ao)
+        elif ao is not None:  # the last null failed on it: a fresh task
+            self._forget_ao()
+            self._discard(ao)
+        self._retry_uncleared()  # a clocked task whose clear failed may still hold the channel
         self._make_ao_task()
         self._write_ao(self.null_v)
 
+    def _forget_ao(self) -> None:
+        self._ao_task = self._ao_writer = self._ao_chan = None
+        self._ao_clocked = False
+
     def armed(self, ok: bool) -> None:
         """Raise the valve enable line (``ok``: the loop had a good tick) or drop it."""
-        if self._do_writer is None or ok == self.enabled:
+        if self.daq.valve_enable_line is None or ok == self.enabled:
             return
         if not ok:
             self._drop_enable()
             return
+        if self.valve_unsure is not None:
+            raise BackendError("the valve enable line stays low: the last null did not get through")
+        if self._do_writer is None:
+            raise BackendError("the valve enable line stays low: its task could not be made again")
         try:
             self._set_enable(True)
         except DaqError as exc:
@@ -715,12 +832,26 @@ class NidaqBackend(Backend):
         self.enabled = on
 
     def _drop_enable(self) -> None:
-        if self._do_writer is None:
+        """Drop the enable line; if its task fails (or a failure lost it), through a fresh
+        one. Never raises."""
+        if self.daq.valve_enable_line is None or not self._tasks:
             return
+        self.enabled = False
+        if self._do_writer is not None:
+            try:
+                self._set_enable(False)
+                return
+            except Exception as exc:
+                log.error("dropping the enable line failed: %s; on a fresh task", describe(exc))
+            old, self._do_task, self._do_writer = self._do_task, None, None
+            if old is not None:
+                self._discard(old)
         try:
+            self._do_task, self._do_writer = _new_enable_task(self.daq)
+            self._tasks.append(self._do_task)
             self._set_enable(False)
         except Exception as exc:
-            log.error("dropping the valve enable line failed: %s", describe(exc))
+            log.error("dropping the valve enable line failed again: %s", describe(exc))
 
     # -- commissioning -----------------------------------------------------------------------
     def raw_values(self) -> dict[str, float]:

@@ -122,6 +122,7 @@ class SampleClockPacer(Pacer):
         self._clock = clock  # only to estimate how late a late wait was
         self.late_count = 0
         self.warning_count = 0  # positive statuses other than lateness
+        self.positive_count = 0  # every positive status (lateness included)
         self.last_status = 0
         self._wait: Callable[..., int] | None = None
         self._handle: int | None = None
@@ -171,6 +172,7 @@ class SampleClockPacer(Pacer):
                 self.late_count += 1
             on_error(status, WAIT_NAME)
         elif status > 0:
+            self.positive_count += 1
             if status in LATE_WARNINGS:
                 late = True
             else:

@@ -130,6 +130,12 @@ def status_text(s: dict[str, Any]) -> str:
         f"ticks       {s['tick']}, overruns {t['overruns']} (missed {t['missed_periods']} periods)"
         + (f", late ticks {t['late_ticks']}" if t.get("late_ticks") else ""),
     ]
+    if t.get("daq_warnings") is not None:
+        lines[-1] += f", DAQmx warnings {t['daq_warnings']:g}"
+    if s.get("critical"):
+        lines.insert(1, f"CRITICAL    {s['critical']}")
+    for w in s.get("warnings") or ():
+        lines.insert(1, f"warning     {w}")
     fe = s.get("following_error")
     if fe and fe.get("limit_mm") is not None:
         lines.insert(

@@ -147,6 +147,12 @@ def families(status: Mapping[str, Any] | None) -> list[Metric]:
     counter("overruns", "ticks that missed their deadline", timing.get("overruns"))
     counter("missed_periods", "whole periods skipped by overruns", timing.get("missed_periods"))
     counter("late_ticks", "ticks that started late", timing.get("late_ticks"))
+    counter(
+        "daq_warnings",
+        "positive NI-DAQmx statuses (warnings) of the card's calls, the reads of the limit "
+        "switches and the clock waits included",
+        timing.get("daq_warnings"),
+    )
     gauge(
         "consecutive_overruns",
         "overrunning ticks in a row, now",
@@ -164,6 +170,11 @@ def families(status: Mapping[str, Any] | None) -> list[Metric]:
             fk.add_metric([str(kind)], float(n))
         out.append(fk)
     gauge("fault_active", "1 while the loop is in fault", st == "fault")
+    gauge(
+        "valve_unsure",
+        "1 while the valve may not be at null (the backend could not write it)",
+        bool(status.get("critical")),
+    )
     gauge("limit_tripped", "1 while a limit switch is tripped", status.get("limit_tripped"))
 
     for name, key, doc in (

@@ -282,6 +282,13 @@ def _num(x: float) -> float | None:
     return None if x != x else x
 
 
+VALVE_UNSURE = (
+    "valve may not be at null: the null could not be written (io_error says why); the backend "
+    "drops the enable line and tries again through fresh tasks each period"
+)
+"""The latched critical fault of status (``critical``) while the backend's null fails."""
+
+
 def status_document(
     words: Sequence[float],
     texts: Sequence[str | None],
@@ -334,6 +341,7 @@ def status_document(
         "fault": fault,
         "last_fault": last_fault,
         "io_error": io,
+        "critical": VALVE_UNSURE if w["valve_unsure"] == 1.0 else None,
         "faults_total": int(w["faults_total"]),
         "tick": int(w["tick"]),
         "t_s": _num(w["t_s"]),
@@ -369,6 +377,7 @@ def status_document(
             "consecutive_overruns": int(w["consecutive_overruns"]),
             "late_ticks": int(w["late_ticks"]) if w["late_ticks"] == w["late_ticks"] else 0,
             "backend_late": _num(w["backend_late"]),
+            "daq_warnings": _num(w["daq_warnings"]),
         },
     }
 

@@ -143,6 +143,8 @@ STATUS_FIELDS: tuple[str, ...] = (
     "backend_late",  # the backend's own count of late samples (NI warnings), NaN if none
     "ferr_mm",  # |setpoint - position| while active (NaN otherwise)
     "ferr_limit_mm",  # the following-error limit this tick
+    "daq_warnings",  # every positive DAQmx status the backend saw (NI warnings), NaN if none
+    "valve_unsure",  # 1 while the backend could not write the null (the valve may not be at it)
 )
 S = {name: k for k, name in enumerate(STATUS_FIELDS)}
 NSTATUS = len(STATUS_FIELDS)

@@ -580,7 +580,10 @@ class ControlLoop(CommandHandlers):
         st[62] = 1.0 if self._running else 0.0
         st[67] = pacer.tick
         st[68] = self.late_ticks
-        st[69] = getattr(self.backend, "late_warnings", _NAN)
+        backend = self.backend
+        st[69] = getattr(backend, "late_warnings", _NAN)
+        st[72] = getattr(backend, "daq_warnings", _NAN)
+        st[73] = 0.0 if getattr(backend, "valve_unsure", None) is None else 1.0
         fe = self.following
         if fe is not None:
             st[70] = fe.error_mm
@@ -606,7 +609,8 @@ def _check_layout() -> None:
         "period_last": 39, "compute_count": 47, "nominal_period_s": 48, "overruns": 49,
         "consecutive_overruns": 51, "sw_from": 52, "sw_bumpless": 60, "ready": 61,
         "running": 62, "rec_open": 63, "rec_dropped": 66, "pacer_tick": 67, "late_ticks": 68,
-        "backend_late": 69, "ferr_mm": 70, "ferr_limit_mm": 71,
+        "backend_late": 69, "ferr_mm": 70, "ferr_limit_mm": 71, "daq_warnings": 72,
+        "valve_unsure": 73,
     }  # fmt: skip
     for name, k in expect.items():
         if S[name] != k:

@@ -154,3 +154,60 @@ def test_a_clocked_value_reaches_the_pin_on_an_edge_and_is_held_after_a_clear(
 def test_a_device_that_is_gone(driver: FakeDriver) -> None:
     driver.gone = True
     assert code_of(nidaqmx.Task) == -201003
+
+
+def test_a_write_through_a_cleared_task_is_an_invalid_task(driver: FakeDriver) -> None:
+    task, writer = ao_task(clocked=False)
+    writer.auto_start = True
+    task.close()
+    assert code_of(lambda: writer.write_one_sample(np.full(1, 5.0), 0.05)) == -200088
+
+
+def test_a_failing_clear_keeps_the_reservation_until_a_clear_succeeds(driver: FakeDriver) -> None:
+    task, _ = ao_task()
+    task.control(c.TaskMode.TASK_COMMIT)
+    handle = task._handle
+    driver.clear_failures = 1
+    assert code_of(task.close) == -50405
+    assert driver.held["Dev1/ao0"] == driver.key(handle)
+    fresh, writer = ao_task(clocked=False)
+    writer.auto_start = True
+    assert code_of(lambda: writer.write_one_sample(np.full(1, 5.0), 0.05)) == -50103
+    task._interpreter.clear_task(handle)  # the same handle, cleared again
+    writer.write_one_sample(np.full(1, 5.0), 0.05)
+    assert driver.pins["Dev1/ao0"] == 5.0
+    fresh.close()
+
+
+def test_a_device_that_disappears_and_comes_back(driver: FakeDriver) -> None:
+    task, writer = ao_task(clocked=False)
+    writer.auto_start = True
+    writer.write_one_sample(np.full(1, 8.0), 0.05)
+    driver.disappear()
+    assert code_of(lambda: writer.write_one_sample(np.full(1, 5.0), 0.05)) == -50405
+    assert code_of(nidaqmx.Task) == -201003
+    driver.come_back()
+    assert driver.pins["Dev1/ao0"] == 0.0  # powered up afresh
+    assert code_of(lambda: writer.write_one_sample(np.full(1, 5.0), 0.05)) == -200088
+    task.close()  # the old task can be let go
+    fresh, writer = ao_task(clocked=False)
+    writer.auto_start = True
+    writer.write_one_sample(np.full(1, 5.0), 0.05)
+    assert driver.pins["Dev1/ao0"] == 5.0
+    fresh.close()
+
+
+def test_read_auto_start(driver: FakeDriver) -> None:
+    task = nidaqmx.Task()
+    task.di_channels.add_di_chan("Dev1/port0/line0")
+    reader = sr.DigitalMultiChannelReader(task.in_stream)
+    reader.verify_array_shape = False
+    buf = np.zeros(1, dtype=bool)
+    assert task.in_stream.auto_start is True
+    reader.read_one_sample_one_line(buf, 0.05)  # started and stopped around the read
+    assert driver.task(task._handle).state == "verified"
+    task.in_stream.auto_start = False
+    assert code_of(lambda: reader.read_one_sample_one_line(buf, 0.05)) == -200832
+    task.start()
+    reader.read_one_sample_one_line(buf, 0.05)
+    task.close()

@@ -219,7 +219,8 @@ def test_write_null_on_demand_needs_none_of_the_backends_tasks(
     backend.armed(True)  # the core's loop is still running and raises it again
     # The core process dies: the driver lets its tasks go; the outputs keep their last values.
     for t in driver.tasks.values():
-        driver._clear(t.handle)
+        if t.state != "cleared":
+            driver._clear(t.handle)
     assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (8.0, True)
     write_null_on_demand(daq, cfg.rig)
     assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (5.0, False)
@@ -431,4 +432,146 @@ def test_the_wait_mode_is_the_config_key(cfg: Config, driver: FakeDriver) -> Non
     assert [c for c in rt.calls if c[0] == "wait_mode"] == [
         ("wait_mode", driver.task_of("Dev1/ai0"), 12524)
     ]
+    backend.close()
+
+
+# -- the fallback cannot give up ----------------------------------------------------------------
+def stop_the_clock(backend: NidaqBackend, driver: FakeDriver) -> None:
+    driver.clock_stopped = True
+    with pytest.raises(BackendError):
+        backend.wait_next_tick()
+
+
+def test_a_failed_clear_keeps_retrying_the_null_until_it_gets_through(
+    cfg: Config, driver: FakeDriver, caplog: pytest.LogCaptureFixture
+) -> None:
+    backend = started(cfg, driver, with_enable(cfg))
+    tick(backend, 5.0)
+    backend.armed(True)
+    tick(backend, 8.0)
+    driver.clear_failures = 4  # clears fail, the clocked task's and the fresh tasks'
+    with caplog.at_level(logging.ERROR, logger="hal.nidaq"):
+        stop_the_clock(backend, driver)
+    # The clocked task still holds the channel, so the fresh task's null was refused (-50103):
+    # the enable line is down first, and the backend says the valve may not be at null.
+    assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (8.0, False)
+    assert backend.valve_unsure is not None and "reserved" in backend.valve_unsure
+    assert "THE VALVE MAY NOT BE AT NULL" in caplog.text
+    with pytest.raises(BackendError, match="stays low"):
+        backend.armed(True)
+    backend.safe()  # the faulted loop's next period: the clear fails once more
+    assert driver.pins[AO0] == 8.0 and backend.valve_unsure is not None
+    backend.safe()  # and the one after: the clear goes through, then the null on a fresh task
+    assert driver.pins[AO0] == 5.0 and backend.valve_unsure is None
+    assert driver.held.get("Dev1/ao timing engine") is None
+    backend.close()
+    assert driver.pins[AO0] == 5.0 and driver.held == {}
+
+
+def test_the_faulted_loops_null_write_is_the_retry(cfg: Config, driver: FakeDriver) -> None:
+    backend = started(cfg, driver)
+    tick(backend, 8.0)
+    driver.clear_failures = 4
+    stop_the_clock(backend, driver)
+    assert backend.valve_unsure is not None
+    with pytest.raises(BackendError, match="MAY NOT BE AT NULL"):
+        backend.write(5.0)  # what the faulted loop writes each period
+    backend.write(5.0)
+    assert driver.pins[AO0] == 5.0 and backend.valve_unsure is None
+    backend.close()
+
+
+def test_a_fresh_task_that_cannot_be_made_leaves_no_other_exception_type(
+    cfg: Config, driver: FakeDriver
+) -> None:
+    backend = started(cfg, driver)
+    tick(backend, 8.0)
+    make = driver.interp.create_task.side_effect
+    driver.interp.create_task.side_effect = lambda name: driver.fail(-50103)
+    stop_the_clock(backend, driver)
+    assert backend.valve_unsure is not None
+    backend.safe()  # never raises
+    with pytest.raises(BackendError, match="starting the NI DAQ tasks failed"):
+        backend.start()  # no AttributeError from the AO task that could not be made
+    driver.interp.create_task.side_effect = make
+    driver.clock_stopped = False
+    backend.start()
+    assert driver.pins[AO0] == 5.0 and backend.valve_unsure is None
+    tick(backend, 6.0)
+    assert driver.pins[AO0] == 6.0
+    backend.close()
+
+
+@pytest.mark.parametrize("code", [-50405, -201003])
+def test_a_device_that_goes_away_and_comes_back_is_nulled_on_fresh_tasks(
+    cfg: Config, driver: FakeDriver, code: int
+) -> None:
+    backend = started(cfg, driver, with_enable(cfg))
+    tick(backend, 5.0)
+    backend.armed(True)
+    tick(backend, 8.0)
+    driver.gone_code = code
+    driver.disappear()
+    with pytest.raises(BackendError, match="cannot be reached"):
+        backend.read(Sample())
+    backend.safe()  # the fault: nothing gets through while the card is away
+    assert backend.valve_unsure is not None
+    with pytest.raises(BackendError, match="cannot be reached"):
+        backend.wait_next_tick()
+    driver.come_back()  # powered up afresh: its AO at 0 V, the old tasks invalid (-200088)
+    assert driver.pins[AO0] == 0.0
+    backend.safe()
+    assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (5.0, False)
+    assert backend.valve_unsure is None
+    backend.close()
+    assert driver.pins[AO0] == 5.0
+
+
+def test_at_open_the_null_is_out_before_the_enable_line_can_rise(
+    cfg: Config, driver: FakeDriver
+) -> None:
+    backend = started(cfg, driver, with_enable(cfg))
+    tick(backend, 5.0)
+    backend.armed(True)
+    calls = [c[0] for c in driver.interp.mock_calls]
+    first_null = calls.index("write_analog_f64")
+    raised = next(
+        k
+        for k, c in enumerate(driver.interp.mock_calls)
+        if c[0] == "write_digital_lines" and bool(c.args[5][0])
+    )
+    assert first_null < raised and driver.writes[0][1] == 5.0
+    backend.close()
+
+
+def test_a_tick_task_that_does_not_run_is_an_error_not_an_auto_start(
+    cfg: Config, driver: FakeDriver
+) -> None:
+    daq = dataclasses.replace(cfg.daq, pacing="software")
+    backend = started(cfg, driver, daq)
+    backend.read(Sample())
+    di = driver.task(driver.task_of("Dev1/port0/line0"))
+    assert di.read_auto_start is False
+    driver._stop(di.handle)  # stopped under the loop
+    with pytest.raises(BackendError, match="read failed"):
+        backend.read(Sample())
+    backend.close()
+
+
+def test_every_positive_status_is_counted_the_di_reads_and_waits_too(
+    cfg: Config, driver: FakeDriver, recwarn: pytest.WarningsRecorder
+) -> None:
+    backend = started(cfg, driver)
+    assert driver.rt is not None
+    driver.di_statuses = [200010]
+    driver.read_statuses = [200011, 209800]
+    tick(backend, 5.0)  # a DI warning and an AI warning
+    tick(backend, 5.0)  # a late AI read
+    rt = backend._rt_library
+    assert isinstance(rt, FakeRealTime)
+    rt.statuses = [200012]  # a warning from the clock wait
+    tick(backend, 5.0)
+    assert backend.driver_warnings == 2 and backend.late_warnings == 1
+    assert backend.daq_warnings == 4
+    assert [w for w in recwarn if "DaqWarning" in type(w.message).__name__] == []
     backend.close()

@@ -6,6 +6,9 @@ CLI and the server, so both ends name the same choices.
 
 from __future__ import annotations
 
+import os
+import stat
+from pathlib import Path
 from typing import Literal
 
 PROTOCOL_VERSION = 1
@@ -36,3 +39,42 @@ def timer_slack_text(policy: str, slack_ns: int | None) -> str:
     if slack_ns is None or policy in REALTIME_POLICIES:
         return ""
     return f", timer slack {slack_ns} ns"
+
+
+def runtime_dir() -> Path | None:
+    """The directory rigd owns for its socket and lock, when the environment names one:
+    ``$RUNTIME_DIRECTORY`` (systemd's ``RuntimeDirectory=``, /run/rigd for the shipped unit),
+    else ``$XDG_RUNTIME_DIR/rigd`` (a user's own, 0700, for anyone but root), else for a user
+    without one ``/tmp/rigd-UID`` (made 0700 and checked to be theirs). None for root without
+    ``$RUNTIME_DIRECTORY``: the configured place (/run/rigd)."""
+    rd = os.environ.get("RUNTIME_DIRECTORY", "").split(":")[0]
+    if rd:
+        return Path(rd)
+    uid = os.geteuid()
+    if uid == 0:
+        return None
+    xdg = os.environ.get("XDG_RUNTIME_DIR")
+    return Path(xdg) / "rigd" if xdg else Path(f"/tmp/rigd-{uid}")
+
+
+def default_socket_path(configured: Path) -> Path:
+    """Where the socket is when no --socket (nor $RIGD_SOCKET) names it: ``configured``'s name
+    in :func:`runtime_dir`, else ``configured``. The daemon and the client agree on it."""
+    d = runtime_dir()
+    return configured if d is None else d / configured.name
+
+
+def private_dir_problem(path: Path) -> str | None:
+    """Why ``path`` is not a directory of this uid's own (a symlink, someone else's, open to
+    others), or None; for the runtime directories rigd makes itself."""
+    try:
+        st = os.lstat(path)
+    except OSError as exc:
+        return exc.strerror
+    if not stat.S_ISDIR(st.st_mode):
+        return "it is not a directory (a symbolic link?)"
+    if st.st_uid != os.geteuid():
+        return f"it belongs to uid {st.st_uid}"
+    if st.st_mode & 0o022:
+        return "others may write in it"
+    return None

@@ -11,6 +11,7 @@ import grp
 import json
 import os
 import socket
+import struct
 from pathlib import Path
 from typing import Any
 
@@ -53,6 +54,39 @@ def connect_error_text(path: Path, exc: OSError) -> str:
     return os.strerror(code) if code else str(exc)
 
 
+def untrusted_peer(sock: socket.socket, path: Path) -> str | None:
+    """Why the process serving ``sock`` is not one to believe, or None. Trusted: root, this
+    user, the ``rigd`` user, or the socket's owner where only its owner (or root) can write in
+    the socket's directory; a socket anyone could have made (in /tmp) by anyone else is not."""
+    if not hasattr(socket, "SO_PEERCRED"):
+        return None  # not Linux: the directory's permissions are all there is
+    creds = sock.getsockopt(socket.SOL_SOCKET, socket.SO_PEERCRED, struct.calcsize("3i"))
+    pid, uid, _ = struct.unpack("3i", creds)
+    if uid in (0, os.geteuid()) or uid == _rigd_uid():
+        return None
+    try:
+        owner = os.stat(path).st_uid
+        parent = os.stat(path.parent)
+    except OSError:
+        owner, parent = -1, None
+    private = parent is not None and parent.st_uid in (0, uid) and not parent.st_mode & 0o022
+    if uid == owner and private:
+        return None
+    return (
+        f"its server (pid {pid}) runs as uid {uid}, not root, rigd or this user, in a "
+        "directory others can write: it may not be rigd"
+    )
+
+
+def _rigd_uid() -> int | None:
+    try:
+        import pwd
+
+        return pwd.getpwnam("rigd").pw_uid
+    except (ImportError, KeyError):
+        return None
+
+
 class Client:
     """A blocking client for one connection; used by the CLI."""
 
@@ -72,6 +106,10 @@ class Client:
             raise DaemonUnreachableError(
                 f"cannot connect to {self.path}: {connect_error_text(self.path, exc)}"
             ) from None
+        problem = untrusted_peer(sock, self.path)
+        if problem is not None:
+            sock.close()
+            raise DaemonUnreachableError(f"refusing {self.path}: {problem}")
         self._sock = sock
 
     def close(self) -> None:

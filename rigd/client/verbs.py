@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from rigd.client.connection import Client, DaemonUnreachableError
-from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, timer_slack_text
+from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, default_socket_path, timer_slack_text
 
 # Exit codes, the same for every verb (rigd.cli.app re-exports them).
 EXIT_OK = 0
@@ -65,7 +65,7 @@ def refuse(message: str) -> NoReturn:
 
 
 def socket_path(path: Path | None) -> Path:
-    return path or DEFAULT_SOCKET
+    return path or default_socket_path(DEFAULT_SOCKET)
 
 
 def ask(

@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import os
 import signal
+import stat
 import threading
 import time
 from collections.abc import Mapping
@@ -51,6 +53,7 @@ from rigd.loop.spec import CoreSpec, HwSpec, SimSpec
 from rigd.offline.backends import sim_spec
 from rigd.platform.notify import Notifier
 from rigd.platform.rt import RealtimeParams, leave_realtime
+from rigd.protocol import default_socket_path, private_dir_problem, runtime_dir
 
 Reply = dict[str, Any]
 
@@ -225,6 +228,19 @@ def null_from_outside(cfg: Config, opts: RunOptions, link: CoreLink | None = Non
     return f"valve at null ({cfg.rig.valve.null_v:g} V) through an on-demand AO task"
 
 
+def own_runtime_dir(directory: Path) -> None:
+    """Make rigd's runtime directory (0700) when it is the one the environment names, and
+    refuse one that is not this uid's own: the socket and the lock must not sit where another
+    user can plant a link or a fake socket."""
+    if directory != runtime_dir():
+        return
+    with contextlib.suppress(FileExistsError):
+        directory.mkdir(mode=0o700, parents=True)
+    problem = private_dir_problem(directory)
+    if problem is not None:
+        raise StartError(f"refusing the runtime directory {directory}: {problem}")
+
+
 class InstanceLock:
     """One daemon per rig: an exclusive lock on a file beside the socket, taken before the
     backend is opened; the holder's pid is written in it for the next one's message."""
@@ -237,7 +253,7 @@ class InstanceLock:
         import fcntl
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        fd = self._open()
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -249,6 +265,29 @@ class InstanceLock:
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         self._fd = fd
+
+    def _open(self) -> int:
+        """The lock file, never through a symlink, and only a regular file of this uid: in a
+        directory others can write, a planted link or file must not make rigd truncate and
+        write a file of someone else's choosing."""
+        flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK
+        try:
+            fd = os.open(self.path, flags, 0o600)
+        except OSError as exc:
+            why = "it is a symbolic link" if exc.errno == errno.ELOOP else exc.strerror
+            raise StartError(f"refusing the lock file {self.path}: {why}") from None
+        st = os.fstat(fd)
+        problem = (
+            "it is not a regular file"
+            if not stat.S_ISREG(st.st_mode)
+            else f"it belongs to uid {st.st_uid}, not this daemon's ({os.geteuid()})"
+            if st.st_uid != os.geteuid()
+            else None
+        )
+        if problem is not None:
+            os.close(fd)
+            raise StartError(f"refusing the lock file {self.path}: {problem}")
+        return fd
 
     def release(self) -> None:
         if self._fd is not None:
@@ -277,7 +316,7 @@ class Daemon:
         )
         self.recorder: Recorder | None = None
         self.recording = recording_place(cfg, opts.state_dir)
-        self.socket_path = opts.socket_path or cfg.daemon.socket_path
+        self.socket_path = opts.socket_path or default_socket_path(cfg.daemon.socket_path)
         self.lock = InstanceLock(self.socket_path.with_name(self.socket_path.name + ".lock"))
         self.api: ApiServer | None = None
         self.info: dict[str, Any] = {
@@ -388,6 +427,7 @@ class Daemon:
         }
         previous = {sig: signal.signal(sig, h) for sig, h in handlers.items()}
         try:
+            own_runtime_dir(self.socket_path.parent)
             self.lock.acquire()  # before the backend: a second daemon never touches the DAQ
             try:
                 return self._run(log)

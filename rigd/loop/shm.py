@@ -36,6 +36,7 @@ barriers, so on a weakly ordered CPU (ARM) a reader could see an index before it
 
 from __future__ import annotations
 
+import fcntl
 import mmap
 import os
 from dataclasses import dataclass
@@ -252,8 +253,15 @@ class Channels:
     @classmethod
     def create(cls, layout: Layout) -> tuple[Channels, int]:
         """A new, zeroed memory file (supervisor): the channels and the fd to hand the core."""
-        fd = os.memfd_create("rigd-core", os.MFD_CLOEXEC)
+        fd = os.memfd_create("rigd-core", os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
+        # Only this uid may open it through /proc; once laid out its size is fixed, so nobody
+        # (a same-uid process that opens /proc/PID/fd/N) can shrink it under the core's mapping
+        # and kill it with SIGBUS.
+        os.fchmod(fd, 0o600)
         os.ftruncate(fd, layout.size)
+        fcntl.fcntl(
+            fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_GROW | fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_SEAL
+        )
         mm = mmap.mmap(fd, layout.size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
         ch = cls(mm, layout)
         h = ch.header

@@ -14,9 +14,14 @@ daq:
                                 #   | poll (lowest wake-up latency; burns its CPU: isolate one)
   ai_convert_rate_hz: 100000.0  # Hz, AI convert clock: a sample's channels are converted within
                                 #   n / rate after the clock edge (3 x 10 us), not over the period
-  valve_enable_line: null       # optional DO line (e.g. Dev1/port0/line1), high = valve enabled:
-                                #   raised after the loop's first good tick, dropped on every
-                                #   fault, stop and exit; see docs/real-rig.md for the wiring
+  valve_enable_line: null       # DO line (e.g. Dev1/port0/line1), high = valve enabled: raised
+                                #   after the loop's first good tick, dropped on every fault, stop
+                                #   and exit; see docs/real-rig.md for the wiring. On the card
+                                #   `rigd run`, `identify` and `hal check --allow-motion|--clocked`
+                                #   refuse to start without it unless no_valve_enable says why
+  no_valve_enable: null         # for a rig with no enable line: the reason, e.g. "bench rig,
+                                #   supply air valved off by hand"; status and the log then carry
+                                #   a standing warning
   valve:                        # Enfield LS-V15s proportional valve, 0-10 V command
     channel: Dev1/ao0
     min_v: 0.0                  # V, AO range; must hold rig.valve [min_v, max_v]
@@ -41,9 +46,13 @@ daq:
     terminal: RSE
     min_v: 0.0                  # V
     max_v: 10.0                 # V
-  limit_switches:               # Tezuo AZ8104 safety limit switch, contact on = tripped
+  limit_switches:               # Tezuo AZ8104 safety limit switch
     - line: Dev1/port0/line0
-      active: high              # high | low: the line level that means tripped
+      active: low               # the line level that means tripped. low (fail-safe): a normally-
+                                #   closed contact from +5 V holds the line high at rest; a trip,
+                                #   a cut wire or a lost supply reads low (pull-down) = tripped.
+                                #   high: a normally-open contact closing to +5 V on a trip; a
+                                #   cut wire reads "not tripped" (a standing warning)
   check:                        # `rigd hal check --allow-motion`: one short pulse each way
     pulse_v: 0.5                # V from the null (at most 2 V)
     pulse_s: 0.2                # s per pulse (at most 1 s)

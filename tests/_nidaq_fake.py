@@ -131,7 +131,7 @@ class FakeDriver:
         self.tasks: dict[int, FakeTask] = {}
         self.ai_volts = np.zeros(0)
         self.counter_value = 0.0
-        self.di_levels = np.zeros(1, dtype=bool)  # the shipped map: one switch, not tripped
+        self.di_levels = np.ones(1, dtype=bool)  # the shipped map: one NC switch at rest (high)
         self.writes: list[tuple[int, float, bool]] = []  # AO: (task, value, auto_start)
         self.do_writes: list[tuple[int, bool]] = []  # DO: (task, level)
         self.pins: dict[str, float] = {f"{device}/ao0": 0.0, f"{device}/ao1": 0.0}

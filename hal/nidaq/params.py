@@ -190,14 +190,26 @@ class ValveChannel:
 
 @dataclass(frozen=True)
 class LimitSwitch:
-    """A limit switch on a digital line; ``active: high`` means a high line is a trip."""
+    """A limit switch on a digital line; ``active`` is the line level that means tripped.
+
+    ``low`` (the default) is the fail-safe wiring: a normally-closed contact holds the line high
+    at rest, and a trip, a cut or unplugged wire or a lost supply all read low (the card's weak
+    pull-down, or an external one) = tripped. ``high`` is a normally-open contact that closes to
+    trip: a cut wire reads "not tripped", so it carries a standing warning."""
 
     line: str = "Dev1/port0/line0"
-    active: Literal["high", "low"] = "high"
+    active: Literal["high", "low"] = "low"
 
     def validate(self) -> Iterator[tuple[str, str, str]]:
         if _LINE.match(self.line) is None:
             yield "line", "a digital line 'DevN/portX/lineY'", repr(self.line)
+
+    @property
+    def wiring(self) -> str:
+        """The wiring the config expects, in words."""
+        if self.active == "low":
+            return "normally-closed contact: high at rest, low = tripped; a cut wire reads tripped"
+        return "normally-open contact: low at rest, high = tripped; A CUT WIRE READS NOT TRIPPED"
 
 
 @dataclass(frozen=True)
@@ -232,6 +244,13 @@ class DaqParams:
     )
     limit_switches: tuple[LimitSwitch, ...] = (LimitSwitch(),)
     valve_enable_line: str | None = None
+    no_valve_enable: str | None = field(
+        default=None,
+        metadata={
+            "doc": "the rig has no valve enable line, and why; without one (and without this) "
+            "the verbs that drive the valve refuse to start on the card"
+        },
+    )
     product: Product = "PCI-6221"
     ai_convert_rate_hz: float = num(
         100_000.0,
@@ -292,6 +311,14 @@ class DaqParams:
                 )
             else:
                 named.append(("valve_enable_line", self.valve_enable_line))
+            if self.no_valve_enable is not None:
+                yield (
+                    "no_valve_enable",
+                    "null when daq.valve_enable_line is set",
+                    repr(self.no_valve_enable),
+                )
+        elif self.no_valve_enable is not None and not self.no_valve_enable.strip():
+            yield "no_valve_enable", "the reason this rig has no valve enable line", "''"
         yield from self._check_digital_pins(named)
         seen: dict[str, str] = {}
         for key, name in named:
@@ -331,6 +358,34 @@ class DaqParams:
                 yield key, f"a line the {self.product} has ({ports})", repr(name)
             elif name in taken:
                 yield key, f"a line not already used by {taken[name]}", repr(name)
+
+    def enable_refusal(self) -> str | None:
+        """Why a verb that drives the valve on the card must not start, or None: without an
+        enable line the valve is live from power-up (the AO's 0 V is full flow one way) and on
+        every path software cannot cover, and the config must say so on purpose."""
+        if self.valve_enable_line is not None or self.no_valve_enable is not None:
+            return None
+        return (
+            "daq.valve_enable_line is not set: wire the valve's enable input or a relay in its "
+            "supply to a DO line and name it there (docs/real-rig.md), or, for a rig that has "
+            "none, say why in daq.no_valve_enable"
+        )
+
+    def standing_warnings(self) -> list[str]:
+        """What status and the log keep saying about this wiring."""
+        out = []
+        if self.valve_enable_line is None and self.no_valve_enable is not None:
+            out.append(
+                f"no valve enable line (daq.no_valve_enable: {self.no_valve_enable}): the valve "
+                "is live whenever the AO is, from power-up (0 V) until rigd writes the null"
+            )
+        for sw in self.limit_switches:
+            if sw.active == "high":
+                out.append(
+                    f"limit switch {sw.line} is active high (a normally-open contact): a cut "
+                    "wire reads not tripped"
+                )
+        return out
 
     def check_rig(self, rig: RigParams) -> Iterator[tuple[str, str, str]]:
         """Checks across sections: the rig's valve range must fit the AO channel's range, and

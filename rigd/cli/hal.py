@@ -165,6 +165,11 @@ def check(
         fail("--clocked keeps the valve at null: run --allow-motion separately", EXIT_USAGE)
     report = Report(as_json, "hal check --clocked" if clocked else "hal check")
     cfg = _config(config, report)
+    warnings = report.doc["warnings"] = cfg.daq.standing_warnings()
+    for w in warnings:
+        report.say(f"warning: {w}")
+    if (clocked or allow_motion) and (refusal := cfg.daq.enable_refusal()) is not None:
+        report.refuse(refusal)
     _device(cfg, report)
     if clocked:
         _clocked(cfg, report)
@@ -222,10 +227,25 @@ def _readings(backend: NidaqBackend, cfg: Config, report: Report, allow_motion: 
     margin = cfg.rig.position_fault_margin_mm
     if not -margin <= sample.position_mm <= stroke + margin or math.isnan(sample.position_mm):
         problems.append(f"position {sample.position_mm:.2f} mm is outside the stroke")
+    switches = report.doc["limit_switches"] = []
     for switch in daq.limit_switches:
         level = "high" if raw[switch.line] else "low"
         state = "TRIPPED" if level == switch.active else "ok"
-        report.say(f"  limit {switch.line}: {level} (active {switch.active}) -> {state}")
+        idle = "low" if switch.active == "high" else "high"
+        report.say(
+            f"  limit {switch.line}: {level} (active {switch.active}) -> {state}; at rest "
+            f"{idle}: the config expects a {switch.wiring}"
+        )
+        switches.append(
+            {
+                "line": switch.line,
+                "level": level,
+                "active": switch.active,
+                "idle_level": idle,
+                "tripped": state == "TRIPPED",
+                "wiring": switch.wiring,
+            }
+        )
     if sample.limit_tripped:
         problems.append("a limit switch is tripped")
     if allow_motion:

@@ -112,6 +112,8 @@ def _backend(cfg: Config, sim: bool) -> Backend:
         backend: Backend = make_hw_backend(cfg)
     except DriverNotFoundError as exc:
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
+    except BackendError as exc:
+        fail(str(exc), EXIT_REFUSED)
     return backend
 
 

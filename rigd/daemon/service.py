@@ -515,6 +515,7 @@ class Daemon:
         api.info.update(self.info)
         api.status_extras["config_digest"] = lambda: self.cfg.digest
         api.status_extras["faults_by_kind"] = lambda: dict(self.faults_by_kind)
+        api.status_extras["warnings"] = self.standing_warnings
         verbs.install_record(
             api,
             self.recorder,
@@ -534,6 +535,11 @@ class Daemon:
             "failures": self.notifier.failures,
             "last_error": self.notifier.last_error,
         }
+
+    def standing_warnings(self) -> list[str]:
+        """What the card's wiring leaves uncovered, said in status and at start (none on the
+        simulator)."""
+        return [] if self.opts.sim else self.cfg.daq.standing_warnings()
 
     def _log_start(self, log: Any, link: CoreLink) -> None:
         api = self.api
@@ -555,6 +561,8 @@ class Daemon:
             watchdog_interval_s=self.notifier.watchdog_interval_s,
             recordings=self.info["state_dir"],
         )
+        for w in self.standing_warnings():
+            log.warning("wiring", message=w)
         place = self.recording
         if place.message and self.cfg.recorder.enabled:
             (log.warning if place.warning else log.info)("recording", message=place.message)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from hal.base import Backend
+from hal.base import Backend, BackendError
 from hal.sim.backend import Plant, SimBackend
 from rigd.config.load import Config, PlantKind
 from rigd.loop import spec
@@ -38,7 +38,9 @@ def make_hw_backend(cfg: Config) -> Backend:
     """The real rig on the NI card of the ``daq`` section, not opened yet.
 
     Raises ``DriverNotFoundError`` (a one-line message: install NI-DAQmx or use --sim) where
-    NI-DAQmx is not installed, so a caller can refuse before it sets anything else up.
+    NI-DAQmx is not installed, and ``BackendError`` where the config has no valve enable line
+    and does not say the rig has none (``daq.no_valve_enable``), so a caller can refuse before
+    it sets anything else up.
     """
     # Imported here, not at the top: nidaqmx takes a few hundred ms to import, and only the
     # hardware path needs it.
@@ -46,4 +48,7 @@ def make_hw_backend(cfg: Config) -> Backend:
     from hal.nidaq.system import driver_version
 
     driver_version()
+    refusal = cfg.daq.enable_refusal()
+    if refusal is not None:
+        raise BackendError(refusal)
     return NidaqBackend(cfg.daq, cfg.rig)

@@ -16,13 +16,16 @@ from typer.testing import CliRunner
 
 from rigd.cli import app
 from tests._nidaq_fake import DRIVER_INSTALLED, FakeDriver, fake_driver
-from tests.cli.test_nidaq_cli import CONFIG_DIR, RUN_RIGD, _system
+from tests.cli.test_nidaq_cli import CONFIG_DIR, RUN_RIGD, _config, _system
 
 runner = CliRunner()
 
 
 @pytest.fixture
-def driver() -> Iterator[Any]:
+def driver(
+    tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch
+) -> Iterator[Any]:
+    monkeypatch.setenv("RIGD_CONFIG", str(_config(tmp_path_factory.mktemp("rig"))))
     with fake_driver() as d:
         _system(d)
         d.ai_volts = np.array([100.0 / 30.48, 2.0, 1.5])
@@ -41,6 +44,7 @@ def test_without_the_driver_the_document_says_so() -> None:
         "problems": [
             "NI-DAQmx driver not found: install NI-DAQmx (ni.com/downloads) on this machine"
         ],
+        "warnings": [],
     }
 
 
@@ -61,7 +65,7 @@ def test_readings_as_json(driver: FakeDriver) -> None:
 
 
 def test_a_tripped_limit_is_a_problem_in_the_document(driver: FakeDriver) -> None:
-    driver.di_levels = np.array([True])
+    driver.di_levels = np.array([False])
     res = runner.invoke(app, ["hal", "check", "--allow-motion", "--json"])
     assert res.exit_code == 1
     doc = json.loads(res.stdout)

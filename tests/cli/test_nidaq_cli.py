@@ -59,8 +59,14 @@ def _system(driver: FakeDriver, product: str = "PCI-6221") -> None:
     i.get_device_attribute_uint32.side_effect = lambda name, attr: {0x632: 0x1A2B3C}[attr]
 
 
+ENABLE = "Dev1/port0/line1"
+
+
 @pytest.fixture
-def driver() -> Any:
+def driver(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> Any:
+    """The fake card, and the shipped config with the valve enable line wired (the verbs that
+    drive the valve refuse without one) as the default config."""
+    monkeypatch.setenv("RIGD_CONFIG", str(_config(tmp_path_factory.mktemp("rig"))))
     with fake_driver() as d:
         _system(d)
         d.ai_volts = np.array([100.0 / 30.48, 2.0, 1.5])
@@ -76,7 +82,10 @@ def test_hal_check_lists_reads_and_checks(driver: FakeDriver) -> None:
     assert "position        3.2808 V     ->    100.00 mm" in out
     assert "pressure_a      2.0000 V     ->    206.84 kPa gauge" in out
     assert "pressure_b      1.5000 V     ->    155.13 kPa gauge" in out
-    assert "limit Dev1/port0/line0: low (active high) -> ok" in out
+    assert (
+        "limit Dev1/port0/line0: high (active low) -> ok; at rest high: the config expects a "
+        "normally-closed contact: high at rest, low = tripped; a cut wire reads tripped"
+    ) in out
     assert "hal check: ok" in out
     # Reading only: the valve saw nothing but the null; tasks were on demand.
     assert {v for _, v, _ in driver.writes} == {5.0}
@@ -104,7 +113,7 @@ def test_hal_check_allow_motion_pulses_each_way_and_ends_at_null(driver: FakeDri
 
 
 def test_hal_check_refuses_motion_with_a_tripped_limit(driver: FakeDriver) -> None:
-    driver.di_levels = np.array([True])
+    driver.di_levels = np.array([False])
     result = CliRunner().invoke(app, ["hal", "check", "--allow-motion"])
     assert result.exit_code == 1
     assert "TRIPPED" in result.output
@@ -162,16 +171,21 @@ def test_hal_safe_says_so_when_the_null_cannot_be_written(driver: FakeDriver) ->
     result = CliRunner().invoke(app, ["hal", "safe"])
     assert result.exit_code == 1
     assert result.output.strip() == (
-        "rigd: valve NOT safe: writing the null to Dev1/ao0 on demand failed: the card cannot be "
+        "rigd: valve NOT safe: dropping the valve enable line Dev1/port0/line1 failed: the card "
+        "cannot be reached (removed, powered off, or its driver stopped): check that NI MAX or "
+        "`rigd hal check` lists it, then restart rigd (NI-DAQmx -201003); "
+        "writing the null to Dev1/ao0 on demand failed: the card cannot be "
         "reached (removed, powered off, or its driver stopped): check that NI MAX or `rigd hal "
         "check` lists it, then restart rigd (NI-DAQmx -201003)"
     )
 
 
 def _config(tmp_path: Path, **daq: Any) -> Path:
+    """A copy of the shipped config with the enable line wired and ``daq`` keys set."""
     d = tmp_path / "cfg"
     shutil.copytree(CONFIG_DIR, d, dirs_exist_ok=True)
     doc = yaml.safe_load((d / "daq.yaml").read_text())
+    daq = {"valve_enable_line": ENABLE} | daq
     for key, value in daq.items():
         section = doc["daq"]
         *parents, last = key.split(".")
@@ -328,3 +342,57 @@ def test_hal_safe_without_the_driver_is_one_line() -> None:
         "rigd: valve NOT nulled: NI-DAQmx driver not found: install NI-DAQmx (ni.com/downloads) "
         "on this machine"
     ]
+
+
+# -- fail-safe defaults -----------------------------------------------------------------------
+@pytest.mark.parametrize("verb", [["--allow-motion"], ["--clocked"]])
+def test_the_verbs_that_drive_the_valve_refuse_without_an_enable_line(
+    driver: FakeDriver, tmp_path: Path, verb: list[str]
+) -> None:
+    d = _config(tmp_path, valve_enable_line=None)
+    result = CliRunner().invoke(app, ["hal", "check", *verb, "--config", str(d)])
+    assert result.exit_code == 1
+    assert "daq.valve_enable_line is not set" in result.output
+    assert "daq.no_valve_enable" in result.output
+    assert driver.writes == []  # refused before the card is opened
+
+
+def test_a_rig_that_says_it_has_no_enable_line_runs_with_a_standing_warning(
+    driver: FakeDriver, tmp_path: Path
+) -> None:
+    d = _config(tmp_path, valve_enable_line=None, no_valve_enable="bench rig, air off by hand")
+    result = CliRunner().invoke(app, ["hal", "check", "--json", "--config", str(d)])
+    doc = json.loads(result.stdout)
+    assert doc["warnings"] == [
+        "no valve enable line (daq.no_valve_enable: bench rig, air off by hand): the valve is "
+        "live whenever the AO is, from power-up (0 V) until rigd writes the null"
+    ]
+
+
+def test_hal_check_shows_each_switch_idle_state_and_the_wiring_expected(
+    driver: FakeDriver, tmp_path: Path
+) -> None:
+    switches = [
+        {"line": "Dev1/port0/line0", "active": "low"},
+        {"line": "Dev1/port0/line2", "active": "high"},
+    ]
+    d = _config(tmp_path, limit_switches=switches)
+    driver.di_levels = np.array([True, False])  # both at rest
+    result = CliRunner().invoke(app, ["hal", "check", "--json", "--config", str(d)])
+    assert result.exit_code == 0, result.output
+    doc = json.loads(result.stdout)
+    assert [
+        (s["line"], s["level"], s["idle_level"], s["tripped"]) for s in doc["limit_switches"]
+    ] == [
+        ("Dev1/port0/line0", "high", "high", False),
+        ("Dev1/port0/line2", "low", "low", False),
+    ]
+    assert doc["limit_switches"][1]["wiring"].endswith("A CUT WIRE READS NOT TRIPPED")
+    assert doc["warnings"] == [
+        "limit switch Dev1/port0/line2 is active high (a normally-open contact): a cut wire "
+        "reads not tripped"
+    ]
+    driver.di_levels = np.array([False, False])  # the normally-closed one's wire is cut
+    result = CliRunner().invoke(app, ["hal", "check", "--json", "--config", str(d)])
+    doc = json.loads(result.stdout)
+    assert result.exit_code == 1 and doc["limit_switches"][0]["tripped"] is True

@@ -130,7 +130,7 @@ def test_the_issue_s_half_config_is_refused_for_the_rig_naming_every_key(cdir: P
     ) in lines
     assert any(
         line.startswith(f"  {cdir}/daq.yaml: daq.limit_switches: expected a list of mappings")
-        and "default [{line: Dev1/port0/line0, active: high}]" in line
+        and "default [{line: Dev1/port0/line0, active: low}]" in line
         for line in lines
     )
     # The simulator does not need them: the same config is fine there.

@@ -198,7 +198,7 @@ def test_read_scales_to_mm_and_kpa_and_reads_the_limit_switch(
     backend, _ = opened(cfg)
     backend.start()
     driver.ai_volts = np.array([100.0 / 30.48, 2.0, 1.5])
-    driver.di_levels = np.array([False])
+    driver.di_levels = np.array([True])  # the normally-closed contact at rest
     s = Sample()
     backend.read(s)
     assert s.position_mm == pytest.approx(100.0)
@@ -210,7 +210,7 @@ def test_read_scales_to_mm_and_kpa_and_reads_the_limit_switch(
     assert call.args[:4] == (mock.ANY, 1, TIMEOUT, FillMode.GROUP_BY_CHANNEL.value)
     assert driver.key(call.args[0]) == ai
     buf = call.args[4]
-    driver.di_levels = np.array([True])
+    driver.di_levels = np.array([False])  # tripped, or a cut wire
     backend.read(s)
     assert s.limit_tripped is True
     assert driver.interp.read_analog_f64.call_args.args[4] is buf  # the same buffer every tick
@@ -218,7 +218,7 @@ def test_read_scales_to_mm_and_kpa_and_reads_the_limit_switch(
         "position_v": pytest.approx(100.0 / 30.48),
         "pressure_a_v": 2.0,
         "pressure_b_v": 1.5,
-        "Dev1/port0/line0": 1.0,
+        "Dev1/port0/line0": 0.0,
     }
     backend.close()
 
@@ -313,10 +313,29 @@ def test_make_hw_backend_refuses_without_the_driver(cfg: Config) -> None:
         make_hw_backend(cfg)
 
 
+def test_make_hw_backend_refuses_without_an_enable_line_unless_the_config_says_why(
+    cfg: Config, driver: FakeDriver
+) -> None:
+    from rigd.daemon.service import StartError, check_hardware
+
+    driver.interp.get_system_info_attribute_uint32.return_value = 25
+    assert cfg.daq.valve_enable_line is None  # the shipped map
+    with pytest.raises(BackendError, match=r"daq\.valve_enable_line is not set"):
+        make_hw_backend(cfg)
+    with pytest.raises(StartError, match=r"daq\.valve_enable_line is not set"):
+        check_hardware(cfg)  # what `rigd run` does first on the card
+    why = dataclasses.replace(cfg.daq, no_valve_enable="bench rig")
+    assert isinstance(make_hw_backend(dataclasses.replace(cfg, daq=why)), NidaqBackend)
+    assert why.standing_warnings()[0].startswith("no valve enable line (daq.no_valve_enable: ")
+
+
 def test_make_hw_backend_builds_the_nidaq_backend_from_the_config(
     cfg: Config, driver: FakeDriver
 ) -> None:
     driver.interp.get_system_info_attribute_uint32.return_value = 25
+    cfg = dataclasses.replace(
+        cfg, daq=dataclasses.replace(cfg.daq, valve_enable_line="Dev1/port0/line1")
+    )
     backend = make_hw_backend(cfg)
     assert isinstance(backend, NidaqBackend)
     assert (backend.daq, backend.rig) == (cfg.daq, cfg.rig)
@@ -336,3 +355,13 @@ def test_a_driver_without_the_real_time_calls_is_refused_cleanly(
         backend.open()
     assert driver.interp.clear_task.call_count == 3
     assert driver.writes[-1][1] == 5.0
+
+
+def test_the_daemon_on_the_card_carries_the_standing_warnings(cfg: Config, tmp_path: Any) -> None:
+    from rigd.daemon.service import Daemon, RunOptions
+
+    daq = dataclasses.replace(cfg.daq, no_valve_enable="bench rig")
+    card = Daemon(dataclasses.replace(cfg, daq=daq), RunOptions(cfg.sources["daq"]))
+    assert card.standing_warnings() == daq.standing_warnings() != []
+    sim = Daemon(dataclasses.replace(cfg, daq=daq), RunOptions(cfg.sources["daq"], sim=True))
+    assert sim.standing_warnings() == []

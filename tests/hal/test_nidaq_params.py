@@ -25,7 +25,7 @@ def test_the_shipped_map_is_spec_section_1(cfg: Config) -> None:
     assert (d.position.ai.min_v, d.position.ai.max_v) == (0.0, 10.0)
     assert d.pressure_a is not None and d.pressure_a.channel == "Dev1/ai1"
     assert d.pressure_b is not None and d.pressure_b.channel == "Dev1/ai2"
-    assert [(s.line, s.active) for s in d.limit_switches] == [("Dev1/port0/line0", "high")]
+    assert [(s.line, s.active) for s in d.limit_switches] == [("Dev1/port0/line0", "low")]
     assert cfg.sources["daq"].name == "daq.yaml"
     # Scaling is the rig's: 30.48 mm/V and 103.42 kPa/V.
     assert cfg.rig.position.mm_per_v == 30.48

@@ -56,6 +56,9 @@ daq:
   check:                        # `rigd hal check --allow-motion`: one short pulse each way
     pulse_v: 0.5                # V from the null (at most 2 V)
     pulse_s: 0.2                # s per pulse (at most 1 s)
-    clocked_s: 2.0              # s of hardware-timed ticks at the null for `hal check --clocked`
+    clocked_s: 2.0              # s of hardware-timed ticks for `hal check --clocked` (a third of
+                                #   them a clocked step of pulse_v, behind the low enable line)
     max_late_ticks: 0           # late ticks --clocked accepts before it exits 1
     readback_tolerance_v: 0.05  # V, AO read back at the pin (DevN/_ao0_vs_aognd) vs the null
+    readback_channel: null      # AI the AO is read back on: null = DevN/_aoK_vs_aognd (internal),
+                                #   or a spare DevN/aiK wired to the valve's AO pin

@@ -24,6 +24,8 @@ model, see the module constants):
 - names: a physical channel the card does not have: -200170; a sample clock source terminal it
   does not have: -89120 (at commit/start). ``needs_polled``: an HWTSP AO/CI task whose channel is
   not on programmed I/O: -200769 / -200842.
+- ``drop_clocked``: a clocked AO path that is broken (a wrong route, a card that ignores the
+  clock): every clocked value is lost at its edge, only on-demand writes reach the pin.
 - ``gone``: every call fails with -201003 (the device cannot be accessed). ``disappear()``
   models a device pulled mid-run: calls on the tasks it had fail with ``gone_code`` (-50405, the
   transfer aborted) and new tasks with -201003; ``come_back()`` returns it powered up (AO pins at
@@ -144,6 +146,7 @@ class FakeDriver:
         self.di_statuses: list[int] = []
         self.clock_stopped = False
         self.needs_polled = False
+        self.drop_clocked = False  # a broken clocked path: clocked AO values never reach the pin
         self.gone = False
         self.gone_code = TRANSFER_ABORTED  # what calls on a pulled device's tasks fail with
         self.clear_failures = 0
@@ -424,7 +427,8 @@ class FakeDriver:
             return DAQmxErrors.OPERATION_TIMED_OUT.value
         for t in self.tasks.values():
             if t.kind == "ao" and t.state == "running" and t.pending is not None:
-                self.pins[t.chans[0]] = t.pending
+                if not self.drop_clocked:
+                    self.pins[t.chans[0]] = t.pending
                 t.pending = None
         return 0
 
@@ -471,10 +475,14 @@ class FakeDriver:
         self, task: Any, n: int, timeout: float, fill_mode: int, data: np.ndarray
     ) -> tuple[np.ndarray, int]:
         t = self._read(task)
-        if all(ch.split("/", 1)[1].startswith("_ao") for ch in t.chans):
-            data[:] = [self.pins[ch.replace("_", "", 1).split("_vs_")[0]] for ch in t.chans]
-        else:
-            data[:] = self.ai_volts
+        # The internal _aoK_vs_aognd channels read the AO pins; the others ai_volts, in order.
+        external = iter(self.ai_volts)
+        data[:] = [
+            self.pins[ch.replace("_", "", 1).split("_vs_")[0]]
+            if ch.split("/", 1)[1].startswith("_ao")
+            else next(external)
+            for ch in t.chans
+        ]
         self._status(self.read_statuses, written=False)
         return data, 1
 

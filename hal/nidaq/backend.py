@@ -252,8 +252,18 @@ class NidaqBackend(Backend):
     ``nidaqmx`` loaded); tests pass a stand-in with the same C signatures.
     """
 
-    def __init__(self, daq: DaqParams, rig: RigParams, rt_library: Any | None = None) -> None:
+    def __init__(
+        self,
+        daq: DaqParams,
+        rig: RigParams,
+        rt_library: Any | None = None,
+        readback_channel: str | None = None,
+    ) -> None:
         self.daq = daq
+        # An extra AI channel reading the valve AO back, in the AI task itself (for
+        # `rigd hal check --clocked`: a second AI task cannot run beside a committed one).
+        self.readback_channel = readback_channel
+        self.readback_v = float("nan")
         self.rig = rig
         self.dt_s = rig.period_s
         self.null_v = rig.valve.null_v
@@ -279,7 +289,8 @@ class NidaqBackend(Backend):
         self._uncleared: list[tuple[Any, Any]] = []  # (interpreter, handle) whose clear failed
         # Preallocated buffers the stream readers/writers fill in place.
         roles = [role for role, _ in daq.ai_channels()]
-        self._ai_buf = np.zeros(len(roles), dtype=np.float64)
+        self._readback_idx = len(roles) if readback_channel is not None else -1
+        self._ai_buf = np.zeros(len(roles) + (readback_channel is not None), dtype=np.float64)
         self._ao_buf = np.full(1, self.null_v, dtype=np.float64)
         self._ci_buf = np.zeros(1, dtype=np.float64)
         self._di_buf = np.zeros(len(daq.limit_switches), dtype=bool)
@@ -360,7 +371,11 @@ class NidaqBackend(Backend):
                     max_val=ch.max_v,
                     units=c.VoltageUnits.VOLTS,
                 )
-            self._expect_channels(ai, len(ai_chans), "AI")
+            if self.readback_channel is not None:
+                ai.ai_channels.add_ai_voltage_chan(
+                    self.readback_channel, min_val=-10.0, max_val=10.0, units=c.VoltageUnits.VOLTS
+                )
+            self._expect_channels(ai, len(self._ai_buf), "AI")
             self._ai_reader = sr.AnalogMultiChannelReader(ai.in_stream)
             self._ai_reader.verify_array_shape = False
 
@@ -629,6 +644,8 @@ class NidaqBackend(Backend):
             raise BackendError("read() on a closed or unopened NI DAQ backend") from exc
         sample.t_s = self.pacer.now()
         buf = self._ai_buf
+        if self._readback_idx >= 0:
+            self.readback_v = float(buf[self._readback_idx])
         pos = self.rig.position
         if self._pos_idx >= 0:
             self.position_raw = float(buf[self._pos_idx])

@@ -57,6 +57,7 @@ _AI = re.compile(r"^(Dev\d+)/ai(\d+)$")
 _AO = re.compile(r"^(Dev\d+)/ao(\d+)$")
 _CTR = re.compile(r"^(Dev\d+)/ctr(\d+)$")
 _LINE = re.compile(r"^(Dev\d+)/port(\d+)/line(\d+)$")
+_READBACK = re.compile(r"^(Dev\d+)/(ai\d+|_ao[01]_vs_aognd)$")
 
 TerminalConfig = Literal["RSE", "NRSE", "DIFF"]
 Decoding = Literal["X1", "X2", "X4"]
@@ -226,6 +227,22 @@ class CheckParams:
     readback_tolerance_v: float = num(
         0.05, unit="V", gt=0.0, le=1.0, doc="largest AO read-back error at the null accepted"
     )
+    readback_channel: str | None = field(
+        default=None,
+        metadata={
+            "doc": "the AI channel --clocked reads the valve AO back on: the M Series internal "
+            "DevN/_aoK_vs_aognd (null, the default), or a spare DevN/aiK wired to the AO pin"
+        },
+    )
+
+    def validate(self) -> Iterator[tuple[str, str, str]]:
+        ch = self.readback_channel
+        if ch is not None and _READBACK.match(ch) is None:
+            yield (
+                "readback_channel",
+                "an analog input 'DevN/aiK' or 'DevN/_aoK_vs_aognd', or null",
+                repr(ch),
+            )
 
 
 @dataclass(frozen=True)
@@ -358,6 +375,14 @@ class DaqParams:
                 yield key, f"a line the {self.product} has ({ports})", repr(name)
             elif name in taken:
                 yield key, f"a line not already used by {taken[name]}", repr(name)
+
+    def readback_channel(self) -> str:
+        """The AI channel the valve AO is read back on (``check.readback_channel``, else the M
+        Series internal channel of the valve's AO)."""
+        if self.check.readback_channel is not None:
+            return self.check.readback_channel
+        k = self.valve.channel.rsplit("/ao", 1)[1]
+        return f"{self.device}/_ao{k}_vs_aognd"
 
     def enable_refusal(self) -> str | None:
         """Why a verb that drives the valve on the card must not start, or None: without an

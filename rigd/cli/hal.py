@@ -149,15 +149,18 @@ def check(
         typer.Option(
             "--clocked",
             help="Check the hardware-timed mode instead: commit every task, run "
-            "daq.check.clocked_s of clocked ticks with the valve at null, exercise the "
-            "on-demand fallback once, read the AO back at the pin.",
+            "daq.check.clocked_s of clocked ticks under the core's real-time set-up with the "
+            "valve enable line low, a clocked step of daq.check.pulse_v among them read back at "
+            "the pin (daq.check.readback_channel) while the clock runs, exercise the on-demand "
+            "fallback once, read the AO back after close.",
         ),
     ] = False,
     as_json: Annotated[bool, typer.Option("--json", help="Print the report as JSON.")] = False,
 ) -> None:
     """List devices and the driver version, read every configured channel once (raw and scaled),
     check the limit switch; with --allow-motion pulse the valve each way. With --clocked, check
-    the hardware-timed mode (the valve stays at null). Exit 0 when all is well, 1 otherwise."""
+    the hardware-timed mode (a clocked step behind the low enable line, read back at the pin).
+    Exit 0 when all is well, 1 otherwise."""
     # nidaqmx is imported only by the hardware verbs (it is slow to import).
     from hal.nidaq.backend import NidaqBackend, software_paced
 
@@ -275,11 +278,14 @@ def _with_open(backend: NidaqBackend, report: Report, body: Callable[[], None]) 
 def _clocked(cfg: Config, report: Report) -> None:
     """The hardware-timed mode, on the card: see ``rigd hal check --help`` and docs/real-rig.md."""
     from hal.nidaq.backend import NidaqBackend, describe
+    from rigd.platform import rt
 
     daq = dataclasses.replace(cfg.daq, pacing="hardware")
     rig = cfg.rig
     doc, problems = report.doc, report.problems
-    backend = NidaqBackend(daq, rig)
+    # The daemon's own tasks, with the AO read back in the AI task: the step is seen at the pin
+    # while the clocked tasks run, not after close (when only the on-demand null is left).
+    backend = NidaqBackend(daq, rig, readback_channel=daq.readback_channel())
 
     def run() -> None:
         doc["sample_rate_hz"] = backend.sample_rate_hz
@@ -290,7 +296,13 @@ def _clocked(cfg: Config, report: Report) -> None:
             f"{rig.loop_rate_hz:g} Hz), AI convert clock {backend.ai_convert_rate_hz:g} Hz"
             + (f"; {', '.join(backend.polled)} on programmed I/O" if backend.polled else "")
         )
-        _clocked_ticks(backend, cfg, report, Sample())
+        setup = rt.apply_realtime(cfg.realtime)  # what the core process does before its loop
+        doc["realtime"] = setup.as_dict()
+        report.say(f"clocked: real-time set-up of the core: {setup.summary()}")
+        try:
+            _clocked_ticks(backend, cfg, report, Sample())
+        finally:
+            rt.leave_realtime()
         try:
             backend.null_on_demand()
             backend.write(rig.valve.null_v)  # the faulted loop's next write, on demand now
@@ -305,12 +317,22 @@ def _clocked(cfg: Config, report: Report) -> None:
 
 
 def _clocked_ticks(backend: NidaqBackend, cfg: Config, report: Report, sample: Sample) -> None:
-    """``daq.check.clocked_s`` of hardware-timed ticks with the valve at null."""
+    """``daq.check.clocked_s`` of hardware-timed ticks, the enable line low throughout: a third
+    at the null, a third at a clocked step of ``daq.check.pulse_v``, a third at the null; the AO
+    read back every tick. Problems: late ticks beyond ``max_late_ticks``, a step that never
+    reached the pin."""
     null_v = cfg.rig.valve.null_v
-    n = max(1, round(cfg.daq.check.clocked_s * cfg.rig.loop_rate_hz))
+    check = cfg.daq.check
+    tol = check.readback_tolerance_v
+    n = max(3, round(check.clocked_s * cfg.rig.loop_rate_hz))
+    step_v = backend.clamp_valve(null_v + cfg.rig.valve.polarity * check.pulse_v)
+    stepping = cfg.daq.valve_enable_line is not None  # the step only behind a low enable line
+    first, last = n // 3, 2 * n // 3
     late = missed = 0
     worst_s = 0.0
     done = 0
+    step_seen: list[float] = []  # the read-back of the step's ticks
+    null_seen = float("nan")
     backend.start()
     try:
         for k in range(n):
@@ -321,28 +343,62 @@ def _clocked_ticks(backend: NidaqBackend, cfg: Config, report: Report, sample: S
                     late += 1
                     missed += backend.pacer.missed
             backend.read(sample)
-            backend.write(null_v)
+            if first < k <= last and stepping:
+                step_seen.append(backend.readback_v)  # what the pin held at this tick's edge
+            elif k > last:
+                null_seen = backend.readback_v
+            backend.write(step_v if stepping and first <= k < last else null_v)
             done += 1
     except BackendError as exc:
         report.problems.append(f"tick {done + 1} of {n}: {exc}")
     doc = report.doc
+    reached = [v for v in step_seen if abs(v - step_v) <= tol]
     doc.update(
         ticks=done,
         late_ticks=late,
         missed_periods=missed,
         worst_lateness_s=worst_s,
         late_warnings=backend.late_warnings,
+        daq_warnings=backend.daq_warnings,
+        step_v=step_v if stepping else None,
+        step_readback_v=step_seen[-1] if step_seen else None,
+        step_ticks_at_pin=len(reached),
+        null_readback_v=null_seen if null_seen == null_seen else None,
     )
     report.say(
-        f"clocked: {done} hardware-timed ticks at the null: {late} late ({missed} periods "
-        f"missed), worst lateness {1e3 * worst_s:.3f} ms, {backend.late_warnings} late "
-        "reads/writes"
+        f"clocked: {done} hardware-timed ticks with the enable line low: {late} late ({missed} "
+        f"periods missed), worst lateness {1e3 * worst_s:.3f} ms, {backend.late_warnings} late "
+        f"reads/writes, {backend.daq_warnings} DAQmx warnings"
     )
-    if late > cfg.daq.check.max_late_ticks:
+    if late > check.max_late_ticks:
         report.problems.append(
             f"{late} of {done} ticks were late (daq.check.max_late_ticks is "
-            f"{cfg.daq.check.max_late_ticks}): this machine does not hold "
+            f"{check.max_late_ticks}): this machine does not hold "
             f"{cfg.rig.loop_rate_hz:g} Hz as set up"
+        )
+    channel = backend.readback_channel
+    if not stepping:
+        report.problems.append(
+            "no valve enable line (daq.no_valve_enable): the clocked step was not written (it "
+            "would drive the valve), so the clocked path is not proven"
+        )
+        return
+    if not step_seen:
+        return  # the ticks stopped before the step: that problem is listed already
+    report.say(
+        f"clocked step: {step_v:g} V written clocked; {channel} read {step_seen[-1]:.4f} V at "
+        f"its end ({len(reached)} of {len(step_seen)} ticks at the step within ±{tol:g} V), "
+        f"{null_seen:.4f} V back at the null"
+    )
+    if not reached:
+        report.problems.append(
+            f"the clocked step to {step_v:g} V never reached the pin ({channel} read "
+            f"{step_seen[-1]:.4f} V at its end): the clocked AO path does not work as set up"
+        )
+    elif not abs(null_seen - null_v) <= tol:
+        report.problems.append(
+            f"after the step the clocked null did not reach the pin ({channel} read "
+            f"{null_seen:.4f} V, the null is {null_v:g} V)"
         )
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -60,6 +61,23 @@ def _system(driver: FakeDriver, product: str = "PCI-6221") -> None:
 
 
 ENABLE = "Dev1/port0/line1"
+
+
+@pytest.fixture(autouse=True)
+def realtime_asked(monkeypatch: pytest.MonkeyPatch) -> list[Any]:
+    """What --clocked asks of the real-time set-up, recorded and then applied disabled: the
+    test process must not lock its memory or take SCHED_FIFO."""
+    from rigd.platform import rt
+
+    asked: list[Any] = []
+    apply = rt.apply_realtime
+
+    def record(params: Any) -> Any:
+        asked.append(params)
+        return apply(dataclasses.replace(params, enabled=False))
+
+    monkeypatch.setattr(rt, "apply_realtime", record)
+    return asked
 
 
 @pytest.fixture
@@ -220,25 +238,62 @@ def test_hal_check_allow_motion_raises_the_enable_line_for_each_pulse_only(
 
 
 # -- --clocked --------------------------------------------------------------------------------
-def test_hal_check_clocked_runs_the_hardware_timed_mode_at_null(driver: FakeDriver) -> None:
+def test_hal_check_clocked_runs_the_hardware_timed_mode_and_proves_the_clocked_step(
+    driver: FakeDriver, realtime_asked: list[Any]
+) -> None:
+    from rigd.config.load import load_config
+
     result = CliRunner().invoke(app, ["hal", "check", "--clocked"])
     assert result.exit_code == 0, result.output
     lines = result.output.splitlines()
-    assert lines[2:] == [
+    assert lines[2] == (
         "clocked: every task committed; sample clock 1000 Hz (asked 1000 Hz), AI convert clock "
-        "100000 Hz",
-        "clocked: 2000 hardware-timed ticks at the null: 0 late (0 periods missed), worst "
-        "lateness 0.000 ms, 0 late reads/writes",
+        "100000 Hz"
+    )
+    assert lines[3].startswith("clocked: real-time set-up of the core: ")
+    assert lines[4:] == [
+        "clocked: 2000 hardware-timed ticks with the enable line low: 0 late (0 periods "
+        "missed), worst lateness 0.000 ms, 0 late reads/writes, 0 DAQmx warnings",
+        "clocked step: 5.5 V written clocked; Dev1/_ao0_vs_aognd read 5.5000 V at its end (667 "
+        "of 667 ticks at the step within ±0.05 V), 5.0000 V back at the null",
         "fallback: null through a fresh on-demand AO task: ok",
         "read-back: Dev1/_ao0_vs_aognd reads 5.0000 V (null 5 V, within ±0.05 V)",
         "hal check --clocked: ok",
     ]
-    # The valve saw only the null; the clocked task was replaced by a fresh on-demand one.
-    assert {v for _, v, _ in driver.writes} == {5.0}
+    assert realtime_asked == [load_config(None).realtime]  # the core's own set-up
+    # The step went out clocked, behind the low enable line; the valve ends at the null.
+    clocked = {v for h, v, _ in driver.writes if driver.task(h).hwtsp}
+    assert clocked == {5.0, 5.5}
+    assert {level for _, level in driver.do_writes} == {False}
+    assert driver.pins["Dev1/ao0"] == 5.0
     ao_tasks = [t for t in driver.tasks.values() if t.kind == "ao"]
     assert [t.hwtsp for t in ao_tasks] == [True, False]
     assert all(t.state == "cleared" for t in driver.tasks.values())
     assert driver.resets == [] and driver.held == {}
+
+
+def test_hal_check_clocked_fails_when_the_clocked_values_never_reach_the_pin(
+    driver: FakeDriver,
+) -> None:
+    driver.drop_clocked = True  # only the on-demand nulls (at open, at close) reach the pin
+    result = CliRunner().invoke(app, ["hal", "check", "--clocked"])
+    assert result.exit_code == 1, result.output
+    assert (
+        "problem: the clocked step to 5.5 V never reached the pin (Dev1/_ao0_vs_aognd read "
+        "5.0000 V at its end): the clocked AO path does not work as set up"
+    ) in result.output
+    # The read-back after close alone would have passed: it sees the on-demand null.
+    assert "read-back: Dev1/_ao0_vs_aognd reads 5.0000 V (null 5 V, within" in result.output
+
+
+def test_hal_check_clocked_without_an_enable_line_does_not_step_and_says_so(
+    driver: FakeDriver, tmp_path: Path
+) -> None:
+    d = _config(tmp_path, valve_enable_line=None, no_valve_enable="bench rig")
+    result = CliRunner().invoke(app, ["hal", "check", "--clocked", "--config", str(d)])
+    assert result.exit_code == 1
+    assert "the clocked step was not written (it would drive the valve)" in result.output
+    assert {v for _, v, _ in driver.writes} == {5.0}
 
 
 def test_hal_check_clocked_json(driver: FakeDriver) -> None:
@@ -251,6 +306,8 @@ def test_hal_check_clocked_json(driver: FakeDriver) -> None:
         "ticks": 2000,
     }
     assert (doc["late_ticks"], doc["missed_periods"], doc["late_warnings"]) == (0, 0, 0)
+    assert (doc["step_v"], doc["step_readback_v"], doc["null_readback_v"]) == (5.5, 5.5, 5.0)
+    assert doc["daq_warnings"] == 0 and "policy" in doc["realtime"]
     assert (doc["fallback"], doc["readback_channel"], doc["readback_v"]) == (
         "ok",
         "Dev1/_ao0_vs_aognd",
@@ -294,15 +351,30 @@ def test_hal_check_clocked_says_when_the_pin_is_not_at_null(driver: FakeDriver) 
     assert "problem: the valve output reads 5.2000 V at the pin, not the null 5 V" in result.output
 
 
-def test_hal_check_clocked_skips_the_read_back_where_the_device_lacks_it(
-    driver: FakeDriver, monkeypatch: pytest.MonkeyPatch
+def test_hal_check_clocked_needs_a_read_back_channel_the_device_has(
+    driver: FakeDriver, monkeypatch: pytest.MonkeyPatch, tmp_path: Path
 ) -> None:
     from tests import _nidaq_fake
 
     monkeypatch.setattr(_nidaq_fake, "INTERNAL_AI", ())
     result = CliRunner().invoke(app, ["hal", "check", "--clocked"])
-    assert result.exit_code == 0, result.output
-    assert "read-back: Dev1/_ao0_vs_aognd is not listed by the device: skipped" in result.output
+    assert result.exit_code == 1  # no read-back, no proof
+    assert "problem: configuring the NI DAQ failed" in result.output
+    # A spare AI wired to the AO pin instead: the fake's ai3 follows the pin the way a wire would.
+    d = _config(tmp_path, **{"check.readback_channel": "Dev1/ai3"})
+    read = driver.interp.read_analog_f64.side_effect
+
+    def wired(task: Any, *args: Any) -> Any:
+        data, n = read(task, *args)
+        chans = driver.task(task).chans
+        if "Dev1/ai3" in chans:
+            data[chans.index("Dev1/ai3")] = driver.pins["Dev1/ao0"]
+        return data, n
+
+    driver.interp.read_analog_f64.side_effect = wired
+    driver.ai_volts = np.array([100.0 / 30.48, 2.0, 1.5, 0.0])
+    result = CliRunner().invoke(app, ["hal", "check", "--clocked", "--config", str(d)])
+    assert "clocked step: 5.5 V written clocked; Dev1/ai3 read 5.5000 V" in result.output
 
 
 def test_hal_check_clocked_a_refused_commit_is_a_problem(driver: FakeDriver) -> None:

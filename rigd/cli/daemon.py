@@ -29,7 +29,8 @@ SocketOption = Annotated[
         "--socket",
         "-s",
         envvar="RIGD_SOCKET",
-        help=f"Control socket (default: $RIGD_SOCKET, else {DaemonConfig().socket_path}).",
+        help="Control socket (default: $RIGD_SOCKET, else rigd.sock in $RUNTIME_DIRECTORY, "
+        f"$XDG_RUNTIME_DIR/rigd or /tmp/rigd-UID; for root {DaemonConfig().socket_path}).",
         show_default=False,
         # Not click's readable check: connecting tells (exit 3, one line) why it cannot.
         readable=False,
@@ -49,7 +50,9 @@ def run(
             "--socket",
             "-s",
             envvar="RIGD_SOCKET",
-            help="Control socket (default: $RIGD_SOCKET, else daemon.socket_path).",
+            help="Control socket (default: $RIGD_SOCKET, else daemon.socket_path's name in "
+            "$RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/rigd or /tmp/rigd-UID; for root "
+            "daemon.socket_path).",
             show_default=False,
             readable=False,
         ),

@@ -40,6 +40,7 @@ from rigd.loop.messages import summarise
 from rigd.loop.tick import ControlLoop
 from rigd.offline.backends import make_sim_backend
 from tests._nidaq_fake import FakeDriver, FakeRealTime, fake_driver
+from tests.cli.test_nidaq_cli import _config as wired_config
 from tests.cli.test_nidaq_cli import _system as system
 from tests.loop.test_loop import HardwareLike, ask, events, make_loop, ticks
 
@@ -529,7 +530,10 @@ def test_identification_interrupted_by_ctrl_c_ends_at_null(cfg: Config, which: s
     assert backend.valve_v == backend.null_v
 
 
-def test_hal_check_allow_motion_interrupted_mid_pulse_ends_at_null(driver: FakeDriver) -> None:
+def test_hal_check_allow_motion_interrupted_mid_pulse_ends_at_null(
+    driver: FakeDriver, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("RIGD_CONFIG", str(wired_config(tmp_path)))  # the enable line wired
     system(driver)
     read = driver._read_ai
 

@@ -43,12 +43,19 @@ def _socket_option(help: str) -> Any:
 # The control socket of the client verbs (status, move, ..., experiment, exporter) ...
 SocketOption = Annotated[
     Path | None,
-    _socket_option(f"Control socket (default: $RIGD_SOCKET, else {DaemonConfig().socket_path})."),
+    _socket_option(
+        "Control socket (default: $RIGD_SOCKET, else rigd.sock in $RUNTIME_DIRECTORY, "
+        f"$XDG_RUNTIME_DIR/rigd or /tmp/rigd-UID; for root {DaemonConfig().socket_path})."
+    ),
 ]
 # ... and the one rigd run binds (its default is the config's, which run reads).
 RunSocketOption = Annotated[
     Path | None,
-    _socket_option("Control socket (default: $RIGD_SOCKET, else daemon.socket_path)."),
+    _socket_option(
+        "Control socket (default: $RIGD_SOCKET, else daemon.socket_path's name in "
+        "$RUNTIME_DIRECTORY, $XDG_RUNTIME_DIR/rigd or /tmp/rigd-UID; for root "
+        "daemon.socket_path)."
+    ),
 ]
 
 # ``--controller NAME|LIST|all`` of the verbs that run several laws (simulate, sweep, check

@@ -8,34 +8,11 @@ from typing import Annotated
 
 import typer
 
-from rigd.cli.app import (
-    EXIT_REFUSED,
-    EXIT_USAGE,
-    ConfigOption,
-    app,
-    complete_from,
-    fail,
-    load_or_exit,
-)
-from rigd.client import verbs as quick
-from rigd.client.verbs import socket_path as _socket
+from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, app, complete_from, fail, load_or_exit
+from rigd.cli.options import ConfigOption, RunSocketOption, SocketOption
+from rigd.client import verbs as client_verbs
 from rigd.controllers import CONTROLLER_NAMES
-from rigd.daemon.params import DaemonConfig
 from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
-
-SocketOption = Annotated[
-    Path | None,
-    typer.Option(
-        "--socket",
-        "-s",
-        envvar="RIGD_SOCKET",
-        help=f"Control socket (default: $RIGD_SOCKET, else {DaemonConfig().socket_path}).",
-        show_default=False,
-        # Not click's readable check: connecting tells (exit 3, one line) why it cannot.
-        readable=False,
-    ),
-]
-
 
 # -- rigd run ----------------------------------------------------------------------------------
 
@@ -43,17 +20,7 @@ SocketOption = Annotated[
 @app.command()
 def run(
     sim: Annotated[bool, typer.Option("--sim", help="Run on the simulated rig.")] = False,
-    socket_path: Annotated[
-        Path | None,
-        typer.Option(
-            "--socket",
-            "-s",
-            envvar="RIGD_SOCKET",
-            help="Control socket (default: $RIGD_SOCKET, else daemon.socket_path).",
-            show_default=False,
-            readable=False,
-        ),
-    ] = None,
+    socket_path: RunSocketOption = None,
     controller: Annotated[
         str | None,
         typer.Option(
@@ -153,11 +120,11 @@ def status(
         from rigd.daemon.metrics import MetricsUnavailableError, render
 
         try:
-            typer.echo(render(fetch_status(_socket(socket))), nl=False)
+            typer.echo(render(fetch_status(client_verbs.socket_path(socket))), nl=False)
         except MetricsUnavailableError as exc:
             fail(str(exc), EXIT_USAGE)
         return
-    quick.status(as_json, fmt, socket)
+    client_verbs.status(as_json, fmt, socket)
 
 
 @app.command()
@@ -172,7 +139,7 @@ def switch(
     socket: SocketOption = None,
 ) -> None:
     """Switch the running controller, bumplessly, at a tick boundary."""
-    quick.switch(name, socket)
+    client_verbs.switch(name, socket)
 
 
 @app.command()
@@ -196,7 +163,7 @@ def move(
     socket: SocketOption = None,
 ) -> None:
     """Move to MM along a profile (starts the closed loop if idle)."""
-    quick.move(mm, profile, max_velocity, socket)
+    client_verbs.move(mm, profile, max_velocity, socket)
 
 
 @app.command()
@@ -205,13 +172,13 @@ def setpoint(
     socket: SocketOption = None,
 ) -> None:
     """Step the setpoint to MM (starts the closed loop if idle)."""
-    quick.setpoint(mm, socket)
+    client_verbs.setpoint(mm, socket)
 
 
 @app.command()
 def stop(socket: SocketOption = None) -> None:
     """Stop closed-loop control: valve to null, state idle."""
-    quick.simple("stop", "stopped", socket)
+    client_verbs.acknowledge("stop", "stopped", socket)
 
 
 @app.command()
@@ -230,7 +197,7 @@ def reset(
     socket: SocketOption = None,
 ) -> None:
     """Clear a latched fault (refused while its cause persists)."""
-    quick.reset(stats, socket, off_limit)
+    client_verbs.reset(stats, socket, off_limit)
 
 
 @app.command()
@@ -239,13 +206,13 @@ def reload(socket: SocketOption = None) -> None:
 
     Waits for the answer (the stability checks take seconds): exits 0 when reloaded, 1 when
     refused (what systemd's ``ExecReload=`` reports)."""
-    quick.reload(socket)
+    client_verbs.reload(socket)
 
 
 @app.command()
 def shutdown(socket: SocketOption = None) -> None:
     """Stop the daemon: valve to null, clean exit."""
-    quick.simple("shutdown", "shutting down", socket)
+    client_verbs.acknowledge("shutdown", "shutting down", socket)
 
 
 @app.command("sim-fault")
@@ -262,7 +229,7 @@ def sim_fault(
     socket: SocketOption = None,
 ) -> None:
     """Force a fault on the simulated rig (refused on hardware); 'clear' removes them all."""
-    quick.sim_fault(fault, kpa, socket)
+    client_verbs.sim_fault(fault, kpa, socket)
 
 
 @app.command()
@@ -282,4 +249,4 @@ def watch(
     socket: SocketOption = None,
 ) -> None:
     """A live status line: state, controller, setpoint, position, valve, lateness p99, overruns."""
-    quick.watch(interval, count, as_json, socket)
+    client_verbs.watch(interval, count, as_json, socket)

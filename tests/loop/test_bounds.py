@@ -15,6 +15,7 @@ from rigd.controllers import build_controllers
 from rigd.loop.handlers import OFF_LIMIT_JOG_MM, OFF_LIMIT_TOLERANCE_MM
 from rigd.loop.safety import sine_peaks
 from rigd.loop.tick import ControlLoop
+from rigd.loop.transport import Transport
 from rigd.offline.backends import make_sim_backend
 from tests.loop.test_loop import ask, ticks
 
@@ -35,7 +36,7 @@ def bounded_loop(
         build_controllers(gains, cfg.friction, cfg.rig.position.mm_per_v),
         gains.default,
         move=cfg.daemon.move,
-        events=SimpleQueue(),
+        transport=Transport(events=SimpleQueue()),
         following=cfg.rig.following_error.for_plant(plant),
         motion=cfg.rig.motion.for_plant(plant),
     )

@@ -12,7 +12,15 @@ daemon:
   request_timeout_s: 10.0       # s, a connection that has not completed a request line this
                                 # long after its last one (or its accept) is closed; blank
                                 # lines do not count (docs/protocol.md)
-  reply_timeout_s: 2.0          # s, how long the socket side waits for the loop's answer
+  reply_timeout_s: 2.0          # s, a command's deadline: the core refuses one it takes later
+                                # ("expired, not executed"); the reply is always definite
+  watchdog_ms: 20.0             # ms, the supervisor's watchdog: a core that has completed no
+                                # tick this long (20 periods at 1 kHz) is killed, the valve
+                                # nulled on a fresh task and 'core stalled' latched. Long
+                                # enough that a real-time core does not trip it (its worst
+                                # wake-up is well under 1 ms), short because the stalled
+                                # core's last command drives the piston until then
+                                # (docs/safety.md); the charge pump's monostable acts sooner
   state_dir: /var/lib/rigd      # where rigd keeps runs and state
   metrics_port: null            # TCP port of `rigd exporter` (Prometheus metrics, e.g. 9477;
                                 # --port overrides); null: off (docs/metrics.md)

@@ -17,6 +17,10 @@ daq:
   valve_enable_line: null       # optional DO line (e.g. Dev1/port0/line1), high = valve enabled:
                                 #   raised after the loop's first good tick, dropped on every
                                 #   fault, stop and exit; see docs/real-rig.md for the wiring
+  valve_enable_pump: false      # true: the enable line is a charge pump, toggled on every tick
+                                #   while enabled, for a retriggerable monostable or a safety
+                                #   relay's watchdog input that powers the valve only while
+                                #   the pulses come (docs/real-rig.md); false: a level
   valve:                        # Enfield LS-V15s proportional valve, 0-10 V command
     channel: Dev1/ao0
     min_v: 0.0                  # V, AO range; must hold rig.valve [min_v, max_v]

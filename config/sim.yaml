@@ -47,3 +47,8 @@ sim:
     budget_count: null          # controller; status counts late ticks (timing.late_ticks). Set
     budget_window_s: 10.0       # these as in daemon.overrun to fault on them anyway.
     max_stall_s: null
+  watchdog_ms: 500.0            # ms, the simulated rig's watchdog (daemon.watchdog_ms is the rig's):
+                                # longer, as a simulated rig usually runs without real-time
+                                # scheduling on a shared machine, where 20 ms pauses are ordinary
+  charge_pump_hold_ms: 5.0      # ms, the simulated monostable on the enable line: the valve loses
+                                # power this long after the core's last pulse (docs/real-rig.md)

@@ -7,6 +7,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 
 class BackendError(Exception):
@@ -180,6 +181,49 @@ class WallPacer(Pacer):
         self.oversleep_s = q
         spin = q + self.SPIN_FLOOR_S
         self.spin_s = spin if spin < self._max_spin_s else self._max_spin_s
+
+
+class EnableLine:
+    """A valve enable line with a charge pump, held in int64 words that another process can read
+    (the simulated rig's, in the daemon's shared memory; on the card the line is a DO and the
+    pump an external retriggerable monostable, docs/real-rig.md).
+
+    ``words[level]`` is 1 while the line is high; ``words[pump]`` the CLOCK_MONOTONIC time (ns)
+    of the pump's last pulse. The valve is powered only while the line is high and the last
+    pulse is younger than ``hold_s`` (the monostable's period): a process that stops pulsing
+    loses the valve within ``hold_s``, whoever notices, and anyone may drop the line.
+    """
+
+    __slots__ = ("hold_ns", "level", "pump", "words")
+
+    def __init__(self, words: Any, level: int, pump: int, hold_s: float) -> None:
+        if not hold_s > 0:
+            raise ValueError(f"the charge pump's hold must be > 0 s, got {hold_s}")
+        self.words = words
+        self.level = level
+        self.pump = pump
+        self.hold_ns = round(hold_s * 1e9)
+
+    @property
+    def high(self) -> bool:
+        return self.words[self.level] == 1
+
+    def set(self, on: bool) -> None:
+        if on:
+            self.pulse()  # a line raised with a stale pump would not power the valve
+        self.words[self.level] = 1 if on else 0
+
+    def pulse(self) -> None:
+        self.words[self.pump] = time.monotonic_ns()
+
+    def pump_age_s(self, now_ns: int | None = None) -> float:
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        return (now - self.words[self.pump]) / 1e9
+
+    def powered(self, now_ns: int | None = None) -> bool:
+        """Whether the valve has power now: the line high and the pump pulsed within hold_s."""
+        now = time.monotonic_ns() if now_ns is None else now_ns
+        return self.high and now - self.words[self.pump] < self.hold_ns
 
 
 class Backend(ABC):

@@ -244,6 +244,9 @@ class NidaqBackend(Backend):
         self.ai_convert_rate_hz = float("nan")  # the AI convert clock the card runs (hardware)
         self.polled: list[str] = []  # tasks the driver wanted on programmed I/O (POLLED)
         self.enabled = False  # the valve enable line is high
+        # A charge pump on the enable line: every write toggles it while enabled.
+        self._pump = daq.valve_enable_pump and daq.valve_enable_line is not None
+        self._pump_level = False
         # Preallocated buffers the stream readers/writers fill in place.
         roles = [role for role, _ in daq.ai_channels()]
         self._ai_buf = np.zeros(len(roles), dtype=np.float64)
@@ -483,6 +486,10 @@ class NidaqBackend(Backend):
             for task in (self._ci_task, self._di_task, self._ai_task):
                 if task is not None:
                     task.start()
+            if self._pump:
+                # Running, the line's task writes without an implicit start and stop each time:
+                # the pump's write per tick is then one on-demand DO update.
+                self._do_task.start()
         except DaqError as exc:
             self.safe()
             raise BackendError(f"starting the NI DAQ tasks failed: {describe(exc)}") from exc
@@ -495,6 +502,8 @@ class NidaqBackend(Backend):
         for task in (self._ai_task, self._ci_task, self._di_task, self._ao_task):
             if task is not None:
                 task.stop()
+        if self._pump:
+            self._do_task.stop()
 
     def close(self) -> None:
         """Drop the enable line; the null clocked, then (after its clock edge) on demand; clear."""
@@ -627,6 +636,9 @@ class NidaqBackend(Backend):
         v = self.clamp_valve(valve_v)
         try:
             self._write_ao(v)
+            if self._pump and self.enabled:
+                self._pump_level = not self._pump_level
+                self._do_writer.write_one_sample_one_line(self._pump_level, self.daq.io_timeout_s)
         except DaqWarning as w:
             self.valve_v = v  # written, late
             self._io_warning(w)
@@ -713,6 +725,7 @@ class NidaqBackend(Backend):
             self.enabled = False  # whether the write succeeds or not: armed(True) tries again
         self._do_writer.write_one_sample_one_line(on, self.daq.io_timeout_s)
         self.enabled = on
+        self._pump_level = on
 
     def _drop_enable(self) -> None:
         if self._do_writer is None:

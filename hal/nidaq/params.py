@@ -232,6 +232,10 @@ class DaqParams:
     )
     limit_switches: tuple[LimitSwitch, ...] = (LimitSwitch(),)
     valve_enable_line: str | None = None
+    # The enable line as a charge pump: toggled on every tick's write while the valve is enabled,
+    # for an external retriggerable monostable (or a safety relay's watchdog input) that powers
+    # the valve only while the pulses come (docs/real-rig.md). false: a level, high while armed.
+    valve_enable_pump: bool = False
     product: Product = "PCI-6221"
     ai_convert_rate_hz: float = num(
         100_000.0,

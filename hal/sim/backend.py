@@ -8,7 +8,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Literal
 
-from hal.base import Backend, BackendError, Pacer, Sample, VirtualPacer
+from hal.base import Backend, BackendError, EnableLine, Pacer, Sample, VirtualPacer
 from hal.params import num
 from hal.rig import RigParams
 
@@ -70,7 +70,13 @@ class SimFaults:
 
 class SimBackend(Backend):
     """A plant behind the backend interface. The plant advances in :meth:`wait_next_tick`, so a
-    reading at tick k sees the state at k * period and a write holds until the next tick."""
+    reading at tick k sees the state at k * period and a write holds until the next tick.
+
+    ``enable``: the simulated valve enable line and its charge pump (the daemon's, in shared
+    memory; None offline). Raised by :meth:`armed`, pulsed by every :meth:`write`, dropped by
+    :meth:`safe` and by anyone else who holds the words (the supervisor's watchdog); the plant
+    gets the null while the line is low. The pump cannot stop while the plant steps (both run
+    here), so its timeout is what a reader in another process sees (the supervisor's status)."""
 
     def __init__(
         self,
@@ -98,6 +104,7 @@ class SimBackend(Backend):
         self._encoder = self.sensors.position_sensor == "encoder"
         self._counts_per_mm = self.sensors.encoder_counts_per_mm
         self._sim_t_s = 0.0
+        self.enable: EnableLine | None = None
 
     def _adc(self, signal_v: float, noise_v: float) -> float:
         if noise_v > 0.0:
@@ -151,15 +158,24 @@ class SimBackend(Backend):
         if self.faults.write_error:
             raise BackendError("simulated write error (forced)")
         self.valve_v = self.clamp_valve(valve_v)
+        if self.enable is not None:
+            self.enable.pulse()
 
     def safe(self) -> None:
         self.valve_v = self.null_v
+        if self.enable is not None:
+            self.enable.set(False)
+
+    def armed(self, ok: bool) -> None:
+        if self.enable is not None:
+            self.enable.set(ok)
 
     def start(self) -> None:
         self._sim_t_s = 0.0
         self.pacer.start()
 
     def wait_next_tick(self) -> float:
-        self.plant.step(self.valve_v)
+        line = self.enable
+        self.plant.step(self.valve_v if line is None or line.high else self.null_v)
         self._sim_t_s += self.dt_s
         return self.pacer.wait()

@@ -50,6 +50,21 @@ class SimConfig:
     pneumatic: PneumaticPlantParams = field(default_factory=PneumaticPlantParams)
     # The overrun rules for the simulated rig (daemon.overrun is the real rig's): off by default.
     overrun: OverrunPolicy = field(default_factory=lambda: SIM_OVERRUN_OFF)
+    # The simulated rig's watchdog (daemon.watchdog_ms is the real rig's): longer, because a
+    # simulated rig usually runs without real-time scheduling on a shared desktop, where a
+    # 20 ms pause is ordinary and harms nothing; the same code watches either.
+    watchdog_ms: float = num(
+        500.0,
+        unit="ms",
+        gt=0.0,
+        doc="the supervisor kills a core that has not ticked this long and nulls the valve",
+    )
+    charge_pump_hold_ms: float = num(
+        5.0,
+        unit="ms",
+        gt=0.0,
+        doc="the simulated monostable: the valve loses power this long after the last pulse",
+    )
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,13 @@ class DaemonConfig:
     reply_timeout_s: float = num(
         2.0, unit="s", gt=0.0, doc="how long the socket side waits for the loop's answer"
     )
+    watchdog_ms: float = num(
+        20.0,
+        unit="ms",
+        gt=0.0,
+        doc="the supervisor kills a core that has not completed a tick this long, writes the "
+        "valve null itself and latches 'core stalled'",
+    )
     state_dir: Path = field(
         default=Path("/var/lib/rigd"), metadata={"doc": "where rigd keeps runs and state"}
     )

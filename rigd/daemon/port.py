@@ -69,7 +69,7 @@ class LoopPort:
         return self.loop.controller.name
 
     def ask(self, verb: str, args: Mapping[str, Any], timeout_s: float) -> Reply | None:
-        cmd = Command(verb, args)
+        cmd = Command(verb, args, timeout_s)
         self.loop.submit(cmd)
         return cmd.wait(timeout_s)
 

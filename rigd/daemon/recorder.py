@@ -627,7 +627,91 @@ class Recorder:
             "csv": CSV_NAME,
             # Versions, NI driver, git commit: found once per process, here in the supervisor.
             "provenance": provenance(cfg.digest),
+            # Whose run this is: the next start closes a run whose writer died with it open.
+            "writer_pid": os.getpid(),
         }
+
+
+# How many of the newest run folders a start looks at for one its predecessor left open.
+_ABANDONED_LOOKBACK = 16
+_NULL_COLUMNS = {"setpoint_mm", "e_v", "p_v", "i_v", "d_v", "fss_v", "kp_gain", "ki_gain"}
+_NULL_COLUMNS |= {"kd_gain", "v_hat_mm_s", "lateness_s"}
+
+
+def _pid_gone(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except PermissionError:
+        return False
+    return False
+
+
+def close_abandoned_runs(state_dir: Path, null_v: float, period_s: float) -> list[Path]:
+    """The runs a dead daemon left open (its supervisor died: SIGKILL, a crash, power): each
+    ends with the row of the null its core wrote when the kernel told it (the last row again,
+    one period later, the valve at ``null_v``) and ``end_reason: "supervisor died"``. Only runs
+    of this host whose writer's pid is gone are touched; the folders closed are returned."""
+    closed: list[Path] = []
+    try:
+        folders = sorted((p for p in state_dir.iterdir() if p.is_dir()), reverse=True)
+    except OSError:
+        return closed
+    for folder in folders[:_ABANDONED_LOOKBACK]:
+        meta_path = folder / META_NAME
+        try:
+            meta = json.loads(meta_path.read_text(encoding="utf-8"))
+        except (OSError, ValueError):
+            continue
+        pid = meta.get("writer_pid")
+        if meta.get("complete") or not isinstance(pid, int) or pid == os.getpid():
+            continue
+        if meta.get("host") != socket.gethostname() or not _pid_gone(pid):
+            continue
+        rows = _append_null_row(folder / CSV_NAME, null_v, period_s)
+        meta.update(
+            end_reason="supervisor died",
+            complete=True,
+            closed_by_pid=os.getpid(),
+            updated_utc=_utc(datetime.now(UTC)),
+        )
+        meta["rows_written"] = int(meta.get("rows_written") or 0) + rows
+        tmp = meta_path.with_name(META_NAME + ".tmp")
+        tmp.write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        os.replace(tmp, meta_path)
+        closed.append(folder)
+    return closed
+
+
+def _append_null_row(csv_path: Path, null_v: float, period_s: float) -> int:
+    """The last row again, one tick and ``period_s`` later, with the valve at its null: 1 if
+    written, 0 when the file has no whole last row to copy."""
+    try:
+        with csv_path.open("rb") as fh:
+            header = fh.readline().decode().strip().split(",")
+            fh.seek(0, os.SEEK_END)
+            size = fh.tell()
+            fh.seek(max(0, size - 8192))
+            tail = fh.read().decode("utf-8", "replace")
+    except OSError:
+        return 0
+    lines = tail.splitlines()
+    if header != list(RECORD_COLUMNS) or len(lines) < 2 or not tail.endswith("\n"):
+        return 0
+    try:
+        last = [float(x) for x in lines[-1].split(",")]
+    except ValueError:
+        return 0
+    if len(last) != len(header):
+        return 0
+    row = dict(zip(header, last, strict=True))
+    row.update(tick=row["tick"] + 1, t_s=row["t_s"] + period_s, u_v=0.0, valve_v=null_v)
+    row.update(dict.fromkeys(_NULL_COLUMNS, math.nan))
+    line = spell_non_finite(_LINE_FORMAT % tuple(row[c] for c in header))
+    with csv_path.open("a", encoding="utf-8") as fh:
+        fh.write(line)
+    return 1
 
 
 def read_recording(folder: Path) -> tuple[dict[str, Any], dict[str, Any]]:

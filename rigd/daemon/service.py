@@ -8,8 +8,14 @@ tick, WATCHDOG only while its tick counter advances) and status. They share memo
 (:mod:`rigd.loop.shm`); nothing the supervisor does can hold the core's interpreter.
 
 Death: the core gone (an exception past the tick, SIGKILL, a driver crash) is seen at once
-through a pipe only it held; the supervisor puts the valve at null itself and exits 1, for
-systemd to restart it. The supervisor gone: the kernel tells the core, which nulls and exits.
+through a pipe only it held; the supervisor puts the valve at null itself, ends the run's record
+with the row of the null, and exits 1, for systemd to restart it. The supervisor gone: the kernel
+tells the core, which nulls and exits; the next start closes the run it left open.
+
+A stall: the supervisor's watchdog (:class:`~rigd.daemon.supervisor.CoreLink`) kills a core that
+has completed no tick for ``daemon.watchdog_ms`` (``sim.watchdog_ms``); the supervisor nulls the
+valve itself, latches ``core stalled`` in the status block and stays up, refusing every command,
+so status and the log say what happened until the daemon is restarted.
 """
 
 from __future__ import annotations
@@ -34,7 +40,7 @@ from rigd.config.load import Config, ConfigError, load_config
 from rigd.controllers import CONTROLLER_NAMES, build_controllers
 from rigd.daemon import verbs
 from rigd.daemon.logs import setup_logging
-from rigd.daemon.recorder import Recorder
+from rigd.daemon.recorder import Recorder, close_abandoned_runs
 from rigd.daemon.server import ApiServer, SocketInUseError
 from rigd.daemon.supervisor import (
     CoreLink,
@@ -46,7 +52,8 @@ from rigd.daemon.supervisor import (
 from rigd.loop import codes, messages
 from rigd.loop.codes import E_FAULT
 from rigd.loop.messages import Event, refused
-from rigd.loop.shm import T_FAULT, S
+from rigd.loop.rows import end_segment, null_row, open_segment
+from rigd.loop.shm import END_CORE_DIED, END_CORE_STALLED, H_HEARTBEAT_NS, T_FAULT, S
 from rigd.loop.spec import CoreSpec, HwSpec, SimSpec
 from rigd.offline.backends import sim_spec
 from rigd.platform.notify import Notifier
@@ -214,6 +221,8 @@ def null_from_outside(cfg: Config, opts: RunOptions, link: CoreLink | None = Non
     for the log."""
     if opts.sim:
         if link is not None:
+            if link.enable is not None:
+                link.enable.set(False)
             link.set_valve_word(cfg.rig.valve.null_v)
         return f"simulated valve at null ({cfg.rig.valve.null_v:g} V), written by the supervisor"
     try:
@@ -397,12 +406,25 @@ class Daemon:
             for sig, h in previous.items():
                 signal.signal(sig, h)
 
+    @property
+    def watchdog_s(self) -> float:
+        ms = self.cfg.sim.watchdog_ms if self.opts.sim else self.cfg.daemon.watchdog_ms
+        return 1e-3 * ms
+
     def _start_core(self) -> CoreLink:
         if not self.opts.sim:
             check_hardware(self.cfg)
             import hal.nidaq.backend  # noqa: F401 - loaded now, not when the core has just died
+        watchdog_s = self.watchdog_s
+        period_s = self.cfg.rig.period_s / (self.opts.time_scale if self.opts.sim else 1.0)
+        if watchdog_s < 2.0 * period_s:
+            key = "sim.watchdog_ms" if self.opts.sim else "daemon.watchdog_ms"
+            raise StartError(
+                f"{key} {1e3 * watchdog_s:g} ms is shorter than two periods of the loop "
+                f"({2e3 * period_s:g} ms): it would kill a core that is ticking"
+            )
         try:
-            return CoreLink(core_spec(self.cfg, self.opts, self.plant_kind))
+            return CoreLink(core_spec(self.cfg, self.opts, self.plant_kind), watchdog_s)
         except CoreStartError as exc:
             raise StartError(f"cannot open the backend: {exc}") from None
 
@@ -446,6 +468,17 @@ class Daemon:
         cfg = self.cfg
         if not (cfg.recorder.enabled and self.recording.path is not None):
             return
+
+        for folder in close_abandoned_runs(
+            self.recording.path, cfg.rig.valve.null_v, cfg.rig.period_s
+        ):
+            self.log.warning(
+                "run_closed",
+                path=str(folder),
+                end_reason="supervisor died",
+                message="the run's daemon died with it open; closed at this start, the row of "
+                "the null appended",
+            )
 
         def control(on: bool) -> int | None:
             assert self.port is not None
@@ -531,6 +564,9 @@ class Daemon:
         code = link.exit_code
         if self._stopping_core:
             return  # we stopped it
+        if link.stall is not None:
+            self._on_stall(link)
+            return
         if code == 0:
             # It stopped on a request of its own (a SIGTERM sent to the whole unit, a shutdown)
             # and nulled the valve itself: a clean stop for us too.
@@ -540,6 +576,53 @@ class Daemon:
             done = null_from_outside(self.cfg, self.opts, link)
             self._loop_error = f"the core process died (exit {code})"
             self.log.error("core_died", exit_code=code, pid=link.pid, valve=done, by="supervisor")
+            self._end_record(link, END_CORE_DIED, time.monotonic_ns())
+
+    def _on_stall(self, link: CoreLink) -> None:
+        """The watchdog killed the core: the valve to null by the supervisor's own path, the
+        fault latched in the status block, the run's record ended with the null."""
+        stall = link.stall
+        assert stall is not None
+        done = null_from_outside(self.cfg, self.opts, link)
+        null_ns = time.monotonic_ns()
+        after_ms = (null_ns - stall.last_tick_ns) / 1e6
+        if link.enable is not None:
+            # The simulated monostable had cut the valve's power once the pump's last pulse
+            # was hold_ms old, if that came before the supervisor's null.
+            pumped = link.ch.header[link.enable.pump]
+            after_ms = min(after_ms, (pumped + link.enable.hold_ns - stall.last_tick_ns) / 1e6)
+        link.latch_stall(self.cfg.rig.valve.null_v, max(0.0, after_ms))
+        self._loop_error = f"core stalled: {stall.why}"
+        self.log.error(
+            "core_stalled",
+            pid=link.pid,
+            why=stall.why,
+            last_tick_utc=stall.last_tick_utc,
+            no_tick_ms=round(stall.no_tick_ms, 3),
+            watchdog_ms=link.watchdog_s * 1e3,
+            valve_null_after_ms=round(max(0.0, after_ms), 3),
+            valve=done,
+            by="supervisor",
+        )
+        self._end_record(link, END_CORE_STALLED, null_ns)
+
+    def _end_record(self, link: CoreLink, reason: int, null_ns: int) -> None:
+        """The core is gone in the middle of a run: the supervisor, the ring's producer now,
+        ends it with the row of the null (at the time the null came, in the rig's time) and
+        why."""
+        if self.recorder is None:
+            return
+        ring = link.rows
+        seg = open_segment(ring)
+        if not seg:
+            return
+        beat = link.ch.header[H_HEARTBEAT_NS]
+        scale = self.opts.time_scale if self.opts.sim else 1.0
+        period = self.cfg.rig.period_s
+        after_s = max(period, (null_ns - beat) / 1e9 * scale) if beat > 0 else period
+        null_row(ring, seg, after_s, self.cfg.rig.valve.null_v)
+        dropped = link.word("rec_dropped") if link.word("rec_segment") == seg else 0.0
+        end_segment(ring, seg, reason, int(dropped) if dropped == dropped else 0)
 
     _stopping_core = False
 
@@ -576,7 +659,8 @@ class Daemon:
                 stopping_sent = True
                 self.notifier.stopping()
                 self.log.info("stopping", reason=self._stop_signal or "shutdown request")
-            if self._stop_requested or link.died.is_set():
+            # After a stall the supervisor stays: status and the log say what happened.
+            if self._stop_requested or (link.died.is_set() and link.stall is None):
                 break
             time.sleep(0.02)
 
@@ -618,6 +702,8 @@ class Daemon:
     def _close_reason(self) -> str:
         link = self.link
         if self._loop_error is not None:
+            if link is not None and link.stall is not None:
+                return "core stalled"
             return "core died" if link is not None and link.died.is_set() else "loop error"
         return (self._stop_signal or "shutdown").lower()
 

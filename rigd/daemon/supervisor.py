@@ -4,6 +4,15 @@
 runs in the supervisor (``rigd run``): the status words are copied under the sequence lock and
 turned into the status document, percentiles and words included, here; commands are numbered,
 written to the ring and their replies waited for here. The core only ever writes numbers.
+
+The watchdog: a thread here reads the core's heartbeat; when the core has completed no tick for
+``watchdog_s`` it drops the simulated enable line, kills the core (SIGKILL works on a stopped
+process too, and the kernel releases its DAQ tasks) and records a :class:`Stall`; the daemon then
+writes the null through a path of its own (:func:`rigd.daemon.service.null_from_outside`).
+
+Every command carries a deadline (``CLOCK_MONOTONIC``, the clock both processes read); the core
+refuses one it takes later. A reply is therefore always definite: the core's answer (applied,
+refused, or expired), or "not executed" when it never reached a core that will run it.
 """
 
 from __future__ import annotations
@@ -17,8 +26,11 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from datetime import UTC, datetime
 from typing import Any
 
+from hal.base import EnableLine
 from rigd.loop import codes, messages
 from rigd.loop.commands import encode
 from rigd.loop.core import TEXT_LEN, read_message
@@ -26,6 +38,7 @@ from rigd.loop.rows import STRIDE, RowRing
 from rigd.loop.shm import (
     BLOB_BYTES,
     CMD_ARGS,
+    CMD_DEADLINE,
     CMD_SLOTS,
     CMD_WORDS,
     EV_SLOTS,
@@ -33,9 +46,12 @@ from rigd.loop.shm import (
     H_BLOB_LEN,
     H_CMD_HEAD,
     H_CMD_TAIL,
+    H_ENABLE,
     H_EV_HEAD,
     H_EV_LOST,
     H_EV_TAIL,
+    H_HEARTBEAT_NS,
+    H_PUMP_NS,
     H_ROW_DROPPED,
     H_ROW_HEAD,
     H_ROW_TAIL,
@@ -44,30 +60,62 @@ from rigd.loop.shm import (
     NSTATUS,
     REPLY_VALUES,
     REPLY_WORDS,
+    T_FAULT,
     TEXT_BYTES,
     TEXTS,
     Channels,
     Layout,
     S,
 )
-from rigd.loop.spec import CoreSpec
+from rigd.loop.spec import CoreSpec, SimSpec
 
 Reply = dict[str, Any]
+NumericReply = tuple[int, tuple[float, ...], str | None]
 _NAN = float("nan")
+# A core alive and ticking takes a command within a tick of its deadline; one that has not this
+# long after it is not draining its ring, and is stopped as the watchdog would.
+ANSWER_BACKSTOP_S = 1.0
 
 
 class CoreStartError(Exception):
     """The core process could not start (the backend would not open, it died at once)."""
 
 
-class CoreLink:
-    """One core process and its shared memory."""
+@dataclass(frozen=True)
+class Stall:
+    """What the watchdog saw when it fired: CLOCK_MONOTONIC ns of the core's last heartbeat and
+    of the trip, the last tick's wall-clock time, and why."""
 
-    def __init__(self, spec: CoreSpec, start_timeout_s: float = 60.0) -> None:
+    last_tick_ns: int
+    tripped_ns: int
+    last_tick_utc: str
+    why: str
+
+    @property
+    def no_tick_ms(self) -> float:
+        return (self.tripped_ns - self.last_tick_ns) / 1e6
+
+
+class CoreLink:
+    """One core process and its shared memory, and the watchdog over it (``watchdog_s``: the
+    longest the core may go without completing a tick)."""
+
+    def __init__(
+        self, spec: CoreSpec, watchdog_s: float = 0.02, start_timeout_s: float = 60.0
+    ) -> None:
         self.spec = spec
+        self.watchdog_s = watchdog_s
+        self.stall: Stall | None = None
+        self._wd_off = threading.Event()
         self.layout = Layout(spec.row_capacity, STRIDE)
         self.ch, self._shm_fd = Channels.create(self.layout)
         h = self.ch.header
+        # The simulated rig's enable line, as the supervisor sees it (None on the card).
+        self.enable: EnableLine | None = (
+            EnableLine(h, H_ENABLE, H_PUMP_NS, spec.backend.charge_pump_hold_s)
+            if isinstance(spec.backend, SimSpec)
+            else None
+        )
         self.rows = RowRing(
             spec.row_capacity, self.ch.rows, h, H_ROW_HEAD, H_ROW_TAIL, H_ROW_DROPPED
         )
@@ -109,6 +157,10 @@ class CoreLink:
         self.realtime = message[1]
         self._watcher = threading.Thread(target=self._watch, name="rigd-core-watch", daemon=True)
         self._watcher.start()
+        self._watchdog_thread = threading.Thread(
+            target=self._watchdog, name="rigd-watchdog", daemon=True
+        )
+        self._watchdog_thread.start()
 
     @property
     def pid(self) -> int:
@@ -131,6 +183,63 @@ class CoreLink:
         for fn in list(self._on_death):
             with contextlib.suppress(Exception):
                 fn()
+
+    # -- the watchdog -------------------------------------------------------------------------
+    def _watchdog(self) -> None:
+        h = self.ch.header
+        limit_ns = round(self.watchdog_s * 1e9)
+        poll_s = min(self.watchdog_s / 4.0, 0.005)
+        while not self.died.wait(poll_s):
+            if self._wd_off.is_set():
+                return
+            now = time.monotonic_ns()  # before the heartbeat: a late read only makes it younger
+            beat = h[H_HEARTBEAT_NS]
+            if beat > 0 and now - beat > limit_ns:
+                self.trip(beat, now, f"no tick completed for {self.watchdog_s * 1e3:g} ms")
+                return
+
+    def trip(self, beat_ns: int, now_ns: int, why: str) -> None:
+        """Take the valve from the core: the simulated enable line down (the plant sees it),
+        the core killed and reaped (its DAQ tasks released for the supervisor's null). The
+        on-death callbacks then see :attr:`stall` set."""
+        if self.stall is not None or self.died.is_set() or self._wd_off.is_set():
+            return
+        ago_s = (time.monotonic_ns() - beat_ns) / 1e9
+        last = datetime.fromtimestamp(time.time() - ago_s, UTC)
+        self.stall = Stall(beat_ns, now_ns, last.isoformat(timespec="milliseconds"), why)
+        if self.enable is not None:
+            self.enable.set(False)
+        with contextlib.suppress(ProcessLookupError):
+            self.proc.kill()
+        self._reap(5.0)
+
+    def stand_down(self) -> None:
+        """The watchdog stops watching (the supervisor is stopping the core itself)."""
+        self._wd_off.set()
+
+    def latch_stall(self, null_v: float, null_after_ms: float) -> None:
+        """After the watchdog killed the core (the status block's writer is gone): the status
+        words say the fault, the valve at null, nothing moving."""
+        stall = self.stall
+        assert stall is not None and self.died.is_set()
+        h = self.ch.header
+        st = self.ch.status
+        h[H_SEQ] += 1
+        st[S["state"]] = codes.FAULT
+        st[S["fault_code"]] = codes.F_CORE_STALLED
+        st[S["fault_a"]] = self.watchdog_s * 1e3
+        st[S["fault_b"]] = stall.no_tick_ms
+        st[S["fault_c"]] = null_after_ms
+        st[S["fault_tick"]] = st[S["tick"]]
+        st[S["fault_t_s"]] = st[S["t_s"]]
+        st[S["faults_total"]] = (st[S["faults_total"]] or 0.0) + 1.0
+        st[S["valve_v"]] = null_v
+        st[S["u_v"]] = 0.0
+        st[S["setpoint_mm"]] = _NAN
+        st[S["moving"]] = 0.0
+        st[S["running"]] = 0.0
+        self.ch.set_text(T_FAULT, stall.last_tick_utc)
+        h[H_SEQ] += 1
 
     def _reap(self, timeout_s: float) -> None:
         with contextlib.suppress(subprocess.TimeoutExpired):
@@ -180,20 +289,34 @@ class CoreLink:
         return [bytes(b) for b in self.ch.hist_bytes]
 
     # -- commands ---------------------------------------------------------------------------
+    def death_text(self) -> str:
+        stall = self.stall
+        if stall is not None:
+            return f"core stalled ({stall.why}; last tick at {stall.last_tick_utc}), killed"
+        return f"exit {self.exit_code}"
+
     def ask(
         self, verb: str, args: Mapping[str, Any], timeout_s: float, blob: bytes | None = None
-    ) -> tuple[int, tuple[float, ...], str | None] | None:
-        """Apply one command at the core's next tick boundary: its numeric reply, or None when
-        none came within ``timeout_s`` (the core is not ticking, or gone)."""
+    ) -> NumericReply:
+        """Apply one command at the core's next tick boundary, by ``timeout_s`` from now (its
+        deadline): the core's numeric reply, ``R_EXPIRED`` (not applied) when it took the
+        command too late or it never left here in time, ``R_CORE_GONE`` when the core died
+        first. Past the deadline this waits for the core's refusal or its death (the watchdog
+        sees to that), so no command runs after its asker was told it did not."""
+        deadline = time.monotonic() + timeout_s
         code = codes.VERB_CODES[verb]
         numbers = encode(verb, args)[:CMD_ARGS]
         if self.died.is_set():
-            return None
+            return codes.R_CORE_GONE, (), self.death_text()
         with self._cmd_lock:  # one command in flight: a later one never overtakes it
+            if self.died.is_set():
+                return codes.R_CORE_GONE, (), self.death_text()
+            if time.monotonic() >= deadline:
+                return codes.R_EXPIRED, (timeout_s,), "the command before it was still in flight"
             h = self.ch.header
             head = h[H_CMD_HEAD]
             if head - h[H_CMD_TAIL] >= CMD_SLOTS:
-                return None  # the core has not taken the earlier ones: it is not ticking
+                return codes.R_RING_FULL, (), None
             if blob is not None:
                 if len(blob) > BLOB_BYTES:
                     raise ValueError(f"install parameters of {len(blob)} bytes do not fit")
@@ -205,25 +328,36 @@ class CoreLink:
             k = (head % CMD_SLOTS) * CMD_WORDS
             cmds[k] = seq
             cmds[k + 1] = code
+            cmds[k + CMD_DEADLINE] = deadline
             for j in range(CMD_ARGS):
-                cmds[k + 2 + j] = numbers[j] if j < len(numbers) else _NAN
+                cmds[k + 3 + j] = numbers[j] if j < len(numbers) else _NAN
             h[H_CMD_HEAD] = head + 1  # last: the record is whole before the core sees it
-            return self._wait_reply(seq, timeout_s)
+            return self._wait_reply(seq, deadline, timeout_s)
 
-    def _wait_reply(
-        self, seq: int, timeout_s: float
-    ) -> tuple[int, tuple[float, ...], str | None] | None:
+    def _wait_reply(self, seq: int, deadline: float, timeout_s: float) -> NumericReply:
         r = self.ch.replies
         slot = seq % CMD_SLOTS
         k = slot * REPLY_WORDS
-        deadline = time.monotonic() + timeout_s
+        backstop = deadline + ANSWER_BACKSTOP_S + 2.0 * self.watchdog_s
         pause = 0.0002
         while r[k] != seq:
-            if time.monotonic() >= deadline or self.died.is_set():
-                return None
+            if self.died.is_set():
+                if r[k] == seq:  # it answered, then died
+                    break
+                return codes.R_CORE_GONE, (), self.death_text()
+            now = time.monotonic()
+            if now >= backstop and self.ch.header[H_HEARTBEAT_NS] > 0:
+                now_ns = time.monotonic_ns()
+                self.trip(
+                    self.ch.header[H_HEARTBEAT_NS],
+                    now_ns,
+                    f"a command went unanswered {now - deadline:.1f} s past its deadline",
+                )
             time.sleep(pause)
             pause = min(pause * 1.5, 0.005)
         code = int(r[k + 1])
+        if code == codes.R_EXPIRED:
+            return code, (timeout_s,), None
         values = tuple(r[k + 2 + j] for j in range(REPLY_VALUES))
         base = slot * TEXT_BYTES
         (n,) = TEXT_LEN.unpack(bytes(self.ch.reply_texts[base : base + 4]))
@@ -258,6 +392,7 @@ class CoreLink:
     # -- stopping ---------------------------------------------------------------------------
     def stop(self, timeout_s: float = 10.0, signal_it: bool = True) -> int | None:
         """Ask the core to stop (SIGTERM: its valve to null, its backend closed) and wait."""
+        self.stand_down()
         if self.proc.poll() is None and signal_it:
             with contextlib.suppress(ProcessLookupError):
                 self.proc.send_signal(signal.SIGTERM)
@@ -343,10 +478,7 @@ class SupervisorPort:
         blob = None
         if verb == "install":
             blob = args["blob"]
-        numeric = self.link.ask(verb, args, timeout_s, blob=blob)
-        if numeric is None:
-            return None
-        code, values, text = numeric
+        code, values, text = self.link.ask(verb, args, timeout_s, blob=blob)
         return messages.reply(verb, args, code, values, text, self._rig)
 
     def bins(self) -> list[Any]:
@@ -370,7 +502,29 @@ class SupervisorPort:
             "exit_code": link.exit_code,
             "events_lost": link.events_lost,
             "torn_reads": link.torn_reads,
+            "watchdog": self.watchdog(),
         }
+
+    def watchdog(self) -> dict[str, Any]:
+        """The supervisor's watchdog and, on the simulated rig, the enable line and its pump."""
+        link = self.link
+        stall = link.stall
+        doc: dict[str, Any] = {
+            "watchdog_ms": link.watchdog_s * 1e3,
+            "tripped": stall is not None,
+            "last_tick_utc": stall.last_tick_utc if stall else None,
+            "no_tick_ms": round(stall.no_tick_ms, 3) if stall else None,
+            "why": stall.why if stall else None,
+        }
+        line = link.enable
+        if line is not None:
+            doc["enable_line"] = {
+                "high": line.high,
+                "pump_age_ms": round(1e3 * line.pump_age_s(), 3),
+                "hold_ms": line.hold_ns / 1e6,
+                "valve_powered": line.powered(),
+            }
+        return doc
 
     def status(self) -> dict[str, Any]:
         words, texts, fresh = self.link.read_status()
@@ -385,7 +539,7 @@ class SupervisorPort:
             doc["core"]["message"] = (
                 f"the core process is not ticking (no tick for {since:.1f} s)"
                 if health["alive"]
-                else f"the core process is gone (exit {health['exit_code']})"
+                else f"the core process is gone ({self.link.death_text()})"
             )
         return doc
 

@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, Any
 
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.daemon.port import CoreUnavailableError
-from rigd.loop.messages import check_setpoint
+from rigd.loop.messages import check_setpoint, expired
 from rigd.protocol import MOVE_PROFILES, SIM_FAULTS
 
 if TYPE_CHECKING:
@@ -115,8 +115,8 @@ def _target(server: ApiServer, req: Mapping[str, Any]) -> float:
 def _ask(server: ApiServer, verb: str, args: Mapping[str, Any] | None = None) -> Reply:
     timeout = server.cfg.reply_timeout_s
     reply = server.port.ask(verb, args or {}, timeout)
-    if reply is None:
-        raise RequestError(f"the loop did not answer within {timeout:g} s")
+    if reply is None:  # an in-process loop refuses it when it gets to it: it never runs
+        return expired(verb, timeout)
     return reply
 
 

@@ -110,4 +110,10 @@ R_INTERNAL = 15  # text
 R_NO_SINK = 16
 R_INSTALL_FAILED = 17  # text
 R_SWITCH_TOO_SOON = 18  # a: seconds until the next switch is allowed, b: min interval
+R_EXPIRED = 19  # taken past its deadline: not applied (the supervisor adds how long it waited)
+R_CORE_GONE = 20  # supervisor only: the core process is gone, nothing applied (text: how)
+R_RING_FULL = 21  # supervisor only: the core has not taken the earlier commands; not sent
 F_CORE_DIED = 16  # supervisor only: text: how the core ended
+# Supervisor only (its watchdog): a: watchdog ms, b: ms without a tick when it fired,
+# c: ms from the last tick to the valve at null; text: when the last tick ran (UTC)
+F_CORE_STALLED = 17

@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from queue import Empty, SimpleQueue
+from time import monotonic
 from typing import Any
 
 from rigd.controllers import CONTROLLER_NAMES
@@ -71,12 +72,17 @@ def encode(verb: str, args: Mapping[str, Any]) -> list[float]:
 class Command:
     """An in-process request for the loop, applied at a tick boundary. The loop answers with
     numbers (``put`` never blocks it); :meth:`wait` makes the reply document, in the asker's
-    thread, with a timeout."""
+    thread, with a timeout. ``deadline`` (``time.monotonic``): the loop refuses the command
+    unapplied (``R_EXPIRED``) if it takes it later; :meth:`wait` sets it from its timeout unless
+    it was set earlier."""
 
-    __slots__ = ("_reply", "args", "code", "numbers", "obj", "verb")
+    __slots__ = ("_reply", "args", "code", "deadline", "numbers", "obj", "verb")
 
-    def __init__(self, verb: str, args: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self, verb: str, args: Mapping[str, Any] | None = None, timeout_s: float | None = None
+    ) -> None:
         self.verb = verb
+        self.deadline = math.inf if timeout_s is None else monotonic() + timeout_s
         self.args: Mapping[str, Any] = args or {}
         self.code = codes.VERB_CODES.get(verb, -1)
         self.numbers = encode(verb, self.args)
@@ -89,11 +95,14 @@ class Command:
         self._reply.put((reply, loop))
 
     def wait(self, timeout_s: float) -> Reply | None:
-        """The loop's reply, or None if it did not come within ``timeout_s``."""
+        """The loop's reply, or None if it did not come within ``timeout_s`` (nor will it run:
+        a command with a deadline is refused by a loop that takes it after the deadline)."""
         from rigd.loop.messages import reply
 
         try:
             (code, values, text), loop = self._reply.get(timeout=timeout_s)
         except Empty:
             return None
+        if code == codes.R_EXPIRED:
+            values = (timeout_s,)
         return reply(self.verb, self.args, code, values, text, loop.rig)

@@ -20,14 +20,18 @@ import pickle
 import signal
 import struct
 import sys
+from time import monotonic, monotonic_ns
 from typing import Any
 
+from hal.base import EnableLine
+from hal.sim.backend import SimBackend
 from rigd.controllers import build_controllers
 from rigd.loop import codes
 from rigd.loop.rows import STRIDE, RowProducer, RowRing
 from rigd.loop.shm import (
     BLOB_BYTES,
     CMD_ARGS,
+    CMD_DEADLINE,
     CMD_SLOTS,
     CMD_WORDS,
     EV_SLOTS,
@@ -37,9 +41,12 @@ from rigd.loop.shm import (
     H_CMD_HEAD,
     H_CMD_TAIL,
     H_CORE_PID,
+    H_ENABLE,
     H_EV_HEAD,
     H_EV_LOST,
     H_EV_TAIL,
+    H_HEARTBEAT_NS,
+    H_PUMP_NS,
     H_ROW_DROPPED,
     H_ROW_HEAD,
     H_ROW_TAIL,
@@ -51,7 +58,7 @@ from rigd.loop.shm import (
     Channels,
     Layout,
 )
-from rigd.loop.spec import CoreSpec, make_backend
+from rigd.loop.spec import CoreSpec, SimSpec, make_backend
 from rigd.loop.tick import ControlLoop
 
 PR_SET_PDEATHSIG = 1
@@ -111,7 +118,10 @@ class ShmOutbox:
 
 class ShmCommands:
     """The shared command ring, drained at the tick boundary (a bounded number per tick); each
-    reply goes to the slot of its sequence number, the sequence number written last."""
+    reply goes to the slot of its sequence number, the sequence number written last. A command
+    taken after its deadline is refused unapplied (``R_EXPIRED``): the supervisor has told its
+    client so, or will. Every drain also writes the heartbeat the supervisor's watchdog reads
+    (-1 once the loop stops on purpose)."""
 
     def __init__(self, ch: Channels, spec: CoreSpec) -> None:
         self.ch = ch
@@ -128,19 +138,24 @@ class ShmCommands:
                 loop.request_stop()
         if h[H_STOP]:
             loop.request_stop()
+        h[H_HEARTBEAT_NS] = monotonic_ns() if loop.running else -1
         tail = h[H_CMD_TAIL]
+        if tail == h[H_CMD_HEAD]:
+            return
         n = loop.max_commands_per_tick
         cmds = self.ch.commands
+        now = monotonic()
         while n and tail < h[H_CMD_HEAD]:
             n -= 1
             k = (tail % CMD_SLOTS) * CMD_WORDS
             seq = cmds[k]
             verb = int(cmds[k + 1])
-            args = [cmds[k + 2 + j] for j in range(CMD_ARGS)]
-            if verb == codes.VERB_CODES["install"]:
-                reply = self._install(loop, args)
+            if cmds[k + CMD_DEADLINE] < now:
+                reply: Any = (codes.R_EXPIRED, (), None)
+            elif verb == codes.VERB_CODES["install"]:
+                reply = self._install(loop, [cmds[k + 3 + j] for j in range(CMD_ARGS)])
             else:
-                reply = loop.apply(verb, args)
+                reply = loop.apply(verb, [cmds[k + 3 + j] for j in range(CMD_ARGS)])
             self._reply(seq, *reply)
             tail += 1
             h[H_CMD_TAIL] = tail
@@ -206,6 +221,7 @@ def main(argv: list[str]) -> int:
         on_stop(signum, frame)
 
     def on_stop(signum: int, frame: object) -> None:
+        ch.header[H_HEARTBEAT_NS] = -1  # stopping on purpose: the watchdog stands down
         if loop is not None:
             loop.request_stop()
         else:
@@ -217,6 +233,10 @@ def main(argv: list[str]) -> int:
     signal.signal(signal.SIGHUP, signal.SIG_IGN)  # reload is the supervisor's
     try:
         backend = make_backend(spec)
+        if isinstance(backend, SimBackend):
+            assert isinstance(spec.backend, SimSpec)
+            hold_s = spec.backend.charge_pump_hold_s
+            backend.enable = EnableLine(ch.header, H_ENABLE, H_PUMP_NS, hold_s)
         backend.open()
     except Exception as exc:
         send_message(life_fd, ("error", " ".join(str(exc).split()) or repr(exc)))
@@ -225,7 +245,8 @@ def main(argv: list[str]) -> int:
         comp = spec.compensator_friction
         controllers = build_controllers(spec.gains, comp, spec.rig.position.mm_per_v)
         ring = RowRing(spec.row_capacity, ch.rows, ch.header, H_ROW_HEAD, H_ROW_TAIL, H_ROW_DROPPED)
-        rows = RowProducer(ring)
+        rows = RowProducer(ring, spec.rig.period_s)
+        rows.null_v = backend.null_v
         loop = ControlLoop(
             backend,
             spec.rig,
@@ -250,6 +271,7 @@ def main(argv: list[str]) -> int:
         report = apply_realtime(spec.realtime)
         send_message(life_fd, ("started", report))
         loop.run()  # the valve is at null when this returns or raises
+        ch.header[H_HEARTBEAT_NS] = -1
         if orphaned or os.getppid() != spec.parent_pid:  # nobody is left to log it: say it here
             _say(
                 f"rigd core {os.getpid()}: the supervisor (pid {spec.parent_pid}) is gone; "

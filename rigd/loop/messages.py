@@ -80,6 +80,12 @@ def fault_text(rig: Any, code: int, a: float, b: float, c: float, text: str | No
         )
     if code == codes.F_CORE_DIED:
         return f"the core process died ({text})"
+    if code == codes.F_CORE_STALLED:
+        return (
+            f"core stalled: no tick for {b:.0f} ms (daemon.watchdog_ms {a:g}); the last tick "
+            f"ran at {text}; the supervisor killed the core and the valve was at null "
+            f"{c:.1f} ms after that tick; restart the daemon"
+        )
     return f"fault code {code}" + (f": {text}" if text else "")
 
 
@@ -138,7 +144,24 @@ def reply(
             f"switch refused: the last switch was less than daemon.switch.min_interval_s "
             f"({v[1]:g} s) ago; the next is allowed in {v[0]:.2f} s"
         )
+    if code == codes.R_EXPIRED:
+        return expired(verb, v[0], text)
+    if code == codes.R_CORE_GONE:
+        return refused(f"not executed: the core process is gone ({text})")
+    if code == codes.R_RING_FULL:
+        return refused("not executed: the core has not taken the commands before this one")
     return refused(f"refused (code {code})")
+
+
+def expired(verb: str, waited_s: float, why: str | None = None) -> Reply:
+    """A command the loop did not take before its deadline: it never runs (the core refuses a
+    command past its deadline), and the reply says so."""
+    return {
+        "ok": False,
+        "expired": True,
+        "error": f"expired, not executed: the loop did not take {verb!r} within its deadline "
+        f"({waited_s:g} s)" + (f"; {why}" if why else ""),
+    }
 
 
 def _state(x: float) -> str:

@@ -22,6 +22,9 @@ from rigd.controllers import CONTROLLER_NAMES
 from rigd.loop import codes
 from rigd.loop.shm import END_FAULT, END_RECORD_OFF, END_RECORD_ON, END_SHUTDOWN, END_STOP
 
+# Columns of the row of the null (offsets into RECORD_COLUMNS).
+_C_TICK, _C_T, _C_SETPOINT, _C_U, _C_VALVE, _C_TERMS, _C_LATENESS = 0, 1, 2, 4, 5, 6, 19
+
 # CSV columns of a recording, in order. The names shared with the offline trace are spelled the
 # same so ``rigd report`` reads offline traces and recordings alike. ``controller`` and ``state``
 # are small integer codes (the metadata maps them to names) so every column stays numeric;
@@ -99,12 +102,14 @@ class RowProducer:
     boundary) starts a run also while idle, or ends it. Called once per tick as a sink.
     """
 
-    def __init__(self, ring: RowRing) -> None:
+    def __init__(self, ring: RowRing, dt_s: float = 0.0) -> None:
         self.ring = ring
+        self.dt_s = dt_s  # the tick's period: the row of the null comes one period after the last
         self.segment = 0  # number of the current/last segment (0: none yet)
         self.open = False
         self.manual = False
         self.seg_dropped = 0  # rows the open segment dropped
+        self.null_v = _NAN
         # An end marker that did not fit yet: (reason, dropped, segment). Until it is written
         # no row goes in, so it cannot be overtaken.
         self._pending: tuple[int, int, int] | None = None
@@ -144,6 +149,8 @@ class RowProducer:
         while not self.flush_pending() and time.monotonic() < deadline:
             time.sleep(0.001)
         if self.open:
+            if self.null_v == self.null_v:  # told the null (the core's producer)
+                null_row(self.ring, self.segment, self.dt_s, self.null_v, wait_s)
             self._end(END_SHUTDOWN)
 
     def flush_pending(self) -> bool:
@@ -164,19 +171,7 @@ class RowProducer:
             self._pending = (reason, self.seg_dropped, self.segment)
 
     def _marker(self, reason: int, dropped: int, segment: int) -> bool:
-        ring = self.ring
-        c = ring.counters
-        w = c[ring.i_head]
-        if w - c[ring.i_tail] >= ring.capacity:
-            return False
-        buf = ring.buf
-        k = (w % ring.capacity) * STRIDE
-        buf[k] = -1.0
-        buf[k + 1] = reason
-        buf[k + 2] = dropped
-        buf[k + SEG] = segment
-        c[ring.i_head] = w + 1  # last: the record is whole before the consumer sees it
-        return True
+        return _marker(self.ring, reason, dropped, segment)
 
     def _row(self, loop: Any, state: str) -> None:
         ring = self.ring
@@ -218,3 +213,77 @@ class RowProducer:
         buf[k + 19] = loop.lateness_s
         buf[k + SEG] = self.segment
         c[ring.i_head] = w + 1  # last: the row is whole before the consumer sees it
+
+
+def open_segment(ring: RowRing) -> int:
+    """The segment of the ring's last record if that is a row (its end not written): 0 if none."""
+    w = int(ring.counters[ring.i_head])
+    if w == 0:
+        return 0
+    k = ((w - 1) % ring.capacity) * STRIDE
+    return 0 if ring.buf[k] == -1.0 else int(ring.buf[k + SEG])
+
+
+def null_row(
+    ring: RowRing, segment: int, after_s: float, null_v: float, wait_s: float = 0.5
+) -> bool:
+    """Append the row of the valve at ``null_v`` to ``segment``, whose last row is the ring's
+    last record: that row again, the next tick, ``after_s`` later, with the valve's command the
+    null, ``u_v`` 0 and no setpoint, law terms or lateness. False (nothing written) when the
+    ring's last record is not a row of ``segment`` (it has ended) or no room came within
+    ``wait_s``. The ring has one producer at a time: the loop as it stops, or the supervisor
+    once the core is gone."""
+    c = ring.counters
+    w = int(c[ring.i_head])
+    if w == 0:
+        return False
+    cap = ring.capacity
+    buf = ring.buf
+    last = ((w - 1) % cap) * STRIDE
+    if buf[last] == -1.0 or buf[last + SEG] != segment:
+        return False
+    deadline = time.monotonic() + wait_s
+    while w - c[ring.i_tail] >= cap:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.001)
+    k = (w % cap) * STRIDE
+    for j in range(STRIDE):
+        buf[k + j] = buf[last + j]
+    buf[k + _C_TICK] = buf[last + _C_TICK] + 1
+    buf[k + _C_T] = buf[last + _C_T] + after_s
+    buf[k + _C_SETPOINT] = _NAN
+    buf[k + _C_U] = 0.0
+    buf[k + _C_VALVE] = null_v
+    for j in range(_C_TERMS, _C_TERMS + 9):
+        buf[k + j] = _NAN
+    buf[k + _C_LATENESS] = _NAN
+    c[ring.i_head] = w + 1  # last: the row is whole before the consumer sees it
+    return True
+
+
+def end_segment(
+    ring: RowRing, segment: int, reason: int, dropped: int, wait_s: float = 0.5
+) -> bool:
+    """The end marker of ``segment`` (the supervisor's, for a producer that is gone)."""
+    deadline = time.monotonic() + wait_s
+    while not _marker(ring, reason, dropped, segment):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.001)
+    return True
+
+
+def _marker(ring: RowRing, reason: int, dropped: int, segment: int) -> bool:
+    c = ring.counters
+    w = c[ring.i_head]
+    if w - c[ring.i_tail] >= ring.capacity:
+        return False
+    buf = ring.buf
+    k = (w % ring.capacity) * STRIDE
+    buf[k] = -1.0
+    buf[k + 1] = reason
+    buf[k + 2] = dropped
+    buf[k + SEG] = segment
+    c[ring.i_head] = w + 1  # last: the record is whole before the consumer sees it
+    return True

@@ -15,8 +15,10 @@ texts           core         three UTF-8 slots of :data:`TEXT_BYTES` (the fault,
                              inside the sequence lock
 histograms      core         period, lateness and compute: ``NBINS + 1`` int64 bin counts each,
                              incremented in place (a reader sees every bin whole)
-commands        supervisor   :data:`CMD_SLOTS` records ``seq, verb, a0..a7`` (float64); the
-                             supervisor advances ``H_CMD_HEAD``, the core ``H_CMD_TAIL``
+commands        supervisor   :data:`CMD_SLOTS` records ``seq, verb, deadline, a0..a7`` (float64;
+                             the deadline in CLOCK_MONOTONIC seconds, past which the core
+                             refuses it); the supervisor advances ``H_CMD_HEAD``, the core
+                             ``H_CMD_TAIL``
 replies         core         :data:`CMD_SLOTS` records ``seq, code, v0..v9`` (float64) and a text
                              of :data:`TEXT_BYTES` each, at ``seq % CMD_SLOTS``
 blob            supervisor   one pickled parameter set for ``install`` (``H_BLOB_LEN`` bytes)
@@ -44,11 +46,11 @@ from typing import Any
 from rigd.loop.timing import NBINS
 
 MAGIC = 0x7269676463_6F7265  # "rigdcore"
-VERSION = 1
+VERSION = 2
 
 # -- header words (int64) ------------------------------------------------------------------------
 H_MAGIC = 0
-H_VERSION = 1
+H_VERSION = 2
 H_SEQ = 2  # status sequence lock: odd while the core writes
 H_CORE_PID = 3
 H_CMD_HEAD = 4  # commands written (supervisor)
@@ -63,6 +65,14 @@ H_ROW_CAPACITY = 12
 H_BLOB_LEN = 13
 H_TEXT_LEN = 14  # ... 14, 15, 16: lengths of the three texts
 H_STOP = 17  # the supervisor asks the core to stop (1)
+# The watchdog's words. The core writes its heartbeat (CLOCK_MONOTONIC ns at the start of every
+# tick's command drain; -1 once it stopped ticking on purpose); the supervisor reads it.
+H_HEARTBEAT_NS = 18
+# The simulated valve enable line (hal.base.EnableLine): its level (1 high) and the time of the
+# charge pump's last pulse (CLOCK_MONOTONIC ns). The sim backend in the core raises, pumps and
+# drops it; the supervisor drops it when it takes the valve from a stalled core.
+H_ENABLE = 19
+H_PUMP_NS = 20
 H_WORDS = 32
 
 T_FAULT, T_LAST_FAULT, T_IO = 0, 1, 2
@@ -148,7 +158,8 @@ S = {name: k for k, name in enumerate(STATUS_FIELDS)}
 NSTATUS = len(STATUS_FIELDS)
 
 CMD_SLOTS = 16
-CMD_WORDS = 10  # seq, verb, a0..a7
+CMD_WORDS = 11  # seq, verb, deadline, a0..a7
+CMD_DEADLINE = 2  # the deadline's word in a command record
 CMD_ARGS = 8
 REPLY_WORDS = 12  # seq, code, v0..v9
 REPLY_VALUES = 10
@@ -159,8 +170,10 @@ BLOB_BYTES = 1 << 18
 
 # The recorder's rows: its columns, then the segment number. A row whose tick is -1 marks the end
 # of its segment: column 1 holds the end reason code (END_*), column 2 the rows dropped in it.
+# The last two are written by the supervisor, after the core is gone.
 END_STOP, END_FAULT, END_RECORD_ON, END_RECORD_OFF, END_SHUTDOWN = 0, 1, 2, 3, 4
-END_REASONS = ("stop", "fault", "record on", "record off", "shutdown")
+END_CORE_DIED, END_CORE_STALLED = 5, 6
+END_REASONS = ("stop", "fault", "record on", "record off", "shutdown", "core died", "core stalled")
 
 
 def _align(n: int) -> int:

@@ -31,6 +31,7 @@ class SimSpec:
     sensors: SensorParams
     initial_position_mm: float
     time_scale: float = 1.0
+    charge_pump_hold_s: float = 0.005  # the simulated monostable on the valve enable line
 
 
 @dataclass(frozen=True)

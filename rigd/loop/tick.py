@@ -13,7 +13,7 @@ import math
 from array import array
 from collections.abc import Callable, Mapping, Sequence
 from queue import SimpleQueue
-from time import perf_counter
+from time import monotonic, perf_counter
 from typing import Any, Protocol
 
 from hal.base import Backend, BackendError, Sample
@@ -382,7 +382,10 @@ class ControlLoop(CommandHandlers):
         while n and not commands.empty():
             n -= 1
             cmd = commands.get_nowait()
-            cmd.answer(self.apply(cmd.code, cmd.numbers, cmd.obj), self)
+            if cmd.deadline < monotonic():  # its asker has been told it did not run
+                cmd.answer((codes.R_EXPIRED, (), None), self)
+            else:
+                cmd.answer(self.apply(cmd.code, cmd.numbers, cmd.obj), self)
 
     def apply(self, verb: int, args: Sequence[float], obj: Any = None) -> NumericReply:
         """Apply one command now (at the tick boundary) and return its numeric reply."""

@@ -13,7 +13,13 @@ def sim_spec(cfg: Config, time_scale: float = 1.0) -> SimSpec:
     """The ``sim`` section as the core process takes it."""
     sim = cfg.sim
     return SimSpec(
-        sim.plant, sim.identified, sim.pneumatic, sim.sensors, sim.initial_position_mm, time_scale
+        sim.plant,
+        sim.identified,
+        sim.pneumatic,
+        sim.sensors,
+        sim.initial_position_mm,
+        time_scale,
+        charge_pump_hold_s=1e-3 * sim.charge_pump_hold_ms,
     )
 
 

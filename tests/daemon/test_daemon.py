@@ -42,6 +42,7 @@ class DaemonProcess:
         extra: list[str] | None = None,
         env: dict[str, str] | None = None,
         prepare: Callable[[Path], None] | None = None,
+        watchdog_ms: float = 10_000.0,
     ) -> None:
         self.dir = tmp
         self.config = tmp / "config"
@@ -66,6 +67,12 @@ class DaemonProcess:
         rt_doc = yaml.safe_load(rt_yaml.read_text())
         rt_doc["realtime"]["enabled"] = False
         rt_yaml.write_text(yaml.safe_dump(rt_doc))
+        # A loaded test machine may pause the core for longer than sim.watchdog_ms; only the
+        # watchdog's own tests ask for a short one.
+        sim_yaml = self.config / "sim.yaml"
+        sim_doc = yaml.safe_load(sim_yaml.read_text())
+        sim_doc["sim"]["watchdog_ms"] = watchdog_ms
+        sim_yaml.write_text(yaml.safe_dump(sim_doc))
         self.socket = tmp / "rigd.sock"
         self.log = tmp / "rigd.log"
         cmd = [

@@ -432,3 +432,25 @@ def test_the_wait_mode_is_the_config_key(cfg: Config, driver: FakeDriver) -> Non
         ("wait_mode", driver.task_of("Dev1/ai0"), 12524)
     ]
     backend.close()
+
+
+def test_the_charge_pump_toggles_the_enable_line_every_tick_only_while_enabled(
+    cfg: Config, driver: FakeDriver
+) -> None:
+    daq = dataclasses.replace(with_enable(cfg), valve_enable_pump=True)
+    backend = started(cfg, driver, daq)
+    tick(backend, 5.0)
+    assert driver.do_writes == [(driver.do_writes[0][0], False)]  # low at open, no pulses
+    backend.armed(True)
+    start = len(driver.do_writes)
+    for _ in range(6):
+        tick(backend, 6.0)
+    pulses = [level for _, level in driver.do_writes[start - 1 :]]
+    assert pulses == [True, False, True, False, True, False, True]  # an edge every tick
+    backend.safe()  # a fault: the line low, and it stays low
+    n = len(driver.do_writes)
+    for _ in range(3):
+        tick(backend, 5.0)
+    assert len(driver.do_writes) == n and driver.do_pins[ENABLE] is False
+    backend.close()
+    assert driver.do_pins[ENABLE] is False

@@ -171,6 +171,17 @@ def test_sigstop_of_the_core_answers_status_at_once_and_starves_the_watchdog(
         assert d.stop() == 0
 
 
+def kill_supervisor(d: DaemonProcess, core: int) -> None:
+    """SIGKILL of the daemon's supervisor; returns once its core has gone too."""
+    d.proc.kill()
+    d.proc.wait(DEADLINE_S)
+    deadline = time.monotonic() + DEADLINE_S
+    while _pid_alive(core):
+        assert time.monotonic() < deadline, "the core outlived its supervisor"
+        time.sleep(0.02)
+    d.stop()
+
+
 @pytest.mark.slow
 def test_sigkill_of_the_supervisor_leaves_the_core_at_null_and_gone(tmp_path: Path) -> None:
     d = DaemonProcess(tmp_path)
@@ -179,13 +190,7 @@ def test_sigkill_of_the_supervisor_leaves_the_core_at_null_and_gone(tmp_path: Pa
         pos = c.request("status")["status"]["position_mm"]
         assert c.request("setpoint", mm=round(pos + 30.0, 1))["ok"]
     d.wait_for("valve open", lambda s: abs(s["valve_v"] - s["null_v"]) > 1e-3)
-    d.proc.kill()
-    d.proc.wait(DEADLINE_S)
-    deadline = time.monotonic() + DEADLINE_S
-    while _pid_alive(core):
-        assert time.monotonic() < deadline, "the core outlived its supervisor"
-        time.sleep(0.02)
-    d.stop()
+    kill_supervisor(d, core)
     assert f"rigd core {core}: the supervisor" in d.log_text()
     assert "valve at null (5 V), core exiting" in d.log_text()
 

@@ -274,7 +274,7 @@ def test_switch_to_the_running_controller_does_not_touch_the_loop(
         assert "unknown controller" in c.request("switch", controller="x")["error"]
         assert "soft limits" in c.request("setpoint", mm=999)["error"]
         r = c.request("switch", controller="tnpid")
-        assert not r["ok"] and "did not answer within 0.2 s" in r["error"]
+        assert not r["ok"] and r["expired"] and r["error"].startswith("expired, not executed")
 
 
 def test_verbs_and_status_extras_are_extensible(

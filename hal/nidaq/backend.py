@@ -247,6 +247,8 @@ class NidaqBackend(Backend):
         # A charge pump on the enable line: every write toggles it while enabled.
         self._pump = daq.valve_enable_pump and daq.valve_enable_line is not None
         self._pump_level = False
+        self._pump_levels = (np.zeros(1, dtype=bool), np.ones(1, dtype=bool))
+        self._pump_writer: Any = None
         # Preallocated buffers the stream readers/writers fill in place.
         roles = [role for role, _ in daq.ai_channels()]
         self._ai_buf = np.zeros(len(roles), dtype=np.float64)
@@ -313,6 +315,13 @@ class NidaqBackend(Backend):
             self._do_task, self._do_writer = _new_enable_task(daq)
             self._tasks.append(self._do_task)
             self._set_enable(False)
+            if self._pump:
+                # The pulses from preallocated levels, unchecked (one line, the shape is ours):
+                # no array is made per tick.
+                self._pump_writer = sw.DigitalMultiChannelWriter(
+                    self._do_task.out_stream, auto_start=True
+                )
+                self._pump_writer.verify_array_shape = False
         # Then the valve, nulled at once on demand: whatever the AO held before is replaced.
         self._make_ao_task()
         self._expect_channels(self._ao_task, 1, "AO")
@@ -637,8 +646,11 @@ class NidaqBackend(Backend):
         try:
             self._write_ao(v)
             if self._pump and self.enabled:
-                self._pump_level = not self._pump_level
-                self._do_writer.write_one_sample_one_line(self._pump_level, self.daq.io_timeout_s)
+                level = not self._pump_level
+                self._pump_writer.write_one_sample_one_line(
+                    self._pump_levels[level], self.daq.io_timeout_s
+                )
+                self._pump_level = level
         except DaqWarning as w:
             self.valve_v = v  # written, late
             self._io_warning(w)

@@ -22,12 +22,13 @@ from rigd.daemon.recorder import (
     RECORD_COLUMNS,
     Recorder,
     RecorderConfig,
+    close_abandoned_runs,
     make_run_folder,
     read_recording,
     resolve_state_dir,
 )
-from rigd.loop.rows import STRIDE, RowProducer, RowRing
-from rigd.loop.shm import END_STOP
+from rigd.loop.rows import STRIDE, RowProducer, RowRing, end_segment, null_row, open_segment
+from rigd.loop.shm import END_CORE_STALLED, END_STOP
 from rigd.offline.backends import make_sim_backend
 from rigd.offline.runner import TRACE_COLUMNS
 
@@ -399,3 +400,61 @@ def test_shutdown_does_not_wait_past_its_bound_without_a_writer(cfg: Config) -> 
     producer.shutdown(wait_s=0.0)
     assert not producer.flush_pending()  # still waiting, nothing overwritten
     assert ring.head - ring.tail == 2 and ring.buf[0] != -1.0
+
+
+def test_a_producer_that_is_gone_has_its_run_ended_with_the_row_of_the_null(
+    cfg: Config, tmp_path: Path
+) -> None:
+    rec = _recorder(cfg, tmp_path)
+    loop = FakeLoop(cfg)
+    loop.run(rec, 500)
+    assert loop.valve_v != 5.0  # driving when the producer went
+    ring = rec.ring
+    seg = open_segment(ring)
+    assert seg == 1
+    # The supervisor's part once the core is gone: the null, then why.
+    assert null_row(ring, seg, 0.025, 5.0)
+    assert end_segment(ring, seg, END_CORE_STALLED, 0)
+    assert open_segment(ring) == 0 and not null_row(ring, seg, 0.025, 5.0)  # ended: no more
+    run = rec.wait_run(1, closed=True)
+    assert rec.close("shutdown")
+    meta, cols = read_recording(Path(run["path"]))
+    assert meta["end_reason"] == "core stalled" and run["rows_written"] == 501
+    assert cols["tick"][-1] == 501 and cols["valve_v"][-1] == 5.0 and cols["u_v"][-1] == 0.0
+    assert cols["t_s"][-1] == pytest.approx(cols["t_s"][-2] + 0.025)
+    assert math.isnan(cols["setpoint_mm"][-1]) and math.isnan(cols["p_v"][-1])
+    assert cols["position_mm"][-1] == cols["position_mm"][-2]  # the last reading, not a new one
+
+
+def test_the_next_start_closes_only_runs_whose_writer_is_gone(cfg: Config, tmp_path: Path) -> None:
+    rec = _recorder(cfg, tmp_path)
+    loop = FakeLoop(cfg)
+    loop.run(rec, 300)
+    run = Path(rec.wait_run(1)["path"])
+    assert rec.close("shutdown")
+    # As a writer that died leaves it: rows on disk, the sidecar not final.
+    meta_path = run / META_NAME
+    meta = {**json.loads(meta_path.read_text()), "complete": False, "end_reason": None}
+    assert meta["writer_pid"] == os.getpid() and read_recording(run)[1]["valve_v"][-1] != 5.0
+    meta_path.write_text(json.dumps(meta))
+    assert close_abandoned_runs(tmp_path / "runs", 5.0, 0.001) == []  # its writer is alive
+    dead = _dead_pid()
+    for host, closed in (("another-host", []), (meta["host"], [run])):
+        meta_path.write_text(json.dumps({**meta, "writer_pid": dead, "host": host}))
+        assert close_abandoned_runs(tmp_path / "runs", 5.0, 0.001) == closed
+    after, cols = read_recording(run)
+    assert after["complete"] and after["end_reason"] == "supervisor died"
+    assert after["rows_written"] == meta["rows_written"] + 1 == len(cols["tick"])
+    assert cols["valve_v"][-1] == 5.0 and cols["tick"][-1] == cols["tick"][-2] + 1
+    assert cols["t_s"][-1] == pytest.approx(cols["t_s"][-2] + 0.001)
+    assert close_abandoned_runs(tmp_path / "runs", 5.0, 0.001) == []  # complete now
+
+
+def _dead_pid() -> int:
+    """The pid of a process that has exited and been reaped."""
+    import subprocess
+    import sys
+
+    child = subprocess.Popen([sys.executable, "-c", "pass"])
+    child.wait()
+    return child.pid

@@ -657,3 +657,21 @@ def test_ready_with_a_fault_showing_from_the_first_tick(cfg: Config) -> None:
     loop.step()
     assert loop.ready and loop.state == "fault"
     assert backend.valve_v == backend.null_v
+
+
+def test_an_in_process_command_taken_after_its_deadline_is_refused_unapplied(
+    cfg: Config,
+) -> None:
+    loop = make_loop(cfg)
+    ticks(loop, 5)
+    late = Command("setpoint", {"mm": 120.0}, timeout_s=0.0)  # its deadline already gone
+    loop.submit(late)
+    ticks(loop, 1)
+    reply = late.wait(0.0)
+    assert reply is not None and reply["expired"] and not reply["ok"]
+    assert reply["error"].startswith("expired, not executed")
+    assert loop.state == "idle" and loop.setpoint_mm != loop.setpoint_mm  # NaN: nothing set
+    in_time = Command("setpoint", {"mm": 120.0}, timeout_s=60.0)
+    loop.submit(in_time)
+    ticks(loop, 1)
+    assert (in_time.wait(0.0) or {})["ok"] and loop.setpoint_mm == 120.0

@@ -84,6 +84,16 @@ _WARNINGS = frozenset(
 )
 
 
+def _watchdog_scheduler(cfg: Config) -> RealtimeParams | None:
+    """The watchdog's thread runs at the loop's policy, one priority below (as the recorder's
+    writer): it must not wait behind ordinary processes to see a core that stopped, and it never
+    preempts the core."""
+    rt = cfg.realtime
+    if not (rt.enabled and rt.policy != "other"):
+        return None
+    return dataclasses.replace(rt, priority=max(1, rt.priority - 1))
+
+
 def _writer_scheduler(cfg: Config) -> RealtimeParams | None:
     """The recorder's writer runs one priority below the loop (see RecorderConfig)."""
     rt = cfg.realtime
@@ -424,7 +434,11 @@ class Daemon:
                 f"({2e3 * period_s:g} ms): it would kill a core that is ticking"
             )
         try:
-            return CoreLink(core_spec(self.cfg, self.opts, self.plant_kind), watchdog_s)
+            return CoreLink(
+                core_spec(self.cfg, self.opts, self.plant_kind),
+                watchdog_s,
+                watchdog_scheduler=_watchdog_scheduler(self.cfg),
+            )
         except CoreStartError as exc:
             raise StartError(f"cannot open the backend: {exc}") from None
 

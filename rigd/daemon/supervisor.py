@@ -68,6 +68,7 @@ from rigd.loop.shm import (
     S,
 )
 from rigd.loop.spec import CoreSpec, SimSpec
+from rigd.platform.rt import RealtimeParams, current_scheduling, set_thread_scheduler
 
 Reply = dict[str, Any]
 NumericReply = tuple[int, tuple[float, ...], str | None]
@@ -101,10 +102,16 @@ class CoreLink:
     longest the core may go without completing a tick)."""
 
     def __init__(
-        self, spec: CoreSpec, watchdog_s: float = 0.02, start_timeout_s: float = 60.0
+        self,
+        spec: CoreSpec,
+        watchdog_s: float = 0.02,
+        start_timeout_s: float = 60.0,
+        watchdog_scheduler: RealtimeParams | None = None,
     ) -> None:
         self.spec = spec
         self.watchdog_s = watchdog_s
+        self._wd_sched = watchdog_scheduler
+        self.watchdog_scheduling = "inherited"
         self.stall: Stall | None = None
         self._wd_off = threading.Event()
         self.layout = Layout(spec.row_capacity, STRIDE)
@@ -186,6 +193,10 @@ class CoreLink:
 
     # -- the watchdog -------------------------------------------------------------------------
     def _watchdog(self) -> None:
+        if self._wd_sched is not None:
+            problem = set_thread_scheduler(self._wd_sched)
+            policy, prio = current_scheduling()
+            self.watchdog_scheduling = f"{policy} {prio}" + (f" ({problem})" if problem else "")
         h = self.ch.header
         limit_ns = round(self.watchdog_s * 1e9)
         poll_s = min(self.watchdog_s / 4.0, 0.005)
@@ -515,6 +526,7 @@ class SupervisorPort:
             "last_tick_utc": stall.last_tick_utc if stall else None,
             "no_tick_ms": round(stall.no_tick_ms, 3) if stall else None,
             "why": stall.why if stall else None,
+            "scheduling": link.watchdog_scheduling,
         }
         line = link.enable
         if line is not None:

@@ -203,6 +203,13 @@ def families(status: Mapping[str, Any] | None) -> list[Metric]:
               health.get("last_tick_s_ago"))  # fmt: skip
         counter("core_events_lost", "core events the supervisor missed", health.get("events_lost"))
         counter("core_torn_reads", "status reads retried", health.get("torn_reads"))
+        watchdog = health.get("watchdog")
+        if isinstance(watchdog, Mapping):
+            gauge(
+                "core_watchdog_tripped",
+                "1 once the supervisor's watchdog killed a stalled core (core stalled)",
+                watchdog.get("tripped"),
+            )
 
     api = status.get("api") or {}
     gauge("api_clients", "control socket connections open", api.get("clients"))

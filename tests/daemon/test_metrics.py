@@ -185,3 +185,14 @@ def test_grafana_dashboard_uses_only_metrics_the_exporter_serves(stopped: Runnin
         for m in re.findall(r"\brigd_[a-z_]+", t["expr"])
     }
     assert used and used <= names, used - names
+
+
+def test_a_tripped_watchdog_is_a_gauge(stopped: Running) -> None:
+    s = fetch_status(stopped.server.path)
+    assert s is not None
+    for tripped, value in ((False, 0.0), (True, 1.0)):
+        s["core"] = {"alive": not tripped, "ticking": False, "watchdog": {"tripped": tripped}}
+        samples = {
+            x.name: x.value for f in text_string_to_metric_families(render(s)) for x in f.samples
+        }
+        assert samples["rigd_core_watchdog_tripped"] == value

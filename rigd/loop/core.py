@@ -138,10 +138,15 @@ class ShmCommands:
                 loop.request_stop()
         if h[H_STOP]:
             loop.request_stop()
-        h[H_HEARTBEAT_NS] = monotonic_ns() if loop.running else -1
         tail = h[H_CMD_TAIL]
-        if tail == h[H_CMD_HEAD]:
-            return
+        if tail != h[H_CMD_HEAD]:
+            self._take(loop, tail)
+        # After the commands: a shutdown taken now stands the watchdog down before the loop
+        # finishes (closing the card's tasks may take longer than the watchdog allows).
+        h[H_HEARTBEAT_NS] = monotonic_ns() if loop.running else -1
+
+    def _take(self, loop: ControlLoop, tail: int) -> None:
+        h = self.h
         n = loop.max_commands_per_tick
         cmds = self.ch.commands
         now = monotonic()

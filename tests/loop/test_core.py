@@ -205,3 +205,50 @@ def test_sigkill_of_the_core_is_seen_by_the_supervisor_which_exits_1(tmp_path: P
     assert died["exit_code"] == -9 and died["by"] == "supervisor"
     assert not Path(d.socket).exists()  # the socket went with the supervisor
     d.stop()
+
+
+def _command(ch: Any, seq: int, verb: str, deadline: float, *numbers: float) -> None:
+    """One record in the shared command ring, as the supervisor writes it."""
+    from rigd.loop import codes
+    from rigd.loop.shm import CMD_DEADLINE, CMD_SLOTS, CMD_WORDS, H_CMD_HEAD
+
+    head = ch.header[H_CMD_HEAD]
+    k = (head % CMD_SLOTS) * CMD_WORDS
+    ch.commands[k] = seq
+    ch.commands[k + 1] = codes.VERB_CODES[verb]
+    ch.commands[k + CMD_DEADLINE] = deadline
+    for j, x in enumerate(numbers):
+        ch.commands[k + 3 + j] = x
+    ch.header[H_CMD_HEAD] = head + 1
+
+
+def test_the_core_refuses_a_command_past_its_deadline_and_a_shutdown_stands_the_watchdog_down(
+    cfg: Config,
+) -> None:
+    from rigd.loop import codes
+    from rigd.loop.core import ShmCommands
+    from rigd.loop.rows import STRIDE
+    from rigd.loop.shm import CMD_SLOTS, H_HEARTBEAT_NS, REPLY_WORDS, Channels, Layout
+
+    ch, fd = Channels.create(Layout(64, STRIDE))
+    try:
+        spec = core_spec(cfg, RunOptions(CONFIG_DIR, sim=True), cfg.sim.plant)
+        loop = make_loop(cfg)
+        loop.commands_in = ShmCommands(ch, spec)
+        ticks(loop, 3)
+        assert ch.header[H_HEARTBEAT_NS] > 0  # every tick's drain beats
+        _command(ch, 1, "setpoint", time.monotonic() - 1e-3, 120.0)  # its deadline gone
+        ticks(loop, 1)
+        assert ch.replies[1 * REPLY_WORDS] == 1.0  # answered ...
+        assert ch.replies[1 * REPLY_WORDS + 1] == codes.R_EXPIRED  # ... refused, unapplied
+        assert loop.state == "idle" and loop.setpoint_mm != loop.setpoint_mm
+        _command(ch, 2, "setpoint", time.monotonic() + 60.0, 120.0)
+        ticks(loop, 1)
+        assert ch.replies[2 * REPLY_WORDS + 1] == codes.R_OK and loop.setpoint_mm == 120.0
+        _command(ch, 3, "shutdown", time.monotonic() + 60.0)
+        ticks(loop, 1)
+        assert ch.replies[(3 % CMD_SLOTS) * REPLY_WORDS + 1] == codes.R_OK
+        assert not loop.running and ch.header[H_HEARTBEAT_NS] == -1
+    finally:
+        ch.close()
+        os.close(fd)

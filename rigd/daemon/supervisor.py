@@ -199,7 +199,9 @@ class CoreLink:
             self.watchdog_scheduling = f"{policy} {prio}" + (f" ({problem})" if problem else "")
         h = self.ch.header
         limit_ns = round(self.watchdog_s * 1e9)
-        poll_s = min(self.watchdog_s / 4.0, 0.005)
+        # A quarter of the allowance: the trip comes at most that late, and a long watchdog
+        # (the simulated rig's) costs the supervisor few wake-ups.
+        poll_s = max(self.watchdog_s / 4.0, 0.0005)
         while not self.died.wait(poll_s):
             if self._wd_off.is_set():
                 return

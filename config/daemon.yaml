@@ -21,6 +21,9 @@ daemon:
                                 # wake-up is well under 1 ms), short because the stalled
                                 # core's last command drives the piston until then
                                 # (docs/safety.md); the charge pump's monostable acts sooner
+  max_commands_in_flight: 4     # commands one connection may have waiting for the loop (its own
+                                # queue; the server hands the loop one command at a time, the
+                                # connections in turn); one more is answered with an error, not run
   state_dir: /var/lib/rigd      # where rigd keeps runs and state
   metrics_port: null            # TCP port of `rigd exporter` (Prometheus metrics, e.g. 9477;
                                 # --port overrides); null: off (docs/metrics.md)

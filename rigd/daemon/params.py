@@ -54,6 +54,13 @@ class DaemonConfig:
         doc="the supervisor kills a core that has not completed a tick this long, writes the "
         "valve null itself and latches 'core stalled'",
     )
+    max_commands_in_flight: int = num(
+        4,
+        ge=1,
+        le=64,
+        doc="commands one connection may have waiting for the loop; one more is answered with "
+        "an error, not executed",
+    )
     state_dir: Path = field(
         default=Path("/var/lib/rigd"), metadata={"doc": "where rigd keeps runs and state"}
     )

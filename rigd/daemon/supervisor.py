@@ -33,8 +33,8 @@ from typing import Any
 from hal.base import EnableLine
 from rigd.loop import codes, messages
 from rigd.loop.commands import encode
-from rigd.loop.core import TEXT_LEN, read_message
-from rigd.loop.rows import STRIDE, RowRing
+from rigd.loop.core import read_message
+from rigd.loop.rows import RowRing, core_layout
 from rigd.loop.shm import (
     BLOB_BYTES,
     CMD_ARGS,
@@ -52,19 +52,13 @@ from rigd.loop.shm import (
     H_EV_TAIL,
     H_HEARTBEAT_NS,
     H_PUMP_NS,
-    H_ROW_DROPPED,
-    H_ROW_HEAD,
-    H_ROW_TAIL,
     H_SEQ,
-    H_TEXT_LEN,
     NSTATUS,
     REPLY_VALUES,
     REPLY_WORDS,
     T_FAULT,
-    TEXT_BYTES,
     TEXTS,
     Channels,
-    Layout,
     S,
 )
 from rigd.loop.spec import CoreSpec, SimSpec
@@ -114,7 +108,7 @@ class CoreLink:
         self.watchdog_scheduling = "inherited"
         self.stall: Stall | None = None
         self._wd_off = threading.Event()
-        self.layout = Layout(spec.row_capacity, STRIDE)
+        self.layout = core_layout(spec.row_capacity)
         self.ch, self._shm_fd = Channels.create(self.layout)
         h = self.ch.header
         # The simulated rig's enable line, as the supervisor sees it (None on the card).
@@ -123,9 +117,7 @@ class CoreLink:
             if isinstance(spec.backend, SimSpec)
             else None
         )
-        self.rows = RowRing(
-            spec.row_capacity, self.ch.rows, h, H_ROW_HEAD, H_ROW_TAIL, H_ROW_DROPPED
-        )
+        self.rows = RowRing.shared(self.ch)
         self._cmd_lock = threading.Lock()
         self._seq = 0
         self._last_words: list[float] = [_NAN] * NSTATUS
@@ -271,19 +263,12 @@ class CoreLink:
                 time.sleep(0)
                 continue
             words: list[float] = [float(x) for x in st.tolist()]
-            texts = [self._text(k) for k in range(TEXTS)]
+            texts = [self.ch.get_text(k) or None for k in range(TEXTS)]
             if h[H_SEQ] == s1:
                 self._last_words, self._last_texts = words, texts
                 return words, texts, True
         self.torn_reads += 1
         return list(self._last_words), list(self._last_texts), False
-
-    def _text(self, slot: int) -> str | None:
-        n = self.ch.header[H_TEXT_LEN + slot]
-        if n <= 0:
-            return None
-        base = slot * TEXT_BYTES
-        return bytes(self.ch.texts[base : base + min(n, TEXT_BYTES)]).decode("utf-8", "replace")
 
     def word(self, name: str) -> float:
         """One status word, read without the lock (a single word is always whole)."""
@@ -372,16 +357,7 @@ class CoreLink:
         if code == codes.R_EXPIRED:
             return code, (timeout_s,), None
         values = tuple(r[k + 2 + j] for j in range(REPLY_VALUES))
-        base = slot * TEXT_BYTES
-        (n,) = TEXT_LEN.unpack(bytes(self.ch.reply_texts[base : base + 4]))
-        text = (
-            bytes(self.ch.reply_texts[base + 4 : base + 4 + min(n, TEXT_BYTES - 4)]).decode(
-                "utf-8", "replace"
-            )
-            if n
-            else None
-        )
-        return code, values, text
+        return code, values, self.ch.get_reply_text(slot)
 
     # -- events -----------------------------------------------------------------------------
     def events(self) -> list[tuple[int, int, tuple[float, ...]]]:

@@ -27,7 +27,7 @@ from hal.base import EnableLine
 from hal.sim.backend import SimBackend
 from rigd.controllers import build_controllers
 from rigd.loop import codes
-from rigd.loop.rows import STRIDE, RowProducer, RowRing
+from rigd.loop.rows import RowProducer, RowRing, core_layout
 from rigd.loop.shm import (
     BLOB_BYTES,
     CMD_ARGS,
@@ -47,24 +47,20 @@ from rigd.loop.shm import (
     H_EV_TAIL,
     H_HEARTBEAT_NS,
     H_PUMP_NS,
-    H_ROW_DROPPED,
-    H_ROW_HEAD,
-    H_ROW_TAIL,
     H_SEQ,
     H_STOP,
     REPLY_VALUES,
     REPLY_WORDS,
-    TEXT_BYTES,
     Channels,
-    Layout,
 )
 from rigd.loop.spec import CoreSpec, SimSpec, make_backend
 from rigd.loop.tick import ControlLoop
+from rigd.loop.transport import Transport
 
 PR_SET_PDEATHSIG = 1
 PARENT_DEATH_SIGNAL = signal.SIGUSR1
 PARENT_CHECK_TICKS = 1000  # also look at the parent this often (a missed signal, a race)
-_LEN = TEXT_LEN = struct.Struct("<I")  # message and reply-text length prefix
+_LEN = struct.Struct("<I")  # the start-up message's length prefix
 
 
 def send_message(fd: int, message: Any) -> None:
@@ -185,10 +181,7 @@ class ShmCommands:
         n = len(values)
         for j in range(REPLY_VALUES):
             r[k + 2 + j] = values[j] if j < n else 0.0
-        base = slot * TEXT_BYTES
-        data = (text or "").encode("utf-8", "replace")[: TEXT_BYTES - 4]
-        self.ch.reply_texts[base : base + 4] = _LEN.pack(len(data))
-        self.ch.reply_texts[base + 4 : base + 4 + len(data)] = data
+        self.ch.set_reply_text(slot, text)
         r[k] = seq  # last: the reply is whole before the supervisor sees its number
 
 
@@ -208,7 +201,7 @@ def main(argv: list[str]) -> int:
     _set_pdeathsig(PARENT_DEATH_SIGNAL)
     if os.getppid() != spec.parent_pid:  # the supervisor died before the signal was set
         return 1
-    ch = Channels.attach(shm_fd, Layout(spec.row_capacity, STRIDE))
+    ch = Channels.attach(shm_fd, core_layout(spec.row_capacity))
     ch.header[H_CORE_PID] = os.getpid()
 
     def set_text(slot: int, text: str | None) -> None:
@@ -249,8 +242,7 @@ def main(argv: list[str]) -> int:
     try:
         comp = spec.compensator_friction
         controllers = build_controllers(spec.gains, comp, spec.rig.position.mm_per_v)
-        ring = RowRing(spec.row_capacity, ch.rows, ch.header, H_ROW_HEAD, H_ROW_TAIL, H_ROW_DROPPED)
-        rows = RowProducer(ring, spec.rig.period_s)
+        rows = RowProducer(RowRing.shared(ch), spec.rig.period_s)
         rows.null_v = backend.null_v
         loop = ControlLoop(
             backend,
@@ -260,15 +252,18 @@ def main(argv: list[str]) -> int:
             policy=spec.policy,
             move=spec.move,
             velocity_filter_hz=spec.velocity_filter_hz,
-            sinks=[rows],
-            status=ch.status,
-            hist_bins=ch.hists,
-            outbox=ShmOutbox(ch),
-            set_text=set_text,
-            seq=ch.header,
-            commands_in=ShmCommands(ch, spec),
             following=spec.following,
             switch_min_interval_s=spec.switch_min_interval_s,
+            motion=spec.motion,
+            transport=Transport(
+                status=ch.status,
+                hists=ch.hists,
+                outbox=ShmOutbox(ch),
+                set_text=set_text,
+                seq=ch.header,
+                commands=ShmCommands(ch, spec),
+                sinks=[rows],
+            ),
         )
         loop.rows = rows
         from rigd.platform.rt import apply_realtime

@@ -22,8 +22,10 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import errno
 import os
 import signal
+import stat
 import threading
 import time
 from collections.abc import Mapping
@@ -58,6 +60,7 @@ from rigd.loop.spec import CoreSpec, HwSpec, SimSpec
 from rigd.offline.backends import sim_spec
 from rigd.platform.notify import Notifier
 from rigd.platform.rt import RealtimeParams, leave_realtime
+from rigd.protocol import default_socket_path, private_dir_problem, runtime_dir
 
 Reply = dict[str, Any]
 
@@ -245,6 +248,19 @@ def null_from_outside(cfg: Config, opts: RunOptions, link: CoreLink | None = Non
     return f"valve at null ({cfg.rig.valve.null_v:g} V) through an on-demand AO task"
 
 
+def own_runtime_dir(directory: Path) -> None:
+    """Make rigd's runtime directory (0700) when it is the one the environment names, and
+    refuse one that is not this uid's own: the socket and the lock must not sit where another
+    user can plant a link or a fake socket."""
+    if directory != runtime_dir():
+        return
+    with contextlib.suppress(FileExistsError):
+        directory.mkdir(mode=0o700, parents=True)
+    problem = private_dir_problem(directory)
+    if problem is not None:
+        raise StartError(f"refusing the runtime directory {directory}: {problem}")
+
+
 class InstanceLock:
     """One daemon per rig: an exclusive lock on a file beside the socket, taken before the
     backend is opened; the holder's pid is written in it for the next one's message."""
@@ -257,7 +273,7 @@ class InstanceLock:
         import fcntl
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        fd = self._open()
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -269,6 +285,29 @@ class InstanceLock:
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         self._fd = fd
+
+    def _open(self) -> int:
+        """The lock file, never through a symlink, and only a regular file of this uid: in a
+        directory others can write, a planted link or file must not make rigd truncate and
+        write a file of someone else's choosing."""
+        flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK
+        try:
+            fd = os.open(self.path, flags, 0o600)
+        except OSError as exc:
+            why = "it is a symbolic link" if exc.errno == errno.ELOOP else exc.strerror
+            raise StartError(f"refusing the lock file {self.path}: {why}") from None
+        st = os.fstat(fd)
+        problem = (
+            "it is not a regular file"
+            if not stat.S_ISREG(st.st_mode)
+            else f"it belongs to uid {st.st_uid}, not this daemon's ({os.geteuid()})"
+            if st.st_uid != os.geteuid()
+            else None
+        )
+        if problem is not None:
+            os.close(fd)
+            raise StartError(f"refusing the lock file {self.path}: {problem}")
+        return fd
 
     def release(self) -> None:
         if self._fd is not None:
@@ -297,7 +336,7 @@ class Daemon:
         )
         self.recorder: Recorder | None = None
         self.recording = recording_place(cfg, opts.state_dir)
-        self.socket_path = opts.socket_path or cfg.daemon.socket_path
+        self.socket_path = opts.socket_path or default_socket_path(cfg.daemon.socket_path)
         self.lock = InstanceLock(self.socket_path.with_name(self.socket_path.name + ".lock"))
         self.api: ApiServer | None = None
         self.info: dict[str, Any] = {
@@ -408,6 +447,7 @@ class Daemon:
         }
         previous = {sig: signal.signal(sig, h) for sig, h in handlers.items()}
         try:
+            own_runtime_dir(self.socket_path.parent)
             self.lock.acquire()  # before the backend: a second daemon never touches the DAQ
             try:
                 return self._run(log)
@@ -523,6 +563,7 @@ class Daemon:
         api.info.update(self.info)
         api.status_extras["config_digest"] = lambda: self.cfg.digest
         api.status_extras["faults_by_kind"] = lambda: dict(self.faults_by_kind)
+        api.status_extras["warnings"] = self.standing_warnings
         verbs.install_record(
             api,
             self.recorder,
@@ -542,6 +583,11 @@ class Daemon:
             "failures": self.notifier.failures,
             "last_error": self.notifier.last_error,
         }
+
+    def standing_warnings(self) -> list[str]:
+        """What the card's wiring leaves uncovered, said in status and at start (none on the
+        simulator)."""
+        return [] if self.opts.sim else self.cfg.daq.standing_warnings()
 
     def _log_start(self, log: Any, link: CoreLink) -> None:
         api = self.api
@@ -563,6 +609,8 @@ class Daemon:
             watchdog_interval_s=self.notifier.watchdog_interval_s,
             recordings=self.info["state_dir"],
         )
+        for w in self.standing_warnings():
+            log.warning("wiring", message=w)
         place = self.recording
         if place.message and self.cfg.recorder.enabled:
             (log.warning if place.warning else log.info)("recording", message=place.message)

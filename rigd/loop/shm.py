@@ -38,6 +38,7 @@ barriers, so on a weakly ordered CPU (ARM) a reader could see an index before it
 
 from __future__ import annotations
 
+import fcntl
 import mmap
 import os
 import struct
@@ -154,6 +155,8 @@ STATUS_FIELDS: tuple[str, ...] = (
     "backend_late",  # the backend's own count of late samples (NI warnings), NaN if none
     "ferr_mm",  # |setpoint - position| while active (NaN otherwise)
     "ferr_limit_mm",  # the following-error limit this tick
+    "daq_warnings",  # every positive DAQmx status the backend saw (NI warnings), NaN if none
+    "valve_unsure",  # 1 while the backend could not write the null (the valve may not be at it)
 )
 S = {name: k for k, name in enumerate(STATUS_FIELDS)}
 NSTATUS = len(STATUS_FIELDS)
@@ -265,8 +268,15 @@ class Channels:
     @classmethod
     def create(cls, layout: Layout) -> tuple[Channels, int]:
         """A new, zeroed memory file (supervisor): the channels and the fd to hand the core."""
-        fd = os.memfd_create("rigd-core", os.MFD_CLOEXEC)
+        fd = os.memfd_create("rigd-core", os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
+        # Only this uid may open it through /proc; once laid out its size is fixed, so nobody
+        # (a same-uid process that opens /proc/PID/fd/N) can shrink it under the core's mapping
+        # and kill it with SIGBUS.
+        os.fchmod(fd, 0o600)
         os.ftruncate(fd, layout.size)
+        fcntl.fcntl(
+            fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_GROW | fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_SEAL
+        )
         mm = mmap.mmap(fd, layout.size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
         ch = cls(mm, layout)
         h = ch.header

@@ -6,7 +6,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -85,6 +85,14 @@ def simulate(
             help="Print the study's Tables 6-11 beside rigd's numbers (Markdown, docs/study.md).",
         ),
     ] = False,
+    switch: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--switch",
+            help="T:LAW: switch to LAW at T s into each run, as `rigd switch` does on the "
+            "daemon (repeatable; daemon.switch.min_interval_s apart).",
+        ),
+    ] = None,
     config: ConfigOption = None,
 ) -> None:
     """Run a closed-loop step on the simulated rig and print the docs/model.md §5 tables.
@@ -125,6 +133,18 @@ def simulate(
                 f"{what} {mm:g} mm is outside the stroke [0, {stroke_mm:g}] mm (rig.stroke_mm)",
                 EXIT_USAGE,
             )
+    from rigd.studies.trials import parse_switch
+
+    try:
+        switches = [parse_switch(s) for s in switch or []]
+    except ValueError as exc:
+        fail(f"--switch: {exc}", EXIT_USAGE)
+    for t_s, _ in switches:
+        if not t_s < duration:
+            fail(
+                f"--switch at {t_s:g} s is not within the run (--duration {duration:g} s)",
+                EXIT_USAGE,
+            )
     if out is not None:
         writable_dir_or_exit(out, "--out")  # before the runs, not after them
     gains = cfg.controllers_for(kind)
@@ -134,7 +154,7 @@ def simulate(
     dead_band_v = cfg.sim.pneumatic.overlap * half_range_v if kind == "pneumatic" else 0.0
     # What `rigd report` reads back from the sidecar: the exact step (the first measured
     # position is quantised by the simulated ADC), the plant, gains and valve for the captions.
-    base_meta = {
+    base_meta: dict[str, Any] = {
         "plant": kind,
         "loop_rate_hz": cfg.rig.loop_rate_hz,
         "duration_s": duration,
@@ -147,6 +167,8 @@ def simulate(
             "dead_band_v": dead_band_v,
         },
     }
+    if switches:
+        base_meta["switches"] = [{"t_s": t_s, "to": law} for t_s, law in switches]
     if out is not None:  # the sidecars say where they came from
         from rigd.config.provenance import provenance as run_provenance
 
@@ -159,7 +181,7 @@ def simulate(
             t0 = time.perf_counter()
             try:
                 trace, run = simulate_step(
-                    cfg, kind, name, gains, from_mm, target, duration, base_meta
+                    cfg, kind, name, gains, from_mm, target, duration, base_meta, switches
                 )
             except ValueError as exc:  # plant parameters that do not suit this loop rate
                 fail(str(exc), EXIT_USAGE)
@@ -192,6 +214,8 @@ def simulate(
     where = f"controllers.by_plant.{kind}" if kind in cfg.controllers.by_plant else "controllers"
     pid = gains.pid
     typer.echo(f"PID gains: kp {pid.kp:g}, ki {pid.ki:g}, kd {pid.kd:g} (from {where})")
+    if switches:
+        typer.echo("Switches: " + ", ".join(f"to {law} at {t_s:g} s" for t_s, law in switches))
     typer.echo("")
     typer.echo(comparison_tables(results, baseline="pid" if "pid" in results else None))
     typer.echo("")

@@ -155,9 +155,26 @@ def status_text(s: dict[str, Any]) -> str:
     rec = s.get("recording")
     if rec:
         lines.append(f"recording   {recording_text(rec)}")
+    if s.get("last_switch"):
+        lines.append(f"last switch {switch_text(s['last_switch'])}")
     if s.get("last_fault"):
         lines.append(f"last fault  {s['last_fault']['reason']} (tick {s['last_fault']['tick']})")
     return "\n".join(lines)
+
+
+def switch_text(sw: dict[str, Any]) -> str:
+    """The last switch in words: the laws, the bump meter's verdict, the transfer's state."""
+    head = f"{sw['from']} -> {sw['to']} at tick {sw['tick']}"
+    if sw.get("complete"):
+        head += ", bumpless" if sw.get("bumpless") else ", not bumpless"
+    tr = sw.get("transfer")
+    if not tr:
+        return head
+    return (
+        f"{head}; transfer {tr['state']} (offset {_num(tr['offset_v'])} V, "
+        f"{_num(tr['offset_left_v'])} V left), integral {_num(tr['integral_v'])} V "
+        f"(from {_num(tr['integral_start_v'])} V)"
+    )
 
 
 def recording_text(rec: dict[str, Any]) -> str:

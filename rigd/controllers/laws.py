@@ -195,13 +195,16 @@ class PositionController:
         measurement_v: float | None = None,
         reference_v: float | None = None,
         v_hat_mm_s: float = 0.0,
+        integral_v: float = 0.0,
     ) -> None:
         """Clear the state. With ``u0``, the next output equals ``u0`` (bumpless transfer).
 
         ``measurement_v``/``reference_v`` seed the derivative and velocity estimate so the first
         update sees no spurious jump; without them the first update seeds them itself.
+        ``integral_v`` is the integral the next update integrates on from (the loop's switch
+        hands over the old law's, :mod:`rigd.loop.bump`).
         """
-        self._i = 0.0
+        self._i = integral_v
         self._d_f = 0.0
         self._v_hat = v_hat_mm_s
         self._y_prev = measurement_v

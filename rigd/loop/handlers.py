@@ -21,7 +21,7 @@ from rigd.profiles import SineCycles
 
 if TYPE_CHECKING:
     from hal.base import Backend, Sample
-    from rigd.loop.bump import SwitchBump
+    from rigd.loop.bump import SwitchBump, Transfer
     from rigd.loop.params import MoveDefaults
     from rigd.loop.safety import FollowingError
     from rigd.loop.timing import OverrunRules
@@ -52,6 +52,7 @@ class CommandHandlers:
         rows: Any
         trajectory: Trajectory
         bump: SwitchBump
+        transfer: Transfer
         following: FollowingError | None
         rules: OverrunRules
         fault_code: int
@@ -67,6 +68,8 @@ class CommandHandlers:
         _mm_per_v: float
         _polarity: int
         _null_v: float
+        _u_lo_v: float
+        _u_hi_v: float
         _last_switch_tick: int
         _switch_min_ticks: int
 
@@ -89,6 +92,7 @@ class CommandHandlers:
     def _activate(self) -> None:
         """idle -> active from a clean state (integral 0 = the valve at null); the setpoint's
         step then acts as a step, and a move starting at the position starts smoothly."""
+        self.transfer.cancel()
         self.controller.reset(
             measurement_v=self._y_v,
             reference_v=(self.setpoint_mm - self._offset_mm) / self._mm_per_v,
@@ -174,6 +178,7 @@ class CommandHandlers:
     def _cmd_stop(self, args: Sequence[float], obj: Any) -> NumericReply:
         if self.state == "active":
             self.state = "idle"
+            self.transfer.cancel()
             self.trajectory.clear()
             self.setpoint_mm = _NAN
             self._emit(codes.E_STATE, codes.IDLE, _INDEX.get(self.controller.name, -1))
@@ -221,14 +226,22 @@ class CommandHandlers:
         return codes.R_OK, (float(k), 1.0, float(_INDEX.get(old.name, -1))), None
 
     def _switch_to(self, new: PositionController, event: int) -> None:
+        """Bumpless transfer (:class:`rigd.loop.bump.Transfer`): the new law starts from the old
+        one's integral within the valve's range, and its first output is the command the valve
+        holds now, the difference fading out over the next ticks."""
         old = self.controller
-        # Bumpless: the first output of the new law equals the command the valve holds now.
-        u_now = self._polarity * (self.valve_v - self._null_v) if self.state == "active" else 0.0
+        if self.state == "active":
+            u_now = self._polarity * (self.valve_v - self._null_v)
+            i0 = self.transfer.start(u_now, old.integral_v, self._u_lo_v, self._u_hi_v)
+            reference_v = self._r_v
+        else:
+            self.transfer.idle_switch()
+            i0, reference_v = 0.0, self._y_v
         new.reset(
-            u0=u_now,
             measurement_v=self._y_v,
-            reference_v=self._r_v if self.state == "active" else self._y_v,
+            reference_v=reference_v,
             v_hat_mm_s=self.v_hat_mm_s,
+            integral_v=i0,
         )
         self.controller = new
         i_old, i_new = _INDEX.get(old.name, -1), _INDEX.get(new.name, -1)

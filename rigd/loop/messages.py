@@ -245,6 +245,11 @@ def event(
     return name, {"tick": tick, "values": [x for x in values if x == x]}
 
 
+# The transfer of the last switch (rigd.loop.bump.T_*): the offset still fading into the new
+# law's output, faded out, or cut short when the loop left active (stop, fault).
+TRANSFER_STATES = {1: "fading", 2: "done", 3: "cancelled"}
+
+
 def _switch_record(
     fr: float, to: float, tick: float, complete: float, bump: float, first: float,
     before: float, after: float, bumpless: float,
@@ -322,6 +327,16 @@ def status_document(
             w["sw_from"], w["sw_to"], w["sw_tick"], w["sw_complete"], w["sw_bump_v"],
             w["sw_first_v"], w["sw_before_v"], w["sw_after_v"], w["sw_bumpless"],
         )  # fmt: skip
+        switch["transfer"] = {
+            "state": TRANSFER_STATES.get(int(w["sw_transfer"]), "none")
+            if w["sw_transfer"] == w["sw_transfer"]
+            else "none",
+            "offset_v": _num(w["sw_offset_v"]),
+            "offset_left_v": _num(w["sw_offset_left_v"]),
+            "integral_carried_v": _num(w["sw_integral_carried_v"]),
+            "integral_start_v": _num(w["sw_integral_start_v"]),
+            "integral_v": _num(w["term_i"]),
+        }
     io = None
     if w["io_error"] == w["io_error"] and int(w["io_error"]):
         io = fault_text(rig, int(w["io_error"]), 0.0, 0.0, 0.0, texts[T_IO])

@@ -143,6 +143,11 @@ STATUS_FIELDS: tuple[str, ...] = (
     "backend_late",  # the backend's own count of late samples (NI warnings), NaN if none
     "ferr_mm",  # |setpoint - position| while active (NaN otherwise)
     "ferr_limit_mm",  # the following-error limit this tick
+    "sw_transfer",  # the last switch's transfer: rigd.loop.bump.T_* (0: none yet)
+    "sw_offset_v",  # old - new output on the new law's first tick
+    "sw_offset_left_v",  # what of it the last active tick added
+    "sw_integral_carried_v",  # the old law's integral
+    "sw_integral_start_v",  # the integral the new law started from (within the valve's range)
 )
 S = {name: k for k, name in enumerate(STATUS_FIELDS)}
 NSTATUS = len(STATUS_FIELDS)

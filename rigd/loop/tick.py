@@ -20,7 +20,7 @@ from hal.base import Backend, BackendError, Sample
 from hal.rig import FollowingErrorLimits
 from rigd.controllers import CONTROLLER_NAMES, PositionController
 from rigd.loop import codes
-from rigd.loop.bump import SwitchBump
+from rigd.loop.bump import T_FADING, SwitchBump, Transfer
 from rigd.loop.commands import Command, NumericReply
 from rigd.loop.handlers import CommandHandlers
 from rigd.loop.params import MoveDefaults, OverrunPolicy
@@ -154,6 +154,10 @@ class ControlLoop(CommandHandlers):
 
         self.trajectory = Trajectory()
         self.bump = SwitchBump(backend.null_v)
+        self.transfer = Transfer(self.dt_s)
+        # What the valve can use, relative to the null (the bound of a carried-over integral).
+        ends = [self._polarity * (v - self._null_v) for v in (rig.valve.min_v, rig.valve.max_v)]
+        self._u_lo_v, self._u_hi_v = min(ends), max(ends)
         self.following = FollowingError(following, self.dt_s) if following is not None else None
         self._switch_min_ticks = round(switch_min_interval_s / self.dt_s)
         self._last_switch_tick = -(1 << 62)
@@ -302,6 +306,8 @@ class ControlLoop(CommandHandlers):
             if u - u != 0.0:  # NaN or inf: NaN would clamp to the null unseen, inf to full open
                 self._fault(codes.F_NOT_FINITE, u, _INDEX.get(self.controller.name, -1))
                 return
+            if self.transfer.state == T_FADING:
+                u = self.transfer.apply(u)
             valve_v = backend.clamp_valve(self._null_v + self._polarity * u)
             self.u_v = u
         else:
@@ -407,6 +413,7 @@ class ControlLoop(CommandHandlers):
         self.u_v = 0.0
         self.trajectory.clear()
         self.setpoint_mm = _NAN
+        self.transfer.cancel()
         self._track_valve(self._null_v)
         if self.state != "fault":
             self.state = "fault"
@@ -585,6 +592,12 @@ class ControlLoop(CommandHandlers):
         if fe is not None:
             st[70] = fe.error_mm
             st[71] = fe.limit_mm
+        tr = self.transfer
+        st[72] = tr.state
+        st[73] = tr.offset_v
+        st[74] = tr.left_v
+        st[75] = tr.carried_v
+        st[76] = tr.integral_v
         rows = self.rows
         if rows is not None:
             st[63] = 1.0 if rows.open else 0.0
@@ -606,7 +619,8 @@ def _check_layout() -> None:
         "period_last": 39, "compute_count": 47, "nominal_period_s": 48, "overruns": 49,
         "consecutive_overruns": 51, "sw_from": 52, "sw_bumpless": 60, "ready": 61,
         "running": 62, "rec_open": 63, "rec_dropped": 66, "pacer_tick": 67, "late_ticks": 68,
-        "backend_late": 69, "ferr_mm": 70, "ferr_limit_mm": 71,
+        "backend_late": 69, "ferr_mm": 70, "ferr_limit_mm": 71, "sw_transfer": 72,
+        "sw_integral_start_v": 76,
     }  # fmt: skip
     for name, k in expect.items():
         if S[name] != k:

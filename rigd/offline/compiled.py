@@ -24,11 +24,13 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 if TYPE_CHECKING:
+    from collections.abc import Sequence
+
     from hal.base import Backend
     from hal.rig import RigParams
     from hal.sim.backend import SimBackend
     from rigd.controllers import PositionController
-    from rigd.offline.runner import Trace
+    from rigd.offline.runner import Switch, Trace
     from rigd.profiles import Profile
 
 try:
@@ -946,15 +948,20 @@ def run_offline(
     profile: Profile,
     duration_s: float,
     rig: RigParams,
+    switches: Sequence[Switch] = (),
+    switch_min_interval_s: float = 0.0,
 ) -> Trace:
     """The compiled path when it can run this case, else :func:`rigd.offline.runner.run_closed_loop`
-    (the same trace either way); ``RIGD_PURE=1`` in the environment forces the pure path."""
+    (the same trace either way); ``RIGD_PURE=1`` in the environment forces the pure path. A run
+    with ``switches`` takes the pure path: the kernel has one law and no switch."""
     import os
 
     from rigd.offline.runner import run_closed_loop
 
-    if os.environ.get("RIGD_PURE", "") not in ("", "0"):
-        return run_closed_loop(backend, controller, profile, duration_s, rig)
+    if switches or os.environ.get("RIGD_PURE", "") not in ("", "0"):
+        return run_closed_loop(
+            backend, controller, profile, duration_s, rig, switches, switch_min_interval_s
+        )
     trace = run_closed_loop_fast(backend, controller, profile, duration_s, rig)
     if trace is None:
         return run_closed_loop(backend, controller, profile, duration_s, rig)

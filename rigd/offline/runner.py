@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -11,6 +12,7 @@ import numpy as np
 from hal.base import Backend
 from hal.rig import RigParams
 from rigd.controllers import PositionController
+from rigd.loop.commands import Command
 from rigd.loop.params import OverrunPolicy
 from rigd.loop.rows import TRACE_COLUMNS
 from rigd.loop.tick import ControlLoop
@@ -18,7 +20,11 @@ from rigd.profiles import Profile
 
 # Columns of a trace, in CSV order (the recorder's, from t_s to pressure_b_kpa). ``u_v`` is the
 # controller output relative to the null.
-__all__ = ["TRACE_COLUMNS", "Trace", "run_closed_loop"]
+__all__ = ["TRACE_COLUMNS", "Switch", "Trace", "run_closed_loop"]
+
+# A switch during an offline run: at ``t_s`` the loop takes this controller. One of another
+# name is a switch of law; another object of the running law's name is a reload of its gains.
+Switch = tuple[float, PositionController]
 
 
 @dataclass
@@ -125,12 +131,56 @@ def check_position_finite(columns: dict[str, np.ndarray], dt_s: float) -> None:
 _OFFLINE_POLICY = OverrunPolicy(max_consecutive=None, budget_count=None, max_stall_s=None)
 
 
+def _switch_plan(
+    controller: PositionController, switches: Sequence[Switch], dt_s: float, n: int
+) -> tuple[dict[str, PositionController], list[tuple[int, PositionController]]]:
+    """The loop's controller set and the tick of each switch (the first tick at or after its
+    time); a switch outside the run, out of order or naming a law two ways is refused."""
+    first = {controller.name: controller}  # the set the loop starts with
+    now = dict(first)  # the set after each switch (a reload installs its controller)
+    plan: list[tuple[int, PositionController]] = []
+    running = controller.name
+    for t_s, ctrl in switches:
+        k = round(t_s / dt_s)
+        if not 0 < k < n:
+            raise ValueError(f"a switch at {t_s!r} s is outside the run (0, {(n - 1) * dt_s:g}) s")
+        if plan and k <= plan[-1][0]:
+            raise ValueError(f"switches must be in time order, one per tick: {t_s!r} s")
+        first.setdefault(ctrl.name, ctrl)
+        if now.setdefault(ctrl.name, ctrl) is not ctrl:
+            if ctrl.name != running:
+                raise ValueError(
+                    f"two {ctrl.name} controllers: only the running law's gains can be reloaded"
+                )
+            now[ctrl.name] = ctrl
+        running = ctrl.name
+        plan.append((k, ctrl))
+    return first, plan
+
+
+def _apply_switch(loop: ControlLoop, ctrl: PositionController, t_s: float) -> None:
+    """The daemon's path for ``ctrl`` at the next tick boundary: ``switch``, or ``install`` (a
+    reload) when it is another object of the running law's name; a refusal raises."""
+    if ctrl.name == loop.controller.name:
+        cmd = Command("install", {"controllers": {**loop.controllers, ctrl.name: ctrl}})
+    else:
+        cmd = Command("switch", {"controller": ctrl.name})
+    loop.submit(cmd)
+    loop.step()
+    reply = cmd.wait(0.0)
+    if reply is None or not reply.get("ok"):
+        why = "no reply" if reply is None else reply.get("error")
+        raise ValueError(f"the switch at {t_s:g} s to {ctrl.name} was refused: {why}")
+
+
 def run_closed_loop(
     backend: Backend,
     controller: PositionController,
     profile: Profile,
     duration_s: float,
     rig: RigParams,
+    switches: Sequence[Switch] = (),
+    switch_min_interval_s: float = 0.0,
 ) -> Trace:
     """Run ``duration_s`` of closed loop from the backend's current state, keeping every tick.
 
@@ -139,26 +189,41 @@ def run_closed_loop(
     for the next tick. The setpoint of tick k is the profile sampled at k * dt. A fault (a
     limit switch, a reading out of range) ends in the null as on the rig; the trace says so in
     ``meta["fault"]``.
+
+    ``switches``: ``(t_s, controller)`` in time order, each applied at the tick boundary of the
+    first tick at or after ``t_s`` as the daemon applies ``rigd switch`` (or ``rigd reload``,
+    for a controller of the running law's name), under ``switch_min_interval_s`` (the
+    daemon's ``daemon.switch.min_interval_s``); ``meta["switches"]`` lists them.
     """
     dt = backend.dt_s
     n = round(duration_s / dt) + 1
+    laws, plan = _switch_plan(controller, switches, dt, n)
     t_axis = np.arange(n) * dt
     ref_mm = profile.sample(t_axis).astype(float).tolist()
     sink = _TraceSink(n, dt)
     loop = ControlLoop(
         backend,
         rig,
-        {controller.name: controller},
+        laws,
         controller.name,
         policy=_OFFLINE_POLICY,
         following=rig.following_error.for_plant(plant_kind(backend)),
+        switch_min_interval_s=switch_min_interval_s,
         observe=False,
     )
     loop.sinks.append(sink)
     loop.start()
     loop.run_reference(ref_mm)
-    for _ in range(n):
+    k = 0
+    for k_switch, ctrl in plan:
+        while k < k_switch:
+            loop.step()
+            k += 1
+        _apply_switch(loop, ctrl, k * dt)
+        k += 1
+    while k < n:
         loop.step()
+        k += 1
     backend.safe()
     arrays = {name: np.asarray(v, dtype=float) for name, v in sink.cols.items()}
     check_position_finite(arrays, dt)
@@ -166,4 +231,6 @@ def run_closed_loop(
     if loop.state == "fault":
         meta["fault"] = loop.fault_reason or "fault"
         meta["fault_t_s"] = repr(loop.fault_t_s)
+    if plan:
+        meta["switches"] = " ".join(f"{k * dt!r}:{c.name}" for k, c in plan)
     return Trace(controller.name, dt, arrays, meta)

@@ -20,7 +20,14 @@ from rigd.studies.sweeps import (
     parse_spec,
     run_sweep,
 )
-from rigd.studies.trials import Reference, Trial, parse_reference, run_trial
+from rigd.studies.trials import (
+    Reference,
+    SwitchSpec,
+    Trial,
+    parse_reference,
+    parse_switch,
+    run_trial,
+)
 
 if TYPE_CHECKING:
     import pandas
@@ -74,12 +81,16 @@ def simulate(
     rate_hz: float | None = None,
     checks: bool = False,
     config: Config | ConfigSource = None,
+    switches: Sequence[str | SwitchSpec] = (),
 ) -> Simulation:
     """Run ``controller`` on ``plant`` over ``references`` with the dotted config keys of
     ``params`` and ``perturb`` set (``{"controllers.tnpid.f": 1.8}``); ``config``: a loaded
-    Config or paths (default: the default config)."""
+    Config or paths (default: the default config). ``switches``: switch law during each run,
+    ``"0.6:pid"`` or ``(0.6, "pid")`` (seconds from the reference's start), as ``rigd switch``
+    does on the daemon."""
     refs = _references(references)
-    trial = Trial(controller, params or {}, plant, refs or (), perturb or {}, seed, rate_hz)
+    plan = tuple(parse_switch(s) if isinstance(s, str) else (float(s[0]), s[1]) for s in switches)
+    trial = Trial(controller, params or {}, plant, refs or (), perturb or {}, seed, rate_hz, plan)
     row, traces = run_trial(_config(config), trial, checks=checks)
     return Simulation(trial, row, traces)
 

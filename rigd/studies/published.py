@@ -19,7 +19,7 @@ from rigd.config.load import Config, ControllersConfig, PlantKind
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.offline.runner import Trace
 from rigd.profiles import Step
-from rigd.studies.trials import simulate_profile
+from rigd.studies.trials import SwitchSpec, simulate_profile
 
 NAMES = CONTROLLER_NAMES  # pid, pid+fss, tnpid, tnpid+fss: the study's column order
 
@@ -66,9 +66,12 @@ def simulate_step(
     target_mm: float,
     duration_s: float,
     meta: dict[str, Any],
+    switches: Sequence[SwitchSpec] = (),
 ) -> tuple[Trace, Run]:
-    """One closed-loop step on the simulated rig, measured as ``rigd report`` measures it."""
-    trace = simulate_profile(cfg, kind, name, gains, from_mm, Step(from_mm, target_mm), duration_s)
+    """One closed-loop step on the simulated rig, measured as ``rigd report`` measures it
+    (``switches``: ``(t_s, law)`` switches during the run, as ``rigd switch`` does them)."""
+    profile = Step(from_mm, target_mm)
+    trace = simulate_profile(cfg, kind, name, gains, from_mm, profile, duration_s, switches)
     step = StepInfo(0.0, from_mm, target_mm, "metadata")
     return trace, run_from_trace(trace, name, step, {"controller": name, **meta})
 

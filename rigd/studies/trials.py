@@ -37,12 +37,35 @@ __all__ = [
     "default_references",
     "evaluate",
     "parse_reference",
+    "parse_switch",
     "plant_config",
     "plant_key",
     "run_trial",
     "simulate_profile",
     "trial_config",
 ]
+
+# A switch of law during a trial's runs: ``(t_s, controller name)``, the time from the start of
+# each reference (``rigd simulate --switch T:LAW``).
+SwitchSpec = tuple[float, str]
+
+
+def parse_switch(text: str) -> SwitchSpec:
+    """``T:LAW`` (``0.6:pid``): switch to LAW at T s."""
+    from rigd.controllers import CONTROLLER_NAMES
+
+    t, sep, name = text.partition(":")
+    try:
+        t_s = float(t)
+    except ValueError:
+        t_s = math.nan
+    if not sep or not math.isfinite(t_s) or t_s <= 0.0 or name not in CONTROLLER_NAMES:
+        raise ValueError(
+            f"a switch is T:LAW with T > 0 s and LAW one of {', '.join(CONTROLLER_NAMES)}, "
+            f"got {text!r}"
+        )
+    return t_s, name
+
 
 # The plant perturbations of a robustness study, by what they change (docs/studies.md): any
 # dotted config key may be perturbed, these are the ones the study's question names.
@@ -188,8 +211,10 @@ class Trial:
     perturb: Mapping[str, float] = field(default_factory=FrozenMap)
     seed: int = 0
     rate_hz: float | None = None
+    switches: tuple[SwitchSpec, ...] = ()
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "switches", tuple((float(t), n) for t, n in self.switches))
         object.__setattr__(self, "params", _frozen(self.params))
         object.__setattr__(self, "perturb", _frozen(self.perturb))
         object.__setattr__(self, "references", tuple(self.references))
@@ -274,18 +299,29 @@ def simulate_profile(
     start_mm: float,
     profile: Profile,
     duration_s: float,
+    switches: Sequence[SwitchSpec] = (),
 ) -> Trace:
     """One offline closed loop on the simulated ``kind`` plant, from rest at ``start_mm``
-    (compiled when numba is installed, :func:`rigd.offline.compiled.run_offline`)."""
-    from rigd.controllers import make_controller
+    (compiled when numba is installed, :func:`rigd.offline.compiled.run_offline`), switching
+    law at each of ``switches`` as the daemon does (under ``daemon.switch.min_interval_s``)."""
+    from rigd.controllers import build_controllers, make_controller
     from rigd.offline.backends import make_sim_backend
     from rigd.offline.compiled import run_offline
 
     backend = make_sim_backend(cfg, kind)
     backend.plant.reset(start_mm)
-    ctrl = make_controller(name, gains, cfg.compensator_friction(kind), cfg.rig.position.mm_per_v)
+    friction, mm_per_v = cfg.compensator_friction(kind), cfg.rig.position.mm_per_v
+    if switches:
+        laws = build_controllers(gains, friction, mm_per_v)
+        ctrl = laws[name]
+        plan = [(t_s, laws[law]) for t_s, law in switches]
+    else:
+        ctrl = make_controller(name, gains, friction, mm_per_v)
+        plan = []
     try:
-        return run_offline(backend, ctrl, profile, duration_s, cfg.rig)
+        return run_offline(
+            backend, ctrl, profile, duration_s, cfg.rig, plan, cfg.daemon.switch.min_interval_s
+        )
     finally:
         backend.close()
 
@@ -407,7 +443,16 @@ def check_trial(base: Config, trial: Trial, *, plant_loaded: bool = False) -> Co
             f"unknown controller {trial.controller!r}: one of {', '.join(CONTROLLER_NAMES)}"
         )
     cfg = trial_config(base, trial, plant_loaded=plant_loaded)
+    for t_s, name in trial.switches:
+        if name not in CONTROLLER_NAMES:
+            raise ValueError(f"unknown controller {name!r} to switch to at {t_s:g} s")
     for ref in trial.references:
+        for t_s, name in trial.switches:
+            if not 0.0 < t_s < ref.duration_s:
+                raise ValueError(
+                    f"the switch to {name} at {t_s:g} s is outside reference {ref.spec} "
+                    f"(0, {ref.duration_s:g}) s"
+                )
         lo, hi = ref.span_mm()
         if lo < 0.0 or hi > cfg.rig.stroke_mm:
             raise ValueError(
@@ -477,6 +522,8 @@ def run_trial(
         "rate_hz": cfg.rig.loop_rate_hz,
         "references": " ".join(r.spec for r in trial.references),
     }
+    if trial.switches:
+        row["switches"] = " ".join(f"{t:g}:{n}" for t, n in trial.switches)
     valve = cfg.rig.valve
     limits = cfg.rig.following_error.for_plant(kind)
     per: list[dict[str, Any]] = []
@@ -487,7 +534,14 @@ def run_trial(
         run_cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, sensors=sensors))
         try:
             trace = simulate_profile(
-                run_cfg, kind, trial.controller, gains, ref.start_mm, ref.profile(), ref.duration_s
+                run_cfg,
+                kind,
+                trial.controller,
+                gains,
+                ref.start_mm,
+                ref.profile(),
+                ref.duration_s,
+                trial.switches,
             )
             m = _measure(ref, trace, valve.min_v, valve.max_v, limits)
             fault = trace.meta.get("fault")

@@ -162,12 +162,13 @@ class Transfer:
             self.offset_v = self.left_v = self._u0 - u
             self._ramp = 0.0
             return self._u0
-        a = self._decay
-        plain = (self.left_v - self._ramp) * a  # offset exp(-t/tau)
-        ramp = self._ramp = (self._ramp + self._c * (self.left_v - self._ramp)) * a
-        left = plain + ramp
-        if -TRANSFER_DONE_V < left < TRANSFER_DONE_V:
-            left = self._ramp = 0.0
+        left = self.left_v
+        if -TRANSFER_DONE_V < left < TRANSFER_DONE_V:  # the last step is below the bound too
+            self.left_v = self._ramp = 0.0
             self.state = T_DONE
-        self.left_v = left
+            return u
+        a = self._decay
+        plain = (left - self._ramp) * a  # offset exp(-t/tau)
+        ramp = self._ramp = (self._ramp + self._c * (left - self._ramp)) * a
+        left = self.left_v = plain + ramp
         return u + left

@@ -152,9 +152,21 @@ def test_switching_at_the_highest_allowed_rate_during_a_ramp_keeps_tracking(
         beyond = max(beyond, fe.count)
     assert switched == round(10.0 / interval)
     assert beyond <= fe.limits.ticks // 2, beyond
-    # Where the ramp ended: within the plant's own tracking (not frozen at the start, as a
-    # storm of switches every tick or two left it).
-    assert abs(loop.sample.position_mm - 200.0) < fe.limits.static_mm + 10.0
+    # Where the piston ends after the storm: on the target, the integrator within the valve's
+    # range (a transfer that stored the transient in it left the piston mm off for minutes).
+    # Against the last law's own run of the same ramp without a switch (the identified model's
+    # laws hold their own steady-state error, docs/study.md).
+    calm = loop_on(cfg, plant, controller=loop.controller.name)
+    assert ask(calm, "move", mm=200.0, profile="ramp", max_velocity_mm_s=20.0)["ok"]
+    ticks(calm, round(10.0 / loop.dt_s) - 1)
+    for run in (loop, calm):
+        ticks(run, round(5.0 / loop.dt_s))
+        assert run.state == "active", run.fault_reason
+    assert abs(loop.sample.position_mm - calm.sample.position_mm) <= 0.5, (
+        loop.sample.position_mm,
+        calm.sample.position_mm,
+    )
+    assert abs(loop.controller.integral_v) <= (cfg.rig.valve.max_v - cfg.rig.valve.min_v) / 2.0
 
 
 # -- the simulator's timing ------------------------------------------------------------------

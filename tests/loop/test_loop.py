@@ -443,6 +443,42 @@ def test_switching_all_four_while_moving_does_not_jump_the_valve(cfg: Config) ->
     assert loop.state == "active"
 
 
+def test_status_says_how_the_transfer_goes_and_where_the_integrator_is(cfg: Config) -> None:
+    from rigd.client.verbs import status_text
+
+    loop, _ = moving_loop(cfg)
+    carried = loop.controller.integral_v
+    assert ask(loop, "switch", controller="tnpid")["ok"]
+    tr = loop.snapshot()["last_switch"]["transfer"]
+    assert tr["state"] == "fading" and tr["integral_carried_v"] == carried
+    assert tr["integral_start_v"] == carried  # within the valve's range: carried as it was
+    assert tr["offset_v"] == tr["offset_left_v"] != 0.0
+    assert tr["integral_v"] == loop.controller.terms.i
+    assert "transfer fading" in status_text(loop.snapshot())
+    ticks(loop, 50)
+    mid = loop.snapshot()["last_switch"]["transfer"]
+    assert mid["state"] == "fading" and abs(mid["offset_left_v"]) < abs(tr["offset_v"])
+    ticks(loop, 1000)
+    done = loop.snapshot()["last_switch"]["transfer"]
+    assert done["state"] == "done" and done["offset_left_v"] == 0.0
+    assert done["integral_v"] == loop.controller.integral_v
+    # A stop before the fade ends says so; the next switch while idle carries nothing.
+    assert ask(loop, "switch", controller="pid")["ok"]
+    ask(loop, "stop")
+    assert loop.snapshot()["last_switch"]["transfer"]["state"] == "cancelled"
+    assert ask(loop, "switch", controller="tnpid")["ok"]
+    assert loop.snapshot()["last_switch"]["transfer"]["state"] == "done"
+
+
+def test_a_carried_integral_is_bounded_by_the_valve_range(cfg: Config) -> None:
+    loop, _ = moving_loop(cfg)
+    loop.controller._i = 40.0  # what a switch that stored the transient left behind
+    assert ask(loop, "switch", controller="tnpid")["ok"]
+    tr = loop.snapshot()["last_switch"]["transfer"]
+    half = (cfg.rig.valve.max_v - cfg.rig.valve.min_v) / 2.0
+    assert tr["integral_carried_v"] == 40.0 and tr["integral_start_v"] == pytest.approx(half)
+
+
 def test_a_naive_switch_would_jump_which_the_check_above_detects(cfg: Config) -> None:
     # Same run, but the new law starts from a plain reset (no u0): the valve jumps.
     loop, log = moving_loop(cfg)

@@ -12,8 +12,12 @@ import numpy as np
 import pytest
 
 from rigd.config.load import Config
-from rigd.controllers import CONTROLLER_NAMES, PositionController, build_controllers
-from rigd.controllers import make_controller
+from rigd.controllers import (
+    CONTROLLER_NAMES,
+    PositionController,
+    build_controllers,
+    make_controller,
+)
 from rigd.loop.bump import TRANSFER_DONE_V, TRANSFER_TAU_S
 from rigd.offline.backends import make_sim_backend
 from rigd.offline.runner import Trace, run_closed_loop

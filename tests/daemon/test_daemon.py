@@ -622,3 +622,71 @@ def test_the_systemd_status_line_reads_the_loop(tmp_path: Path) -> None:
     loop.step()
     assert d.status_line() == "fault: limit switch tripped"
     loop.finish()
+
+
+def _move_then(daemon: DaemonProcess, start: str, then: Callable[[int], None]) -> None:
+    """From rest at 5 mm (rig.soft_min_mm) with ``start``, `rigd move 100` and ``then(tick of the
+    move)``; afterwards no fault, and from 5 s (of rig time) after the last switch on, within
+    0.5 mm of 100 mm."""
+    assert cli(daemon, "switch", start)[0] == 0
+    code, out = cli(daemon, "move", "5")
+    assert code == 0, out
+    daemon.wait_for("back at 5", lambda s: not s["moving"] and abs(s["position_mm"] - 5.0) < 0.5)
+    tick = daemon.wait_for("the switch interval past", lambda s: True)["tick"]
+    daemon.wait_for("0.5 s on", lambda s: s["tick"] > tick + 600)
+    code, _ = cli(daemon, "move", "100")
+    assert code == 0
+    moved = daemon.status()["tick"]
+    then(moved)
+    last = daemon.status()["last_switch"]["tick"]
+    s = daemon.wait_for("5 s after the switch", lambda s: s["tick"] > last + 5000)  # 1 ms ticks
+    assert s["state"] == "active", s["fault"]
+    for _ in range(20):  # and stays there
+        s = daemon.status()
+        assert s["state"] == "active" and abs(s["position_mm"] - 100.0) <= 0.5, s["position_mm"]
+    tr = s["last_switch"]["transfer"]
+    assert tr["state"] == "done" and abs(tr["integral_v"]) <= 5.0, tr
+
+
+def _switch_at(daemon: DaemonProcess, moved: int, after_s: float, name: str) -> None:
+    daemon.wait_for(f"{after_s} s into the move", lambda s: s["tick"] >= moved + 1000 * after_s)
+    code, out = cli(daemon, "switch", name)
+    assert code == 0, out
+
+
+@pytest.mark.slow
+def test_switches_and_a_kp_reload_while_moving_end_on_target(tmp_path: Path) -> None:
+    """The cases of docs/model.md ("Switching laws") on `rigd run --sim` (pneumatic plant)."""
+    daemon = DaemonProcess(tmp_path)
+    try:
+        for t_sw in (0.3, 0.6, 2.0):
+            _move_then(daemon, "tnpid+fss", lambda m, t=t_sw: _switch_at(daemon, m, t, "pid"))
+
+        def chain(moved: int) -> None:  # 0.5 s apart, the daemon's minimum (and a tick or two)
+            _switch_at(daemon, moved, 0.5, "pid")
+            for name in ("tnpid", "pid+fss", "tnpid+fss"):
+                last = daemon.status()["last_switch"]["tick"]
+                daemon.wait_for("the interval", lambda s, t=last: s["tick"] > t + 502)
+                code, out = cli(daemon, "switch", name)
+                assert code == 0, out
+
+        _move_then(daemon, "tnpid+fss", chain)
+        assert daemon.status()["controller"] == "tnpid+fss"
+
+        def reload(moved: int) -> None:
+            daemon.wait_for("0.5 s into the move", lambda s: s["tick"] >= moved + 500)
+            code, out = cli(daemon, "reload")
+            assert code == 0 and out.startswith("reloaded"), out
+
+        kp0 = daemon.status()["gains"]["kp"]
+        try:
+            _move_then(daemon, "pid", lambda m: (_set_kp(daemon, 35.0), reload(m))[-1])
+            s = daemon.status()
+            assert s["gains"]["kp"] == 35.0 and s["last_switch"]["to"] == "pid"
+        finally:
+            shutil.copy(CONFIG_DIR / "controllers.yaml", daemon.config / "controllers.yaml")
+        assert kp0 != 35.0
+        assert cli(daemon, "shutdown")[0] == 0
+        assert daemon.proc.wait(DEADLINE_S) == 0
+    finally:
+        daemon.stop()

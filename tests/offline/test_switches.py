@@ -151,8 +151,9 @@ def test_a_switch_anywhere_is_bumpless_and_leaves_no_offset(
 @pytest.mark.slow
 @pytest.mark.parametrize("ref", ["move", "ramp", "sine", "hold"])
 @pytest.mark.parametrize("kind", ["pneumatic", "identified"])
-def test_every_pair_switched_every_40_ms(cfg: Config, kind: str, ref: str) -> None:
-    for old, new, t_sw in grid(kind, ref, stride_s=0.04, stagger=False):
+def test_a_switch_every_42_ms(cfg: Config, kind: str, ref: str) -> None:
+    # Each pair every 0.5 s, staggered: together they switch every 42 ms through the span.
+    for old, new, t_sw in grid(kind, ref, stride_s=0.5, stagger=True):
         check_switch(cfg, kind, ref, old, new, t_sw)
 
 

@@ -114,9 +114,9 @@ def check_switch(cfg: Config, kind: str, ref: str, old: str, new: str, t_sw: flo
     half = (valve_cfg.max_v - valve_cfg.min_v) / 2.0
     assert np.max(np.abs(trace["i_v"][k:])) <= half, case
     # Back within the new law's own band (its worst error over the same span) BACK_S after, on
-    # the pneumatic plant. Not asserted on the identified model: its closed loops keep a slowly
-    # unstable pole (docs/model.md §2) and T-NPID weights its integral by 1/34, so a state the
-    # switch carries over (pid's integral) persists there for the whole run (docs/model.md §4).
+    # the pneumatic plant. Not on the identified model: its loops are still swinging by 10-20 mm
+    # seconds after a move and keep a slowly unstable pole, so the state at the switch shows
+    # for the whole run (docs/model.md §2, §4 "Switching laws": up to 4.4 mm at the end).
     if kind == "pneumatic":
         back = k + round(BACK_S / trace.dt_s)
         band = float(np.max(_error(own[1])[back:])) + BAND_TOL_MM

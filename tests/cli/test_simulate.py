@@ -163,3 +163,34 @@ def test_compare_study_puts_the_published_tables_beside_simulate(cfg: Config) ->
     ours = [f"{sim['measures'][n]['overshoot_pct']:.2f}" for n in ("pid", "pid+fss", "tnpid")]
     assert "| %OS, rigd | " + " | ".join(ours) in text
     assert text.count("its own gains (controllers.by_plant.pneumatic)") == 4
+
+
+def test_switch_runs_the_daemon_switch_path_and_is_refused_as_the_daemon_refuses(
+    cfg: Config, tmp_path: Path
+) -> None:
+    args = ["simulate", "--plant", "pneumatic", "--step", "100", "--duration", "4"]
+    res = CliRunner().invoke(
+        app, [*args, "--controller", "tnpid+fss", "--switch", "0.6:pid", "--out", str(tmp_path)]
+    )
+    assert res.exit_code == 0, res.output
+    assert "Switches: to pid at 0.6 s" in res.output
+    meta = json.loads((tmp_path / "tnpid+fss.json").read_text())
+    assert meta["switches"] == [{"t_s": 0.6, "to": "pid"}]
+    # The same run as the runner's with the same switch.
+    backend = make_sim_backend(cfg, plant="pneumatic")
+    backend.plant.reset(0.0)
+    gains, mm_per_v = cfg.controllers_for("pneumatic"), cfg.rig.position.mm_per_v
+    friction = cfg.compensator_friction("pneumatic")
+    first, then = (make_controller(n, gains, friction, mm_per_v) for n in ("tnpid+fss", "pid"))
+    trace = run_closed_loop(backend, first, Step(0.0, 100.0), 4.0, cfg.rig, [(0.6, then)], 0.5)
+    with (tmp_path / "tnpid+fss.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert [float(r["position_mm"]) for r in rows] == trace["position_mm"].tolist()
+    for bad, message in (
+        (["--switch", "0.6"], "T:LAW"),
+        (["--switch", "0.6:lqr"], "T:LAW"),
+        (["--switch", "9:pid"], "not within the run"),
+        (["--switch", "0.6:pid", "--switch", "0.8:tnpid"], "min_interval_s"),
+    ):
+        res = CliRunner().invoke(app, [*args, "--controller", "tnpid+fss", *bad])
+        assert res.exit_code == 2 and message in res.output, (bad, res.output)

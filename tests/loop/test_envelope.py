@@ -153,7 +153,7 @@ def test_switching_at_the_highest_allowed_rate_during_a_ramp_keeps_tracking(
     assert switched == round(10.0 / interval)
     assert beyond <= fe.limits.ticks // 2, beyond
     # Where the piston ends after the storm: on the target, the integrator within the valve's
-    # range (a transfer that stored the transient in it left the piston mm off for minutes).
+    # range (a transfer that stores the transient in the integrator leaves it mm off for minutes).
     # Against the last law's own run of the same ramp without a switch (the identified model's
     # laws hold their own steady-state error, docs/study.md).
     calm = loop_on(cfg, plant, controller=loop.controller.name)

@@ -472,7 +472,7 @@ def test_status_says_how_the_transfer_goes_and_where_the_integrator_is(cfg: Conf
 
 def test_a_carried_integral_is_bounded_by_the_valve_range(cfg: Config) -> None:
     loop, _ = moving_loop(cfg)
-    loop.controller._i = 40.0  # what a switch that stored the transient left behind
+    loop.controller._i = 40.0  # an integral far beyond what the valve can use
     assert ask(loop, "switch", controller="tnpid")["ok"]
     tr = loop.snapshot()["last_switch"]["transfer"]
     half = (cfg.rig.valve.max_v - cfg.rig.valve.min_v) / 2.0

@@ -101,9 +101,10 @@ class Transfer:
     the command the valve held and keeps the difference ``offset = u_old - u_new``; from then
     on it adds ``offset (1 + t/tau) exp(-t/tau)`` to the new law's output (``tau`` =
     :data:`TRANSFER_TAU_S`): the critically damped fade, which leaves the command's slope
-    continuous at the switch, and is gone within 20 tau for any offset under 1000 V. The switch's transient is never
-    stored in the integrator, so nothing is left to unwind at ``ki e``. Numbers only, no
-    allocation: the loop calls :meth:`apply` every active tick while it fades.
+    continuous at the switch, and is gone within 20 tau for any offset under 1000 V. The
+    switch's transient is never stored in the integrator, so nothing is left to unwind at
+    ``ki e``. Numbers only, no allocation: the loop calls :meth:`apply` every active tick while
+    it fades.
     """
 
     __slots__ = (

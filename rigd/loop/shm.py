@@ -36,8 +36,10 @@ barriers, so on a weakly ordered CPU (ARM) a reader could see an index before it
 
 from __future__ import annotations
 
+import fcntl
 import mmap
 import os
+import struct
 from dataclasses import dataclass
 from typing import Any
 
@@ -143,6 +145,8 @@ STATUS_FIELDS: tuple[str, ...] = (
     "backend_late",  # the backend's own count of late samples (NI warnings), NaN if none
     "ferr_mm",  # |setpoint - position| while active (NaN otherwise)
     "ferr_limit_mm",  # the following-error limit this tick
+    "daq_warnings",  # every positive DAQmx status the backend saw (NI warnings), NaN if none
+    "valve_unsure",  # 1 while the backend could not write the null (the valve may not be at it)
     "sw_transfer",  # the last switch's transfer: rigd.loop.bump.T_* (0: none yet)
     "sw_offset_v",  # old - new output on the new law's first tick
     "sw_offset_left_v",  # what of it the last active tick added
@@ -161,6 +165,7 @@ EV_SLOTS = 1024
 EV_WORDS = 10  # code, tick, v0..v7
 EV_VALUES = 8
 BLOB_BYTES = 1 << 18
+REPLY_TEXT_LEN = struct.Struct("<I")  # the length before each reply's text
 
 # The recorder's rows: its columns, then the segment number. A row whose tick is -1 marks the end
 # of its segment: column 1 holds the end reason code (END_*), column 2 the rows dropped in it.
@@ -255,8 +260,15 @@ class Channels:
     @classmethod
     def create(cls, layout: Layout) -> tuple[Channels, int]:
         """A new, zeroed memory file (supervisor): the channels and the fd to hand the core."""
-        fd = os.memfd_create("rigd-core", os.MFD_CLOEXEC)
+        fd = os.memfd_create("rigd-core", os.MFD_CLOEXEC | os.MFD_ALLOW_SEALING)
+        # Only this uid may open it through /proc; once laid out its size is fixed, so nobody
+        # (a same-uid process that opens /proc/PID/fd/N) can shrink it under the core's mapping
+        # and kill it with SIGBUS.
+        os.fchmod(fd, 0o600)
         os.ftruncate(fd, layout.size)
+        fcntl.fcntl(
+            fd, fcntl.F_ADD_SEALS, fcntl.F_SEAL_GROW | fcntl.F_SEAL_SHRINK | fcntl.F_SEAL_SEAL
+        )
         mm = mmap.mmap(fd, layout.size, mmap.MAP_SHARED, mmap.PROT_READ | mmap.PROT_WRITE)
         ch = cls(mm, layout)
         h = ch.header
@@ -301,6 +313,22 @@ class Channels:
         base = slot * TEXT_BYTES
         self.texts[base : base + len(data)] = data
         self.header[H_TEXT_LEN + slot] = len(data)
+
+    def set_reply_text(self, slot: int, text: str | None) -> None:
+        """A reply's text (core, before the reply's sequence number): length-prefixed."""
+        data = (text or "").encode("utf-8", "replace")[: TEXT_BYTES - 4]
+        base = slot * TEXT_BYTES
+        self.reply_texts[base : base + 4] = REPLY_TEXT_LEN.pack(len(data))
+        self.reply_texts[base + 4 : base + 4 + len(data)] = data
+
+    def get_reply_text(self, slot: int) -> str | None:
+        """The supervisor's side of :meth:`set_reply_text` (None: no text)."""
+        base = slot * TEXT_BYTES
+        (n,) = REPLY_TEXT_LEN.unpack(bytes(self.reply_texts[base : base + 4]))
+        if not n:
+            return None
+        data = bytes(self.reply_texts[base + 4 : base + 4 + min(n, TEXT_BYTES - 4)])
+        return data.decode("utf-8", "replace")
 
     def get_text(self, slot: int) -> str:
         n = self.header[H_TEXT_LEN + slot]

@@ -80,6 +80,12 @@ def fault_text(rig: Any, code: int, a: float, b: float, c: float, text: str | No
         )
     if code == codes.F_CORE_DIED:
         return f"the core process died ({text})"
+    if code == codes.F_CORE_STALLED:
+        return (
+            f"core stalled: no tick for {b:.0f} ms (daemon.watchdog_ms {a:g}); the last tick "
+            f"ran at {text}; the supervisor killed the core and the valve was at null "
+            f"{c:.1f} ms after that tick; restart the daemon"
+        )
     return f"fault code {code}" + (f": {text}" if text else "")
 
 
@@ -163,7 +169,24 @@ def reply(
             f"switch refused: the last switch was less than daemon.switch.min_interval_s "
             f"({v[1]:g} s) ago; the next is allowed in {v[0]:.2f} s"
         )
+    if code == codes.R_EXPIRED:
+        return expired(verb, v[0], text)
+    if code == codes.R_CORE_GONE:
+        return refused(f"not executed: the core process is gone ({text})")
+    if code == codes.R_RING_FULL:
+        return refused("not executed: the core has not taken the commands before this one")
     return refused(f"refused (code {code})")
+
+
+def expired(verb: str, waited_s: float, why: str | None = None) -> Reply:
+    """A command the loop did not take before its deadline: it never runs (the core refuses a
+    command past its deadline), and the reply says so."""
+    return {
+        "ok": False,
+        "expired": True,
+        "error": f"expired, not executed: the loop did not take {verb!r} within its deadline "
+        f"({waited_s:g} s)" + (f"; {why}" if why else ""),
+    }
 
 
 _PROFILE_WORDS = {
@@ -285,6 +308,11 @@ def event(
     return name, {"tick": tick, "values": [x for x in values if x == x]}
 
 
+# The transfer of the last switch (rigd.loop.bump.T_*): the offset still fading into the new
+# law's output, faded out, or cut short when the loop left active (stop, fault).
+TRANSFER_STATES = {1: "fading", 2: "done", 3: "cancelled"}
+
+
 def _switch_record(
     fr: float, to: float, tick: float, complete: float, bump: float, first: float,
     before: float, after: float, bumpless: float,
@@ -369,6 +397,16 @@ def status_document(
             w["sw_from"], w["sw_to"], w["sw_tick"], w["sw_complete"], w["sw_bump_v"],
             w["sw_first_v"], w["sw_before_v"], w["sw_after_v"], w["sw_bumpless"],
         )  # fmt: skip
+        switch["transfer"] = {
+            "state": TRANSFER_STATES.get(int(w["sw_transfer"]), "none")
+            if w["sw_transfer"] == w["sw_transfer"]
+            else "none",
+            "offset_v": _num(w["sw_offset_v"]),
+            "offset_left_v": _num(w["sw_offset_left_v"]),
+            "integral_carried_v": _num(w["sw_integral_carried_v"]),
+            "integral_start_v": _num(w["sw_integral_start_v"]),
+            "integral_v": _num(w["term_i"]),
+        }
     io = None
     if w["io_error"] == w["io_error"] and int(w["io_error"]):
         io = fault_text(rig, int(w["io_error"]), 0.0, 0.0, 0.0, texts[T_IO])

@@ -49,6 +49,7 @@ from rigd.trace import (
     COL_U_V,
     COL_V_HAT_MM_S,
     COL_VALVE_V,
+    TERM_COLUMNS,
     TRACE_COLUMNS,
 )
 
@@ -64,6 +65,11 @@ COL_CONTROLLER = RECORD_COLUMNS.index("controller")
 _AT_TRACE = RECORD_COLUMNS.index(TRACE_COLUMNS[0])  # where a row's trace columns start
 _AT_STATE = RECORD_COLUMNS.index("state")
 _AT_LATENESS = RECORD_COLUMNS.index("lateness_s")
+# Columns of the row of the null (offsets into RECORD_COLUMNS).
+_C_TICK = RECORD_COLUMNS.index("tick")
+_C_T, _C_SETPOINT = _AT_TRACE + COL_T_S, _AT_TRACE + COL_SETPOINT_MM
+_C_U, _C_VALVE = _AT_TRACE + COL_U_V, _AT_TRACE + COL_VALVE_V
+_C_TERMS, _C_LATENESS = _AT_TRACE + COL_E_V, _AT_LATENESS
 _NAN = math.nan
 _INDEX = {name: k for k, name in enumerate(CONTROLLER_NAMES)}
 _STATE_CODE: dict[str, int] = {name: k for k, name in enumerate(codes.STATES)}
@@ -125,12 +131,14 @@ class RowProducer:
     boundary) starts a run also while idle, or ends it. Called once per tick as a sink.
     """
 
-    def __init__(self, ring: RowRing) -> None:
+    def __init__(self, ring: RowRing, dt_s: float = 0.0) -> None:
         self.ring = ring
+        self.dt_s = dt_s  # the tick's period: the row of the null comes one period after the last
         self.segment = 0  # number of the current/last segment (0: none yet)
         self.open = False
         self.manual = False
         self.seg_dropped = 0  # rows the open segment dropped
+        self.null_v = _NAN
         # An end marker that did not fit yet: (reason, dropped, segment). Until it is written
         # no row goes in, so it cannot be overtaken.
         self._pending: tuple[int, int, int] | None = None
@@ -170,6 +178,8 @@ class RowProducer:
         while not self.flush_pending() and time.monotonic() < deadline:
             time.sleep(0.001)
         if self.open:
+            if self.null_v == self.null_v:  # told the null (the core's producer)
+                null_row(self.ring, self.segment, self.dt_s, self.null_v, wait_s)
             self._end(END_SHUTDOWN)
 
     def flush_pending(self) -> bool:
@@ -190,19 +200,7 @@ class RowProducer:
             self._pending = (reason, self.seg_dropped, self.segment)
 
     def _marker(self, reason: int, dropped: int, segment: int) -> bool:
-        ring = self.ring
-        c = ring.counters
-        w = c[ring.i_head]
-        if w - c[ring.i_tail] >= ring.capacity:
-            return False
-        buf = ring.buf
-        k = (w % ring.capacity) * STRIDE
-        buf[k] = -1.0
-        buf[k + 1] = reason
-        buf[k + 2] = dropped
-        buf[k + SEG] = segment
-        c[ring.i_head] = w + 1  # last: the record is whole before the consumer sees it
-        return True
+        return _marker(self.ring, reason, dropped, segment)
 
     def _row(self, loop: Any, state: str) -> None:
         ring = self.ring
@@ -249,3 +247,77 @@ def put_trace_row(buf: Any, at: int, t_s: float, loop: Any) -> None:
             buf[j] = _NAN
     buf[at + COL_PRESSURE_A_KPA] = sample.pressure_a_kpa
     buf[at + COL_PRESSURE_B_KPA] = sample.pressure_b_kpa
+
+
+def open_segment(ring: RowRing) -> int:
+    """The segment of the ring's last record if that is a row (its end not written): 0 if none."""
+    w = int(ring.counters[ring.i_head])
+    if w == 0:
+        return 0
+    k = ((w - 1) % ring.capacity) * STRIDE
+    return 0 if ring.buf[k] == -1.0 else int(ring.buf[k + SEG])
+
+
+def null_row(
+    ring: RowRing, segment: int, after_s: float, null_v: float, wait_s: float = 0.5
+) -> bool:
+    """Append the row of the valve at ``null_v`` to ``segment``, whose last row is the ring's
+    last record: that row again, the next tick, ``after_s`` later, with the valve's command the
+    null, ``u_v`` 0 and no setpoint, law terms or lateness. False (nothing written) when the
+    ring's last record is not a row of ``segment`` (it has ended) or no room came within
+    ``wait_s``. The ring has one producer at a time: the loop as it stops, or the supervisor
+    once the core is gone."""
+    c = ring.counters
+    w = int(c[ring.i_head])
+    if w == 0:
+        return False
+    cap = ring.capacity
+    buf = ring.buf
+    last = ((w - 1) % cap) * STRIDE
+    if buf[last] == -1.0 or buf[last + SEG] != segment:
+        return False
+    deadline = time.monotonic() + wait_s
+    while w - c[ring.i_tail] >= cap:
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.001)
+    k = (w % cap) * STRIDE
+    for j in range(STRIDE):
+        buf[k + j] = buf[last + j]
+    buf[k + _C_TICK] = buf[last + _C_TICK] + 1
+    buf[k + _C_T] = buf[last + _C_T] + after_s
+    buf[k + _C_SETPOINT] = _NAN
+    buf[k + _C_U] = 0.0
+    buf[k + _C_VALVE] = null_v
+    for j in range(_C_TERMS, _C_TERMS + len(TERM_COLUMNS)):
+        buf[k + j] = _NAN
+    buf[k + _C_LATENESS] = _NAN
+    c[ring.i_head] = w + 1  # last: the row is whole before the consumer sees it
+    return True
+
+
+def end_segment(
+    ring: RowRing, segment: int, reason: int, dropped: int, wait_s: float = 0.5
+) -> bool:
+    """The end marker of ``segment`` (the supervisor's, for a producer that is gone)."""
+    deadline = time.monotonic() + wait_s
+    while not _marker(ring, reason, dropped, segment):
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.001)
+    return True
+
+
+def _marker(ring: RowRing, reason: int, dropped: int, segment: int) -> bool:
+    c = ring.counters
+    w = c[ring.i_head]
+    if w - c[ring.i_tail] >= ring.capacity:
+        return False
+    buf = ring.buf
+    k = (w % ring.capacity) * STRIDE
+    buf[k] = -1.0
+    buf[k + 1] = reason
+    buf[k + 2] = dropped
+    buf[k + SEG] = segment
+    c[ring.i_head] = w + 1  # last: the record is whole before the consumer sees it
+    return True

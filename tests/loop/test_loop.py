@@ -444,6 +444,42 @@ def test_switching_all_four_while_moving_does_not_jump_the_valve(cfg: Config) ->
     assert loop.state == "active"
 
 
+def test_status_says_how_the_transfer_goes_and_where_the_integrator_is(cfg: Config) -> None:
+    from rigd.client.verbs import status_text
+
+    loop, _ = moving_loop(cfg)
+    carried = loop.controller.integral_v
+    assert ask(loop, "switch", controller="tnpid")["ok"]
+    tr = loop.snapshot()["last_switch"]["transfer"]
+    assert tr["state"] == "fading" and tr["integral_carried_v"] == carried
+    assert tr["integral_start_v"] == carried  # within the valve's range: carried as it was
+    assert tr["offset_v"] == tr["offset_left_v"] != 0.0
+    assert tr["integral_v"] == loop.controller.terms.i
+    assert "transfer fading" in status_text(loop.snapshot())
+    ticks(loop, 50)
+    mid = loop.snapshot()["last_switch"]["transfer"]
+    assert mid["state"] == "fading" and abs(mid["offset_left_v"]) < abs(tr["offset_v"])
+    ticks(loop, 1000)
+    done = loop.snapshot()["last_switch"]["transfer"]
+    assert done["state"] == "done" and done["offset_left_v"] == 0.0
+    assert done["integral_v"] == loop.controller.integral_v
+    # A stop before the fade ends says so; the next switch while idle carries nothing.
+    assert ask(loop, "switch", controller="pid")["ok"]
+    ask(loop, "stop")
+    assert loop.snapshot()["last_switch"]["transfer"]["state"] == "cancelled"
+    assert ask(loop, "switch", controller="tnpid")["ok"]
+    assert loop.snapshot()["last_switch"]["transfer"]["state"] == "done"
+
+
+def test_a_carried_integral_is_bounded_by_the_valve_range(cfg: Config) -> None:
+    loop, _ = moving_loop(cfg)
+    loop.controller._i = 40.0  # an integral far beyond what the valve can use
+    assert ask(loop, "switch", controller="tnpid")["ok"]
+    tr = loop.snapshot()["last_switch"]["transfer"]
+    half = (cfg.rig.valve.max_v - cfg.rig.valve.min_v) / 2.0
+    assert tr["integral_carried_v"] == 40.0 and tr["integral_start_v"] == pytest.approx(half)
+
+
 def test_a_naive_switch_would_jump_which_the_check_above_detects(cfg: Config) -> None:
     # Same run, but the new law starts from a plain reset (no u0): the valve jumps.
     loop, log = moving_loop(cfg)
@@ -658,3 +694,21 @@ def test_ready_with_a_fault_showing_from_the_first_tick(cfg: Config) -> None:
     loop.step()
     assert loop.ready and loop.state == "fault"
     assert backend.valve_v == backend.null_v
+
+
+def test_an_in_process_command_taken_after_its_deadline_is_refused_unapplied(
+    cfg: Config,
+) -> None:
+    loop = make_loop(cfg)
+    ticks(loop, 5)
+    late = Command("setpoint", {"mm": 120.0}, timeout_s=0.0)  # its deadline already gone
+    loop.submit(late)
+    ticks(loop, 1)
+    reply = late.wait(0.0)
+    assert reply is not None and reply["expired"] and not reply["ok"]
+    assert reply["error"].startswith("expired, not executed")
+    assert loop.state == "idle" and loop.setpoint_mm != loop.setpoint_mm  # NaN: nothing set
+    in_time = Command("setpoint", {"mm": 120.0}, timeout_s=60.0)
+    loop.submit(in_time)
+    ticks(loop, 1)
+    assert (in_time.wait(0.0) or {})["ok"] and loop.setpoint_mm == 120.0

@@ -14,7 +14,6 @@ systemd to restart it. The supervisor gone: the kernel tells the core, which nul
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
 import signal
@@ -49,6 +48,7 @@ from rigd.loop.messages import Event, refused
 from rigd.loop.shm import T_FAULT, S
 from rigd.loop.spec import CoreSpec, HwSpec, SimSpec
 from rigd.offline.backends import sim_spec
+from rigd.platform.lock import RigLock, RigLockHeld, lock_path
 from rigd.platform.notify import Notifier
 from rigd.platform.rt import RealtimeParams, leave_realtime
 
@@ -225,37 +225,15 @@ def null_from_outside(cfg: Config, opts: RunOptions, link: CoreLink | None = Non
     return f"valve at null ({cfg.rig.valve.null_v:g} V) through an on-demand AO task"
 
 
-class InstanceLock:
-    """One daemon per rig: an exclusive lock on a file beside the socket, taken before the
-    backend is opened; the holder's pid is written in it for the next one's message."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self._fd: int | None = None
+class InstanceLock(RigLock):
+    """One daemon per rig: the rig lock (:mod:`rigd.platform.lock`), taken before the backend is
+    opened; a holder (another daemon, a verb driving the card) refuses the start."""
 
     def acquire(self) -> None:
-        import fcntl
-
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
-            os.close(fd)
-            raise StartError(
-                f"another rigd (pid {holder}) holds {self.path}; it drives this rig"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        self._fd = fd
-
-    def release(self) -> None:
-        if self._fd is not None:
-            with contextlib.suppress(OSError):
-                os.ftruncate(self._fd, 0)
-            os.close(self._fd)
-            self._fd = None
+            super().acquire()
+        except RigLockHeld as exc:
+            raise StartError(str(exc)) from None
 
 
 class Daemon:
@@ -278,7 +256,7 @@ class Daemon:
         self.recorder: Recorder | None = None
         self.recording = recording_place(cfg, opts.state_dir)
         self.socket_path = opts.socket_path or cfg.daemon.socket_path
-        self.lock = InstanceLock(self.socket_path.with_name(self.socket_path.name + ".lock"))
+        self.lock = InstanceLock(lock_path(self.socket_path))
         self.api: ApiServer | None = None
         self.info: dict[str, Any] = {
             "pid": os.getpid(),

@@ -25,7 +25,7 @@ def record_closed_loop(
     shortened ``identify`` section): the record, its session and the law's factory for the fit."""
     backend = make_sim_backend(cfg, "pneumatic")
     backend.plant.reset(START_MM)
-    session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
+    session = Session(backend, ident, cfg.rig)
     law = hold_law(cfg, "pneumatic")
     with backend:
         rec = design_and_run(session, ident, law(), stroke_mm, announce)

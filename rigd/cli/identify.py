@@ -26,7 +26,7 @@ from rigd.cli.jsondoc import echo_json, plain
 
 if TYPE_CHECKING:
     from rigd.config.load import Config
-    from rigd.identify.session import Progress
+    from rigd.identify.session import Progress, Session
 
 identify_app = typer.Typer(
     help="Identify friction and the plant model (docs/model.md §6), on the sim or the rig.",
@@ -96,7 +96,8 @@ def _prepare(
     return cfg
 
 
-def _backend(cfg: Config, sim: bool) -> Backend:
+def _backend(cfg: Config, sim: bool, verb: str) -> Backend:
+    """The backend, not opened; on the rig, with the rig lock taken for the whole run."""
     if sim:
         from rigd.offline.backends import make_sim_backend
 
@@ -108,11 +109,32 @@ def _backend(cfg: Config, sim: bool) -> Backend:
             "this build has no hardware backend (rigd.offline.backends.make_hw_backend); use --sim",
             1,
         )
+    from rigd.cli.lock import RigBusyError, take_rig_lock
+
+    try:
+        take_rig_lock(cfg, verb)
+    except RigBusyError as exc:
+        fail(str(exc), EXIT_REFUSED)
     try:
         backend: Backend = make_hw_backend(cfg)
     except DriverNotFoundError as exc:
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     return backend
+
+
+def _session(cfg: Config, backend: Backend, sim: bool) -> Session:
+    """The identification's session through the daemon's loop: the overrun rules and the
+    following error a daemon on this backend would apply."""
+    from rigd.identify.session import Session
+
+    kind = cfg.sim.plant if sim else "rig"
+    return Session(
+        backend,
+        cfg.identify,
+        cfg.rig,
+        policy=cfg.sim.overrun if sim else cfg.daemon.overrun,
+        following=cfg.rig.following_error.for_plant(kind),
+    )
 
 
 @contextmanager
@@ -208,7 +230,7 @@ def friction(
     """
     from rigd.identify.friction import Areas, fit_friction, run_friction_experiment
     from rigd.identify.output import friction_report, friction_yaml
-    from rigd.identify.session import IdentifyError, Session
+    from rigd.identify.session import IdentifyError
 
     cfg = _prepare(load_or_exit(config, for_rig=not sim), sim, plant, rate, out)
     ident = cfg.identify
@@ -225,7 +247,7 @@ def friction(
         if ident.bore_mm is None or ident.rod_mm is None:
             fail("set identify.bore_mm and identify.rod_mm (the rig's cylinder) first", EXIT_USAGE)
         areas = Areas.from_diameters(ident.bore_mm, ident.rod_mm)
-    backend = _backend(cfg, sim)
+    backend = _backend(cfg, sim, "identify friction")
     if not backend.has_pressure:
         fail("this backend reads no chamber pressures; friction identification needs them", 1)
     volts = ", ".join(f"{v:g}" for v in ident.friction.voltages_v)
@@ -235,7 +257,7 @@ def friction(
         f"{ident.window_max_mm:g}] mm, |u| {volts} V, "
         f"{ident.friction.ramps_per_direction} ramp(s) per direction"
     )
-    session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
+    session = _session(cfg, backend, sim)
     try:
         with backend, _progress("friction") as progress:
             exp = run_friction_experiment(session, ident, areas, progress)
@@ -332,7 +354,7 @@ def _plant_closed_loop(
         step_check,
     )
     from rigd.identify.output import closed_loop_report, sim_yaml, step_report
-    from rigd.identify.session import IdentifyError, Session
+    from rigd.identify.session import IdentifyError
 
     ident = cfg.identify
     ex = ident.plant
@@ -341,7 +363,7 @@ def _plant_closed_loop(
     gains = cfg.identify_hold_gains(kind)
     make_law = hold_law(cfg, kind)
 
-    backend = _backend(cfg, sim)
+    backend = _backend(cfg, sim, "identify plant")
     what = (
         f"peak {ex.amplitude_mm:g} mm" if ex.inject == "setpoint" else f"peak {ex.amplitude_v:g} V"
     )
@@ -364,7 +386,7 @@ def _plant_closed_loop(
         output.say(d.text(rig.stroke_mm))
         output.doc["design"] = plain(d)
 
-    session = Session(backend, ident, rig.valve.polarity, rig.position.mm_per_v)
+    session = _session(cfg, backend, sim)
     try:
         with backend, _progress("plant") as progress:
             rec = design_and_run(session, ident, make_law(), rig.stroke_mm, announce, progress)
@@ -419,17 +441,17 @@ def _plant_open_loop(
 ) -> None:
     from rigd.identify.output import plant_report, plant_yaml
     from rigd.identify.plant import fit_plant, run_plant_experiment, simulate_identified
-    from rigd.identify.session import IdentifyError, Session
+    from rigd.identify.session import IdentifyError
 
     ident = cfg.identify
     ex = ident.plant
-    backend = _backend(cfg, sim)
+    backend = _backend(cfg, sim, "identify plant")
     output.say(
         f"plant identification on {_source(cfg, sim)}: multi-sine {ex.sines} x "
         f"{ex.f_min_hz:g}-{ex.f_max_hz:g} Hz, peak {ex.amplitude_v:g} V, 2 x {ex.duration_s:g} s "
         f"(estimation, validation), open loop; record {ex.pre_roll_s + 2 * ex.duration_s:g} s"
     )
-    session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
+    session = _session(cfg, backend, sim)
     rig = cfg.rig
     try:
         with backend, _progress("plant") as progress:

@@ -121,10 +121,8 @@ class _SessionLoop:
         s = self.s
         u = self.c.update(setpoint_mm / self.mm_per_v, s.position_mm / self.mm_per_v, s.dt_s)
         u = u + extra_v
-        if u != u:  # NaN: never written; the session's next read faults anyway
-            u = 0.0
         self.last_u = u
-        s.tick(u)
+        s.tick(u, setpoint_mm)  # a non-finite u is the loop's fault, the valve at null
         return u
 
     def hold(self, setpoint_mm: float, seconds: float) -> np.ndarray:

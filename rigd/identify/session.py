@@ -1,4 +1,5 @@
-"""Drives any backend tick by tick for identification: records, guards the safety window, moves."""
+"""Drives any backend tick by tick for identification, through the daemon's loop and its envelope:
+records, guards the safety window on top, moves."""
 
 from __future__ import annotations
 
@@ -11,8 +12,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hal.base import Backend, Sample
+from hal.base import Backend
+from hal.rig import FollowingErrorLimits, RigParams
+from rigd.controllers import PositionController
+from rigd.controllers.params import LoopOptions, PIDGains
 from rigd.identify.params import IdentifyConfig
+from rigd.loop.params import OverrunPolicy
+from rigd.loop.tick import ControlLoop
 
 
 class IdentifyError(Exception):
@@ -63,52 +69,75 @@ class Progress:
 
 
 class Session:
-    """Ticks a backend: read, check the window, write, wait. Aborts to the null on any breach.
+    """Ticks a backend through the daemon's :class:`~rigd.loop.tick.ControlLoop` in open loop
+    (its ``sense``/``drive``): the loop's envelope (limit switches, NaN and out-of-range
+    readings, pressures, the overrun rules, a non-finite command, the following error when a
+    setpoint is given) latches a fault with the valve at null, and the session then aborts with
+    the loop's reason; the identification's own safety window is checked on top.
 
     ``u`` arguments are volts relative to the null, before the valve polarity, so positive ``u``
-    moves the piston the way positive controller output does.
+    moves the piston the way positive controller output does. ``policy``: the overrun rules
+    (default: the rig's defaults); ``following``: the following-error limits, checked on the
+    ticks that give a setpoint (None: not checked).
     """
 
     def __init__(
-        self, backend: Backend, ident: IdentifyConfig, polarity: int, mm_per_v: float
+        self,
+        backend: Backend,
+        ident: IdentifyConfig,
+        rig: RigParams,
+        policy: OverrunPolicy | None = None,
+        following: FollowingErrorLimits | None = None,
     ) -> None:
         self.backend = backend
         self.ident = ident
-        self.polarity = polarity
-        self.mm_per_v = mm_per_v
+        self.polarity = rig.valve.polarity
+        self.mm_per_v = rig.position.mm_per_v
         self.dt_s = backend.dt_s
-        self.sample = Sample()
+        # The loop's law slot is unused in open loop; a zero PID fills it.
+        idle_law = PositionController("pid", PIDGains(0.0, 0.0, 0.0), LoopOptions())
+        self.loop = ControlLoop(
+            backend,
+            rig,
+            {"pid": idle_law},
+            "pid",
+            policy=policy or OverrunPolicy(),
+            following=following,
+            observe=False,
+        )
+        self.sample = self.loop.sample
         self.position_mm = math.nan
         self.min_seen_mm = math.inf
         self.max_seen_mm = -math.inf
         self.ticks = 0
         self._rec: tuple[array[float], ...] | None = None
         self._started = False
+        self._closed = False
         # A piston that starts outside the window (at an end stop, say) may only approach it;
         # once inside, leaving it aborts.
         self.entered = False
         self._outside_mm = math.inf
-        self._armed = False
 
     # -- one tick ---------------------------------------------------------------------------
     def start(self) -> None:
+        """The first reading (once: later calls find the session started)."""
         if not self._started:
-            self.backend.start()
             self._started = True
-        self._read()
+            self.loop.start()
+            self.loop.begin_open_loop()
+            self._read()
 
     def _read(self) -> None:
+        loop = self.loop
+        if not loop.sense():
+            self._disarm()
+            raise SafetyAbort(f"the loop faulted: {loop.fault_reason or 'no reading'}")
         s = self.sample
-        self.backend.read(s)
         pos = s.position_mm
         self.position_mm = pos
         lo, hi = self.ident.window_min_mm, self.ident.window_max_mm
         why = None
-        if s.limit_tripped:
-            why = "a limit switch tripped"
-        elif pos != pos:
-            why = "the position reading is invalid (NaN)"
-        elif lo <= pos <= hi:
+        if lo <= pos <= hi:
             self.entered = True
             self.min_seen_mm = min(self.min_seen_mm, pos)
             self.max_seen_mm = max(self.max_seen_mm, pos)
@@ -128,14 +157,14 @@ class Session:
             self._disarm()
             raise SafetyAbort(why)
 
-    def tick(self, u_v: float) -> None:
-        """Hold ``u_v`` for one tick, recording the reading it followed; then read the next."""
-        b = self.backend
-        valve_v = b.clamp_valve(b.null_v + self.polarity * u_v)
-        b.write(valve_v)
-        if not self._armed:  # a good read and write: the valve may be enabled (NI enable line)
-            b.armed(True)
-            self._armed = True
+    def tick(self, u_v: float, setpoint_mm: float = math.nan) -> None:
+        """Hold ``u_v`` for one tick, recording the reading it followed; then read the next.
+        ``setpoint_mm``: where a law holding the piston wants it (the following error)."""
+        loop = self.loop
+        loop.drive(u_v, setpoint_mm)
+        if loop.state == "fault":
+            self._disarm()
+            raise SafetyAbort(f"the loop faulted: {loop.fault_reason}")
         rec = self._rec
         if rec is not None:
             s = self.sample
@@ -143,8 +172,7 @@ class Session:
             rec[1].append(s.position_mm)
             rec[2].append(s.pressure_a_kpa)
             rec[3].append(s.pressure_b_kpa)
-            rec[4].append(valve_v)
-        b.wait_next_tick()
+            rec[4].append(loop.valve_v)
         self.ticks += 1
         self._read()
 
@@ -206,9 +234,10 @@ class Session:
         self.hold(self.ident.settle_s)
 
     def _disarm(self) -> None:
-        self.backend.safe()  # drops the enable line too
-        if self._armed:
-            self._armed = False
+        """The valve at null, the enable line down, the loop stopped (once)."""
+        if not self._closed:
+            self._closed = True
+            self.loop.finish()  # backend.safe(): drops the enable line too
             self.backend.armed(False)
 
     def close(self) -> None:

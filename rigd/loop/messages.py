@@ -59,6 +59,8 @@ def fault_text(rig: Any, code: int, a: float, b: float, c: float, text: str | No
     if code == codes.F_WRITE_ERROR:
         return f"backend write error: {text}"
     if code == codes.F_NOT_FINITE:
+        if b < 0:  # no law: an open-loop command (identification, hal check)
+            return f"the open-loop valve command is not finite ({a!r})"
         return f"controller {controller_name(b)} output is not finite ({a!r})"
     if code == codes.F_STALL:
         return (

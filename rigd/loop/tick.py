@@ -226,6 +226,17 @@ class ControlLoop(CommandHandlers):
     def step(self) -> None:
         """One tick: wait for the deadline (not before the first), read, check, control, write,
         hand the tick to the sinks, publish the status."""
+        missed = self._wake()
+        try:
+            self._account(missed)
+            self._drain()
+            self._control()
+        except Exception as exc:  # a bug must not leave the valve open
+            self._fault(codes.F_INTERNAL, text=repr(exc))
+        self._end_tick()
+
+    def _wake(self) -> int:
+        """Wait for this tick's deadline (not before the first tick); the periods missed."""
         backend = self.backend
         if self._started:
             try:
@@ -247,16 +258,18 @@ class ControlLoop(CommandHandlers):
         self.lateness_s = lateness
         self.missed = missed
         self.tick += 1
-        try:
-            if missed:
-                self.late_ticks += 1
-                self._overrun(missed)
-            else:
-                self.rules.on_time()
-            self._drain()
-            self._control()
-        except Exception as exc:  # a bug must not leave the valve open
-            self._fault(codes.F_INTERNAL, text=repr(exc))
+        return missed
+
+    def _account(self, missed: int) -> None:
+        """The overrun rules for this tick."""
+        if missed:
+            self.late_ticks += 1
+            self._overrun(missed)
+        else:
+            self.rules.on_time()
+
+    def _end_tick(self) -> None:
+        """The tick to the sinks; the status words."""
         for sink in self.sinks:
             try:
                 sink.push(self)
@@ -269,55 +282,126 @@ class ControlLoop(CommandHandlers):
             self._publish()
 
     def _control(self) -> None:
+        if not self._sense():
+            return
+        if self.state == "active":
+            if self.trajectory.moving:
+                self.setpoint_mm = self.trajectory.setpoint(self.sample.t_s)
+            if self._beyond_following(self.setpoint_mm):
+                return
+            r_v = (self.setpoint_mm - self._offset_mm) / self._mm_per_v
+            self._r_v = r_v
+            u = self.controller.update(r_v, self._y_v, self.dt_s)
+            if u - u != 0.0:  # NaN or inf: NaN would clamp to the null unseen, inf to full open
+                self._fault(codes.F_NOT_FINITE, u, _INDEX.get(self.controller.name, -1))
+                return
+            self._drive(u)
+        else:
+            self._drive_null()
+
+    def _sense(self) -> bool:
+        """Read and check the sample; False when this tick writes nothing more (a read error or
+        a fault: the valve is at null)."""
         backend = self.backend
         sample = self.sample
         try:
             backend.read(sample)
         except BackendError as exc:
             self._io_fault(codes.F_READ_ERROR, exc)
-            return
+            return False
         self.t_s = sample.t_s
         pos_mm = sample.position_mm
-        y_v = (pos_mm - self._offset_mm) / self._mm_per_v
-        self._y_v = y_v
+        self._y_v = (pos_mm - self._offset_mm) / self._mm_per_v
         self._track_velocity(pos_mm)
         fault = sample_fault_code(self.rig, sample, backend.has_pressure)
         if fault[0]:
             self._fault(*fault)
             self._mark_ready()  # the rig answers; what it says is a fault to show, not a hang
-            return
+            return False
         if self.state == "fault":
             self._hold_null()
-            return
-        if self.state == "active":
-            if self.trajectory.moving:
-                self.setpoint_mm = self.trajectory.setpoint(sample.t_s)
-            fe = self.following
-            if fe is not None and fe.beyond(self.setpoint_mm, pos_mm):
-                self._fault(codes.F_FOLLOWING, fe.error_mm, fe.limit_mm, fe.count)
-                return
-            r_v = (self.setpoint_mm - self._offset_mm) / self._mm_per_v
-            self._r_v = r_v
-            u = self.controller.update(r_v, y_v, self.dt_s)
-            if u - u != 0.0:  # NaN or inf: NaN would clamp to the null unseen, inf to full open
-                self._fault(codes.F_NOT_FINITE, u, _INDEX.get(self.controller.name, -1))
-                return
-            valve_v = backend.clamp_valve(self._null_v + self._polarity * u)
-            self.u_v = u
-        else:
-            valve_v = self._null_v
-            self.u_v = 0.0
+            return False
+        return True
+
+    def _beyond_following(self, setpoint_mm: float) -> bool:
+        """The following-error check of this tick; True (and the fault latched) when beyond."""
+        fe = self.following
+        if fe is not None and fe.beyond(setpoint_mm, self.sample.position_mm):
+            self._fault(codes.F_FOLLOWING, fe.error_mm, fe.limit_mm, fe.count)
+            return True
+        return False
+
+    def _drive(self, u: float) -> None:
+        """Write ``u`` (volts from the null, before the polarity), clamped to the valve's range."""
+        self._write(self.backend.clamp_valve(self._null_v + self._polarity * u), u)
+
+    def _drive_null(self) -> None:
+        self._write(self._null_v, 0.0)
+
+    def _write(self, valve_v: float, u: float) -> None:
         try:
-            backend.write(valve_v)
+            self.backend.write(valve_v)
         except BackendError as exc:
             self._io_fault(codes.F_WRITE_ERROR, exc)
             return
+        self.u_v = u
         self._io_ok()
         self.valve_v = valve_v
         self._track_valve(valve_v)
         self._mark_ready()
         if not self._armed:
             self._arm()
+
+    # -- open loop: a commanded valve sequence through the same envelope ------------------
+    def begin_open_loop(self) -> None:
+        """Drive the valve from outside (identification, ``hal check`` pulses): state active,
+        no law, no trajectory. Each tick is then :meth:`sense` and, when it says so,
+        :meth:`drive`; the envelope is the daemon's: limits, NaN, pressures, range, overrun
+        rules, a non-finite command, the following error when a setpoint is given."""
+        if self.state == "fault":
+            return
+        self.trajectory.clear()
+        self.setpoint_mm = _NAN
+        self.state = "active"
+        if self.following is not None:
+            self.following.start(self.sample.position_mm)
+        self._emit(codes.E_STATE, codes.ACTIVE, _INDEX.get(self.controller.name, -1))
+
+    def sense(self) -> bool:
+        """The first half of an open-loop tick: wait for the deadline (not before the first),
+        the overrun rules, read and check. True: call :meth:`drive` for this tick's command.
+        False: the tick is over with the valve at null (a fault, latched) or held at null
+        (not in open loop)."""
+        missed = self._wake()
+        try:
+            self._account(missed)
+            self._drain()
+            if self._sense() and self.state == "active":
+                return True
+            if self.state != "fault":
+                self._drive_null()
+        except Exception as exc:
+            self._fault(codes.F_INTERNAL, text=repr(exc))
+        self._end_tick()
+        return False
+
+    def drive(self, u_v: float, setpoint_mm: float = _NAN) -> None:
+        """The second half: write ``u_v`` (volts from the null, before the polarity; clamped)
+        unless it is not finite or the piston is beyond the following error of ``setpoint_mm``
+        (NaN: no setpoint, no following error); either latches a fault, the valve at null."""
+        try:
+            if setpoint_mm == setpoint_mm:
+                self.setpoint_mm = setpoint_mm
+                if self._beyond_following(setpoint_mm):
+                    self._end_tick()
+                    return
+            if u_v - u_v != 0.0:
+                self._fault(codes.F_NOT_FINITE, u_v, -1.0)
+            else:
+                self._drive(u_v)
+        except Exception as exc:
+            self._fault(codes.F_INTERNAL, text=repr(exc))
+        self._end_tick()
 
     # -- tick helpers
     def _arm(self) -> None:

@@ -59,7 +59,7 @@ def _identify(cfg: Config) -> tuple[object, object, TruePositionRange]:
     backend.plant.reset(0.5 * (ident.window_min_mm + ident.window_max_mm))
     true_range = TruePositionRange(backend)
     pn = cfg.sim.pneumatic
-    session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
+    session = Session(backend, ident, cfg.rig)
     with backend:
         exp = run_friction_experiment(session, ident, Areas.from_diameters(pn.bore_mm, pn.rod_mm))
     return exp, fit_friction(exp, ident), true_range
@@ -118,7 +118,7 @@ def test_written_friction_yaml_loads_and_keeps_kf(cfg: Config, tmp_path: Path) -
 def _started_session(cfg: Config, at_mm: float) -> tuple[SimBackend, Session]:
     backend = make_sim_backend(cfg.with_loop_rate(TEST_RATE_HZ), "pneumatic")
     backend.plant.reset(at_mm)
-    session = Session(backend, cfg.identify, 1, cfg.rig.position.mm_per_v)
+    session = Session(backend, cfg.identify, cfg.rig)
     session.start()
     return backend, session
 
@@ -205,7 +205,7 @@ def test_works_on_another_plant_through_the_backend_interface(cfg: Config) -> No
     plant = TwoChamberPlant(cfg.friction, cfg.rig.period_s, bore_mm=50.0, rod_mm=20.0)
     plant.reset(150.0)
     backend = SimBackend(plant, cfg.rig, cfg.sim.sensors)
-    session = Session(backend, cfg.identify, 1, cfg.rig.position.mm_per_v)
+    session = Session(backend, cfg.identify, cfg.rig)
     with backend:
         exp = run_friction_experiment(session, cfg.identify, Areas.from_diameters(50.0, 20.0))
     fit = fit_friction(exp, cfg.identify)
@@ -223,7 +223,7 @@ def test_the_session_arms_the_valve_after_its_first_write_and_disarms_at_the_end
     backend = make_sim_backend(cfg, plant="identified")
     said: list[bool] = []
     backend.armed = said.append  # type: ignore[method-assign]
-    sess = Session(backend, cfg.identify, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
+    sess = Session(backend, cfg.identify, cfg.rig)
     sess.start()
     assert said == []  # nothing written yet: the enable line stays down
     sess.tick(0.0)

@@ -27,7 +27,7 @@ def _identify(cfg: Config, rate_hz: float = 500.0) -> tuple[object, PlantFit]:
     backend = make_sim_backend(cfg, "identified")
     ident = cfg.identify
     backend.plant.reset(0.5 * (ident.window_min_mm + ident.window_max_mm))
-    session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
+    session = Session(backend, ident, cfg.rig)
     with backend:
         exp = run_plant_experiment(session, ident)
     rig = cfg.rig
@@ -123,7 +123,7 @@ def test_fit_through_the_friction_block_recovers_the_study_poles(cfg: Config) ->
     backend = make_sim_backend(cfg, "identified")
     ident = cfg.identify
     backend.plant.reset(0.5 * (ident.window_min_mm + ident.window_max_mm))
-    session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
+    session = Session(backend, ident, cfg.rig)
     with backend:
         exp = run_plant_experiment(session, ident)
     args = (exp, ident, 30.48, backend.dt_s, cfg.friction, cfg.rig.valve.null_v, 1)

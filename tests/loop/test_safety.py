@@ -34,7 +34,7 @@ from rigd.daemon.server import ApiServer
 from rigd.daemon.service import Daemon, RunOptions, setup_logging
 from rigd.identify.friction import Areas, run_friction_experiment
 from rigd.identify.plant import run_plant_experiment
-from rigd.identify.session import Session
+from rigd.identify.session import SafetyAbort, Session
 from rigd.loop.commands import Command
 from rigd.loop.messages import summarise
 from rigd.loop.tick import ControlLoop
@@ -520,7 +520,7 @@ def test_identification_interrupted_by_ctrl_c_ends_at_null(cfg: Config, which: s
     plant = "pneumatic" if which == "friction" else "identified"
     backend = Interrupting(make_sim_backend(cfg, plant), after=3000)
     ident = cfg.identify
-    session = Session(backend, ident, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
+    session = Session(backend, ident, cfg.rig)
     with pytest.raises(KeyboardInterrupt), backend:
         if which == "friction":
             run_friction_experiment(session, ident, Areas.from_diameters(50.0, 20.0))
@@ -550,13 +550,13 @@ def test_hal_check_allow_motion_interrupted_mid_pulse_ends_at_null(driver: FakeD
 
 def test_a_session_read_error_mid_run_ends_at_null(cfg: Config) -> None:
     backend = make_sim_backend(cfg, "identified")
-    session = Session(backend, cfg.identify, cfg.rig.valve.polarity, cfg.rig.position.mm_per_v)
+    session = Session(backend, cfg.identify, cfg.rig)
     with backend:
         session.start()
         for _ in range(5):
             session.tick(0.5)
         backend.faults.read_error = True
-        with pytest.raises(BackendError):
+        with pytest.raises(SafetyAbort, match="read"):
             try:
                 session.tick(0.5)
             finally:

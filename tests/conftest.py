@@ -65,3 +65,16 @@ def short_closed_loop_conf(conf: Path) -> Path:
         short = short.replace(old, new)
     path.write_text(short)
     return conf
+
+
+@pytest.fixture(autouse=True)
+def _rig_lock_in_tmp(request: pytest.FixtureRequest, tmp_path_factory: Any) -> Any:
+    """Tests on the fake NI driver open "the card", so they take the rig lock: beside a socket
+    of their own, not the shipped /run/rigd/rigd.sock."""
+    if "driver" not in request.fixturenames:
+        yield
+        return
+    mp = pytest.MonkeyPatch()
+    mp.setenv("RIGD_SOCKET", str(tmp_path_factory.mktemp("lock") / "rigd.sock"))
+    yield
+    mp.undo()

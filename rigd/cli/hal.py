@@ -6,58 +6,88 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 
-from hal.base import BackendError, DriverNotFoundError, Sample
+from hal.base import Backend, BackendError, DriverNotFoundError, Sample
 from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, ConfigOption, app, fail, load_or_exit
 from rigd.cli.jsondoc import echo_json
 
 if TYPE_CHECKING:
     from hal.nidaq.backend import NidaqBackend
     from hal.nidaq.system import DeviceInfo, SystemInfo
+    from hal.rig import RigParams
     from rigd.config.load import Config
+    from rigd.loop.tick import ControlLoop
 
 hal_app = typer.Typer(help="Commission the hardware (the NI DAQ card).", no_args_is_help=True)
 app.add_typer(hal_app, name="hal")
 
-PULSE_READ_PERIOD_S = 0.01  # how often the position is read during a pulse
+# The pulses tick at this period (the position read, the envelope checked, the command written):
+# short against a pulse, long enough that a loaded desktop holds it under the overrun rules.
+PULSE_PERIOD_S = 0.01
 
 
-def _pulse(backend: NidaqBackend, cfg: Config, direction: int, sample: Sample) -> str:
-    """One bounded valve pulse; the null is written in ``finally`` whatever happens."""
+def _open_loop(backend: Backend, rig: RigParams, cfg: Config) -> ControlLoop:
+    """The daemon's loop over ``backend`` in open loop (its envelope, the rig's overrun rules),
+    its first tick not yet run."""
+    from rigd.controllers import PositionController
+    from rigd.controllers.params import LoopOptions, PIDGains
+    from rigd.loop.tick import ControlLoop
+
+    # The loop's law slot is unused in open loop; a zero PID fills it.
+    idle_law = PositionController("pid", PIDGains(0.0, 0.0, 0.0), LoopOptions())
+    loop = ControlLoop(
+        backend, rig, {"pid": idle_law}, "pid", policy=cfg.daemon.overrun, observe=False
+    )
+    loop.start()
+    loop.begin_open_loop()
+    return loop
+
+
+def _pulse_rig(cfg: Config) -> RigParams:
+    """The rig ticking at the pulses' period."""
+    return dataclasses.replace(cfg.rig, loop_rate_hz=1.0 / PULSE_PERIOD_S)
+
+
+def _pulse(
+    backend: NidaqBackend, cfg: Config, direction: int, sample: Sample
+) -> tuple[str, str | None]:
+    """One bounded valve pulse through the loop's envelope (the enable line up for the pulse
+    only); the null is written in ``finally`` whatever happens. Returns the report line and
+    the loop's fault, if one stopped the pulse."""
     valve = cfg.rig.valve
+    rig = _pulse_rig(cfg)
     pulse_v, pulse_s = cfg.daq.check.pulse_v, cfg.daq.check.pulse_s
     command_v = backend.clamp_valve(valve.null_v + valve.polarity * direction * pulse_v)
     backend.read(sample)
     start_mm = sample.position_mm
-    stopped = ""
+    stopped, fault = "", None
+    loop = _open_loop(backend, rig, cfg)
     try:
-        backend.armed(True)  # an enable line, if wired, must be up for the valve to move
-        backend.write(command_v)
-        t_end = time.monotonic() + pulse_s
-        while time.monotonic() < t_end:
-            time.sleep(PULSE_READ_PERIOD_S)
-            backend.read(sample)
-            if sample.limit_tripped:
-                stopped = " (stopped: limit switch tripped)"
+        for _ in range(max(1, round(pulse_s / PULSE_PERIOD_S))):
+            if not loop.sense():
                 break
-            if not cfg.rig.soft_min_mm <= sample.position_mm <= cfg.rig.soft_max_mm:
+            if not rig.soft_min_mm <= loop.sample.position_mm <= rig.soft_max_mm:
                 stopped = " (stopped: outside the soft limits)"
                 break
+            loop.drive(direction * pulse_v)
     finally:
-        backend.safe()
+        loop.finish()  # the null, the enable line down
+    if loop.state == "fault":
+        fault = loop.fault_reason or "fault"
+        stopped = f" (stopped: {fault}; valve at null)"
     backend.read(sample)
     change = sample.position_mm - start_mm
     sign = "+" if direction > 0 else "-"
-    return (
+    line = (
         f"pulse u={sign}{pulse_v:g} V ({command_v:g} V) for {pulse_s:g} s: position "
         f"{start_mm:.2f} -> {sample.position_mm:.2f} mm, change {change:+.2f} mm{stopped}"
     )
+    return line, fault
 
 
 class Report:
@@ -166,11 +196,17 @@ def check(
     report = Report(as_json, "hal check --clocked" if clocked else "hal check")
     cfg = _config(config, report)
     _device(cfg, report)
+    from rigd.cli.lock import RigBusyError, take_rig_lock
+
+    try:  # every mode opens the card: not while a daemon (or another verb) drives the rig
+        take_rig_lock(cfg, "hal check")
+    except RigBusyError as exc:
+        report.refuse(str(exc))
     if clocked:
         _clocked(cfg, report)
         report.finish()
         return
-    backend = NidaqBackend(software_paced(cfg.daq), cfg.rig)
+    backend = NidaqBackend(software_paced(cfg.daq), _pulse_rig(cfg))
     _with_open(backend, report, lambda: _readings(backend, cfg, report, allow_motion))
     report.finish()
 
@@ -232,10 +268,15 @@ def _readings(backend: NidaqBackend, cfg: Config, report: Report, allow_motion: 
         if problems:
             problems.append("valve pulses skipped (fix the problems above first)")
         else:
-            pulses = [_pulse(backend, cfg, direction, sample) for direction in (1, -1)]
-            report.doc["pulses"] = pulses
-            for line in pulses:
+            pulses = []
+            for direction in (1, -1):
+                line, fault = _pulse(backend, cfg, direction, sample)
+                pulses.append(line)
                 report.say("  " + line)
+                if fault is not None:
+                    problems.append(f"a valve pulse was stopped by a loop fault: {fault}")
+                    break
+            report.doc["pulses"] = pulses
 
 
 def _with_open(backend: NidaqBackend, report: Report, body: Callable[[], None]) -> None:
@@ -270,7 +311,7 @@ def _clocked(cfg: Config, report: Report) -> None:
             f"{rig.loop_rate_hz:g} Hz), AI convert clock {backend.ai_convert_rate_hz:g} Hz"
             + (f"; {', '.join(backend.polled)} on programmed I/O" if backend.polled else "")
         )
-        _clocked_ticks(backend, cfg, report, Sample())
+        _clocked_ticks(backend, cfg, report)
         try:
             backend.null_on_demand()
             backend.write(rig.valve.null_v)  # the faulted loop's next write, on demand now
@@ -284,27 +325,27 @@ def _clocked(cfg: Config, report: Report) -> None:
     _read_back(cfg, report)  # after close: the AI converter is free, the AO holds its value
 
 
-def _clocked_ticks(backend: NidaqBackend, cfg: Config, report: Report, sample: Sample) -> None:
-    """``daq.check.clocked_s`` of hardware-timed ticks with the valve at null."""
-    null_v = cfg.rig.valve.null_v
+def _clocked_ticks(backend: NidaqBackend, cfg: Config, report: Report) -> None:
+    """``daq.check.clocked_s`` of hardware-timed ticks with the valve at null, through the
+    daemon's loop (its envelope and overrun rules: a fault ends the ticks as a problem)."""
     n = max(1, round(cfg.daq.check.clocked_s * cfg.rig.loop_rate_hz))
-    late = missed = 0
     worst_s = 0.0
     done = 0
-    backend.start()
+    loop = _open_loop(backend, cfg.rig, cfg)
     try:
-        for k in range(n):
-            if k:
-                lateness = backend.wait_next_tick()
-                worst_s = max(worst_s, lateness)
-                if backend.pacer.missed:
-                    late += 1
-                    missed += backend.pacer.missed
-            backend.read(sample)
-            backend.write(null_v)
+        while done < n and loop.sense():
+            worst_s = max(worst_s, loop.lateness_s)
+            loop.drive(0.0)
+            if loop.state == "fault":
+                break
             done += 1
-    except BackendError as exc:
-        report.problems.append(f"tick {done + 1} of {n}: {exc}")
+    finally:
+        loop.finish()
+    if loop.state == "fault":
+        report.problems.append(
+            f"tick {done + 1} of {n}: the loop faulted: {loop.fault_reason}; valve at null"
+        )
+    late, missed = loop.late_ticks, loop.missed_periods
     doc = report.doc
     doc.update(
         ticks=done,

@@ -112,13 +112,13 @@ def _backend(cfg: Config, sim: bool, verb: str) -> Backend:
     from rigd.cli.lock import RigBusyError, take_rig_lock
 
     try:
+        backend: Backend = make_hw_backend(cfg)  # checks the driver; opens nothing
+    except DriverNotFoundError as exc:
+        fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
+    try:
         take_rig_lock(cfg, verb)
     except RigBusyError as exc:
         fail(str(exc), EXIT_REFUSED)
-    try:
-        backend: Backend = make_hw_backend(cfg)
-    except DriverNotFoundError as exc:
-        fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     return backend
 
 

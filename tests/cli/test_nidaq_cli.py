@@ -6,6 +6,7 @@ import json
 import shutil
 import subprocess
 import sys
+from itertools import groupby
 from pathlib import Path
 from typing import Any
 
@@ -94,13 +95,15 @@ def test_hal_check_allow_motion_pulses_each_way_and_ends_at_null(driver: FakeDri
     driver.interp.write_analog_f64.side_effect = moving
     result = CliRunner().invoke(app, ["hal", "check", "--allow-motion"])
     assert result.exit_code == 0, result.output
-    pulses = [v for _, v, _ in driver.writes if v != 5.0]
-    assert pulses == [5.5, 4.5]  # null +/- daq.check.pulse_v, once each
+    runs = [(v, len(list(g))) for v, g in groupby(v for _, v, _ in driver.writes)]
+    # null +/- daq.check.pulse_v, written by each of the pulse's 20 ticks (0.2 s at 10 ms), the
+    # null before, between and after
+    assert [r for r in runs if r[0] != 5.0] == [(5.5, 20), (4.5, 20)]
     assert driver.writes[-1][1] == 5.0
     lines = [ln for ln in result.output.splitlines() if "pulse" in ln]
     assert len(lines) == 2
-    assert "u=+0.5 V (5.5 V) for 0.2 s" in lines[0] and "change +0.15 mm" in lines[0]
-    assert "u=-0.5 V (4.5 V) for 0.2 s" in lines[1] and "change -0.15 mm" in lines[1]
+    assert "u=+0.5 V (5.5 V) for 0.2 s" in lines[0] and "change +3.05 mm" in lines[0]
+    assert "u=-0.5 V (4.5 V) for 0.2 s" in lines[1] and "change -3.05 mm" in lines[1]
 
 
 def test_hal_check_refuses_motion_with_a_tripped_limit(driver: FakeDriver) -> None:

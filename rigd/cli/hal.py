@@ -199,15 +199,15 @@ def check(
     from rigd.cli.lock import RigBusyError, take_rig_lock
 
     try:  # every mode opens the card: not while a daemon (or another verb) drives the rig
-        take_rig_lock(cfg, "hal check")
+        lock = take_rig_lock(cfg, "hal check")
     except RigBusyError as exc:
         report.refuse(str(exc))
-    if clocked:
-        _clocked(cfg, report)
-        report.finish()
-        return
-    backend = NidaqBackend(software_paced(cfg.daq), _pulse_rig(cfg))
-    _with_open(backend, report, lambda: _readings(backend, cfg, report, allow_motion))
+    with lock:
+        if clocked:
+            _clocked(cfg, report)
+        else:
+            backend = NidaqBackend(software_paced(cfg.daq), _pulse_rig(cfg))
+            _with_open(backend, report, lambda: _readings(backend, cfg, report, allow_motion))
     report.finish()
 
 

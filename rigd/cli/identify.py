@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import AbstractContextManager, contextmanager, nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -96,12 +96,13 @@ def _prepare(
     return cfg
 
 
-def _backend(cfg: Config, sim: bool, verb: str) -> Backend:
-    """The backend, not opened; on the rig, with the rig lock taken for the whole run."""
+def _backend(cfg: Config, sim: bool, verb: str) -> tuple[Backend, AbstractContextManager[Any]]:
+    """The backend, not opened, and what holds the rig for the run: on the rig, the rig lock,
+    taken now (refused at once while another rigd holds it) and let go at the ``with``'s end."""
     if sim:
         from rigd.offline.backends import make_sim_backend
 
-        return make_sim_backend(cfg)
+        return make_sim_backend(cfg), nullcontext()
     try:
         from rigd.offline.backends import make_hw_backend
     except ImportError:
@@ -116,10 +117,10 @@ def _backend(cfg: Config, sim: bool, verb: str) -> Backend:
     except DriverNotFoundError as exc:
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     try:
-        take_rig_lock(cfg, verb)
+        lock = take_rig_lock(cfg, verb)
     except RigBusyError as exc:
         fail(str(exc), EXIT_REFUSED)
-    return backend
+    return backend, lock
 
 
 def _session(cfg: Config, backend: Backend, sim: bool) -> Session:
@@ -247,9 +248,10 @@ def friction(
         if ident.bore_mm is None or ident.rod_mm is None:
             fail("set identify.bore_mm and identify.rod_mm (the rig's cylinder) first", EXIT_USAGE)
         areas = Areas.from_diameters(ident.bore_mm, ident.rod_mm)
-    backend = _backend(cfg, sim, "identify friction")
+    backend, rig_held = _backend(cfg, sim, "identify friction")
     if not backend.has_pressure:
-        fail("this backend reads no chamber pressures; friction identification needs them", 1)
+        with rig_held:  # the rig let go of before the refusal
+            fail("this backend reads no chamber pressures; friction identification needs them", 1)
     volts = ", ".join(f"{v:g}" for v in ident.friction.voltages_v)
     output = Output(as_json, "identify friction", _source(cfg, sim))
     output.say(
@@ -259,7 +261,7 @@ def friction(
     )
     session = _session(cfg, backend, sim)
     try:
-        with backend, _progress("friction") as progress:
+        with rig_held, backend, _progress("friction") as progress:
             exp = run_friction_experiment(session, ident, areas, progress)
         fit = fit_friction(exp, ident)
     except DriverNotFoundError as exc:
@@ -363,7 +365,7 @@ def _plant_closed_loop(
     gains = cfg.identify_hold_gains(kind)
     make_law = hold_law(cfg, kind)
 
-    backend = _backend(cfg, sim, "identify plant")
+    backend, rig_held = _backend(cfg, sim, "identify plant")
     what = (
         f"peak {ex.amplitude_mm:g} mm" if ex.inject == "setpoint" else f"peak {ex.amplitude_v:g} V"
     )
@@ -388,7 +390,7 @@ def _plant_closed_loop(
 
     session = _session(cfg, backend, sim)
     try:
-        with backend, _progress("plant") as progress:
+        with rig_held, backend, _progress("plant") as progress:
             rec = design_and_run(session, ident, make_law(), rig.stroke_mm, announce, progress)
         output.say(f"fitting orders {', '.join(str(n) for n in ex.orders)} ...")
         fit = fit_closed_loop(
@@ -445,7 +447,7 @@ def _plant_open_loop(
 
     ident = cfg.identify
     ex = ident.plant
-    backend = _backend(cfg, sim, "identify plant")
+    backend, rig_held = _backend(cfg, sim, "identify plant")
     output.say(
         f"plant identification on {_source(cfg, sim)}: multi-sine {ex.sines} x "
         f"{ex.f_min_hz:g}-{ex.f_max_hz:g} Hz, peak {ex.amplitude_v:g} V, 2 x {ex.duration_s:g} s "
@@ -454,7 +456,7 @@ def _plant_open_loop(
     session = _session(cfg, backend, sim)
     rig = cfg.rig
     try:
-        with backend, _progress("plant") as progress:
+        with rig_held, backend, _progress("plant") as progress:
             exp = run_plant_experiment(session, ident, progress)
         fit = fit_plant(
             exp,

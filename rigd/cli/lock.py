@@ -8,8 +8,6 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-import click
-
 from rigd.platform.lock import RigLock, RigLockHeld, lock_path
 
 if TYPE_CHECKING:
@@ -27,8 +25,8 @@ def rig_lock_path(cfg: Config) -> Path:
 
 
 def take_rig_lock(cfg: Config, verb: str) -> RigLock:
-    """The rig lock, taken for the rest of the command (released when its context closes, or
-    when the process ends); :class:`RigBusyError` when another program holds it."""
+    """The rig lock, taken (a ``with`` block on it releases it at its end; so does the end of
+    the process); :class:`RigBusyError` when another program holds it."""
     lock = RigLock(rig_lock_path(cfg))
     try:
         lock.acquire()
@@ -41,7 +39,4 @@ def take_rig_lock(cfg: Config, verb: str) -> RigLock:
         raise RigBusyError(
             f"{verb}: cannot take the rig lock {lock.path}: {exc.strerror or exc}"
         ) from None
-    ctx = click.get_current_context(silent=True)
-    if ctx is not None:
-        ctx.call_on_close(lock.release)
     return lock

@@ -61,7 +61,8 @@ class RigLock:
             self._fd = None
 
     def __enter__(self) -> RigLock:
-        self.acquire()
+        if not self.held:  # taken already (a refusal said so before anything else ran)
+            self.acquire()
         return self
 
     def __exit__(self, *exc: object) -> None:

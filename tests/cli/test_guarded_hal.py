@@ -1,0 +1,183 @@
+"""One guarded path to the valve, on the fake NI driver: the rig lock between the daemon and the
+verbs that open the card, and ``hal check``'s motion through the loop's envelope."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from rigd.cli import app
+from rigd.daemon.service import InstanceLock, StartError
+from rigd.platform.lock import RigLock, lock_path
+from tests._nidaq_fake import FakeDriver, fake_driver
+from tests.cli.test_nidaq_cli import _system
+from tests.daemon.test_daemon import DaemonProcess
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+
+
+@pytest.fixture
+def driver() -> Any:
+    with fake_driver() as d:
+        _system(d)
+        d.ai_volts = np.array([100.0 / 30.48, 2.0, 1.5])
+        yield d
+
+
+def _lock() -> RigLock:
+    return RigLock(lock_path(Path(os.environ["RIGD_SOCKET"])))
+
+
+def _rig_config(tmp_path: Path) -> Path:
+    """The shipped config with the rig's cylinder given (identification on the rig needs it)."""
+    d = tmp_path / "cfg"
+    shutil.copytree(CONFIG_DIR, d)
+    doc = yaml.safe_load((d / "identify.yaml").read_text())
+    doc["identify"].update(bore_mm=50.0, rod_mm=20.0)
+    (d / "identify.yaml").write_text(yaml.safe_dump(doc))
+    return d
+
+
+def _refusal(result: Any) -> str:
+    lines = [ln for ln in result.output.splitlines() if ln.startswith("rigd:")]
+    assert len(lines) == 1, result.output
+    return lines[0]
+
+
+# -- the rig lock ------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["identify", "friction"],
+        ["identify", "plant"],
+        ["hal", "check", "--allow-motion"],
+        ["hal", "check", "--clocked"],
+    ],
+)
+def test_a_held_rig_lock_refuses_every_verb_that_opens_the_card(
+    driver: FakeDriver, tmp_path: Path, argv: list[str]
+) -> None:
+    holder = _lock()
+    holder.acquire()
+    try:
+        result = CliRunner().invoke(app, [*argv, "--config", str(_rig_config(tmp_path))])
+    finally:
+        holder.release()
+    assert result.exit_code == 1, result.output
+    verb = " ".join(argv[:2])
+    assert _refusal(result) == (
+        f"rigd: {verb} would open the card, but another rigd (pid {os.getpid()}) drives this "
+        f"rig (it holds {holder.path}): stop it first"
+    )
+    assert driver.writes == [] and driver.tasks == {}  # the card was not touched
+
+
+def test_the_verb_holds_the_lock_for_its_run_and_lets_it_go(driver: FakeDriver) -> None:
+    refused: list[str] = []
+    write = driver._write_ao
+
+    def daemon_starts_meanwhile(*args: Any) -> Any:
+        if not refused:
+            try:
+                InstanceLock(_lock().path).acquire()
+            except StartError as exc:
+                refused.append(str(exc))
+        return write(*args)
+
+    driver.interp.write_analog_f64.side_effect = daemon_starts_meanwhile
+    result = CliRunner().invoke(app, ["hal", "check", "--allow-motion"])
+    assert result.exit_code == 0, result.output
+    assert refused == [f"another rigd (pid {os.getpid()}) holds {_lock().path}; it drives this rig"]
+    after = InstanceLock(_lock().path)
+    after.acquire()  # the verb is done: the lock is free again
+    after.release()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("argv", [["identify", "friction"], ["hal", "check", "--allow-motion"]])
+def test_a_running_daemon_refuses_the_verb_naming_its_pid(
+    driver: FakeDriver, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, argv: list[str]
+) -> None:
+    d = DaemonProcess(tmp_path / "daemon")
+    try:
+        monkeypatch.setenv("RIGD_SOCKET", str(d.socket))
+        result = CliRunner().invoke(app, [*argv, "--config", str(_rig_config(tmp_path))])
+        assert result.exit_code == 1, result.output
+        assert f"another rigd (pid {d.proc.pid}) drives this rig" in _refusal(result)
+        assert driver.writes == []
+        assert d.status()["state"] == "idle"  # the daemon drives on, untouched
+    finally:
+        d.stop()
+
+
+# -- hal check's motion through the envelope ---------------------------------------------------
+def _limit(driver: FakeDriver) -> None:
+    driver.di_levels = np.array([True])
+
+
+def _nan(driver: FakeDriver) -> None:
+    driver.ai_volts[0] = np.nan
+
+
+def _pressure(driver: FakeDriver) -> None:
+    driver.ai_volts[1] = -1.0  # -103 kPa gauge: below rig.pressure.valid_min_kpa
+
+
+def _overrun(driver: FakeDriver) -> None:
+    time.sleep(0.3)  # the tick stalls 30 periods of 10 ms: beyond daemon.overrun.max_stall_s
+
+
+FAULTS = {
+    "limit": (_limit, "limit switch tripped"),
+    "nan": (_nan, "NaN"),
+    "pressure": (_pressure, "pressure"),
+    "overrun": (_overrun, "stall"),
+}
+
+
+@pytest.mark.parametrize("fault", list(FAULTS))
+def test_a_fault_during_a_hal_check_pulse_ends_at_null(driver: FakeDriver, fault: str) -> None:
+    inject, words = FAULTS[fault]
+    write = driver._write_ao
+    at: list[int] = []
+
+    def fault_on_the_fifth_pulse_write(*args: Any) -> Any:
+        out = write(*args)
+        if not at and [v for _, v, _ in driver.writes].count(5.5) == 5:
+            at.append(len(driver.writes))
+            inject(driver)
+        return out
+
+    driver.interp.write_analog_f64.side_effect = fault_on_the_fifth_pulse_write
+    result = CliRunner().invoke(app, ["hal", "check", "--allow-motion"])
+    assert result.exit_code == 1, result.output
+    assert "a valve pulse was stopped by a loop fault" in result.output
+    assert words in result.output
+    values = [v for _, v, _ in driver.writes]
+    assert at and values[at[0] :] and set(values[at[0] :]) == {5.0}  # the null, and only it
+    assert 4.5 not in values  # the second pulse never went out
+
+
+def test_a_fault_during_the_clocked_ticks_is_a_problem_at_null(driver: FakeDriver) -> None:
+    read = driver._read_ai
+    reads = [0]
+
+    def nan_after_100_reads(*args: Any) -> Any:
+        reads[0] += 1
+        if reads[0] == 100:
+            driver.ai_volts[0] = np.nan
+        return read(*args)
+
+    driver.interp.read_analog_f64.side_effect = nan_after_100_reads
+    result = CliRunner().invoke(app, ["hal", "check", "--clocked"])
+    assert result.exit_code == 1
+    assert "the loop faulted: position reading is NaN; valve at null" in result.output
+    assert {v for _, v, _ in driver.writes} == {5.0}

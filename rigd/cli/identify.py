@@ -135,6 +135,7 @@ def _session(cfg: Config, backend: Backend, sim: bool) -> Session:
         cfg.rig,
         policy=cfg.sim.overrun if sim else cfg.daemon.overrun,
         following=cfg.rig.following_error.for_plant(kind),
+        motion=cfg.rig.motion.for_plant(kind),
     )
 
 

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from hal.base import Backend
-from hal.rig import FollowingErrorLimits, RigParams
+from hal.rig import FollowingErrorLimits, MotionLimits, RigParams
 from rigd.controllers import PositionController
 from rigd.controllers.params import LoopOptions, PIDGains
 from rigd.identify.params import IdentifyConfig
@@ -78,7 +78,8 @@ class Session:
     ``u`` arguments are volts relative to the null, before the valve polarity, so positive ``u``
     moves the piston the way positive controller output does. ``policy``: the overrun rules
     (default: the rig's defaults); ``following``: the following-error limits, checked on the
-    ticks that give a setpoint (None: not checked).
+    ticks that give a setpoint (None: not checked), its allowance capped by ``motion`` (the
+    rig's motion limits, as in the daemon).
     """
 
     def __init__(
@@ -88,6 +89,7 @@ class Session:
         rig: RigParams,
         policy: OverrunPolicy | None = None,
         following: FollowingErrorLimits | None = None,
+        motion: MotionLimits | None = None,
     ) -> None:
         self.backend = backend
         self.ident = ident
@@ -103,6 +105,7 @@ class Session:
             "pid",
             policy=policy or OverrunPolicy(),
             following=following,
+            motion=motion,
             observe=False,
         )
         self.sample = self.loop.sample

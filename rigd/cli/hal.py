@@ -33,16 +33,10 @@ PULSE_PERIOD_S = 0.01
 
 def _open_loop(backend: Backend, rig: RigParams, cfg: Config) -> ControlLoop:
     """The daemon's loop over ``backend`` in open loop (its envelope, the rig's overrun rules),
-    its first tick not yet run."""
-    from rigd.controllers import PositionController
-    from rigd.controllers.params import LoopOptions, PIDGains
-    from rigd.loop.tick import ControlLoop
+    started, its first tick not yet run."""
+    from rigd.loop.openloop import open_loop
 
-    # The loop's law slot is unused in open loop; a zero PID fills it.
-    idle_law = PositionController("pid", PIDGains(0.0, 0.0, 0.0), LoopOptions())
-    loop = ControlLoop(
-        backend, rig, {"pid": idle_law}, "pid", policy=cfg.daemon.overrun, observe=False
-    )
+    loop = open_loop(backend, rig, cfg.daemon.overrun)
     loop.start()
     loop.begin_open_loop()
     return loop

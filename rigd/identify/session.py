@@ -14,11 +14,9 @@ import numpy as np
 
 from hal.base import Backend
 from hal.rig import FollowingErrorLimits, MotionLimits, RigParams
-from rigd.controllers import PositionController
-from rigd.controllers.params import LoopOptions, PIDGains
 from rigd.identify.params import IdentifyConfig
+from rigd.loop.openloop import open_loop
 from rigd.loop.params import OverrunPolicy
-from rigd.loop.tick import ControlLoop
 
 
 class IdentifyError(Exception):
@@ -96,18 +94,7 @@ class Session:
         self.polarity = rig.valve.polarity
         self.mm_per_v = rig.position.mm_per_v
         self.dt_s = backend.dt_s
-        # The loop's law slot is unused in open loop; a zero PID fills it.
-        idle_law = PositionController("pid", PIDGains(0.0, 0.0, 0.0), LoopOptions())
-        self.loop = ControlLoop(
-            backend,
-            rig,
-            {"pid": idle_law},
-            "pid",
-            policy=policy or OverrunPolicy(),
-            following=following,
-            motion=motion,
-            observe=False,
-        )
+        self.loop = open_loop(backend, rig, policy or OverrunPolicy(), following, motion)
         self.sample = self.loop.sample
         self.position_mm = math.nan
         self.min_seen_mm = math.inf

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Iterator
-from contextlib import AbstractContextManager, contextmanager, nullcontext
+from collections.abc import Callable
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -14,7 +14,6 @@ from hal.base import Backend, BackendError, DriverNotFoundError
 from rigd.cli.app import (
     EXIT_REFUSED,
     EXIT_USAGE,
-    ConfigOption,
     PlantChoice,
     app,
     fail,
@@ -23,10 +22,12 @@ from rigd.cli.app import (
     writable_dir_or_exit,
 )
 from rigd.cli.jsondoc import echo_json, plain
+from rigd.cli.options import ConfigOption
+from rigd.progress import progress_bar
 
 if TYPE_CHECKING:
     from rigd.config.load import Config
-    from rigd.identify.session import Progress, Session
+    from rigd.identify.session import Session
 
 identify_app = typer.Typer(
     help="Identify friction and the plant model (docs/model.md §6), on the sim or the rig.",
@@ -45,7 +46,7 @@ PlantOption = Annotated[
     PlantChoice | None,
     typer.Option("--plant", help="Simulated plant with --sim (default: sim.plant of the config)."),
 ]
-RateOption = Annotated[
+SimRateOption = Annotated[
     float | None,
     typer.Option("--rate", help="Loop rate in Hz with --sim (default: the rig config)."),
 ]
@@ -139,28 +140,6 @@ def _session(cfg: Config, backend: Backend, sim: bool) -> Session:
     )
 
 
-@contextmanager
-def _progress(title: str) -> Iterator[Progress]:
-    """The experiment's "run k of n" on a progress bar (stderr, a terminal only), drawn by
-    rigd.progress in place of the identification's own rewritten line."""
-    from rigd.identify.session import Progress
-    from rigd.progress import Bar, progress_bar
-
-    class BarProgress(Progress):
-        def __init__(self, bar: Bar) -> None:
-            super().__init__(enabled=bar.enabled)
-            self.bar = bar
-
-        def show(self, k: int, n: int, text: str) -> None:
-            self.bar.update(k - 1, total=n, description=f"{title}: {text}")
-
-        def done(self) -> None:
-            pass  # the bar goes when the block ends
-
-    with progress_bar(None, title) as bar:
-        yield BarProgress(bar)
-
-
 def _first_line(exc: Exception, default: str) -> str:
     text = str(exc).strip()
     return text.splitlines()[0] if text else default
@@ -222,7 +201,7 @@ def friction(
     out: OutOption = None,
     sim: SimOption = False,
     plant: PlantOption = None,
-    rate: RateOption = None,
+    rate: SimRateOption = None,
     plot: PlotOption = None,
     as_json: JsonOption = False,
 ) -> None:
@@ -262,7 +241,7 @@ def friction(
     )
     session = _session(cfg, backend, sim)
     try:
-        with rig_held, backend, _progress("friction") as progress:
+        with rig_held, backend, progress_bar(None, "friction") as progress:
             exp = run_friction_experiment(session, ident, areas, progress)
         fit = fit_friction(exp, ident)
     except DriverNotFoundError as exc:
@@ -320,7 +299,7 @@ def plant_cmd(
     out: OutOption = None,
     sim: SimOption = False,
     plant: PlantOption = None,
-    rate: RateOption = None,
+    rate: SimRateOption = None,
     plot: PlotOption = None,
     mode: ModeOption = None,
     as_json: JsonOption = False,
@@ -391,7 +370,7 @@ def _plant_closed_loop(
 
     session = _session(cfg, backend, sim)
     try:
-        with rig_held, backend, _progress("plant") as progress:
+        with rig_held, backend, progress_bar(None, "plant") as progress:
             rec = design_and_run(session, ident, make_law(), rig.stroke_mm, announce, progress)
         output.say(f"fitting orders {', '.join(str(n) for n in ex.orders)} ...")
         fit = fit_closed_loop(
@@ -457,7 +436,7 @@ def _plant_open_loop(
     session = _session(cfg, backend, sim)
     rig = cfg.rig
     try:
-        with rig_held, backend, _progress("plant") as progress:
+        with rig_held, backend, progress_bar(None, "plant") as progress:
             exp = run_plant_experiment(session, ident, progress)
         fit = fit_plant(
             exp,

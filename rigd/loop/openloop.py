@@ -10,6 +10,7 @@ from rigd.controllers import PositionController
 from rigd.controllers.params import LoopOptions, PIDGains
 from rigd.loop.params import OverrunPolicy
 from rigd.loop.tick import ControlLoop
+from rigd.loop.transport import Transport
 
 
 def open_loop(
@@ -31,5 +32,5 @@ def open_loop(
         policy=policy,
         following=following,
         motion=motion,
-        observe=False,
+        transport=Transport.offline(),
     )

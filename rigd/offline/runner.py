@@ -14,6 +14,7 @@ from rigd.controllers import PositionController
 from rigd.loop.params import OverrunPolicy
 from rigd.loop.rows import TRACE_COLUMNS
 from rigd.loop.tick import ControlLoop
+from rigd.loop.transport import Transport
 from rigd.profiles import Profile
 
 # Columns of a trace, in CSV order (the recorder's, from t_s to pressure_b_kpa). ``u_v`` is the
@@ -100,8 +101,9 @@ class _TraceSink:
         self.k = k + 1
 
 
-def plant_kind(backend: Backend) -> str:
-    """Which following-error limits apply: the simulated plant's, else the rig's."""
+def backend_plant(backend: Backend) -> str:
+    """The simulated plant a backend drives (``identified``, ``pneumatic``), else ``rig``:
+    whose following-error limits apply."""
     from hal.sim.identified import IdentifiedPlant
     from hal.sim.pneumatic import PneumaticPlant
 
@@ -151,11 +153,10 @@ def run_closed_loop(
         {controller.name: controller},
         controller.name,
         policy=_OFFLINE_POLICY,
-        following=rig.following_error.for_plant(plant_kind(backend)),
-        motion=rig.motion.for_plant(plant_kind(backend)),
-        observe=False,
+        following=rig.following_error.for_plant(backend_plant(backend)),
+        motion=rig.motion.for_plant(backend_plant(backend)),
+        transport=Transport(sinks=[sink], observe=False),
     )
-    loop.sinks.append(sink)
     loop.start()
     loop.run_reference(ref_mm)
     for _ in range(n):

@@ -117,6 +117,8 @@ def _backend(cfg: Config, sim: bool, verb: str) -> tuple[Backend, AbstractContex
         backend: Backend = make_hw_backend(cfg)  # checks the driver; opens nothing
     except DriverNotFoundError as exc:
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
+    except BackendError as exc:
+        fail(str(exc), EXIT_REFUSED)
     try:
         lock = take_rig_lock(cfg, verb)
     except RigBusyError as exc:

@@ -8,7 +8,8 @@ import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from rigd.platform.lock import RigLock, RigLockHeld, lock_path
+from rigd.platform.lock import RigLock, RigLockHeld, RigLockRefused, lock_path
+from rigd.protocol import default_socket_path
 
 if TYPE_CHECKING:
     from rigd.config.load import Config
@@ -20,8 +21,9 @@ class RigBusyError(Exception):
 
 def rig_lock_path(cfg: Config) -> Path:
     """The lock of the daemon ``rigd run`` would start: its socket is ``$RIGD_SOCKET``, else
-    ``daemon.socket_path``."""
-    return lock_path(Path(os.environ.get("RIGD_SOCKET") or cfg.daemon.socket_path))
+    ``daemon.socket_path``'s name in rigd's runtime directory (:func:`default_socket_path`)."""
+    env = os.environ.get("RIGD_SOCKET")
+    return lock_path(Path(env) if env else default_socket_path(cfg.daemon.socket_path))
 
 
 def take_rig_lock(cfg: Config, verb: str) -> RigLock:
@@ -35,6 +37,8 @@ def take_rig_lock(cfg: Config, verb: str) -> RigLock:
             f"{verb} would open the card, but another rigd (pid {exc.pid}) drives this rig "
             f"(it holds {exc.path}): stop it first"
         ) from None
+    except RigLockRefused as exc:
+        raise RigBusyError(f"{verb}: {exc}") from None
     except OSError as exc:
         raise RigBusyError(
             f"{verb}: cannot take the rig lock {lock.path}: {exc.strerror or exc}"

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from rigd.client.connection import Client, DaemonUnreachableError
-from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, timer_slack_text
+from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, default_socket_path, timer_slack_text
 
 # Exit codes, the same for every verb (rigd.cli.app re-exports them).
 EXIT_OK = 0
@@ -65,7 +65,7 @@ def refuse(message: str) -> NoReturn:
 
 
 def socket_path(path: Path | None) -> Path:
-    return path or DEFAULT_SOCKET
+    return path or default_socket_path(DEFAULT_SOCKET)
 
 
 def ask(
@@ -130,6 +130,12 @@ def status_text(s: dict[str, Any]) -> str:
         f"ticks       {s['tick']}, overruns {t['overruns']} (missed {t['missed_periods']} periods)"
         + (f", late ticks {t['late_ticks']}" if t.get("late_ticks") else ""),
     ]
+    if t.get("daq_warnings") is not None:
+        lines[-1] += f", DAQmx warnings {t['daq_warnings']:g}"
+    if s.get("critical"):
+        lines.insert(1, f"CRITICAL    {s['critical']}")
+    for w in s.get("warnings") or ():
+        lines.insert(1, f"warning     {w}")
     fe = s.get("following_error")
     if fe and fe.get("limit_mm") is not None:
         lines.insert(

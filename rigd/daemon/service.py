@@ -14,6 +14,7 @@ systemd to restart it. The supervisor gone: the kernel tells the core, which nul
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import signal
@@ -48,9 +49,10 @@ from rigd.loop.messages import Event, refused
 from rigd.loop.shm import T_FAULT, S
 from rigd.loop.spec import CoreSpec, HwSpec, SimSpec
 from rigd.offline.backends import sim_spec
-from rigd.platform.lock import RigLock, RigLockHeld, lock_path
+from rigd.platform.lock import RigLock, RigLockHeld, RigLockRefused, lock_path
 from rigd.platform.notify import Notifier
 from rigd.platform.rt import RealtimeParams, leave_realtime
+from rigd.protocol import default_socket_path, private_dir_problem, runtime_dir
 
 Reply = dict[str, Any]
 
@@ -226,14 +228,28 @@ def null_from_outside(cfg: Config, opts: RunOptions, link: CoreLink | None = Non
     return f"valve at null ({cfg.rig.valve.null_v:g} V) through an on-demand AO task"
 
 
+def own_runtime_dir(directory: Path) -> None:
+    """Make rigd's runtime directory (0700) when it is the one the environment names, and
+    refuse one that is not this uid's own: the socket and the lock must not sit where another
+    user can plant a link or a fake socket."""
+    if directory != runtime_dir():
+        return
+    with contextlib.suppress(FileExistsError):
+        directory.mkdir(mode=0o700, parents=True)
+    problem = private_dir_problem(directory)
+    if problem is not None:
+        raise StartError(f"refusing the runtime directory {directory}: {problem}")
+
+
 class InstanceLock(RigLock):
     """One daemon per rig: the rig lock (:mod:`rigd.platform.lock`), taken before the backend is
-    opened; a holder (another daemon, a verb driving the card) refuses the start."""
+    opened; a holder (another daemon, a verb driving the card) or a lock file not to trust
+    refuses the start."""
 
     def acquire(self) -> None:
         try:
             super().acquire()
-        except RigLockHeld as exc:
+        except (RigLockHeld, RigLockRefused) as exc:
             raise StartError(str(exc)) from None
 
 
@@ -256,7 +272,7 @@ class Daemon:
         )
         self.recorder: Recorder | None = None
         self.recording = recording_place(cfg, opts.state_dir)
-        self.socket_path = opts.socket_path or cfg.daemon.socket_path
+        self.socket_path = opts.socket_path or default_socket_path(cfg.daemon.socket_path)
         self.lock = InstanceLock(lock_path(self.socket_path))
         self.api: ApiServer | None = None
         self.info: dict[str, Any] = {
@@ -367,6 +383,7 @@ class Daemon:
         }
         previous = {sig: signal.signal(sig, h) for sig, h in handlers.items()}
         try:
+            own_runtime_dir(self.socket_path.parent)
             self.lock.acquire()  # before the backend: a second daemon never touches the DAQ
             try:
                 return self._run(log)
@@ -454,6 +471,7 @@ class Daemon:
         api.info.update(self.info)
         api.status_extras["config_digest"] = lambda: self.cfg.digest
         api.status_extras["faults_by_kind"] = lambda: dict(self.faults_by_kind)
+        api.status_extras["warnings"] = self.standing_warnings
         verbs.install_record(
             api,
             self.recorder,
@@ -473,6 +491,11 @@ class Daemon:
             "failures": self.notifier.failures,
             "last_error": self.notifier.last_error,
         }
+
+    def standing_warnings(self) -> list[str]:
+        """What the card's wiring leaves uncovered, said in status and at start (none on the
+        simulator)."""
+        return [] if self.opts.sim else self.cfg.daq.standing_warnings()
 
     def _log_start(self, log: Any, link: CoreLink) -> None:
         api = self.api
@@ -494,6 +517,8 @@ class Daemon:
             watchdog_interval_s=self.notifier.watchdog_interval_s,
             recordings=self.info["state_dir"],
         )
+        for w in self.standing_warnings():
+            log.warning("wiring", message=w)
         place = self.recording
         if place.message and self.cfg.recorder.enabled:
             (log.warning if place.warning else log.info)("recording", message=place.message)

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
-from hal.base import Backend, Pacer, VirtualPacer, WallPacer
+from hal.base import Backend, BackendError, Pacer, VirtualPacer, WallPacer
 from hal.nidaq.params import DaqParams
 from hal.physics import FrictionParams
 from hal.rig import FollowingErrorLimits, MotionLimits, RigParams
@@ -99,7 +99,9 @@ def make_hw_backend(daq: DaqParams, rig: RigParams) -> Backend:
     """The real rig on the NI card, not opened yet.
 
     Raises ``DriverNotFoundError`` (a one-line message: install NI-DAQmx or use --sim) where
-    NI-DAQmx is not installed, so a caller can refuse before it sets anything else up.
+    NI-DAQmx is not installed, and ``BackendError`` where the config has no valve enable line
+    and does not say the rig has none (``daq.no_valve_enable``), so a caller can refuse before
+    it sets anything else up.
     """
     # Imported here, not at the top: nidaqmx takes a few hundred ms to import, and only the
     # hardware path needs it.
@@ -107,6 +109,9 @@ def make_hw_backend(daq: DaqParams, rig: RigParams) -> Backend:
     from hal.nidaq.system import driver_version
 
     driver_version()
+    refusal = daq.enable_refusal()
+    if refusal is not None:
+        raise BackendError(refusal)
     return NidaqBackend(daq, rig)
 
 

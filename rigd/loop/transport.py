@@ -183,6 +183,8 @@ STATUS_WRITES: Mapping[str, str] = {
     "backend_late": "getattr(self.backend, 'late_warnings', _NAN)",
     "ferr_mm": "fe.error_mm",
     "ferr_limit_mm": "fe.limit_mm",
+    "daq_warnings": "getattr(self.backend, 'daq_warnings', _NAN)",
+    "valve_unsure": "0.0 if getattr(self.backend, 'valve_unsure', None) is None else 1.0",
 }
 
 CONTROLLER_INDEX = {name: k for k, name in enumerate(CONTROLLER_NAMES)}

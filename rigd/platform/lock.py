@@ -10,8 +10,10 @@ other drives it. The kernel releases a ``flock`` when its holder dies: a stale f
 from __future__ import annotations
 
 import contextlib
+import errno
 import fcntl
 import os
+import stat
 from pathlib import Path
 
 
@@ -22,6 +24,15 @@ class RigLockHeld(Exception):
         self.path = path
         self.pid = pid
         super().__init__(f"another rigd (pid {pid}) holds {path}; it drives this rig")
+
+
+class RigLockRefused(Exception):
+    """The lock file is not one to trust (a symbolic link, not a regular file, another uid's),
+    or cannot be opened; the message says which."""
+
+    def __init__(self, path: Path, why: str) -> None:
+        self.path = path
+        super().__init__(f"refusing the lock file {path}: {why}")
 
 
 def lock_path(socket_path: Path) -> Path:
@@ -42,7 +53,7 @@ class RigLock:
 
     def acquire(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+        fd = self._open()
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -52,6 +63,29 @@ class RigLock:
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         self._fd = fd
+
+    def _open(self) -> int:
+        """The lock file, never through a symlink, and only a regular file of this uid: in a
+        directory others can write, a planted link or file must not make rigd truncate and
+        write a file of someone else's choosing."""
+        flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK
+        try:
+            fd = os.open(self.path, flags, 0o600)
+        except OSError as exc:
+            why = "it is a symbolic link" if exc.errno == errno.ELOOP else exc.strerror
+            raise RigLockRefused(self.path, str(why)) from None
+        st = os.fstat(fd)
+        problem = (
+            "it is not a regular file"
+            if not stat.S_ISREG(st.st_mode)
+            else f"it belongs to uid {st.st_uid}, not this daemon's ({os.geteuid()})"
+            if st.st_uid != os.geteuid()
+            else None
+        )
+        if problem is not None:
+            os.close(fd)
+            raise RigLockRefused(self.path, problem)
+        return fd
 
     def release(self) -> None:
         if self._fd is not None:

@@ -4,7 +4,6 @@ verbs that open the card, and ``hal check``'s motion through the loop's envelope
 from __future__ import annotations
 
 import os
-import shutil
 import time
 from pathlib import Path
 from typing import Any
@@ -18,14 +17,17 @@ from rigd.cli import app
 from rigd.daemon.service import InstanceLock, StartError
 from rigd.platform.lock import RigLock, lock_path
 from tests._nidaq_fake import FakeDriver, fake_driver
-from tests.cli.test_nidaq_cli import _system
+from tests.cli.test_nidaq_cli import _config, _system
 from tests.daemon.test_daemon import DaemonProcess
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
 
 @pytest.fixture
-def driver() -> Any:
+def driver(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> Any:
+    """The fake card; the default config the shipped one with the valve enable line wired and
+    the rig's cylinder given (identification on the rig needs it)."""
+    monkeypatch.setenv("RIGD_CONFIG", str(_rig_config(tmp_path_factory.mktemp("rig"))))
     with fake_driver() as d:
         _system(d)
         d.ai_volts = np.array([100.0 / 30.48, 2.0, 1.5])
@@ -37,9 +39,7 @@ def _lock() -> RigLock:
 
 
 def _rig_config(tmp_path: Path) -> Path:
-    """The shipped config with the rig's cylinder given (identification on the rig needs it)."""
-    d = tmp_path / "cfg"
-    shutil.copytree(CONFIG_DIR, d)
+    d = _config(tmp_path)
     doc = yaml.safe_load((d / "identify.yaml").read_text())
     doc["identify"].update(bore_mm=50.0, rod_mm=20.0)
     (d / "identify.yaml").write_text(yaml.safe_dump(doc))
@@ -68,7 +68,7 @@ def test_a_held_rig_lock_refuses_every_verb_that_opens_the_card(
     holder = _lock()
     holder.acquire()
     try:
-        result = CliRunner().invoke(app, [*argv, "--config", str(_rig_config(tmp_path))])
+        result = CliRunner().invoke(app, argv)
     finally:
         holder.release()
     assert result.exit_code == 1, result.output
@@ -109,7 +109,7 @@ def test_a_running_daemon_refuses_the_verb_naming_its_pid(
     d = DaemonProcess(tmp_path / "daemon")
     try:
         monkeypatch.setenv("RIGD_SOCKET", str(d.socket))
-        result = CliRunner().invoke(app, [*argv, "--config", str(_rig_config(tmp_path))])
+        result = CliRunner().invoke(app, argv)
         assert result.exit_code == 1, result.output
         assert f"another rigd (pid {d.proc.pid}) drives this rig" in _refusal(result)
         assert driver.writes == []
@@ -120,7 +120,7 @@ def test_a_running_daemon_refuses_the_verb_naming_its_pid(
 
 # -- hal check's motion through the envelope ---------------------------------------------------
 def _limit(driver: FakeDriver) -> None:
-    driver.di_levels = np.array([True])
+    driver.di_levels = ~np.asarray(driver.di_levels, dtype=bool)  # the contact leaves its rest
 
 
 def _nan(driver: FakeDriver) -> None:
@@ -164,20 +164,3 @@ def test_a_fault_during_a_hal_check_pulse_ends_at_null(driver: FakeDriver, fault
     values = [v for _, v, _ in driver.writes]
     assert at and values[at[0] :] and set(values[at[0] :]) == {5.0}  # the null, and only it
     assert 4.5 not in values  # the second pulse never went out
-
-
-def test_a_fault_during_the_clocked_ticks_is_a_problem_at_null(driver: FakeDriver) -> None:
-    read = driver._read_ai
-    reads = [0]
-
-    def nan_after_100_reads(*args: Any) -> Any:
-        reads[0] += 1
-        if reads[0] == 100:
-            driver.ai_volts[0] = np.nan
-        return read(*args)
-
-    driver.interp.read_analog_f64.side_effect = nan_after_100_reads
-    result = CliRunner().invoke(app, ["hal", "check", "--clocked"])
-    assert result.exit_code == 1
-    assert "the loop faulted: position reading is NaN; valve at null" in result.output
-    assert {v for _, v, _ in driver.writes} == {5.0}

@@ -20,7 +20,7 @@ from hal.base import Backend, BackendError, Sample
 from hal.rig import FollowingErrorLimits, MotionLimits
 from rigd.controllers import PositionController
 from rigd.loop import codes
-from rigd.loop.bump import SwitchBump
+from rigd.loop.bump import T_FADING, SwitchBump, Transfer
 from rigd.loop.commands import Command, NumericReply
 from rigd.loop.handlers import CommandHandlers
 from rigd.loop.params import MoveDefaults, OverrunPolicy
@@ -134,6 +134,10 @@ class ControlLoop(CommandHandlers):
 
         self.trajectory = Trajectory()
         self.bump = SwitchBump(backend.null_v)
+        self.transfer = Transfer(self.dt_s)
+        # What the valve can use, relative to the null (the bound of a carried-over integral).
+        ends = [self._polarity * (v - self._null_v) for v in (rig.valve.min_v, rig.valve.max_v)]
+        self._u_lo_v, self._u_hi_v = min(ends), max(ends)
         # What a request may ask of the piston (None: not checked, as offline references are).
         self.motion = motion
         self.following = (
@@ -283,6 +287,8 @@ class ControlLoop(CommandHandlers):
             if u - u != 0.0:  # NaN or inf: NaN would clamp to the null unseen, inf to full open
                 self._fault(codes.F_NOT_FINITE, u, CONTROLLER_INDEX.get(self.controller.name, -1))
                 return
+            if self.transfer.state == T_FADING:
+                u = self.transfer.apply(u)
             self._drive(u)
         else:
             self._drive_null()
@@ -481,6 +487,7 @@ class ControlLoop(CommandHandlers):
         self.u_v = 0.0
         self.trajectory.clear()
         self.setpoint_mm = _NAN
+        self.transfer.cancel()
         self._track_valve(self._null_v)
         if self.state != "fault":
             self.state = "fault"

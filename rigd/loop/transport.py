@@ -99,6 +99,7 @@ STATUS_LOCALS: Mapping[str, str] = {
     "b": "self.bump",
     "fe": "self.following",
     "rows": "self.rows",
+    "tr": "self.transfer",
 }
 
 # Words written only while the local named on the left is not None; otherwise they keep what
@@ -185,6 +186,11 @@ STATUS_WRITES: Mapping[str, str] = {
     "ferr_limit_mm": "fe.limit_mm",
     "daq_warnings": "getattr(self.backend, 'daq_warnings', _NAN)",
     "valve_unsure": "0.0 if getattr(self.backend, 'valve_unsure', None) is None else 1.0",
+    "sw_transfer": "tr.state",
+    "sw_offset_v": "tr.offset_v",
+    "sw_offset_left_v": "tr.left_v",
+    "sw_integral_carried_v": "tr.carried_v",
+    "sw_integral_start_v": "tr.integral_v",
 }
 
 CONTROLLER_INDEX = {name: k for k, name in enumerate(CONTROLLER_NAMES)}

@@ -22,6 +22,10 @@ daq:
   no_valve_enable: null         # for a rig with no enable line: the reason, e.g. "bench rig,
                                 #   supply air valved off by hand"; status and the log then carry
                                 #   a standing warning
+  valve_enable_pump: false      # true: the enable line is a charge pump, toggled on every tick
+                                #   while enabled, for a retriggerable monostable or a safety
+                                #   relay's watchdog input that powers the valve only while
+                                #   the pulses come (docs/real-rig.md); false: a level
   valve:                        # Enfield LS-V15s proportional valve, 0-10 V command
     channel: Dev1/ao0
     min_v: 0.0                  # V, AO range; must hold rig.valve [min_v, max_v]

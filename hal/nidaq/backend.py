@@ -285,6 +285,11 @@ class NidaqBackend(Backend):
         self.ai_convert_rate_hz = float("nan")  # the AI convert clock the card runs (hardware)
         self.polled: list[str] = []  # tasks the driver wanted on programmed I/O (POLLED)
         self.enabled = False  # the valve enable line is high
+        # A charge pump on the enable line: every write toggles it while enabled.
+        self._pump = daq.valve_enable_pump and daq.valve_enable_line is not None
+        self._pump_level = False
+        self._pump_levels = (np.zeros(1, dtype=bool), np.ones(1, dtype=bool))
+        self._pump_writer: Any = None
         self.valve_unsure: str | None = None
         self._uncleared: list[tuple[Any, Any]] = []  # (interpreter, handle) whose clear failed
         # Preallocated buffers the stream readers/writers fill in place.
@@ -352,9 +357,7 @@ class NidaqBackend(Backend):
 
         if daq.valve_enable_line is not None:
             # Low first: whatever a dead process left on the line is taken back.
-            self._do_task, self._do_writer = _new_enable_task(daq)
-            self._tasks.append(self._do_task)
-            self._set_enable(False)
+            self._new_enable()
         # Then the valve, nulled at once on demand: whatever the AO held before is replaced.
         self._make_ao_task()
         self._expect_channels(self._ao_task, 1, "AO")
@@ -552,12 +555,18 @@ class NidaqBackend(Backend):
         for task in (self._ci_task, self._di_task, self._ai_task):
             if task is not None:
                 task.start()
+        if self._pump and self._do_task is not None:
+            # Running, the line's task writes without an implicit start and stop each time:
+            # the pump's write per tick is then one on-demand DO update.
+            self._do_task.start()
 
     def _stop_tasks(self) -> None:
         self._running = False
         for task in (self._ai_task, self._ci_task, self._di_task, self._ao_task):
             if task is not None:
                 task.stop()
+        if self._pump and self._do_task is not None:
+            self._do_task.stop()
 
     def close(self) -> None:
         """Drop the enable line; the null clocked, then (after its clock edge) on demand; clear."""
@@ -732,6 +741,12 @@ class NidaqBackend(Backend):
             self.null_on_demand()  # the null first, on fresh tasks; raises until it gets through
         try:
             self._write_ao(v)
+            if self._pump and self.enabled:
+                level = not self._pump_level
+                self._pump_writer.write_one_sample_one_line(
+                    self._pump_levels[level], self.daq.io_timeout_s
+                )
+                self._pump_level = level
         except DaqWarning as w:
             self.valve_v = v  # written, late
             self._io_warning(w)
@@ -847,6 +862,7 @@ class NidaqBackend(Backend):
             self.enabled = False  # whether the write succeeds or not: armed(True) tries again
         self._do_writer.write_one_sample_one_line(on, self.daq.io_timeout_s)
         self.enabled = on
+        self._pump_level = on
 
     def _drop_enable(self) -> None:
         """Drop the enable line; if its task fails (or a failure lost it), through a fresh
@@ -864,11 +880,24 @@ class NidaqBackend(Backend):
             if old is not None:
                 self._discard(old)
         try:
-            self._do_task, self._do_writer = _new_enable_task(self.daq)
-            self._tasks.append(self._do_task)
-            self._set_enable(False)
+            self._new_enable()
+            if self._pump and self._running:
+                self._do_task.start()
         except Exception as exc:
             log.error("dropping the valve enable line failed again: %s", describe(exc))
+
+    def _new_enable(self) -> None:
+        """The enable line's task (and the charge pump's writer on it), the line low."""
+        self._do_task, self._do_writer = _new_enable_task(self.daq)
+        self._tasks.append(self._do_task)
+        self._set_enable(False)
+        if self._pump:
+            # The pulses from preallocated levels, unchecked (one line, the shape is ours): no
+            # array is made per tick.
+            self._pump_writer = sw.DigitalMultiChannelWriter(
+                self._do_task.out_stream, auto_start=True
+            )
+            self._pump_writer.verify_array_shape = False
 
     # -- commissioning -----------------------------------------------------------------------
     def raw_values(self) -> dict[str, float]:

@@ -27,8 +27,9 @@ if TYPE_CHECKING:
 hal_app = typer.Typer(help="Commission the hardware (the NI DAQ card).", no_args_is_help=True)
 app.add_typer(hal_app, name="hal")
 
-# The pulses tick at this period (the position read, the envelope checked, the command written):
-# short against a pulse, long enough that a loaded desktop holds it under the overrun rules.
+# Without a charge pump the pulses tick at this period (the position read, the envelope checked,
+# the command written): short against a pulse, long enough that a loaded desktop holds it under
+# the overrun rules. A charge pump's monostable is timed to the rig's period: its pulses tick at it.
 PULSE_PERIOD_S = 0.01
 
 
@@ -45,6 +46,8 @@ def _open_loop(backend: Backend, rig: RigParams, cfg: Config) -> ControlLoop:
 
 def _pulse_rig(cfg: Config) -> RigParams:
     """The rig ticking at the pulses' period."""
+    if cfg.daq.valve_enable_pump:  # an edge every rig period keeps the valve powered
+        return cfg.rig
     return dataclasses.replace(cfg.rig, loop_rate_hz=1.0 / PULSE_PERIOD_S)
 
 
@@ -63,7 +66,7 @@ def _pulse(
     stopped, fault = "", None
     loop = _open_loop(backend, rig, cfg)
     try:
-        for _ in range(max(1, round(pulse_s / PULSE_PERIOD_S))):
+        for _ in range(max(1, round(pulse_s * rig.loop_rate_hz))):
             if not loop.sense():
                 break
             if not rig.soft_min_mm <= loop.sample.position_mm <= rig.soft_max_mm:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import time
+from itertools import groupby
 from pathlib import Path
 from typing import Any
 
@@ -164,3 +165,19 @@ def test_a_fault_during_a_hal_check_pulse_ends_at_null(driver: FakeDriver, fault
     values = [v for _, v, _ in driver.writes]
     assert at and values[at[0] :] and set(values[at[0] :]) == {5.0}  # the null, and only it
     assert 4.5 not in values  # the second pulse never went out
+
+
+def test_with_a_charge_pump_the_pulses_tick_at_the_rigs_period(
+    driver: FakeDriver, tmp_path: Path
+) -> None:
+    d = _config(tmp_path, valve_enable_pump=True)
+    # Wall-clock overruns depend on the machine's load, not on the code under test here.
+    daemon_yaml = d / "daemon.yaml"
+    doc = yaml.safe_load(daemon_yaml.read_text())
+    doc["daemon"]["overrun"] = {"max_consecutive": None, "budget_count": None, "max_stall_s": None}
+    daemon_yaml.write_text(yaml.safe_dump(doc))
+    result = CliRunner().invoke(app, ["hal", "check", "--allow-motion", "--config", str(d)])
+    assert result.exit_code == 0, result.output
+    runs = [(v, len(list(g))) for v, g in groupby(v for _, v, _ in driver.writes)]
+    # 0.2 s at the rig's 1 kHz: an edge of the pump every period keeps its monostable retriggered
+    assert [r for r in runs if r[0] != 5.0] == [(5.5, 200), (4.5, 200)]

@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 
-from hal.base import BackendError, DriverNotFoundError, Sample
+from hal.base import Backend, BackendError, DriverNotFoundError, Sample
 from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, app, fail, load_or_exit
 from rigd.cli.jsondoc import echo_json
 from rigd.cli.options import ConfigOption
@@ -21,44 +20,72 @@ from rigd.cli.options import ConfigOption
 if TYPE_CHECKING:
     from hal.nidaq.backend import NidaqBackend
     from hal.nidaq.system import DeviceInfo, SystemInfo
+    from hal.rig import RigParams
     from rigd.config.load import Config
+    from rigd.loop.tick import ControlLoop
 
 hal_app = typer.Typer(help="Commission the hardware (the NI DAQ card).", no_args_is_help=True)
 app.add_typer(hal_app, name="hal")
 
-PULSE_READ_PERIOD_S = 0.01  # how often the position is read during a pulse
+# Without a charge pump the pulses tick at this period (the position read, the envelope checked,
+# the command written): short against a pulse, long enough that a loaded desktop holds it under
+# the overrun rules. A charge pump's monostable is timed to the rig's period: its pulses tick at it.
+PULSE_PERIOD_S = 0.01
 
 
-def _pulse(backend: NidaqBackend, cfg: Config, direction: int, sample: Sample) -> str:
-    """One bounded valve pulse; the null is written in ``finally`` whatever happens."""
+def _open_loop(backend: Backend, rig: RigParams, cfg: Config) -> ControlLoop:
+    """The daemon's loop over ``backend`` in open loop (its envelope, the rig's overrun rules),
+    started, its first tick not yet run."""
+    from rigd.loop.openloop import open_loop
+
+    loop = open_loop(backend, rig, cfg.daemon.overrun)
+    loop.start()
+    loop.begin_open_loop()
+    return loop
+
+
+def _pulse_rig(cfg: Config) -> RigParams:
+    """The rig ticking at the pulses' period."""
+    if cfg.daq.valve_enable_pump:  # an edge every rig period keeps the valve powered
+        return cfg.rig
+    return dataclasses.replace(cfg.rig, loop_rate_hz=1.0 / PULSE_PERIOD_S)
+
+
+def _pulse(
+    backend: NidaqBackend, cfg: Config, direction: int, sample: Sample
+) -> tuple[str, str | None]:
+    """One bounded valve pulse through the loop's envelope (the enable line up for the pulse
+    only); the null is written in ``finally`` whatever happens. Returns the report line and
+    the loop's fault, if one stopped the pulse."""
     valve = cfg.rig.valve
+    rig = _pulse_rig(cfg)
     pulse_v, pulse_s = cfg.daq.check.pulse_v, cfg.daq.check.pulse_s
     command_v = backend.clamp_valve(valve.null_v + valve.polarity * direction * pulse_v)
     backend.read(sample)
     start_mm = sample.position_mm
-    stopped = ""
+    stopped, fault = "", None
+    loop = _open_loop(backend, rig, cfg)
     try:
-        backend.armed(True)  # an enable line, if wired, must be up for the valve to move
-        backend.write(command_v)
-        t_end = time.monotonic() + pulse_s
-        while time.monotonic() < t_end:
-            time.sleep(PULSE_READ_PERIOD_S)
-            backend.read(sample)
-            if sample.limit_tripped:
-                stopped = " (stopped: limit switch tripped)"
+        for _ in range(max(1, round(pulse_s * rig.loop_rate_hz))):
+            if not loop.sense():
                 break
-            if not cfg.rig.soft_min_mm <= sample.position_mm <= cfg.rig.soft_max_mm:
+            if not rig.soft_min_mm <= loop.sample.position_mm <= rig.soft_max_mm:
                 stopped = " (stopped: outside the soft limits)"
                 break
+            loop.drive(direction * pulse_v)
     finally:
-        backend.safe()
+        loop.finish()  # the null, the enable line down
+    if loop.state == "fault":
+        fault = loop.fault_reason or "fault"
+        stopped = f" (stopped: {fault}; valve at null)"
     backend.read(sample)
     change = sample.position_mm - start_mm
     sign = "+" if direction > 0 else "-"
-    return (
+    line = (
         f"pulse u={sign}{pulse_v:g} V ({command_v:g} V) for {pulse_s:g} s: position "
         f"{start_mm:.2f} -> {sample.position_mm:.2f} mm, change {change:+.2f} mm{stopped}"
     )
+    return line, fault
 
 
 class Report:
@@ -175,12 +202,18 @@ def check(
     if (clocked or allow_motion) and (refusal := cfg.daq.enable_refusal()) is not None:
         report.refuse(refusal)
     _device(cfg, report)
-    if clocked:
-        _clocked(cfg, report)
-        report.finish()
-        return
-    backend = NidaqBackend(software_paced(cfg.daq), cfg.rig)
-    _with_open(backend, report, lambda: _readings(backend, cfg, report, allow_motion))
+    from rigd.cli.lock import RigBusyError, take_rig_lock
+
+    try:  # every mode opens the card: not while a daemon (or another verb) drives the rig
+        lock = take_rig_lock(cfg, "hal check")
+    except RigBusyError as exc:
+        report.refuse(str(exc))
+    with lock:
+        if clocked:
+            _clocked(cfg, report)
+        else:
+            backend = NidaqBackend(software_paced(cfg.daq), _pulse_rig(cfg))
+            _with_open(backend, report, lambda: _readings(backend, cfg, report, allow_motion))
     report.finish()
 
 
@@ -256,10 +289,15 @@ def _readings(backend: NidaqBackend, cfg: Config, report: Report, allow_motion: 
         if problems:
             problems.append("valve pulses skipped (fix the problems above first)")
         else:
-            pulses = [_pulse(backend, cfg, direction, sample) for direction in (1, -1)]
-            report.doc["pulses"] = pulses
-            for line in pulses:
+            pulses = []
+            for direction in (1, -1):
+                line, fault = _pulse(backend, cfg, direction, sample)
+                pulses.append(line)
                 report.say("  " + line)
+                if fault is not None:
+                    problems.append(f"a valve pulse was stopped by a loop fault: {fault}")
+                    break
+            report.doc["pulses"] = pulses
 
 
 def _with_open(backend: NidaqBackend, report: Report, body: Callable[[], None]) -> None:

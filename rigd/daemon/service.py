@@ -22,10 +22,8 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import errno
 import os
 import signal
-import stat
 import threading
 import time
 from collections.abc import Mapping
@@ -58,6 +56,7 @@ from rigd.loop.rows import end_segment, null_row, open_segment
 from rigd.loop.shm import END_CORE_DIED, END_CORE_STALLED, H_HEARTBEAT_NS, T_FAULT, S
 from rigd.loop.spec import CoreSpec, HwSpec, SimSpec
 from rigd.offline.backends import sim_spec
+from rigd.platform.lock import RigLock, RigLockHeld, RigLockRefused, lock_path
 from rigd.platform.notify import Notifier
 from rigd.platform.rt import RealtimeParams, leave_realtime
 from rigd.protocol import default_socket_path, private_dir_problem, runtime_dir
@@ -261,60 +260,16 @@ def own_runtime_dir(directory: Path) -> None:
         raise StartError(f"refusing the runtime directory {directory}: {problem}")
 
 
-class InstanceLock:
-    """One daemon per rig: an exclusive lock on a file beside the socket, taken before the
-    backend is opened; the holder's pid is written in it for the next one's message."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self._fd: int | None = None
+class InstanceLock(RigLock):
+    """One daemon per rig: the rig lock (:mod:`rigd.platform.lock`), taken before the backend is
+    opened; a holder (another daemon, a verb driving the card) or a lock file not to trust
+    refuses the start."""
 
     def acquire(self) -> None:
-        import fcntl
-
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd = self._open()
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.read(fd, 32).decode(errors="replace").strip() or "unknown"
-            os.close(fd)
-            raise StartError(
-                f"another rigd (pid {holder}) holds {self.path}; it drives this rig"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
-        self._fd = fd
-
-    def _open(self) -> int:
-        """The lock file, never through a symlink, and only a regular file of this uid: in a
-        directory others can write, a planted link or file must not make rigd truncate and
-        write a file of someone else's choosing."""
-        flags = os.O_RDWR | os.O_CREAT | os.O_CLOEXEC | os.O_NOFOLLOW | os.O_NONBLOCK
-        try:
-            fd = os.open(self.path, flags, 0o600)
-        except OSError as exc:
-            why = "it is a symbolic link" if exc.errno == errno.ELOOP else exc.strerror
-            raise StartError(f"refusing the lock file {self.path}: {why}") from None
-        st = os.fstat(fd)
-        problem = (
-            "it is not a regular file"
-            if not stat.S_ISREG(st.st_mode)
-            else f"it belongs to uid {st.st_uid}, not this daemon's ({os.geteuid()})"
-            if st.st_uid != os.geteuid()
-            else None
-        )
-        if problem is not None:
-            os.close(fd)
-            raise StartError(f"refusing the lock file {self.path}: {problem}")
-        return fd
-
-    def release(self) -> None:
-        if self._fd is not None:
-            with contextlib.suppress(OSError):
-                os.ftruncate(self._fd, 0)
-            os.close(self._fd)
-            self._fd = None
+            super().acquire()
+        except (RigLockHeld, RigLockRefused) as exc:
+            raise StartError(str(exc)) from None
 
 
 class Daemon:
@@ -337,7 +292,7 @@ class Daemon:
         self.recorder: Recorder | None = None
         self.recording = recording_place(cfg, opts.state_dir)
         self.socket_path = opts.socket_path or default_socket_path(cfg.daemon.socket_path)
-        self.lock = InstanceLock(self.socket_path.with_name(self.socket_path.name + ".lock"))
+        self.lock = InstanceLock(lock_path(self.socket_path))
         self.api: ApiServer | None = None
         self.info: dict[str, Any] = {
             "pid": os.getpid(),

@@ -154,6 +154,12 @@ def parse_request(line: bytes) -> Any:
         raise RequestError(f"bad JSON: {exc}") from None
 
 
+def _speaks_version(v: Any) -> bool:
+    """The request's ``v`` is this protocol's version: the JSON integer itself, not ``1.0`` or
+    ``true`` (which compare equal to it in Python)."""
+    return type(v) is int and v == PROTOCOL_VERSION
+
+
 def _plain(x: Any) -> Any:
     """JSON-able data for a reply: non-finite floats None, dataclasses mappings, tuples lists."""
     if isinstance(x, float):
@@ -574,7 +580,7 @@ class ApiServer:
             req = parse_request(line)
         except RequestError:
             return None, None
-        if not isinstance(req, dict) or req.get("v") != PROTOCOL_VERSION:
+        if not isinstance(req, dict) or not _speaks_version(req.get("v")):
             return None, None
         verb = req.get("verb")
         if not isinstance(verb, str) or verb in IMMEDIATE_VERBS or verb not in self.verbs:
@@ -684,7 +690,7 @@ class ApiServer:
             if not isinstance(req, dict):
                 raise RequestError(f"a request is a JSON object, got {type(req).__name__}")
             v = req.get("v")
-            if v != PROTOCOL_VERSION or isinstance(v, bool):
+            if not _speaks_version(v):
                 raise RequestError(
                     f"protocol version {v!r:.40} not supported; this daemon speaks "
                     f"{{'v': {PROTOCOL_VERSION}}}"

@@ -117,6 +117,8 @@ BAD_REQUESTS: list[tuple[bytes, str]] = [
     (b'{"v": 2, "verb": "status"}', "protocol version"),
     (b'{"v": true, "verb": "status"}', "protocol version"),
     (b'{"v": "1", "verb": "status"}', "protocol version"),
+    (b'{"v": 1.0, "verb": "status"}', "protocol version"),
+    (b'{"v": 1e0, "verb": "status"}', "protocol version"),
     (b'{"v": 1}', "needs 'verb'"),
     (b'{"v": 1, "verb": 7}', "needs 'verb'"),
     (b'{"v": 1, "verb": "launch"}', "unknown verb"),

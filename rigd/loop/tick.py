@@ -215,7 +215,8 @@ class ControlLoop(CommandHandlers):
         """One tick: wait for the deadline (not before the first), read, check, control, write,
         hand the tick to the sinks, publish the status."""
         backend = self.backend
-        if self._started:
+        start_up = not self._started
+        if not start_up:
             try:
                 lateness = backend.wait_next_tick()
             except BackendError as exc:
@@ -255,6 +256,10 @@ class ControlLoop(CommandHandlers):
         if self._observe:
             self.compute.add(perf_counter() - self._t_wake)
             self._publish()
+        if start_up:
+            # The start-up tick ran at once, on cold code paths and first touches of memory;
+            # it had no deadline, so the first deadline is a period after it, not after start().
+            backend.pacer.start()
 
     def _control(self) -> None:
         backend = self.backend

@@ -9,7 +9,7 @@ from typing import Any
 
 import pytest
 
-from hal.base import Backend, Sample, VirtualPacer
+from hal.base import Backend, Sample, VirtualPacer, WallPacer
 from hal.sim.backend import SimBackend
 from hal.sim.identified import IdentifiedPlant
 from rigd.config.load import Config
@@ -305,6 +305,44 @@ def test_overruns_skip_whole_periods_and_are_counted_without_catch_up(cfg: Confi
     assert loop.state == "active"
     s = summarise(loop.snapshot())
     assert s["timing"]["overruns"] == 3 and s["timing"]["missed_periods"] == 6
+
+
+class FakeClock:
+    """A wall clock that moves only when slept on or told to (``advance``)."""
+
+    def __init__(self) -> None:
+        self.t = 100.0
+
+    def __call__(self) -> float:
+        return self.t
+
+    def advance(self, s: float) -> None:
+        self.t += s
+
+
+class SlowTicks:
+    """A sink whose push costs the given wall time on the given ticks (a cold first tick)."""
+
+    def __init__(self, clock: FakeClock, cost_s: dict[int, float]) -> None:
+        self.clock, self.cost_s = clock, cost_s
+
+    def push(self, loop: ControlLoop) -> None:
+        self.clock.advance(self.cost_s.get(loop.tick, 0.0))
+
+
+def test_the_start_up_tick_has_no_deadline_so_its_cost_is_no_overrun(cfg: Config) -> None:
+    # The first tick runs at once (cold code paths, first touches of memory); the deadlines
+    # begin when it is done. A later tick as slow is an overrun.
+    period = cfg.rig.period_s
+    clock = FakeClock()
+    pacer = WallPacer(period, 0.0, clock=clock, sleep=clock.advance)
+    backend = SimBackend(make_plant(cfg, "identified"), cfg.rig, cfg.sim.sensors, pacer)
+    loop = make_loop(cfg, backend=backend)
+    loop.sinks.append(SlowTicks(clock, {1: 3.2 * period, 5: 3.2 * period}))
+    ticks(loop, 5)
+    assert loop.tick == 5 and loop.overruns == 0 and loop.missed_periods == 0
+    loop.step()
+    assert loop.overruns == 1 and loop.missed_periods == 2  # 3.2 periods: 2 deadlines gone
 
 
 def test_consecutive_overruns_fault_with_valve_at_null(cfg: Config) -> None:

@@ -41,15 +41,6 @@ def parse_controllers(value: str) -> list[str]:
     return names
 
 
-def _config_label(cfg: Config, given: list[Path] | None) -> str:
-    """The base config's folders, then every file laid over it (``--config`` repeated or a lone
-    overlay), in the order given: ``config + tuned.yaml``."""
-    files = {Path(p) for p in cfg.sources.values()}
-    base = sorted({str(p.parent) for p in files})
-    overlays = [str(p) for p in (given or []) if p.is_file() and p not in files]
-    return " + ".join([", ".join(base), *overlays])
-
-
 @app.command()
 def simulate(
     controller: ControllersOption = "all",
@@ -90,6 +81,7 @@ def simulate(
     chosen plant (controllers.by_plant). FROM and the target must lie within the stroke.
     """
     from rigd.analysis.measures import comparison_tables
+    from rigd.config.load import config_layers
 
     cfg = load_or_exit(config)
     names = parse_controllers(controller)
@@ -182,7 +174,7 @@ def simulate(
     rate_hz = cfg.rig.loop_rate_hz
     typer.echo(
         f"Step {from_mm:g} -> {target:g} mm, {duration:g} s at {rate_hz:g} Hz on the {kind} plant "
-        f"(config: {_config_label(cfg, config)})"
+        f"(config: {' + '.join(config_layers(cfg, config))})"
     )
     where = f"controllers.by_plant.{kind}" if kind in cfg.controllers.by_plant else "controllers"
     pid = gains.pid

@@ -128,6 +128,17 @@ class Config:
         return dataclasses.replace(self, rig=dataclasses.replace(self.rig, loop_rate_hz=rate_hz))
 
 
+def config_layers(cfg: Config, given: Sequence[Path] | Path | None = None) -> list[str]:
+    """The layers ``cfg`` was read from, in order: the base config's folders, then every file of
+    ``given`` (``--config`` repeated, or a lone overlay) laid over it."""
+    if isinstance(given, Path):
+        given = [given]
+    files = {Path(p) for p in cfg.sources.values()}
+    base = sorted({str(p.parent) for p in files})
+    overlays = [str(p) for p in (given or []) if p.is_file() and p not in files]
+    return [", ".join(base), *overlays]
+
+
 _SECTIONS = [
     f.name for f in dataclasses.fields(Config) if f.name not in ("sources", "digest", "defaults")
 ]

@@ -30,7 +30,7 @@ import structlog
 
 from hal.base import BackendError, DriverNotFoundError
 from rigd.analysis.stability import enforce
-from rigd.config.load import Config, ConfigError, load_config
+from rigd.config.load import Config, ConfigError, config_layers, load_config
 from rigd.controllers import CONTROLLER_NAMES, build_controllers
 from rigd.daemon import verbs
 from rigd.daemon.logs import setup_logging
@@ -506,6 +506,8 @@ class Daemon:
             (log.info if dev_run else log.warning)("socket", message=w)
         log.info(
             "starting",
+            config=" + ".join(config_layers(self.cfg, self.opts.config_path)),
+            config_digest=self.cfg.digest,
             pid=os.getpid(),
             core_pid=link.pid,
             backend=self.info["backend"],

@@ -29,6 +29,7 @@ from rigd.daemon.params import DaemonConfig
 from rigd.daemon.service import Daemon, RunOptions, recording_place, setup_logging
 from rigd.loop.messages import summarise
 from rigd.loop.tick import V_REST_MM_S
+from tests.conftest import CONFIG_DIR
 from tests.daemon.socket.test_requests import Running
 
 NOBODY = 65534
@@ -358,6 +359,7 @@ def test_dev_run_start_up_lines_and_status(
     ]
     starting = next(e for e in log if e["event"] == "starting")
     assert starting["recordings"] is None
+    assert starting["config"] == str(CONFIG_DIR) and starting["config_digest"] == cfg.digest
     (rec_line,) = [e for e in log if e["event"] == "recording"]
     runs = cfg.daemon.state_dir / "runs"
     assert rec_line["level"] == "warning"

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 import rigd.config.load
 from rigd.cli import app
-from rigd.config.load import Config, ConfigError, config_with, load_config
+from rigd.config.load import Config, ConfigError, config_layers, config_with, load_config
 from tests.conftest import CONFIG_DIR
 
 
@@ -110,6 +110,15 @@ def test_later_layers_win_and_a_list_replaces_whole(tmp_path: Path) -> None:
         0.5,
     )
     assert cfg.sim.identified.c == (0.03, 0.14, -0.002)
+
+
+def test_config_layers_name_the_base_and_every_overlay_in_order(tmp_path: Path) -> None:
+    one, two = tmp_path / "one.yaml", tmp_path / "two.yaml"
+    one.write_text("controllers: {pid: {kp: 11.0}}\n")
+    two.write_text("controllers: {pid: {kp: 12.0}}\n")
+    given = [CONFIG_DIR, one, two]
+    assert config_layers(load_config(given), given) == [str(CONFIG_DIR), str(one), str(two)]
+    assert config_layers(load_config(CONFIG_DIR), CONFIG_DIR) == [str(CONFIG_DIR)]
 
 
 def test_an_error_names_the_overlay_file_that_gave_the_bad_key(tmp_path: Path) -> None:

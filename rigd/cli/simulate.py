@@ -6,7 +6,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import Annotated
 
 import typer
 
@@ -21,9 +21,6 @@ from rigd.cli.app import (
 )
 from rigd.cli.options import ConfigOption, ControllersOption, RateOption, ReportJsonOption
 from rigd.controllers import CONTROLLER_NAMES
-
-if TYPE_CHECKING:
-    from rigd.config.load import Config
 
 
 def parse_controllers(value: str) -> list[str]:

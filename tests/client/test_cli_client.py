@@ -29,7 +29,6 @@ from rigd.daemon.params import DaemonConfig
 from rigd.daemon.service import Daemon, RunOptions, recording_place, setup_logging
 from rigd.loop.messages import summarise
 from rigd.loop.tick import V_REST_MM_S
-from tests.conftest import CONFIG_DIR
 from tests.daemon.socket.test_requests import Running
 
 NOBODY = 65534

@@ -45,7 +45,8 @@ def simulate(
         PlantChoice | None,
         typer.Option(
             "--plant",
-            help="Simulated plant (default: identified, the study's model; pneumatic: physics).",
+            help="Simulated plant: identified (the study's model) or pneumatic (physics); "
+            "default: the config's sim.plant.",
         ),
     ] = None,
     step: Annotated[
@@ -73,8 +74,9 @@ def simulate(
     """Run a closed-loop step on the simulated rig and print the docs/model.md §5 tables.
 
     The target is FROM + STEP. The default run is the study's simulation experiment: all four
-    controllers, a 1 V (30.48 mm) step from 0, 50 s, on the identified plant, with the plain laws
-    of the shipped config (the valve clamp the only limit). Gains are the config's for the
+    controllers, a 1 V (30.48 mm) step from 0, 50 s, with the plain laws of the shipped config
+    (the valve clamp the only limit), on the config's sim.plant (--plant identified: the study's
+    model). Gains are the config's for the
     chosen plant (controllers.by_plant). FROM and the target must lie within the stroke.
     """
     from rigd.analysis.measures import comparison_tables
@@ -86,6 +88,7 @@ def simulate(
         cfg = with_rate_or_exit(cfg, rate)
     from rigd.analysis.measures import StepMeasures
     from rigd.analysis.report import Run, label_runs, report_dict
+    from rigd.analysis.report.tables import run_faults
     from rigd.progress import progress_bar
     from rigd.studies.published import STUDY_RUNS, compare_study, simulate_step
 
@@ -94,7 +97,7 @@ def simulate(
             text = compare_study(cfg, duration, bar)
         typer.echo(text, nl=False)
         return
-    kind: PlantChoice = plant or "identified"
+    kind: PlantChoice = plant or cfg.sim.plant
     if not (math.isfinite(step) and math.isfinite(from_mm)):
         fail(
             f"--step and --from must be finite numbers of mm, got {step} and {from_mm}", EXIT_USAGE
@@ -168,6 +171,7 @@ def simulate(
         typer.echo(json.dumps(report_dict(runs, None, (), provenance), indent=2))
         return
     results = {r.label: r.measures for r in runs if isinstance(r.measures, StepMeasures)}
+    faults = run_faults(runs)
     rate_hz = cfg.rig.loop_rate_hz
     typer.echo(
         f"Step {from_mm:g} -> {target:g} mm, {duration:g} s at {rate_hz:g} Hz on the {kind} plant "
@@ -177,7 +181,8 @@ def simulate(
     pid = gains.pid
     typer.echo(f"PID gains: kp {pid.kp:g}, ki {pid.ki:g}, kd {pid.kd:g} (from {where})")
     typer.echo("")
-    typer.echo(comparison_tables(results, baseline="pid" if "pid" in results else None))
+    baseline = "pid" if "pid" in results else None
+    typer.echo(comparison_tables(results, baseline=baseline, faults=faults))
     typer.echo("")
     typer.echo(
         "wall time: "

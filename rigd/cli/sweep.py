@@ -64,8 +64,8 @@ def sweep(
         list[str] | None,
         typer.Option(
             "--plant",
-            help="identified, pneumatic (default), or a plant file from 'rigd identify plant "
-            "--out' (run on the identified plant). Repeatable.",
+            help="identified, pneumatic, or a plant file from 'rigd identify plant --out' (run "
+            "on the identified plant). Repeatable. Default: the config's sim.plant.",
         ),
     ] = None,
     ref: Annotated[
@@ -118,7 +118,7 @@ def sweep(
         listed = read_sets(sets) if sets is not None else None
         trials = build_trials(
             controllers=names,
-            plants=plant or ["pneumatic"],
+            plants=plant or [cfg.sim.plant],
             grid=grid_specs,
             perturb=pert_specs,
             sets=listed,

@@ -54,12 +54,13 @@ def tune(
         ),
     ] = "worst",
     plant: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--plant",
-            help="identified, pneumatic, or a plant file written by rigd identify plant.",
+            help="identified, pneumatic, or a plant file written by rigd identify plant "
+            "(default: the config's sim.plant).",
         ),
-    ] = "identified",
+    ] = None,
     reference: Annotated[
         list[str] | None,
         typer.Option(
@@ -218,6 +219,8 @@ def tune(
         )
     if max_hold_p2p is not None and not max_hold_p2p > 0.0:
         fail(f"--max-hold-p2p must be > 0 mm, got {max_hold_p2p:g}", EXIT_USAGE)
+    cfg = load_or_exit(config)
+    plant = plant or cfg.sim.plant
     if (max_hold_p2p is not None or max_ramp_saturation is not None) and plant != "pneumatic":
         fail(
             "--max-hold-p2p and --max-ramp-saturation measure the pneumatic plant's known "
@@ -247,7 +250,6 @@ def tune(
         )
     except ValueError as exc:  # ParamError is one
         fail(str(exc), EXIT_USAGE)
-    cfg = load_or_exit(config)
     if rate is not None:
         from rigd.cli.app import with_rate_or_exit
 

@@ -67,7 +67,7 @@ def simulate(
     controller: str = "tnpid+fss",
     references: References = "step:0:100:10",
     *,
-    plant: str = "pneumatic",
+    plant: str | None = None,
     params: Mapping[str, Any] | None = None,
     perturb: Mapping[str, float] | None = None,
     seed: int = 0,
@@ -77,10 +77,13 @@ def simulate(
 ) -> Simulation:
     """Run ``controller`` on ``plant`` over ``references`` with the dotted config keys of
     ``params`` and ``perturb`` set (``{"controllers.tnpid.f": 1.8}``); ``config``: a loaded
-    Config or paths (default: the default config)."""
+    Config or paths (default: the default config); ``plant`` None: the config's ``sim.plant``."""
     refs = _references(references)
-    trial = Trial(controller, params or {}, plant, refs or (), perturb or {}, seed, rate_hz)
-    row, traces = run_trial(_config(config), trial, checks=checks)
+    cfg = _config(config)
+    trial = Trial(
+        controller, params or {}, plant or cfg.sim.plant, refs or (), perturb or {}, seed, rate_hz
+    )
+    row, traces = run_trial(cfg, trial, checks=checks)
     return Simulation(trial, row, traces)
 
 
@@ -106,7 +109,7 @@ def _specs(specs: Mapping[str, Spec] | None) -> dict[str, list[Any] | Distributi
 def sweep(
     controllers: str | Sequence[str] = "all",
     *,
-    plants: str | Sequence[str] = "pneumatic",
+    plants: str | Sequence[str] | None = None,
     grid: Mapping[str, Spec] | None = None,
     perturb: Mapping[str, Spec] | None = None,
     sets: Sequence[Mapping[str, Any]] | None = None,
@@ -122,13 +125,17 @@ def sweep(
 ) -> SweepResult:
     """``rigd sweep`` from Python: the trials of the grid, the list (``sets``) and the sample,
     run on every local core (``workers``), or on a Dask cluster (``scheduler``); returns the
-    table (``.rows``, ``.to_dataframe()``, ``.write(path)``)."""
+    table (``.rows``, ``.to_dataframe()``, ``.write(path)``). ``plants`` None: the config's
+    ``sim.plant``."""
     from rigd.controllers import CONTROLLER_NAMES
 
     if isinstance(controllers, str):
         names = list(CONTROLLER_NAMES) if controllers == "all" else controllers.split(",")
     else:
         names = list(controllers)
+    cfg = _config(config)
+    if plants is None:
+        plants = cfg.sim.plant
     trials = build_trials(
         controllers=names,
         plants=[plants] if isinstance(plants, str) else list(plants),
@@ -141,7 +148,7 @@ def sweep(
         rate_hz=rate_hz,
     )
     return run_sweep(
-        _config(config),
+        cfg,
         trials,
         workers=workers,
         scheduler=scheduler,

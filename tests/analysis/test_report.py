@@ -224,7 +224,18 @@ def test_report_on_a_simulate_folder_matches_simulate(tmp_path: Path) -> None:
     # Defect 7: simulate --json and report --json are one schema with the same numbers.
     runner = CliRunner()
     out = tmp_path / "sim"
-    args = ["simulate", "--duration", "3", "--from", "10", "--out", str(out), "--json"]
+    args = [
+        "simulate",
+        "--plant",
+        "identified",
+        "--duration",
+        "3",
+        "--from",
+        "10",
+        "--out",
+        str(out),
+    ]
+    args.append("--json")
     sim = runner.invoke(app, [*args, "--config", str(CONFIG_DIR)])
     assert sim.exit_code == 0, sim.output
     res = runner.invoke(app, ["report", str(out), "--json"])

@@ -17,6 +17,7 @@ from rigd.controllers import make_controller
 from rigd.offline.backends import make_sim_backend
 from rigd.offline.runner import run_closed_loop
 from rigd.profiles import Step
+from tests.conftest import CONFIG_DIR
 
 KEYS = {
     "rise_time_s",
@@ -33,7 +34,19 @@ KEYS = {
 
 def test_json_matches_the_runner_and_csv_has_columns(cfg: Config, tmp_path: Path) -> None:
     res = CliRunner().invoke(
-        app, ["simulate", "--duration", "8", "--json", "--out", str(tmp_path), "--rate", "500"]
+        app,
+        [
+            "simulate",
+            "--plant",
+            "identified",
+            "--duration",
+            "8",
+            "--json",
+            "--out",
+            str(tmp_path),
+            "--rate",
+            "500",
+        ],
     )
     assert res.exit_code == 0, res.output
     doc = json.loads(res.output)["measures"]
@@ -63,7 +76,9 @@ def test_json_matches_the_runner_and_csv_has_columns(cfg: Config, tmp_path: Path
 
 
 def test_tables_and_missing_measures(cfg: Config) -> None:
-    res = CliRunner().invoke(app, ["simulate", "--controller", "pid,tnpid", "--duration", "2"])
+    res = CliRunner().invoke(
+        app, ["simulate", "--plant", "identified", "--controller", "pid,tnpid", "--duration", "2"]
+    )
     assert res.exit_code == 0, res.output
     for title in (
         "Steady state",
@@ -159,7 +174,49 @@ def test_compare_study_puts_the_published_tables_beside_simulate(cfg: Config) ->
     ):
         assert row in text, row
     # rigd's row is simulate's own number for the same run.
-    sim = json.loads(runner.invoke(app, ["simulate", "--duration", "2", "--json"]).output)
+    args = ["simulate", "--plant", "identified", "--duration", "2", "--json"]
+    sim = json.loads(runner.invoke(app, args).output)
     ours = [f"{sim['measures'][n]['overshoot_pct']:.2f}" for n in ("pid", "pid+fss", "tnpid")]
     assert "| %OS, rigd | " + " | ".join(ours) in text
     assert text.count("its own gains (controllers.by_plant.pneumatic)") == 4
+
+
+@pytest.mark.parametrize("kind", ["identified", "pneumatic"])
+def test_without_plant_the_config_sim_plant_runs(kind: str, tmp_path: Path) -> None:
+    overlay = tmp_path / "plant.yaml"
+    overlay.write_text(f"sim: {{plant: {kind}}}\n")
+    args = ["simulate", "--controller", "pid", "--duration", "0.5", "--json"]
+    given = json.loads(CliRunner().invoke(app, [*args, "--plant", kind]).output)
+    default = CliRunner().invoke(
+        app, [*args, "--config", str(CONFIG_DIR), "--config", str(overlay)]
+    )
+    assert default.exit_code == 0, default.output
+    doc = json.loads(default.output)
+    assert doc["provenance"]["plant"] == kind
+    assert doc["measures"]["pid"] == given["measures"]["pid"]
+
+
+def test_a_faulted_run_says_fault_in_the_tables_and_json(tmp_path: Path) -> None:
+    # A following-error limit the identified plant's step cannot keep: the run ends in a fault.
+    tight = tmp_path / "tight.yaml"
+    tight.write_text(
+        "rig: {following_error: {identified: {static_mm: 0.5, window_s: 0.2, ticks: 10}}}\n"
+    )
+    args = ["simulate", "--plant", "identified", "--controller", "pid,tnpid", "--duration", "2"]
+    layers = ["--config", str(CONFIG_DIR), "--config", str(tight)]
+    text = CliRunner().invoke(app, [*args, *layers])
+    assert text.exit_code == 0, text.output
+    iae = text.output.split("Integral of absolute error")[1].splitlines()
+    (pid_row,) = [line for line in iae if line.startswith("pid ")]
+    assert "fault: following error" in pid_row and "(rig.following_error) at t = " in pid_row
+    transient = text.output.split("Transient")[1].split("Integral")[0]
+    assert "not settled" not in transient and transient.count(" fault\n") == 2
+    doc = json.loads(CliRunner().invoke(app, [*args, *layers, "--json"]).output)
+    faults = [r["fault"] for r in doc["runs"]]
+    assert all(f is not None and f["reason"].startswith("following error") for f in faults)
+    assert all(0.0 < f["t_s"] < 2.0 for f in faults)
+    assert all(v is None for v in doc["improvement_pct"]["tnpid"].values())
+    # Without the tight limit the same runs have no fault.
+    plain = json.loads(CliRunner().invoke(app, [*args, "--json"]).output)
+    assert [r["fault"] for r in plain["runs"]] == [None, None]
+    assert plain["improvement_pct"]["tnpid"]["iae_mm_s"] is not None

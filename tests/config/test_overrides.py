@@ -193,7 +193,7 @@ def test_the_verbs_take_repeated_config_and_a_lone_overlay(
     tuned = tmp_path / "tuned.yaml"
     tuned.write_text("controllers:\n  pid: {kp: 12.5}\n")
     runner = CliRunner()
-    args = ["simulate", "--controller", "pid", "--duration", "0.2"]
+    args = ["simulate", "--plant", "identified", "--controller", "pid", "--duration", "0.2"]
     for config in (["--config", str(tuned)], ["-c", str(CONFIG_DIR), "-c", str(tuned)]):
         result = runner.invoke(app, [*args, *config])
         assert result.exit_code == 0, result.output

@@ -312,7 +312,9 @@ def test_simulate_names_the_gains_it_used() -> None:
         app,
         ["simulate", "--plant", "pneumatic", "--controller", "pid", "--duration", "0.1"],
     )
-    ident = runner.invoke(app, ["simulate", "--controller", "pid", "--duration", "0.1"])
+    ident = runner.invoke(
+        app, ["simulate", "--plant", "identified", "--controller", "pid", "--duration", "0.1"]
+    )
     g = load_config().controllers_for("pneumatic").pid
     assert g != load_config().controllers.pid
     want = f"kp {g.kp:g}, ki {g.ki:g}, kd {g.kd:g} (from controllers.by_plant.pneumatic)"

@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+import rigd
 from rigd.config.load import Config, ConfigError
 from rigd.studies.trials import (
     AGGREGATE_MEASURES,
@@ -184,3 +185,28 @@ def test_a_plant_file_from_identify_runs_on_the_identified_plant(
     assert str(info.value.issues[0]).startswith(f"{bad}: sim.identified.d: expected a number")
     with pytest.raises(ConfigError, match="a sim section"):
         evaluate(cfg, Trial("pid", {}, str(CONFIG_DIR / "rig.yaml"), (STEP,)))
+
+
+@pytest.mark.parametrize("kind", ["identified", "pneumatic"])
+def test_the_python_api_runs_the_config_sim_plant_by_default(cfg: Config, kind: str) -> None:
+    from rigd.config.load import config_with
+
+    chosen = config_with(cfg, {"sim.plant": kind})
+    ref = "step:0:20:0.2"
+    sim = rigd.simulate("pid", ref, config=chosen)
+    assert sim.trial.plant == kind
+    assert sim.row == rigd.simulate("pid", ref, plant=kind, config=cfg).row
+    swept = rigd.sweep("pid", references=ref, workers=1, config=chosen)
+    assert [t.plant for t in swept.trials] == [kind]
+    tuned = rigd.tune(
+        ["controllers.pid.kd=0.3:0.4"],
+        controller="pid",
+        references=[ref],
+        holdout=(),
+        checks=False,
+        trials=2,
+        batch=2,
+        sampler="random",
+        config=chosen,
+    )
+    assert tuned.spec.plant == kind

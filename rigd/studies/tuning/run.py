@@ -308,7 +308,7 @@ def tune(
     params: Sequence[str] | Mapping[str, str],
     *,
     controller: str = "tnpid+fss",
-    plant: str = "identified",
+    plant: str | None = None,
     references: Sequence[str | Any] | None = None,
     holdout: Sequence[str | Any] | None = None,
     objective: str = "iae",
@@ -340,7 +340,8 @@ def tune(
     ``controller``: one law, a comma list or ``"all"`` for parameters the laws share (each trial
     runs each; ``combine``: the worst law's objective or the sum; every constraint per law);
     ``max_hold_p2p_mm`` / ``max_ramp_saturation``: the pneumatic plant's known behaviours as
-    constraints (:func:`pneumatic_behaviours`)."""
+    constraints (:func:`pneumatic_behaviours`). ``plant``: identified, pneumatic or a plant file
+    (None: the config's ``sim.plant``, as every verb)."""
     from rigd.config.load import Config, load_config
     from rigd.studies.trials import parse_reference
 
@@ -351,9 +352,10 @@ def tune(
 
     if combine not in COMBINES:
         raise ParamError(f"combine must be one of {', '.join(COMBINES)}, got {combine!r}")
+    cfg = config if isinstance(config, Config) else load_config(config)
     spec = TuneSpec(
         parse_laws(controller),
-        plant,
+        plant or cfg.sim.plant,
         parse_space(list(texts)),
         refs(references) if references is not None else default_tuning_references(),
         refs(holdout) if holdout is not None else default_holdout_references(),
@@ -368,7 +370,6 @@ def tune(
         rate_hz,
         combine,
     )
-    cfg = config if isinstance(config, Config) else load_config(config)
     return run_tuning(
         spec,
         cfg,

@@ -304,9 +304,13 @@ def comparison_tables(
     results: Mapping[str, StepMeasures],
     baseline: str | None = "pid",
     notes: list[str] | None = None,
+    faults: Mapping[str, str] | None = None,
 ) -> str:
     """The three step tables of docs/model.md §5 (steady state, transient, IAE) and the
-    improvement table; a line naming the sensor resolution when it is known."""
+    improvement table; a line naming the sensor resolution when it is known. ``faults``: the
+    runs a fault ended (label -> what and when): their settling and IAE cells say so, as
+    numbers of a run cut short would mislead, and they have no improvement."""
+    faults = faults or {}
     names = list(results)
     steady = [
         [
@@ -325,11 +329,14 @@ def comparison_tables(
             "no overshoot" if m.peak_time_s is None else _table_cell(m, "overshoot_pct", 2, ""),
             _fixed_or(m.peak_mm, 3, ""),
             _fixed_or(m.peak_time_s, 3, "no overshoot"),
-            _fixed_or(m.settling_time_s, 3, "not settled"),
+            "fault" if n in faults else _fixed_or(m.settling_time_s, 3, "not settled"),
         ]
         for n, m in results.items()
     ]
-    iae = [[n, _fixed_or(m.iae_mm_s, 3, "")] for n, m in results.items()]
+    iae = [
+        [n, f"fault: {faults[n]}" if n in faults else _fixed_or(m.iae_mm_s, 3, "")]
+        for n, m in results.items()
+    ]
     parts = []
     resolutions = {m.resolution_mm for m in results.values() if m.resolution_mm is not None}
     if resolutions:
@@ -353,7 +360,13 @@ def comparison_tables(
         imp_notes: list[str] = []
         imp = improvements(results, baseline, imp_notes)
         rows = [
-            [n, *(_fixed_or(v.get(k), 2, "n/a") for k, _ in IMPROVEMENT_MEASURES)]
+            [
+                n,
+                *(
+                    "fault" if n in faults or baseline in faults else _fixed_or(v.get(k), 2, "n/a")
+                    for k, _ in IMPROVEMENT_MEASURES
+                ),
+            ]
             for n, v in imp.items()
         ]
         parts.append(

@@ -407,6 +407,9 @@ def run_from_trace(
         **meta,
         "step": {"from_mm": step.initial_mm, "to_mm": step.target_mm, "t_step_s": step.t_step_s},
     }
+    if trace.meta.get("fault"):  # the sidecar keeps it, so rigd report of the folder says it too
+        t_s = float(trace.meta.get("fault_t_s", "nan"))
+        meta["fault"] = {"reason": trace.meta["fault"], "t_s": t_s if t_s == t_s else None}
     return measure(
         controller,
         trace["t_s"],

@@ -47,11 +47,35 @@ def recording_warnings(meta: dict[str, Any]) -> list[str]:
     return out
 
 
+def run_fault(meta: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The fault that ended a simulated run (``reason``, ``t_s``), from its metadata; None."""
+    fault = meta.get("fault")
+    if not isinstance(fault, Mapping) or not fault.get("reason"):
+        return None
+    t_s = fault.get("t_s")
+    return {"reason": str(fault["reason"]), "t_s": float(t_s) if t_s is not None else None}
+
+
+def fault_text(fault: Mapping[str, Any]) -> str:
+    t_s = fault.get("t_s")
+    return fault["reason"] + ("" if t_s is None else f" at t = {t_s:.3f} s")
+
+
+def run_faults(members: Sequence[Run]) -> dict[str, str]:
+    """Label -> what ended the run and when, for the runs a fault ended."""
+    return {r.label: fault_text(f) for r in members if (f := run_fault(r.meta)) is not None}
+
+
 def group_tables(members: Sequence[Run], baseline: str | None, notes: list[str]) -> str:
     """The tables of one group: the step tables (and improvements), or the tracking table."""
     steps = {r.label: r.measures for r in members if isinstance(r.measures, StepMeasures)}
     if steps:
-        return comparison_tables(steps, baseline=group_baseline(members, baseline), notes=notes)
+        return comparison_tables(
+            steps,
+            baseline=group_baseline(members, baseline),
+            notes=notes,
+            faults=run_faults(members),
+        )
     tracking = {r.label: r.measures for r in members if isinstance(r.measures, TrackingMeasures)}
     text = tracking_table(tracking)
     res = {m.resolution_mm for m in tracking.values() if m.resolution_mm is not None}
@@ -114,8 +138,11 @@ def report_dict(
         base = group_baseline(members, baseline)
         steps = {r.label: r.measures for r in members if isinstance(r.measures, StepMeasures)}
         ids = {r.label: r.id for r in members}
+        faulted = run_faults(members)
         if base is not None and base in steps and len(steps) > 1:
             for label, pct in improvements(steps, base, all_notes).items():
+                if label in faulted or base in faulted:  # a run cut short compares with nothing
+                    pct = dict.fromkeys(pct)
                 improvement[ids[label]] = pct
         group_docs.append(
             {
@@ -153,6 +180,7 @@ def report_dict(
                 "measured_s": float(r.t_s[-1]),
                 "source": _source(r),
                 "recording_warnings": recording_warnings(r.meta),
+                "fault": run_fault(r.meta),
             }
             for r in runs
         ],

@@ -405,7 +405,19 @@ class WatchPoller(Poller):
         return len(out.splitlines())
 
 
-def run_scenario(s: Scenario, duration_s: float) -> tuple[LoopFigures, Percentiles]:
+def cyclictest_missing() -> str | None:
+    """Why the cyclictest columns stay empty (not installed), or None when it can run."""
+    if shutil.which("cyclictest") is None:
+        return "cyclictest not found (apt-get install rt-tests): its columns are empty"
+    return None
+
+
+def run_scenario(
+    s: Scenario, duration_s: float, cyclictest: bool = True
+) -> tuple[LoopFigures, Percentiles | None]:
+    """The scenario's figures, and cyclictest's run alongside (None: ``cyclictest`` off)."""
+    if not cyclictest:
+        return s.measure(duration_s), None
     ct = start_cyclictest(duration_s, s.priority())
     try:
         figs = s.measure(duration_s)
@@ -455,7 +467,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         ),
     ]
     rows: list[Sequence[object]] = []
-    notes: list[str] = []
+    no_ct = cyclictest_missing()
+    notes: list[str] = [] if no_ct is None else [no_ct]
     unavailable = None
     ds = None
     try:
@@ -465,11 +478,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     except BenchUnavailable as exc:
         unavailable = str(exc)
     try:
-        failed = _measure_all(scenarios, duration_s, rows, notes)
+        failed = _measure_all(scenarios, duration_s, rows, notes, cyclictest=no_ct is None)
         if ds is not None:
             notes[:0] = ds.notes
             ds.notes.clear()
-        _print_table(args.quick, duration_s, cfg.sim.plant, rows, notes)
+        _print_table(args.quick, duration_s, cfg.sim.plant, rows, notes, no_ct is None)
         if ds is not None and not args.no_load:
             print()
             _run_loads(ds, round_s, rounds)
@@ -526,12 +539,14 @@ def _measure_all(
     duration_s: float,
     rows: list[Sequence[object]],
     notes: list[str],
+    cyclictest: bool = True,
 ) -> list[str]:
-    """Run every scenario into ``rows``; the ones that could not run, with why."""
+    """Run every scenario into ``rows`` (the cyclictest columns empty without ``cyclictest``);
+    the ones that could not run, with why."""
     failed: list[str] = []
     for s in scenarios:
         try:
-            figs, ct = run_scenario(s, duration_s)
+            figs, ct = run_scenario(s, duration_s, cyclictest)
         except BenchUnavailable as exc:
             failed.append(f"{s.name}: {exc}")
             notes.append(f"{s.name}: could not run: {exc}")
@@ -549,15 +564,20 @@ def _measure_all(
                 cp.max_us,
                 figs.overruns,
                 figs.cpu_pct,
-                _us(ct.p50_us),
-                _us(ct.p99_us),
-                ct.max_us,
-                lt.p99_us / ct.p99_us if 0 < ct.p99_us < math.inf else float("nan"),
+                *_cyclictest_cells(lt, ct),
             )
         )
         if figs.note:
             notes.append(f"{s.name}: {figs.note}")
     return failed
+
+
+def _cyclictest_cells(lt: Percentiles, ct: Percentiles | None) -> tuple[object, ...]:
+    """ct p50, p99, max and the p99 ratio; empty cells when cyclictest did not run."""
+    if ct is None:
+        return ("", "", "", "")
+    ratio = lt.p99_us / ct.p99_us if 0 < ct.p99_us < math.inf else float("nan")
+    return (_us(ct.p50_us), _us(ct.p99_us), ct.max_us, ratio)
 
 
 def _us(x: float) -> object:
@@ -571,12 +591,18 @@ def _print_table(
     plant: str,
     rows: Sequence[Sequence[object]],
     notes: Sequence[str],
+    cyclictest: bool = True,
 ) -> None:
+    ct_runs = (
+        f"cyclictest ({' '.join(cyclictest_cmd(round(duration_s * 1000)))}) runs alongside each "
+        "scenario"
+        if cyclictest
+        else "cyclictest is not installed: its columns (ct) are empty"
+    )
     title = (
         f"Loop timing at 1 kHz on the simulated rig ({plant} plant; active = the default "
         f"controller holding {SETPOINT_MM:g} mm), {duration_s:g} s per scenario"
-        f"{' (--quick: 10 s instead of 60 s)' if quick else ''}, µs; cyclictest "
-        f"({' '.join(cyclictest_cmd(round(duration_s * 1000)))}) runs alongside each scenario\n"
+        f"{' (--quick: 10 s instead of 60 s)' if quick else ''}, µs; {ct_runs}\n"
         "lateness = wake-up after the deadline; compute = wake-up to valve written; "
         "missed = periods skipped by late ticks; CPU % = the loop process's CPU time / wall time "
         "(the daemon's core process; the supervisor's is in the notes)\n"

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import sys
 import types
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -407,3 +408,32 @@ def test_pacer_rows_pair_old_with_new_and_alternate_the_pair_order() -> None:
         new["pacer_spin_us"],
         new["pacer_late_run"],
     )
+
+
+def test_the_loop_bench_runs_without_cyclictest_and_leaves_its_columns_empty(
+    monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import shutil
+
+    from bench import bench_loop
+
+    real_which = shutil.which
+    monkeypatch.setattr(
+        bench_loop.shutil, "which", lambda name: None if name == "cyclictest" else real_which(name)
+    )
+    figs = bench_loop.LoopFigures(
+        Percentiles(10, 1.0, 2.0, 3.0), Percentiles(10, 4.0, 5.0, 6.0), 0, 12.5
+    )
+    scenario = bench_loop.Scenario("fake", lambda duration_s: figs)
+    why = bench_loop.cyclictest_missing()
+    assert why is not None and "rt-tests" in why
+    # With cyclictest asked for, every scenario is refused: it is not there.
+    rows: list[Sequence[object]] = []
+    failed = bench_loop._measure_all([scenario], 0.01, rows, [])
+    assert rows == [] and "cyclictest not found" in failed[0]
+    # Without it, the scenario's own figures, the cyclictest columns empty.
+    failed = bench_loop._measure_all([scenario], 0.01, rows, [], cyclictest=False)
+    assert failed == [] and rows == [("fake", 10, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0, 12.5, *[""] * 4)]
+    bench_loop._print_table(True, 10.0, "pneumatic", rows, [why], cyclictest=False)
+    out = capsys.readouterr().out
+    assert "cyclictest is not installed: its columns (ct) are empty" in out and why in out

@@ -254,9 +254,12 @@ def reset(stats: bool, socket: Path | None, off_limit: bool = False) -> None:
 def reload(socket: Path | None) -> None:
     r = ask(socket, "reload", timeout_s=RELOAD_TIMEOUT_S)
     extra = (
-        f"; restart needed for {', '.join(r['restart_needed'])}" if r.get("restart_needed") else ""
+        f"; restart needed for {', '.join(r['restart_needed'])}: the config on disk "
+        f"({str(r.get('on_disk_digest'))[:12]}) takes effect whole at the next start"
+        if r.get("restart_needed")
+        else ""
     )
-    echo(f"reloaded (config {str(r.get('digest'))[:12]}){extra}")
+    echo(f"reloaded (config {str(r.get('digest'))[:12]} running){extra}")
 
 
 def sim_fault(fault: str, kpa: float | None, socket: Path | None) -> None:

@@ -150,6 +150,28 @@ def config_text(path: Path | tuple[Path, ...]) -> str:
     return str(path) if isinstance(path, Path) else " + ".join(str(p) for p in path)
 
 
+# The sections a reload installs in the running loop; a change anywhere else needs a restart.
+RELOADED_SECTIONS = ("controllers", "friction", "compensator")
+
+
+def changed_keys(old: Any, new: Any, prefix: str = "") -> list[str]:
+    """The dotted keys whose values differ between two configs (or sections of them)."""
+    if dataclasses.is_dataclass(old) and type(old) is type(new):
+        out: list[str] = []
+        for f in dataclasses.fields(old):
+            if f.compare:
+                name = f"{prefix}.{f.name}" if prefix else f.name
+                out += changed_keys(getattr(old, f.name), getattr(new, f.name), name)
+        return out
+    return [] if old == new else [prefix]
+
+
+def restart_keys(running: Config, on_disk: Config) -> list[str]:
+    """The keys of ``on_disk`` that differ from the running config outside the sections a
+    reload installs: they take effect at the next start only."""
+    return [k for k in changed_keys(running, on_disk) if k.split(".")[0] not in RELOADED_SECTIONS]
+
+
 class StartError(Exception):
     """The daemon cannot start (no driver, socket in use); the message is one line."""
 
@@ -291,6 +313,9 @@ class Daemon:
         }
         self._reload_lock = threading.Lock()
         self._reload_pending = False
+        # The on-disk config a reload read when it differs from the running one in keys that
+        # need a restart (status "config_pending"), else None.
+        self._config_pending: dict[str, Any] | None = None
         self._stop_signal: str | None = None
         self._stop_requested = False
         self._loop_error: str | None = None
@@ -354,20 +379,25 @@ class Daemon:
             if not reply.get("ok"):
                 return reply
             self._controllers = controllers  # the gains status shows: the ones now running
-            restart = [
-                f.name
-                for f in dataclasses.fields(new)
-                if f.name not in ("controllers", "friction", "compensator", "sources", "digest")
-                and getattr(new, f.name) != getattr(self.cfg, f.name)
-            ]
+            restart = restart_keys(self.cfg, new)
+            # The digest names the files the whole running config was read from: with keys
+            # left for a restart that stays the running one, and status shows the on-disk one.
+            self._config_pending = (
+                {"digest": new.digest, "restart_needed": restart} if restart else None
+            )
             self.cfg = dataclasses.replace(
                 self.cfg,
                 controllers=new.controllers,
                 friction=new.friction,
                 compensator=new.compensator,
-                digest=new.digest,
+                digest=self.cfg.digest if restart else new.digest,
             )
-            return {"ok": True, "digest": new.digest, "restart_needed": restart}
+            return {
+                "ok": True,
+                "digest": self.cfg.digest,
+                "on_disk_digest": new.digest,
+                "restart_needed": restart,
+            }
 
     # -- signals -------------------------------------------------------------------------
     def _on_stop_signal(self, signum: int, frame: FrameType | None) -> None:
@@ -475,6 +505,7 @@ class Daemon:
     def _setup_api(self, api: ApiServer) -> None:
         api.info.update(self.info)
         api.status_extras["config_digest"] = lambda: self.cfg.digest
+        api.status_extras["config_pending"] = lambda: self._config_pending
         api.status_extras["faults_by_kind"] = lambda: dict(self.faults_by_kind)
         verbs.install_record(
             api,

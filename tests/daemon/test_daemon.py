@@ -27,6 +27,7 @@ from typer.testing import CliRunner
 from hal.base import BackendError, DriverNotFoundError
 from rigd.cli import app
 from rigd.client.connection import Client
+from rigd.config.load import Config, config_with
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 TIME_SCALE = "5"
@@ -445,6 +446,44 @@ def test_reload_with_a_broken_config_is_refused_and_the_old_gains_stay(
     assert daemon.status()["gains"]["kp"] == kp0
 
 
+@pytest.mark.slow
+def test_a_reload_of_restart_only_keys_names_them_and_keeps_the_running_digest(
+    daemon: DaemonProcess,
+) -> None:
+    back_to_idle(daemon)
+    digest0 = daemon.status()["config_digest"]
+    assert daemon.status()["config_pending"] is None
+    saved = {n: (daemon.config / n).read_text() for n in ("daemon.yaml", "rig.yaml")}
+    try:
+        for name, section, key, value in (
+            ("daemon.yaml", "daemon", "max_clients", 7),
+            ("rig.yaml", "rig", "following_error", {"static_mm": 4.0}),
+        ):
+            path = daemon.config / name
+            doc = yaml.safe_load(path.read_text())
+            if isinstance(value, dict):
+                doc[section][key].update(value)
+            else:
+                doc[section][key] = value
+            path.write_text(yaml.safe_dump(doc))
+        code, out = cli(daemon, "reload")
+        assert code == 0, out
+        assert "restart needed for rig.following_error.static_mm, daemon.max_clients" in out
+        assert f"config {digest0[:12]} running" in out
+        s = daemon.status()
+        assert s["config_digest"] == digest0
+        pending = s["config_pending"]
+        assert pending["restart_needed"] == ["rig.following_error.static_mm", "daemon.max_clients"]
+        assert pending["digest"] != digest0
+    finally:
+        for n, text in saved.items():
+            (daemon.config / n).write_text(text)
+    code, out = cli(daemon, "reload")
+    assert code == 0 and "restart needed" not in out, out
+    s = daemon.status()
+    assert s["config_digest"] == digest0 and s["config_pending"] is None
+
+
 NO_RHP_CHECKS = "checks:\n  allow_rhp_poles: false\n"
 
 
@@ -622,3 +661,21 @@ def test_the_systemd_status_line_reads_the_loop(tmp_path: Path) -> None:
     loop.step()
     assert d.status_line() == "fault: limit switch tripped"
     loop.finish()
+
+
+def test_restart_keys_are_the_changed_keys_outside_the_reloaded_sections(cfg: Config) -> None:
+    from rigd.daemon.service import restart_keys
+
+    new = config_with(
+        cfg,
+        {
+            "daemon.max_clients": cfg.daemon.max_clients + 1,
+            "rig.following_error.static_mm": cfg.rig.following_error.static_mm + 1.0,
+            "controllers.pid.kp": cfg.controllers.pid.kp + 1.0,
+            "friction.fs_n": cfg.friction.fs_n + 1.0,
+        },
+    )
+    assert restart_keys(cfg, new) == ["rig.following_error.static_mm", "daemon.max_clients"]
+    assert restart_keys(cfg, cfg) == []
+    gains_only = config_with(cfg, {"controllers.pid.kp": cfg.controllers.pid.kp + 1.0})
+    assert restart_keys(cfg, gains_only) == []

@@ -157,7 +157,6 @@ def step_measures(
     else:
         settling = float(ta[int(np.flatnonzero(outside)[-1]) + 1] - t0)
 
-    peak = float(ya[int(np.argmax(z))])
     overshoot, peak_time = 0.0, None
     i_cross = _first_index(z > 1.0)
     # A first crossing later than twice the settling time is the hold's (noise, a limit cycle,
@@ -168,6 +167,10 @@ def step_measures(
         and i_cross is not None
         and float(ta[i_cross] - t0) > 2.0 * settling
     )
+    # Without an overshoot C_MAX is the highest point before the response first passes the
+    # target (all of it if it never does): never above the target, as %OS says.
+    before = z if i_cross is None else z[:i_cross]
+    peak = float(ya[int(np.argmax(before))]) if before.size else float(ya[0])
     if i_cross is not None and not late:
         back = _first_index(z[i_cross:] <= 1.0)
         lobe_end = ya.size if back is None else i_cross + back

@@ -118,3 +118,22 @@ def test_rejects_bad_input() -> None:
         step_measures(np.arange(3.0), np.zeros(3), 1.0, 1.0)
     with pytest.raises(ValueError, match="non-finite"):
         step_measures(np.arange(3.0), np.array([0, np.nan, 1]), 1.0, 0.0)
+
+
+def test_without_an_overshoot_c_max_is_not_beyond_the_target() -> None:
+    # Rises to 99.9 mm, settles at 1 s; a hold wobble first passes the 100 mm target at 30 s,
+    # long after twice the settling time: the hold's, not the transient's.
+    t = np.arange(0, 50 + DT / 2, DT)
+    y = np.where(t < 1, 99.9 * t, 99.9)
+    y = np.where((t >= 30) & (t < 30.5), 100.171, y)
+    m = step_measures(t, y, 100.0, 0.0)
+    assert m.overshoot_pct == 0.0 and m.peak_time_s is None
+    assert m.peak_mm == pytest.approx(99.9)
+    text = comparison_tables({"pid": m}, baseline=None)
+    transient = text.split("Transient")[1].split("Integral")[0]
+    (row,) = [line for line in transient.splitlines() if line.startswith("pid")]
+    assert row.split()[2:5] == ["no", "overshoot", "99.900"]
+    # The same wobble inside the transient is its overshoot, and C_MAX its peak.
+    early = np.where((t >= 1.2) & (t < 1.3), 100.171, np.where(t < 1, 99.9 * t, 99.9))
+    m2 = step_measures(t, early, 100.0, 0.0)
+    assert m2.peak_mm == 100.171 and m2.overshoot_pct == pytest.approx(0.171)

@@ -26,7 +26,7 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from rigd.client.connection import Client, DaemonUnreachableError
-from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, timer_slack_text
+from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, default_socket_path, timer_slack_text
 
 # Exit codes, the same for every verb (rigd.cli.app re-exports them).
 EXIT_OK = 0
@@ -65,7 +65,7 @@ def refuse(message: str) -> NoReturn:
 
 
 def socket_path(path: Path | None) -> Path:
-    return path or DEFAULT_SOCKET
+    return path or default_socket_path(DEFAULT_SOCKET)
 
 
 def ask(
@@ -130,6 +130,12 @@ def status_text(s: dict[str, Any]) -> str:
         f"ticks       {s['tick']}, overruns {t['overruns']} (missed {t['missed_periods']} periods)"
         + (f", late ticks {t['late_ticks']}" if t.get("late_ticks") else ""),
     ]
+    if t.get("daq_warnings") is not None:
+        lines[-1] += f", DAQmx warnings {t['daq_warnings']:g}"
+    if s.get("critical"):
+        lines.insert(1, f"CRITICAL    {s['critical']}")
+    for w in s.get("warnings") or ():
+        lines.insert(1, f"warning     {w}")
     fe = s.get("following_error")
     if fe and fe.get("limit_mm") is not None:
         lines.insert(
@@ -155,9 +161,26 @@ def status_text(s: dict[str, Any]) -> str:
     rec = s.get("recording")
     if rec:
         lines.append(f"recording   {recording_text(rec)}")
+    if s.get("last_switch"):
+        lines.append(f"last switch {switch_text(s['last_switch'])}")
     if s.get("last_fault"):
         lines.append(f"last fault  {s['last_fault']['reason']} (tick {s['last_fault']['tick']})")
     return "\n".join(lines)
+
+
+def switch_text(sw: dict[str, Any]) -> str:
+    """The last switch in words: the laws, the bump meter's verdict, the transfer's state."""
+    head = f"{sw['from']} -> {sw['to']} at tick {sw['tick']}"
+    if sw.get("complete"):
+        head += ", bumpless" if sw.get("bumpless") else ", not bumpless"
+    tr = sw.get("transfer")
+    if not tr:
+        return head
+    return (
+        f"{head}; transfer {tr['state']} (offset {_num(tr['offset_v'])} V, "
+        f"{_num(tr['offset_left_v'])} V left), integral {_num(tr['integral_v'])} V "
+        f"(from {_num(tr['integral_start_v'])} V)"
+    )
 
 
 def recording_text(rec: dict[str, Any]) -> str:

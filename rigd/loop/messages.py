@@ -285,6 +285,11 @@ def event(
     return name, {"tick": tick, "values": [x for x in values if x == x]}
 
 
+# The transfer of the last switch (rigd.loop.bump.T_*): the offset still fading into the new
+# law's output, faded out, or cut short when the loop left active (stop, fault).
+TRANSFER_STATES = {1: "fading", 2: "done", 3: "cancelled"}
+
+
 def _switch_record(
     fr: float, to: float, tick: float, complete: float, bump: float, first: float,
     before: float, after: float, bumpless: float,
@@ -320,6 +325,13 @@ class QueueOutbox:
 
 def _num(x: float) -> float | None:
     return None if x != x else x
+
+
+VALVE_UNSURE = (
+    "valve may not be at null: the null could not be written (io_error says why); the backend "
+    "drops the enable line and tries again through fresh tasks each period"
+)
+"""The latched critical fault of status (``critical``) while the backend's null fails."""
 
 
 def status_document(
@@ -362,6 +374,16 @@ def status_document(
             w["sw_from"], w["sw_to"], w["sw_tick"], w["sw_complete"], w["sw_bump_v"],
             w["sw_first_v"], w["sw_before_v"], w["sw_after_v"], w["sw_bumpless"],
         )  # fmt: skip
+        switch["transfer"] = {
+            "state": TRANSFER_STATES.get(int(w["sw_transfer"]), "none")
+            if w["sw_transfer"] == w["sw_transfer"]
+            else "none",
+            "offset_v": _num(w["sw_offset_v"]),
+            "offset_left_v": _num(w["sw_offset_left_v"]),
+            "integral_carried_v": _num(w["sw_integral_carried_v"]),
+            "integral_start_v": _num(w["sw_integral_start_v"]),
+            "integral_v": _num(w["term_i"]),
+        }
     io = None
     if w["io_error"] == w["io_error"] and int(w["io_error"]):
         io = fault_text(rig, int(w["io_error"]), 0.0, 0.0, 0.0, texts[T_IO])
@@ -374,6 +396,7 @@ def status_document(
         "fault": fault,
         "last_fault": last_fault,
         "io_error": io,
+        "critical": VALVE_UNSURE if w["valve_unsure"] == 1.0 else None,
         "faults_total": int(w["faults_total"]),
         "tick": int(w["tick"]),
         "t_s": _num(w["t_s"]),
@@ -409,6 +432,7 @@ def status_document(
             "consecutive_overruns": int(w["consecutive_overruns"]),
             "late_ticks": int(w["late_ticks"]) if w["late_ticks"] == w["late_ticks"] else 0,
             "backend_late": _num(w["backend_late"]),
+            "daq_warnings": _num(w["daq_warnings"]),
         },
     }
 

@@ -261,6 +261,10 @@ class DaqParams:
     )
     limit_switches: tuple[LimitSwitch, ...] = (LimitSwitch(),)
     valve_enable_line: str | None = None
+    # The enable line as a charge pump: toggled on every tick's write while the valve is enabled,
+    # for an external retriggerable monostable (or a safety relay's watchdog input) that powers
+    # the valve only while the pulses come (docs/real-rig.md). false: a level, high while armed.
+    valve_enable_pump: bool = False
     no_valve_enable: str | None = field(
         default=None,
         metadata={

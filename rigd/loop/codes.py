@@ -119,4 +119,10 @@ R_TOO_FAST = 20  # a: the peak speed asked, b: max_velocity_mm_s, c: KIND_* of t
 R_TOO_HARD = 21  # a: the peak acceleration asked, b: max_acceleration_mm_s2, c: KIND_*
 R_OFF_LIMIT = 22  # jogging off a limit switch: only stop until the switch reads clear
 R_NOT_AT_LIMIT = 23  # reset off_limit: a: the fault code (not a tripped limit switch)
+R_EXPIRED = 24  # taken past its deadline: not applied (the supervisor adds how long it waited)
+R_CORE_GONE = 25  # supervisor only: the core process is gone, nothing applied (text: how)
+R_RING_FULL = 26  # supervisor only: the core has not taken the earlier commands; not sent
 F_CORE_DIED = 16  # supervisor only: text: how the core ended
+# Supervisor only (its watchdog): a: watchdog ms, b: ms without a tick when it fired,
+# c: ms from the last tick to the valve at null; text: when the last tick ran (UTC)
+F_CORE_STALLED = 17

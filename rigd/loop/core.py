@@ -20,14 +20,18 @@ import pickle
 import signal
 import struct
 import sys
+from time import monotonic, monotonic_ns
 from typing import Any
 
+from hal.base import EnableLine
+from hal.sim.backend import SimBackend
 from rigd.controllers import build_controllers
 from rigd.loop import codes
 from rigd.loop.rows import RowProducer, RowRing, core_layout
 from rigd.loop.shm import (
     BLOB_BYTES,
     CMD_ARGS,
+    CMD_DEADLINE,
     CMD_SLOTS,
     CMD_WORDS,
     EV_SLOTS,
@@ -37,16 +41,19 @@ from rigd.loop.shm import (
     H_CMD_HEAD,
     H_CMD_TAIL,
     H_CORE_PID,
+    H_ENABLE,
     H_EV_HEAD,
     H_EV_LOST,
     H_EV_TAIL,
+    H_HEARTBEAT_NS,
+    H_PUMP_NS,
     H_SEQ,
     H_STOP,
     REPLY_VALUES,
     REPLY_WORDS,
     Channels,
 )
-from rigd.loop.spec import CoreSpec, make_backend
+from rigd.loop.spec import CoreSpec, SimSpec, make_backend
 from rigd.loop.tick import ControlLoop
 from rigd.loop.transport import Transport
 
@@ -107,7 +114,10 @@ class ShmOutbox:
 
 class ShmCommands:
     """The shared command ring, drained at the tick boundary (a bounded number per tick); each
-    reply goes to the slot of its sequence number, the sequence number written last."""
+    reply goes to the slot of its sequence number, the sequence number written last. A command
+    taken after its deadline is refused unapplied (``R_EXPIRED``): the supervisor has told its
+    client so, or will. Every drain also writes the heartbeat the supervisor's watchdog reads
+    (-1 once the loop stops on purpose)."""
 
     def __init__(self, ch: Channels, spec: CoreSpec) -> None:
         self.ch = ch
@@ -125,18 +135,28 @@ class ShmCommands:
         if h[H_STOP]:
             loop.request_stop()
         tail = h[H_CMD_TAIL]
+        if tail != h[H_CMD_HEAD]:
+            self._take(loop, tail)
+        # After the commands: a shutdown taken now stands the watchdog down before the loop
+        # finishes (closing the card's tasks may take longer than the watchdog allows).
+        h[H_HEARTBEAT_NS] = monotonic_ns() if loop.running else -1
+
+    def _take(self, loop: ControlLoop, tail: int) -> None:
+        h = self.h
         n = loop.max_commands_per_tick
         cmds = self.ch.commands
+        now = monotonic()
         while n and tail < h[H_CMD_HEAD]:
             n -= 1
             k = (tail % CMD_SLOTS) * CMD_WORDS
             seq = cmds[k]
             verb = int(cmds[k + 1])
-            args = [cmds[k + 2 + j] for j in range(CMD_ARGS)]
-            if verb == codes.VERB_CODES["install"]:
-                reply = self._install(loop, args)
+            if cmds[k + CMD_DEADLINE] < now:
+                reply: Any = (codes.R_EXPIRED, (), None)
+            elif verb == codes.VERB_CODES["install"]:
+                reply = self._install(loop, [cmds[k + 3 + j] for j in range(CMD_ARGS)])
             else:
-                reply = loop.apply(verb, args)
+                reply = loop.apply(verb, [cmds[k + 3 + j] for j in range(CMD_ARGS)])
             self._reply(seq, *reply)
             tail += 1
             h[H_CMD_TAIL] = tail
@@ -199,6 +219,7 @@ def main(argv: list[str]) -> int:
         on_stop(signum, frame)
 
     def on_stop(signum: int, frame: object) -> None:
+        ch.header[H_HEARTBEAT_NS] = -1  # stopping on purpose: the watchdog stands down
         if loop is not None:
             loop.request_stop()
         else:
@@ -210,6 +231,10 @@ def main(argv: list[str]) -> int:
     signal.signal(signal.SIGHUP, signal.SIG_IGN)  # reload is the supervisor's
     try:
         backend = make_backend(spec)
+        if isinstance(backend, SimBackend):
+            assert isinstance(spec.backend, SimSpec)
+            hold_s = spec.backend.charge_pump_hold_s
+            backend.enable = EnableLine(ch.header, H_ENABLE, H_PUMP_NS, hold_s)
         backend.open()
     except Exception as exc:
         send_message(life_fd, ("error", " ".join(str(exc).split()) or repr(exc)))
@@ -217,7 +242,8 @@ def main(argv: list[str]) -> int:
     try:
         comp = spec.compensator_friction
         controllers = build_controllers(spec.gains, comp, spec.rig.position.mm_per_v)
-        rows = RowProducer(RowRing.shared(ch))
+        rows = RowProducer(RowRing.shared(ch), spec.rig.period_s)
+        rows.null_v = backend.null_v
         loop = ControlLoop(
             backend,
             spec.rig,
@@ -245,6 +271,7 @@ def main(argv: list[str]) -> int:
         report = apply_realtime(spec.realtime)
         send_message(life_fd, ("started", report))
         loop.run()  # the valve is at null when this returns or raises
+        ch.header[H_HEARTBEAT_NS] = -1
         if orphaned or os.getppid() != spec.parent_pid:  # nobody is left to log it: say it here
             _say(
                 f"rigd core {os.getpid()}: the supervisor (pid {spec.parent_pid}) is gone; "

@@ -157,7 +157,6 @@ def step_measures(
     else:
         settling = float(ta[int(np.flatnonzero(outside)[-1]) + 1] - t0)
 
-    peak = float(ya[int(np.argmax(z))])
     overshoot, peak_time = 0.0, None
     i_cross = _first_index(z > 1.0)
     # A first crossing later than twice the settling time is the hold's (noise, a limit cycle,
@@ -168,6 +167,10 @@ def step_measures(
         and i_cross is not None
         and float(ta[i_cross] - t0) > 2.0 * settling
     )
+    # Without an overshoot C_MAX is the highest point before the response first passes the
+    # target (all of it if it never does): never above the target, as %OS says.
+    before = z if i_cross is None else z[:i_cross]
+    peak = float(ya[int(np.argmax(before))]) if before.size else float(ya[0])
     if i_cross is not None and not late:
         back = _first_index(z[i_cross:] <= 1.0)
         lobe_end = ya.size if back is None else i_cross + back
@@ -304,9 +307,13 @@ def comparison_tables(
     results: Mapping[str, StepMeasures],
     baseline: str | None = "pid",
     notes: list[str] | None = None,
+    faults: Mapping[str, str] | None = None,
 ) -> str:
     """The three step tables of docs/model.md §5 (steady state, transient, IAE) and the
-    improvement table; a line naming the sensor resolution when it is known."""
+    improvement table; a line naming the sensor resolution when it is known. ``faults``: the
+    runs a fault ended (label -> what and when): their settling and IAE cells say so, as
+    numbers of a run cut short would mislead, and they have no improvement."""
+    faults = faults or {}
     names = list(results)
     steady = [
         [
@@ -325,11 +332,14 @@ def comparison_tables(
             "no overshoot" if m.peak_time_s is None else _table_cell(m, "overshoot_pct", 2, ""),
             _fixed_or(m.peak_mm, 3, ""),
             _fixed_or(m.peak_time_s, 3, "no overshoot"),
-            _fixed_or(m.settling_time_s, 3, "not settled"),
+            "fault" if n in faults else _fixed_or(m.settling_time_s, 3, "not settled"),
         ]
         for n, m in results.items()
     ]
-    iae = [[n, _fixed_or(m.iae_mm_s, 3, "")] for n, m in results.items()]
+    iae = [
+        [n, f"fault: {faults[n]}" if n in faults else _fixed_or(m.iae_mm_s, 3, "")]
+        for n, m in results.items()
+    ]
     parts = []
     resolutions = {m.resolution_mm for m in results.values() if m.resolution_mm is not None}
     if resolutions:
@@ -353,7 +363,13 @@ def comparison_tables(
         imp_notes: list[str] = []
         imp = improvements(results, baseline, imp_notes)
         rows = [
-            [n, *(_fixed_or(v.get(k), 2, "n/a") for k, _ in IMPROVEMENT_MEASURES)]
+            [
+                n,
+                *(
+                    "fault" if n in faults or baseline in faults else _fixed_or(v.get(k), 2, "n/a")
+                    for k, _ in IMPROVEMENT_MEASURES
+                ),
+            ]
             for n, v in imp.items()
         ]
         parts.append(

@@ -74,7 +74,7 @@ def simulate(
     controller: str = "tnpid+fss",
     references: References = "step:0:100:10",
     *,
-    plant: str = "pneumatic",
+    plant: str | None = None,
     params: Mapping[str, Any] | None = None,
     perturb: Mapping[str, float] | None = None,
     seed: int = 0,
@@ -85,13 +85,15 @@ def simulate(
 ) -> Simulation:
     """Run ``controller`` on ``plant`` over ``references`` with the dotted config keys of
     ``params`` and ``perturb`` set (``{"controllers.tnpid.f": 1.8}``); ``config``: a loaded
-    Config or paths (default: the default config). ``switches``: switch law during each run,
-    ``"0.6:pid"`` or ``(0.6, "pid")`` (seconds from the reference's start), as ``rigd switch``
-    does on the daemon."""
+    Config or paths (default: the default config); ``plant`` None: the config's ``sim.plant``.
+    ``switches``: switch law during each run, ``"0.6:pid"`` or ``(0.6, "pid")`` (seconds from
+    the reference's start), as ``rigd switch`` does on the daemon."""
     refs = _references(references)
+    cfg = _config(config)
     plan = tuple(parse_switch(s) if isinstance(s, str) else (float(s[0]), s[1]) for s in switches)
-    trial = Trial(controller, params or {}, plant, refs or (), perturb or {}, seed, rate_hz, plan)
-    row, traces = run_trial(_config(config), trial, checks=checks)
+    kind = plant or cfg.sim.plant
+    trial = Trial(controller, params or {}, kind, refs or (), perturb or {}, seed, rate_hz, plan)
+    row, traces = run_trial(cfg, trial, checks=checks)
     return Simulation(trial, row, traces)
 
 
@@ -117,7 +119,7 @@ def _specs(specs: Mapping[str, Spec] | None) -> dict[str, list[Any] | Distributi
 def sweep(
     controllers: str | Sequence[str] = "all",
     *,
-    plants: str | Sequence[str] = "pneumatic",
+    plants: str | Sequence[str] | None = None,
     grid: Mapping[str, Spec] | None = None,
     perturb: Mapping[str, Spec] | None = None,
     sets: Sequence[Mapping[str, Any]] | None = None,
@@ -133,13 +135,17 @@ def sweep(
 ) -> SweepResult:
     """``rigd sweep`` from Python: the trials of the grid, the list (``sets``) and the sample,
     run on every local core (``workers``), or on a Dask cluster (``scheduler``); returns the
-    table (``.rows``, ``.to_dataframe()``, ``.write(path)``)."""
+    table (``.rows``, ``.to_dataframe()``, ``.write(path)``). ``plants`` None: the config's
+    ``sim.plant``."""
     from rigd.controllers import CONTROLLER_NAMES
 
     if isinstance(controllers, str):
         names = list(CONTROLLER_NAMES) if controllers == "all" else controllers.split(",")
     else:
         names = list(controllers)
+    cfg = _config(config)
+    if plants is None:
+        plants = cfg.sim.plant
     trials = build_trials(
         controllers=names,
         plants=[plants] if isinstance(plants, str) else list(plants),
@@ -152,7 +158,7 @@ def sweep(
         rate_hz=rate_hz,
     )
     return run_sweep(
-        _config(config),
+        cfg,
         trials,
         workers=workers,
         scheduler=scheduler,

@@ -358,6 +358,7 @@ def test_dev_run_start_up_lines_and_status(
     ]
     starting = next(e for e in log if e["event"] == "starting")
     assert starting["recordings"] is None
+    assert starting["config"] == str(CONFIG_DIR) and starting["config_digest"] == cfg.digest
     (rec_line,) = [e for e in log if e["event"] == "recording"]
     runs = cfg.daemon.state_dir / "runs"
     assert rec_line["level"] == "warning"

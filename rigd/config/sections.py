@@ -82,7 +82,7 @@ class RecorderConfig:
     """The ``recorder`` section: where runs go, the ring's size, how often the file is flushed."""
 
     # Folder for the run folders; None: $STATE_DIRECTORY/runs (systemd's StateDirectory), else
-    # daemon.state_dir/runs (rigd.daemon.service.recording_place; outside the daemon
+    # daemon.state_dir/runs (rigd.daemon.startup.recording_place; outside the daemon
     # rigd.daemon.recorder.resolve_state_dir).
     state_dir: Path | None = None
     enabled: bool = True  # false: the daemon records nothing (e.g. to measure its cost)

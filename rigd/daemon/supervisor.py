@@ -8,7 +8,7 @@ written to the ring and their replies waited for here. The core only ever writes
 The watchdog: a thread here reads the core's heartbeat; when the core has completed no tick for
 ``watchdog_s`` it drops the simulated enable line, kills the core (SIGKILL works on a stopped
 process too, and the kernel releases its DAQ tasks) and records a :class:`Stall`; the daemon then
-writes the null through a path of its own (:func:`rigd.daemon.service.null_from_outside`).
+writes the null through a path of its own (:func:`rigd.daemon.startup.null_from_outside`).
 
 Every command carries a deadline (``CLOCK_MONOTONIC``, the clock both processes read); the core
 refuses one it takes later. A reply is therefore always definite: the core's answer (applied,

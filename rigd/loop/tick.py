@@ -155,6 +155,7 @@ class ControlLoop(CommandHandlers):
 
         self._running = True  # until request_stop (which may come before run)
         self._started = False
+        self._start_up_tick = False  # this tick is the first: no deadline before it
         self.ready = False  # a first good tick has run (read and write went through)
         self._handlers: dict[int, Callable[[Sequence[float], Any], NumericReply]] = {
             codes.VERB_CODES["setpoint"]: self._cmd_setpoint,
@@ -242,6 +243,7 @@ class ControlLoop(CommandHandlers):
             self._started = True
             lateness = 0.0
             missed = 0
+        self._start_up_tick = start_up
         if self._observe:
             t_wake = perf_counter()
             if self.tick > 0:
@@ -273,10 +275,11 @@ class ControlLoop(CommandHandlers):
         if self._observe:
             self.compute.add(perf_counter() - self._t_wake)
             self._publish()
-        if start_up:
+        if self._start_up_tick:
             # The start-up tick ran at once, on cold code paths and first touches of memory;
             # it had no deadline, so the first deadline is a period after it, not after start().
-            backend.pacer.start()
+            self._start_up_tick = False
+            self.backend.pacer.start()
 
     def _control(self) -> None:
         if not self._sense():

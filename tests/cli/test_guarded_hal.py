@@ -15,7 +15,7 @@ import yaml
 from typer.testing import CliRunner
 
 from rigd.cli import app
-from rigd.daemon.service import InstanceLock, StartError
+from rigd.daemon.startup import InstanceLock, StartError
 from rigd.platform.lock import RigLock, lock_path
 from tests._nidaq_fake import FakeDriver, fake_driver
 from tests.cli.test_nidaq_cli import _config, _system

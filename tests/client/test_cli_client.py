@@ -20,13 +20,15 @@ from typing import Any
 import pytest
 from typer.testing import CliRunner
 
-import rigd.daemon.service
+import rigd.daemon.startup
 from rigd.cli import app
 from rigd.client.connection import Client, connect_error_text
 from rigd.client.verbs import status_text
 from rigd.config.load import Config
+from rigd.daemon.logs import setup_logging
 from rigd.daemon.params import DaemonConfig
-from rigd.daemon.service import Daemon, RunOptions, recording_place, setup_logging
+from rigd.daemon.service import Daemon
+from rigd.daemon.startup import RunOptions, recording_place
 from rigd.loop.messages import summarise
 from rigd.loop.tick import V_REST_MM_S
 from tests.daemon.socket.test_requests import Running
@@ -280,7 +282,7 @@ def test_an_unwritable_default_state_dir_is_said_plainly(cfg: Config, public_dir
         "out = []\n"
         f"for env in ({{'HOME': {str(home)!r}}}, {{'HOME': {str(locked)!r}}}, "
         f"{{'HOME': {str(home)!r}, 'STATE_DIRECTORY': {str(locked)!r}}}):\n"
-        "    p = rigd.daemon.service.recording_place(cfg, None, env)\n"
+        "    p = rigd.daemon.startup.recording_place(cfg, None, env)\n"
         "    out.append([str(p.path) if p.path else None, p.source, p.message, p.warning])\n"
         "print(json.dumps(out))\n"
     )
@@ -343,7 +345,7 @@ def test_dev_run_start_up_lines_and_status(
     # Not under systemd, /var/lib/rigd not ours, no home to fall back to: recording is off.
     for var in ("STATE_DIRECTORY", "HOME", "XDG_STATE_HOME"):
         monkeypatch.delenv(var, raising=False)
-    monkeypatch.setattr(rigd.daemon.service, "_writable_dir", lambda path: False)
+    monkeypatch.setattr(rigd.daemon.startup, "_writable_dir", lambda path: False)
     opts = RunOptions(tmp_path, sim=True, socket_path=tmp_path / "rigd.sock")
     log, status = run_daemon_once(cfg, opts)
     socket_lines = [e for e in log if e["event"] == "socket"]

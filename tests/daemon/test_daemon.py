@@ -653,7 +653,8 @@ def test_hardware_backend_errors_are_one_line_and_non_zero(
 def test_the_systemd_status_line_reads_the_loop(tmp_path: Path) -> None:
     from rigd.config.load import load_config
     from rigd.daemon.port import LoopPort
-    from rigd.daemon.service import Daemon, RunOptions
+    from rigd.daemon.service import Daemon
+    from rigd.daemon.startup import RunOptions
     from tests.loop.test_loop import make_loop
 
     cfg = load_config(CONFIG_DIR)
@@ -671,7 +672,7 @@ def test_the_systemd_status_line_reads_the_loop(tmp_path: Path) -> None:
 
 
 def test_restart_keys_are_the_changed_keys_outside_the_reloaded_sections(cfg: Config) -> None:
-    from rigd.daemon.service import restart_keys
+    from rigd.daemon.reload import restart_keys
 
     new = config_with(
         cfg,

@@ -316,7 +316,7 @@ def test_make_hw_backend_refuses_without_the_driver(cfg: Config) -> None:
 def test_make_hw_backend_refuses_without_an_enable_line_unless_the_config_says_why(
     cfg: Config, driver: FakeDriver
 ) -> None:
-    from rigd.daemon.service import StartError, check_hardware
+    from rigd.daemon.startup import StartError, check_hardware
 
     driver.interp.get_system_info_attribute_uint32.return_value = 25
     assert cfg.daq.valve_enable_line is None  # the shipped map
@@ -358,7 +358,8 @@ def test_a_driver_without_the_real_time_calls_is_refused_cleanly(
 
 
 def test_the_daemon_on_the_card_carries_the_standing_warnings(cfg: Config, tmp_path: Any) -> None:
-    from rigd.daemon.service import Daemon, RunOptions
+    from rigd.daemon.service import Daemon
+    from rigd.daemon.startup import RunOptions
 
     daq = dataclasses.replace(cfg.daq, no_valve_enable="bench rig")
     card = Daemon(dataclasses.replace(cfg, daq=daq), RunOptions(cfg.sources["daq"]))

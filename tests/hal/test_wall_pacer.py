@@ -11,7 +11,7 @@ import pytest
 
 from hal.base import WallPacer
 from rigd.config.load import Config
-from rigd.daemon.service import RunOptions, core_spec
+from rigd.daemon.startup import RunOptions, core_spec
 from rigd.loop.spec import make_backend
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"

@@ -21,7 +21,7 @@ from rigd.client.connection import Client
 from rigd.config.load import Config
 from rigd.daemon.port import LoopPort
 from rigd.daemon.server import ApiServer
-from rigd.daemon.service import RunOptions, core_spec
+from rigd.daemon.startup import RunOptions, core_spec
 from tests.daemon.test_daemon import DEADLINE_S, DaemonProcess, _datagrams
 from tests.loop.test_loop import make_loop, ticks
 

@@ -29,9 +29,11 @@ from rigd.cli import app
 from rigd.config.load import Config, ConfigError, load_config
 from rigd.controllers import build_controllers, make_controller
 from rigd.controllers.laws import gain_d, gain_i, gain_p, sech
+from rigd.daemon.logs import setup_logging
 from rigd.daemon.port import LoopPort
 from rigd.daemon.server import ApiServer
-from rigd.daemon.service import Daemon, RunOptions, setup_logging
+from rigd.daemon.service import Daemon
+from rigd.daemon.startup import RunOptions
 from rigd.identify.friction import Areas, run_friction_experiment
 from rigd.identify.plant import run_plant_experiment
 from rigd.identify.session import SafetyAbort, Session

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from rigd.client.connection import Client, DaemonUnreachableError
-from rigd.daemon.service import InstanceLock, StartError, own_runtime_dir
+from rigd.daemon.startup import InstanceLock, StartError, own_runtime_dir
 from rigd.protocol import default_socket_path, runtime_dir
 
 NOBODY = 65534

@@ -6,7 +6,7 @@ import json
 import math
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import Annotated, Any
 
 import typer
 
@@ -21,9 +21,6 @@ from rigd.cli.app import (
 )
 from rigd.cli.options import ConfigOption, ControllersOption, RateOption, ReportJsonOption
 from rigd.controllers import CONTROLLER_NAMES
-
-if TYPE_CHECKING:
-    from rigd.config.load import Config
 
 
 def parse_controllers(value: str) -> list[str]:
@@ -41,15 +38,6 @@ def parse_controllers(value: str) -> list[str]:
     return names
 
 
-def _config_label(cfg: Config, given: list[Path] | None) -> str:
-    """The base config's folders, then every file laid over it (``--config`` repeated or a lone
-    overlay), in the order given: ``config + tuned.yaml``."""
-    files = {Path(p) for p in cfg.sources.values()}
-    base = sorted({str(p.parent) for p in files})
-    overlays = [str(p) for p in (given or []) if p.is_file() and p not in files]
-    return " + ".join([", ".join(base), *overlays])
-
-
 @app.command()
 def simulate(
     controller: ControllersOption = "all",
@@ -57,7 +45,8 @@ def simulate(
         PlantChoice | None,
         typer.Option(
             "--plant",
-            help="Simulated plant (default: identified, the study's model; pneumatic: physics).",
+            help="Simulated plant: identified (the study's model) or pneumatic (physics); "
+            "default: the config's sim.plant.",
         ),
     ] = None,
     step: Annotated[
@@ -93,11 +82,13 @@ def simulate(
     """Run a closed-loop step on the simulated rig and print the docs/model.md §5 tables.
 
     The target is FROM + STEP. The default run is the study's simulation experiment: all four
-    controllers, a 1 V (30.48 mm) step from 0, 50 s, on the identified plant, with the plain laws
-    of the shipped config (the valve clamp the only limit). Gains are the config's for the
+    controllers, a 1 V (30.48 mm) step from 0, 50 s, with the plain laws of the shipped config
+    (the valve clamp the only limit), on the config's sim.plant (--plant identified: the study's
+    model). Gains are the config's for the
     chosen plant (controllers.by_plant). FROM and the target must lie within the stroke.
     """
     from rigd.analysis.measures import comparison_tables
+    from rigd.config.load import config_layers
 
     cfg = load_or_exit(config)
     names = parse_controllers(controller)
@@ -105,6 +96,7 @@ def simulate(
         cfg = with_rate_or_exit(cfg, rate)
     from rigd.analysis.measures import StepMeasures
     from rigd.analysis.report import Run, label_runs, report_dict
+    from rigd.analysis.report.tables import run_faults
     from rigd.progress import progress_bar
     from rigd.studies.published import STUDY_RUNS, compare_study, simulate_step
 
@@ -113,7 +105,7 @@ def simulate(
             text = compare_study(cfg, duration, bar)
         typer.echo(text, nl=False)
         return
-    kind: PlantChoice = plant or "identified"
+    kind: PlantChoice = plant or cfg.sim.plant
     if not (math.isfinite(step) and math.isfinite(from_mm)):
         fail(
             f"--step and --from must be finite numbers of mm, got {step} and {from_mm}", EXIT_USAGE
@@ -201,10 +193,11 @@ def simulate(
         typer.echo(json.dumps(report_dict(runs, None, (), provenance), indent=2))
         return
     results = {r.label: r.measures for r in runs if isinstance(r.measures, StepMeasures)}
+    faults = run_faults(runs)
     rate_hz = cfg.rig.loop_rate_hz
     typer.echo(
         f"Step {from_mm:g} -> {target:g} mm, {duration:g} s at {rate_hz:g} Hz on the {kind} plant "
-        f"(config: {_config_label(cfg, config)})"
+        f"(config: {' + '.join(config_layers(cfg, config))})"
     )
     where = f"controllers.by_plant.{kind}" if kind in cfg.controllers.by_plant else "controllers"
     pid = gains.pid
@@ -212,7 +205,8 @@ def simulate(
     if switches:
         typer.echo("Switches: " + ", ".join(f"to {law} at {t_s:g} s" for t_s, law in switches))
     typer.echo("")
-    typer.echo(comparison_tables(results, baseline="pid" if "pid" in results else None))
+    baseline = "pid" if "pid" in results else None
+    typer.echo(comparison_tables(results, baseline=baseline, faults=faults))
     typer.echo("")
     typer.echo(
         "wall time: "

@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 import rigd.config.load
 from rigd.cli import app
-from rigd.config.load import Config, ConfigError, config_with, load_config
+from rigd.config.load import Config, ConfigError, config_layers, config_with, load_config
 from tests.conftest import CONFIG_DIR
 
 
@@ -112,6 +112,15 @@ def test_later_layers_win_and_a_list_replaces_whole(tmp_path: Path) -> None:
     assert cfg.sim.identified.c == (0.03, 0.14, -0.002)
 
 
+def test_config_layers_name_the_base_and_every_overlay_in_order(tmp_path: Path) -> None:
+    one, two = tmp_path / "one.yaml", tmp_path / "two.yaml"
+    one.write_text("controllers: {pid: {kp: 11.0}}\n")
+    two.write_text("controllers: {pid: {kp: 12.0}}\n")
+    given = [CONFIG_DIR, one, two]
+    assert config_layers(load_config(given), given) == [str(CONFIG_DIR), str(one), str(two)]
+    assert config_layers(load_config(CONFIG_DIR), CONFIG_DIR) == [str(CONFIG_DIR)]
+
+
 def test_an_error_names_the_overlay_file_that_gave_the_bad_key(tmp_path: Path) -> None:
     one, two = tmp_path / "one.yaml", tmp_path / "two.yaml"
     one.write_text("controllers: {pid: {kp: -3.0}}\nfriction: {fc_nn: 1.0}\nrigg: {}\n")
@@ -184,7 +193,7 @@ def test_the_verbs_take_repeated_config_and_a_lone_overlay(
     tuned = tmp_path / "tuned.yaml"
     tuned.write_text("controllers:\n  pid: {kp: 12.5}\n")
     runner = CliRunner()
-    args = ["simulate", "--controller", "pid", "--duration", "0.2"]
+    args = ["simulate", "--plant", "identified", "--controller", "pid", "--duration", "0.2"]
     for config in (["--config", str(tuned)], ["-c", str(CONFIG_DIR), "-c", str(tuned)]):
         result = runner.invoke(app, [*args, *config])
         assert result.exit_code == 0, result.output

@@ -142,11 +142,13 @@ class Session:
             t, y = float(status["t_s"]), float(status["position_mm"])
             t_first = t if t_first is None else t_first
             seen.append((t, y))
-            while seen and seen[0][0] < t - window_s:
+            # Keep the newest sample at or before the window's start: polls sparser than the
+            # window (a fast time scale, a slow status) still cover it, judged over a little more.
+            while len(seen) > 1 and seen[1][0] <= t - window_s:
                 seen.popleft()
             span = max(p for _, p in seen) - min(p for _, p in seen)
             self.progress(f"{what}: position {y:.3f} mm, moved {span:.3f} mm in {window_s:g} s")
-            covered = t - seen[0][0] >= window_s * 0.9 and t - t_first >= window_s
+            covered = t - seen[0][0] >= window_s and t - t_first >= window_s
             if not status.get("moving") and covered and span < threshold_mm:
                 return status
             if t - t_first > timeout_s:

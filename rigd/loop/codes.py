@@ -9,11 +9,15 @@ from __future__ import annotations
 
 from typing import Literal
 
+from rigd.controllers.params import CONTROLLER_NAMES
 from rigd.protocol import MOVE_PROFILES as MOVE_PROFILES
 from rigd.protocol import SIM_FAULTS as SIM_FAULTS
 
 State = Literal["idle", "active", "fault"]
 STATES: tuple[State, ...] = ("idle", "active", "fault")
+# The numbers the status words, events and rows carry for a state and a controller.
+STATE_CODE: dict[str, int] = {name: k for k, name in enumerate(STATES)}
+CONTROLLER_INDEX: dict[str, int] = {name: k for k, name in enumerate(CONTROLLER_NAMES)}
 IDLE, ACTIVE, FAULT = 0, 1, 2
 
 # Move profiles the ``move`` verb takes and the simulated faults ``sim`` forces, by code (the

@@ -13,6 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 from rigd.controllers import CONTROLLER_NAMES, PositionController
 from rigd.loop import codes
+from rigd.loop.codes import CONTROLLER_INDEX, STATE_CODE
 from rigd.loop.commands import NumericReply
 from rigd.loop.safety import (
     sample_fault_code,
@@ -35,8 +36,6 @@ if TYPE_CHECKING:
     from rigd.loop.trajectory import Trajectory
 
 _NAN = math.nan
-_INDEX = {name: k for k, name in enumerate(CONTROLLER_NAMES)}
-_STATE_CODE = {name: k for k, name in enumerate(codes.STATES)}
 # While jogging off a tripped switch, the position may pass the one it started from toward the
 # tripped end by this much before it is a fault: the law's first swings against the end stop
 # (the pneumatic sim's pid swings by 0.6 mm there, its end stop 1 mm past the switch).
@@ -138,7 +137,7 @@ class CommandHandlers:
         self.state = "active"
         if self.following is not None:
             self.following.start(self.sample.position_mm)
-        self._emit(codes.E_STATE, codes.ACTIVE, _INDEX.get(self.controller.name, -1))
+        self._emit(codes.E_STATE, codes.ACTIVE, CONTROLLER_INDEX.get(self.controller.name, -1))
 
     def run_reference(self, table: Sequence[float]) -> None:
         """Offline: track ``table[k]`` at the k-th tick from now, active from the next tick with
@@ -159,7 +158,7 @@ class CommandHandlers:
         if self.state == "idle":
             self._activate()
         self._emit(codes.E_SETPOINT, mm)
-        return codes.R_OK, (mm, _STATE_CODE[self.state]), None
+        return codes.R_OK, (mm, STATE_CODE[self.state]), None
 
     def _cmd_move(self, args: Sequence[float], obj: Any) -> NumericReply:
         mm, kind_f, vmax = args[0], args[1], args[2]
@@ -232,8 +231,8 @@ class CommandHandlers:
             self.transfer.cancel()
             self.trajectory.clear()
             self.setpoint_mm = _NAN
-            self._emit(codes.E_STATE, codes.IDLE, _INDEX.get(self.controller.name, -1))
-        return codes.R_OK, (_STATE_CODE[self.state],), None
+            self._emit(codes.E_STATE, codes.IDLE, CONTROLLER_INDEX.get(self.controller.name, -1))
+        return codes.R_OK, (STATE_CODE[self.state],), None
 
     def _cmd_reset(self, args: Sequence[float], obj: Any) -> NumericReply:
         if args and args[0]:
@@ -242,7 +241,7 @@ class CommandHandlers:
         if off_limit and not (self.state == "fault" and self.fault_code == codes.F_LIMIT):
             return codes.R_NOT_AT_LIMIT, (float(self.fault_code),), None
         if self.state != "fault":
-            return codes.R_OK, (_STATE_CODE[self.state], 0.0), None
+            return codes.R_OK, (STATE_CODE[self.state], 0.0), None
         if self.io_code:
             return codes.R_CANNOT_RESET, (float(self.io_code), 0.0, 0.0, 0.0), self._texts[T_IO]
         sample = self.sample
@@ -264,7 +263,7 @@ class CommandHandlers:
         self.fault_code = codes.F_NONE
         self._set_text(T_FAULT, None)
         self.rules.clear_history()
-        self._emit(codes.E_STATE, codes.IDLE, _INDEX.get(self.controller.name, -1), 1.0)
+        self._emit(codes.E_STATE, codes.IDLE, CONTROLLER_INDEX.get(self.controller.name, -1), 1.0)
         return cleared
 
     def _jog_off_limit(self, position_mm: float) -> NumericReply:
@@ -294,25 +293,23 @@ class CommandHandlers:
         values = (codes.ACTIVE, *cleared[1][1:6], position_mm, target, creep)
         return codes.R_OK, values, cleared[2]
 
-    def _off_limit_fault(
-        self, sample: Sample, fault: tuple[int, float, float, float]
-    ) -> tuple[int, float, float, float]:
+    def _off_limit_fault(self, sample: Sample) -> tuple[int, float, float, float]:
         """The tick's fault while jogging off a switch: a tripped switch is no fault while the
         jog runs and the piston has not passed its start toward the tripped end (the setpoint
         starts on the switch, so the piston may make it again on the way); at the jog's end the
         switch must read clear."""
+        limit = True
         if self.state != "active" or not self.trajectory.moving:
             self._off_limit_dir = 0  # stopped, or the jog ended: the switch counts again
             if not sample.limit_tripped:
                 self._emit(codes.E_OFF_LIMIT_CLEAR, sample.position_mm)
-            return fault
-        if not sample.limit_tripped:
-            return fault
-        toward = (sample.position_mm - self._off_limit_from_mm) * self._off_limit_dir
-        if toward > OFF_LIMIT_TOLERANCE_MM:
-            self._off_limit_dir = 0  # the wrong way: the limit fault again
-            return fault
-        return sample_fault_code(self.rig, sample, self.backend.has_pressure, limit=False)
+        elif sample.limit_tripped:
+            toward = (sample.position_mm - self._off_limit_from_mm) * self._off_limit_dir
+            if toward > OFF_LIMIT_TOLERANCE_MM:
+                self._off_limit_dir = 0  # the wrong way: the limit fault again
+            else:
+                limit = False
+        return sample_fault_code(self.rig, sample, self.backend.has_pressure, limit=limit)
 
     def _cmd_switch(self, args: Sequence[float], obj: Any) -> NumericReply:
         k = int(args[0])
@@ -331,7 +328,7 @@ class CommandHandlers:
             )
         self._last_switch_tick = self.tick
         self._switch_to(new, codes.E_SWITCH)
-        return codes.R_OK, (float(k), 1.0, float(_INDEX.get(old.name, -1))), None
+        return codes.R_OK, (float(k), 1.0, float(CONTROLLER_INDEX.get(old.name, -1))), None
 
     def _switch_to(self, new: PositionController, event: int) -> None:
         """Bumpless transfer (:class:`rigd.loop.bump.Transfer`): the new law starts from the old
@@ -352,7 +349,10 @@ class CommandHandlers:
             integral_v=i0,
         )
         self.controller = new
-        i_old, i_new = _INDEX.get(old.name, -1), _INDEX.get(new.name, -1)
+        i_old, i_new = (
+            CONTROLLER_INDEX.get(old.name, -1),
+            CONTROLLER_INDEX.get(new.name, -1),
+        )
         self.bump.switched(i_old, i_new, self.tick)
         self._emit(event, i_old, i_new)
 
@@ -361,10 +361,14 @@ class CommandHandlers:
         new: Mapping[str, PositionController] = obj
         name = self.controller.name
         if name not in new:
-            return codes.R_NO_CONTROLLER_IN_SET, (float(_INDEX.get(name, -1)),), None
+            return (
+                codes.R_NO_CONTROLLER_IN_SET,
+                (float(CONTROLLER_INDEX.get(name, -1)),),
+                None,
+            )
         self.controllers = dict(new)
         self._switch_to(self.controllers[name], codes.E_NEW_GAINS)
-        return codes.R_OK, (float(_INDEX.get(name, -1)),), None
+        return codes.R_OK, (float(CONTROLLER_INDEX.get(name, -1)),), None
 
     def _cmd_sim(self, args: Sequence[float], obj: Any) -> NumericReply:
         faults = getattr(self.backend, "faults", None)

@@ -18,8 +18,7 @@ import time
 from array import array
 from typing import Any
 
-from rigd.controllers import CONTROLLER_NAMES
-from rigd.loop import codes
+from rigd.loop.codes import CONTROLLER_INDEX, STATE_CODE
 from rigd.loop.shm import (
     END_FAULT,
     END_RECORD_OFF,
@@ -71,8 +70,6 @@ _C_T, _C_SETPOINT = _AT_TRACE + COL_T_S, _AT_TRACE + COL_SETPOINT_MM
 _C_U, _C_VALVE = _AT_TRACE + COL_U_V, _AT_TRACE + COL_VALVE_V
 _C_TERMS, _C_LATENESS = _AT_TRACE + COL_E_V, _AT_LATENESS
 _NAN = math.nan
-_INDEX = {name: k for k, name in enumerate(CONTROLLER_NAMES)}
-_STATE_CODE: dict[str, int] = {name: k for k, name in enumerate(codes.STATES)}
 
 HEAD, TAIL, DROPPED = 0, 1, 2
 
@@ -214,8 +211,8 @@ class RowProducer:
         k = (w % ring.capacity) * STRIDE
         buf[k] = loop.tick
         put_trace_row(buf, k + _AT_TRACE, loop.sample.t_s, loop)
-        buf[k + COL_CONTROLLER] = _INDEX.get(loop.controller.name, -1)
-        buf[k + _AT_STATE] = _STATE_CODE[state]
+        buf[k + COL_CONTROLLER] = CONTROLLER_INDEX.get(loop.controller.name, -1)
+        buf[k + _AT_STATE] = STATE_CODE[state]
         buf[k + _AT_LATENESS] = loop.lateness_s
         buf[k + SEG] = self.segment
         c[ring.i_head] = w + 1  # last: the row is whole before the consumer sees it

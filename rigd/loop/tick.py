@@ -21,6 +21,7 @@ from hal.rig import FollowingErrorLimits, MotionLimits
 from rigd.controllers import PositionController
 from rigd.loop import codes
 from rigd.loop.bump import T_FADING, SwitchBump, Transfer
+from rigd.loop.codes import CONTROLLER_INDEX
 from rigd.loop.commands import Command, NumericReply
 from rigd.loop.handlers import CommandHandlers
 from rigd.loop.params import MoveDefaults, OverrunPolicy
@@ -28,7 +29,7 @@ from rigd.loop.safety import FollowingError, following_cap_mm, sample_fault_code
 from rigd.loop.shm import NSTATUS, T_FAULT, T_IO
 from rigd.loop.timing import Histogram, OverrunRules
 from rigd.loop.trajectory import Trajectory
-from rigd.loop.transport import CONTROLLER_INDEX, Outbox, TickSink, Transport, status_writer
+from rigd.loop.transport import Outbox, TickSink, Transport, status_writer
 
 # Speeds of the filtered velocity estimate below this are rest (far below any sensor's step).
 V_REST_MM_S = 1e-12
@@ -65,7 +66,6 @@ class ControlLoop(CommandHandlers):
         if controller not in controllers:
             raise KeyError(controller)
         tr = transport if transport is not None else Transport()
-        self.transport = tr
         self.backend = backend
         self.rig = rig
         self.controllers: dict[str, PositionController] = dict(controllers)
@@ -315,9 +315,11 @@ class ControlLoop(CommandHandlers):
         pos_mm = sample.position_mm
         self._y_v = (pos_mm - self._offset_mm) / self._mm_per_v
         self._track_velocity(pos_mm)
-        fault = sample_fault_code(self.rig, sample, backend.has_pressure)
-        if self._off_limit_dir:
-            fault = self._off_limit_fault(sample, fault)
+        fault = (
+            self._off_limit_fault(sample)
+            if self._off_limit_dir
+            else sample_fault_code(self.rig, sample, backend.has_pressure)
+        )
         if fault[0]:
             self._fault(*fault)
             self._mark_ready()  # the rig answers; what it says is a fault to show, not a hang
@@ -394,12 +396,13 @@ class ControlLoop(CommandHandlers):
         unless it is not finite or the piston is beyond the following error of ``setpoint_mm``
         (NaN: no setpoint, no following error); either latches a fault, the valve at null."""
         try:
+            beyond = False
             if setpoint_mm == setpoint_mm:
                 self.setpoint_mm = setpoint_mm
-                if self._beyond_following(setpoint_mm):
-                    self._end_tick()
-                    return
-            if u_v - u_v != 0.0:
+                beyond = self._beyond_following(setpoint_mm)
+            if beyond:
+                pass  # the following error latched its fault, the valve at null
+            elif u_v - u_v != 0.0:
                 self._fault(codes.F_NOT_FINITE, u_v, -1.0)
             else:
                 self._drive(u_v)

@@ -23,8 +23,7 @@ from dataclasses import dataclass, field
 from queue import SimpleQueue
 from typing import TYPE_CHECKING, Any, Protocol
 
-from rigd.controllers import CONTROLLER_NAMES
-from rigd.loop import codes
+from rigd.loop.codes import CONTROLLER_INDEX, STATE_CODE
 from rigd.loop.shm import H_SEQ, STATUS_FIELDS
 
 if TYPE_CHECKING:
@@ -193,11 +192,13 @@ STATUS_WRITES: Mapping[str, str] = {
     "sw_integral_start_v": "tr.integral_v",
 }
 
-CONTROLLER_INDEX = {name: k for k, name in enumerate(CONTROLLER_NAMES)}
-STATE_CODE = {name: k for k, name in enumerate(codes.STATES)}
 # A name standing alone (not an attribute after a dot): the locals an expression reads.
 _NAME = re.compile(r"(?<![.\w])[A-Za-z_]\w*")
-_GLOBALS: dict[str, Any] = {"_NAN": math.nan, "_INDEX": CONTROLLER_INDEX, "_STATE_CODE": STATE_CODE}
+_GLOBALS: dict[str, Any] = {
+    "_NAN": math.nan,
+    "_INDEX": CONTROLLER_INDEX,
+    "_STATE_CODE": STATE_CODE,
+}
 
 
 def status_source(

@@ -5,7 +5,7 @@ from __future__ import annotations
 import signal
 from typing import Any
 
-from rigd.daemon.startup import DaemonParts
+from rigd.daemon.startup import DaemonParts, null_from_outside
 from rigd.loop.shm import S
 
 
@@ -28,11 +28,17 @@ class Shutdown(DaemonParts):
             rec.closing(self._close_reason())
         if link is not None:
             self._stopping_core = True
-            if not link.died.is_set():
+            stopped_here = not link.died.is_set()
+            if stopped_here:
                 # A core already finishing (a shutdown request, its own SIGTERM) is waited for,
                 # not signalled again.
                 link.stop(signal_it=link.word("running") != 0.0)
             link.died.wait(5.0)
+            if stopped_here and link.exit_code != 0:
+                # It did not finish its own stop (killed after the timeout, or a signal it did
+                # not handle): its last valve command may still be on the card.
+                done = null_from_outside(self.cfg, self.opts, link)
+                log.error("core_not_stopped_cleanly", exit_code=link.exit_code, valve=done)
             self._log_core_events()
         if self.api is not None:
             self.api.stop()

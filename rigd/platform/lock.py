@@ -80,6 +80,8 @@ class RigLock:
             if not stat.S_ISREG(st.st_mode)
             else f"it belongs to uid {st.st_uid}, not this daemon's ({os.geteuid()})"
             if st.st_uid != os.geteuid()
+            else f"it has {st.st_nlink} names (a hard link to another file)"
+            if st.st_nlink != 1
             else None
         )
         if problem is not None:

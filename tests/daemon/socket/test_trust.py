@@ -53,6 +53,17 @@ def test_a_lock_file_another_user_planted_is_refused(shared_dir: Path) -> None:
     assert lock.read_text() == "1\n"
 
 
+def test_a_hard_link_at_the_lock_is_refused_and_its_target_untouched(shared_dir: Path) -> None:
+    # Where fs.protected_hardlinks is off, a link to one of the daemon's own files passes the
+    # uid check: the link count gives it away.
+    victim = shared_dir / "victim"
+    victim.write_text("precious\n")
+    os.link(victim, shared_dir / "rigd.sock.lock")
+    with pytest.raises(StartError, match="hard link"):
+        InstanceLock(shared_dir / "rigd.sock.lock").acquire()
+    assert victim.read_text() == "precious\n"
+
+
 def test_a_lock_that_is_not_a_regular_file_is_refused(shared_dir: Path) -> None:
     os.mkfifo(shared_dir / "rigd.sock.lock")
     with pytest.raises(StartError, match="not a regular file"):

@@ -58,4 +58,5 @@ def test_a_still_window_between_slips_is_found() -> None:
     samples = [(0.2 * k, 40.0 + 0.8 * ((0.2 * k) // 10.0)) for k in range(400)]
     sess = ScriptedSession(samples[45:])  # start just before a slip at t = 10 s
     status = sess.wait_still("rest", window_s=1.0, threshold_mm=0.05, timeout_s=30.0)
-    assert status["t_s"] >= 11.0
+    # The first still window after the slip at 10 s ends a window later, at 11 s.
+    assert status["t_s"] == pytest.approx(11.0)

@@ -363,6 +363,7 @@ def test_hal_check_clocked_needs_a_read_back_channel_the_device_has(
     result = CliRunner().invoke(app, ["hal", "check", "--clocked"])
     assert result.exit_code == 1  # no read-back, no proof
     assert "problem: configuring the NI DAQ failed" in result.output
+    assert "_ao0_vs_aognd" in result.output  # the read-back channel the device lacks, named
     # A spare AI wired to the AO pin instead: the fake's ai3 follows the pin the way a wire would.
     d = _config(tmp_path, **{"check.readback_channel": "Dev1/ai3"})
     read = driver.interp.read_analog_f64.side_effect
@@ -378,6 +379,7 @@ def test_hal_check_clocked_needs_a_read_back_channel_the_device_has(
     driver.ai_volts = np.array([100.0 / 30.48, 2.0, 1.5, 0.0])
     result = CliRunner().invoke(app, ["hal", "check", "--clocked", "--config", str(d)])
     assert "clocked step: 5.5 V written clocked; Dev1/ai3 read 5.5000 V" in result.output
+    assert result.exit_code == 0, result.output
 
 
 def test_hal_check_clocked_a_refused_commit_is_a_problem(driver: FakeDriver) -> None:

@@ -44,7 +44,7 @@ def test_the_sim_plant_gets_the_null_while_the_line_is_low(cfg: Config) -> None:
     for _ in range(200):
         backend.write(9.0)
         backend.wait_next_tick()
-    assert backend.plant.position_mm != start and backend.enable.words[PUMP] >= before
+    assert backend.plant.position_mm != start and backend.enable.words[PUMP] > before
     moved = backend.plant.position_mm
     backend.enable.set(False)  # another process (the supervisor's watchdog) drops the line
     for _ in range(200):

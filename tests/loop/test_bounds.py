@@ -71,7 +71,7 @@ def test_a_sine_within_speed_but_beyond_acceleration_is_refused(cfg: Config) -> 
     # 5 mm at a frequency whose (2 pi f)^2 A is just past the limit while 2 pi f A is not.
     freq = (m.max_acceleration_mm_s2 / 5.0) ** 0.5 / (2 * 3.141592653589793) * 1.01
     v, a = sine_peaks(5.0, freq)
-    assert v < m.max_velocity_mm_s < a
+    assert v < m.max_velocity_mm_s and a > m.max_acceleration_mm_s2
     r = ask(loop, "sine", centre_mm=150.0, amplitude_mm=5.0, freq_hz=freq, cycles=3)
     assert not r["ok"] and "max_acceleration_mm_s2" in r["error"]
     ok = ask(loop, "sine", centre_mm=150.0, amplitude_mm=5.0, freq_hz=freq / 1.05, cycles=3)
@@ -175,7 +175,8 @@ def test_off_limit_recovery_jogs_away_from_the_tripped_end(cfg: Config) -> None:
     # Away from the tripped end only: the setpoint never rises, the piston never passes its start.
     assert all(b <= a for a, b in itertools.pairwise(setpoints))
     assert max(positions) <= start + OFF_LIMIT_TOLERANCE_MM
-    # Near the end the pneumatic sim's laws hold in a limit cycle of about +-0.7 mm.
+    # Near the end the pneumatic sim's laws hold about 1.5 mm above soft_max_mm in a limit cycle of
+    # about +-0.7 mm (docs/safety.md): within 2.5 mm of it.
     assert abs(loop.sample.position_mm - cfg.rig.soft_max_mm) < 2.5
     names = [name for name, _ in events(loop)]
     assert "off_limit" in names and "off_limit_clear" in names

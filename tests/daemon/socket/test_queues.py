@@ -97,6 +97,7 @@ def test_lines_after_a_command_are_answered_after_it(cfg: Config, tmp_path: Path
 def test_status_answers_while_the_core_is_stopped(tmp_path: Path) -> None:
     from tests.daemon.test_daemon import DaemonProcess, cli
 
+    bound = DaemonConfig().max_commands_in_flight  # the shipped daemon.yaml keeps the default
     d = DaemonProcess(tmp_path)
     try:
         with Client(d.socket, timeout_s=DEADLINE_S) as c:
@@ -112,13 +113,13 @@ def test_status_answers_while_the_core_is_stopped(tmp_path: Path) -> None:
                         (x := other.request("status"))["status"]["core"]["ticking"] is False and x
                     ),
                 )
-                assert s["ok"] and s["status"]["api"]["over_bound"] >= 20 - 4
+                assert s["ok"] and s["status"]["api"]["over_bound"] >= 20 - bound
             code, out = cli(d, "status")
             assert code == 0, out
         finally:
             os.kill(core, signal.SIGCONT)
         got = replies(flood, 20)
         assert [g["id"] for g in got] == list(range(20))
-        assert sum(1 for g in got if "not executed" in g.get("error", "")) >= 16
+        assert sum(1 for g in got if "not executed" in g.get("error", "")) >= 20 - bound
     finally:
         d.stop()

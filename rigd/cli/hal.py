@@ -312,6 +312,11 @@ def _with_open(backend: NidaqBackend, report: Report, body: Callable[[], None]) 
         report.refuse(_no_driver(exc))
     finally:
         backend.close()
+        if backend.valve_unsure is not None:  # the closing null did not get through either
+            report.problems.append(
+                f"critical: valve may not be at null ({backend.valve_unsure}); the enable line "
+                "was dropped where the card answered; run `rigd hal safe` once the card answers"
+            )
 
 
 def _clocked(cfg: Config, report: Report) -> None:

@@ -6,7 +6,7 @@ import dataclasses
 from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any, NoReturn
 
 import typer
 
@@ -124,6 +124,36 @@ def _backend(cfg: Config, sim: bool, verb: str) -> tuple[Backend, AbstractContex
     except RigBusyError as exc:
         fail(str(exc), EXIT_REFUSED)
     return backend, lock
+
+
+def _valve_unsure(backend: Backend) -> str | None:
+    """Why the valve may not be at its null once the run is over (the card's backend could not
+    write it: the card gone, a clear that failed), or None."""
+    why = getattr(backend, "valve_unsure", None)
+    return why if isinstance(why, str) else None
+
+
+def _unsure_line(what: str, why: str) -> str:
+    return (
+        f"{what}: critical: valve may not be at null ({why}); the enable line was dropped where "
+        "the card answered; run `rigd hal safe` once the card answers"
+    )
+
+
+def _stopped(what: str, exc: Exception, backend: Backend) -> NoReturn:
+    """The run ended on ``exc``: say so, and where the valve is (never "at null" when the null
+    did not get through)."""
+    why = _valve_unsure(backend)
+    if why is None:
+        fail(f"{what} stopped, valve at null: {exc}", EXIT_REFUSED)
+    fail(f"{_unsure_line(what + ' stopped', why)}; it stopped on: {exc}", EXIT_REFUSED)
+
+
+def _null_reached(what: str, backend: Backend) -> None:
+    """A run that ended well whose closing null did not get through still exits 1."""
+    why = _valve_unsure(backend)
+    if why is not None:
+        fail(_unsure_line(what, why), EXIT_REFUSED)
 
 
 def _session(cfg: Config, backend: Backend, sim: bool) -> Session:
@@ -249,7 +279,8 @@ def friction(
     except DriverNotFoundError as exc:
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     except (IdentifyError, BackendError) as exc:
-        fail(f"friction identification stopped, valve at null: {exc}", EXIT_REFUSED)
+        _stopped("friction identification", exc, backend)
+    _null_reached("friction identification", backend)
     output.say(friction_report(exp, fit, cfg.friction))
     output.doc["result"] = {
         "fit": plain(fit),
@@ -381,7 +412,8 @@ def _plant_closed_loop(
     except DriverNotFoundError as exc:
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     except (IdentifyError, BackendError) as exc:
-        fail(f"plant identification stopped, valve at null: {exc}", EXIT_REFUSED)
+        _stopped("plant identification", exc, backend)
+    _null_reached("plant identification", backend)
     output.say(closed_loop_report(rec, fit))
     # Friction is in the data the model was fitted to: the written model has no friction block.
     params = fit.model.params(friction_feedback=False)
@@ -453,7 +485,8 @@ def _plant_open_loop(
     except DriverNotFoundError as exc:
         fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
     except (IdentifyError, BackendError) as exc:
-        fail(f"plant identification stopped, valve at null: {exc}", EXIT_REFUSED)
+        _stopped("plant identification", exc, backend)
+    _null_reached("plant identification", backend)
     output.say(plant_report(exp, fit))
     output.doc["result"] = {
         **plain(fit, _LONG),

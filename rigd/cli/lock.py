@@ -5,8 +5,11 @@ while a daemon drives the rig, and a daemon started meanwhile is refused while t
 from __future__ import annotations
 
 import os
+import signal
+import threading
 from pathlib import Path
-from typing import TYPE_CHECKING
+from types import FrameType
+from typing import TYPE_CHECKING, Any
 
 from rigd.platform.lock import RigLock, RigLockHeld, RigLockRefused, lock_path
 from rigd.protocol import default_socket_path
@@ -26,9 +29,44 @@ def rig_lock_path(cfg: Config) -> Path:
     return lock_path(Path(env) if env else default_socket_path(cfg.daemon.socket_path))
 
 
-def take_rig_lock(cfg: Config, verb: str) -> RigLock:
+class HeldRig:
+    """The rig lock held for a verb's run. Inside its ``with`` block a SIGTERM or SIGHUP (``kill``,
+    a closed terminal, systemd) is the verb's Ctrl-C: a :class:`KeyboardInterrupt` in the tick,
+    which the loop ends with the valve at null and the enable line down. Without this the
+    signal's default ended the process where it was, the valve left at the last command."""
+
+    SIGNALS = (signal.SIGTERM, signal.SIGHUP)
+
+    def __init__(self, lock: RigLock) -> None:
+        self.lock = lock
+        self._old: dict[int, Any] = {}
+
+    @property
+    def path(self) -> Path:
+        return self.lock.path
+
+    def __enter__(self) -> HeldRig:
+        self.lock.__enter__()
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._old[sig] = signal.signal(sig, _interrupt)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old.clear()
+        self.lock.__exit__(*exc)
+
+
+def _interrupt(signum: int, frame: FrameType | None) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
+def take_rig_lock(cfg: Config, verb: str) -> HeldRig:
     """The rig lock, taken (a ``with`` block on it releases it at its end; so does the end of
-    the process); :class:`RigBusyError` when another program holds it."""
+    the process; inside the block SIGTERM is a Ctrl-C, :class:`HeldRig`);
+    :class:`RigBusyError` when another program holds it."""
     lock = RigLock(rig_lock_path(cfg))
     try:
         lock.acquire()
@@ -43,4 +81,4 @@ def take_rig_lock(cfg: Config, verb: str) -> RigLock:
         raise RigBusyError(
             f"{verb}: cannot take the rig lock {lock.path}: {exc.strerror or exc}"
         ) from None
-    return lock
+    return HeldRig(lock)

@@ -8,6 +8,8 @@ AO writes (``hal check``, on demand), never the wall clock."""
 from __future__ import annotations
 
 import dataclasses
+import os
+import signal
 from collections.abc import Callable
 from typing import Any
 
@@ -202,4 +204,24 @@ def test_a_verb_on_the_card_ends_at_null_or_says_it_may_not_be(
         assert "a valve pulse was stopped by a loop fault" in out
     assert "backend write error" in out or "waiting for the tick" in out, out
     assert inject.to_null(clocked) <= 2
+    assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (NULL_V, False)
+
+
+@pytest.mark.parametrize("verb", list(VERBS))
+def test_sigterm_of_a_verb_on_the_card_ends_at_null(driver: FakeDriver, verb: str) -> None:
+    # The process the verb runs in is killed as an operator or systemd would (kill, SIGTERM):
+    # the verb's tick ends at null as on Ctrl-C. The test's own handler stands in for the
+    # default (which ended the process with the valve at the last command), so that a verb
+    # without a handler of its own fails this test rather than ending the test run.
+    argv, after = VERBS[verb]
+    default: list[int] = []
+    old = signal.signal(signal.SIGTERM, lambda signum, frame: default.append(signum))
+    try:
+        inject = Inject(driver, lambda d: os.kill(os.getpid(), signal.SIGTERM), after)
+        result = CliRunner().invoke(app, argv)
+    finally:
+        signal.signal(signal.SIGTERM, old)
+    assert default == [], "the verb left SIGTERM to its default: the valve stayed driven"
+    assert result.exit_code == 130 and inject.driving_after == 0, result.output  # as on Ctrl-C
+    assert inject.to_null(clocked=verb == "identify") <= 1
     assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (NULL_V, False)

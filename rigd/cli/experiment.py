@@ -90,7 +90,9 @@ class Session:
         status: dict[str, Any] = self.ask("status")["status"]
         if status["state"] == "fault":
             reason = (status.get("fault") or {}).get("reason")
-            fail(f"the daemon faulted ({reason}); experiment aborted", EXIT_REFUSED)
+            critical = status.get("critical")  # the null did not get through (the card's fault)
+            also = f"; CRITICAL: {critical}" if critical else ""
+            fail(f"the daemon faulted ({reason}){also}; experiment aborted", EXIT_REFUSED)
         now = time.monotonic()
         if status["t_s"] != self._last_t:
             self._last_t, self._last_t_wall = status["t_s"], now

@@ -8,16 +8,19 @@ AO writes (``hal check``, on demand), never the wall clock."""
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import signal
+import time
 from collections.abc import Callable
 from typing import Any
 
 import pytest
+import typer
 from typer.testing import CliRunner
 
 from hal.nidaq.backend import NidaqBackend
-from rigd.cli import app
+from rigd.cli import app, experiment
 from rigd.config.load import Config
 from rigd.loop.messages import VALVE_UNSURE
 from tests._nidaq_fake import FakeDriver, FakeRealTime
@@ -118,10 +121,36 @@ def _daemon_loop(cfg: Config, d: FakeDriver) -> tuple[Any, NidaqBackend]:
     return loop, backend
 
 
+class OnTheLoop(experiment.Session):
+    """``rigd experiment``'s session whose status is the loop's own status document (what the
+    daemon serves): how an experiment meets the card's faults."""
+
+    def __init__(self, loop: Any) -> None:
+        self.loop = loop
+        self.quiet = True
+        self._last_t = math.nan
+        self._last_t_wall = time.monotonic()
+
+    def ask(self, verb: str, **args: Any) -> dict[str, Any]:
+        assert verb == "status"
+        return {"ok": True, "status": self.loop.snapshot()}
+
+
+def _experiment_aborts(loop: Any, capsys: pytest.CaptureFixture[str], *words: str) -> None:
+    capsys.readouterr()
+    with pytest.raises(typer.Exit) as exit_:
+        OnTheLoop(loop).status()
+    line = capsys.readouterr().err.strip()
+    assert exit_.value.exit_code == 1 and line.startswith("rigd: the daemon faulted ("), line
+    assert all(w in line for w in words) and line.endswith("experiment aborted"), line
+
+
 @pytest.mark.parametrize("fault", list(FAULTS))
 def test_the_daemons_loop_on_the_card_ends_at_null(
-    cfg: Config, driver: FakeDriver, fault: str
+    cfg: Config, driver: FakeDriver, capsys: pytest.CaptureFixture[str], fault: str
 ) -> None:
+    """The daemon column's card cells, and the experiment column's: an experiment polling this
+    loop's status stops on the fault, naming it (and the critical while the null is out)."""
     loop, backend = _daemon_loop(cfg, driver)
     ticks = 0
     while loop.tick < 5:
@@ -137,6 +166,7 @@ def test_the_daemons_loop_on_the_card_ends_at_null(
             doc = loop.snapshot()
             assert doc["state"] == "fault" and doc["critical"] == VALVE_UNSURE
         assert "cannot be reached" in (loop.fault_reason or "")
+        _experiment_aborts(loop, capsys, "cannot be reached", "CRITICAL: valve may not be at null")
         back = inject.edges
         driver.come_back()  # powered up afresh: AO at 0 V, the enable line low
         while ticks < 5 and driver.pins[AO0] != NULL_V:
@@ -155,6 +185,7 @@ def test_the_daemons_loop_on_the_card_ends_at_null(
     assert doc["state"] == "fault" and doc["critical"] is None  # latched, the null got through
     assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (NULL_V, False)
     assert inject.driving_after == 0  # no command reached the pin after the fault
+    _experiment_aborts(loop, capsys, (loop.fault_reason or "?").split(":")[0])
     assert not ask(loop, "setpoint", mm=120.0)["ok"]  # reset first
     loop.finish()
     backend.close()

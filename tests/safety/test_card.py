@@ -178,9 +178,9 @@ def test_the_daemons_loop_on_the_card_ends_at_null(
             loop.step()
         expected = {"write error": "backend write error", "failed clear": "waiting for the tick"}
         assert expected[fault] in (loop.fault_reason or "")
-        # The write error: the next tick's write fails and the clocked null goes out on the edge
-        # after it. The failed clear: the null gets through once the clear does (3 periods).
-        assert inject.to_null(clocked=True) <= {"write error": 2, "failed clear": 4}[fault]
+        # The tick that finds the fault writes the null (clocked, or on demand once the failed
+        # clears went through on retry), on the pin by the next edge: one period.
+        assert inject.to_null(clocked=True) == 1
     doc = loop.snapshot()
     assert doc["state"] == "fault" and doc["critical"] is None  # latched, the null got through
     assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (NULL_V, False)
@@ -234,7 +234,9 @@ def test_a_verb_on_the_card_ends_at_null_or_says_it_may_not_be(
     else:
         assert "a valve pulse was stopped by a loop fault" in out
     assert "backend write error" in out or "waiting for the tick" in out, out
-    assert inject.to_null(clocked) <= 2
+    # identify: on the pin by the next edge; hal check: the write after the one that failed
+    # (on a fresh task), in the same tick
+    assert inject.to_null(clocked) == (1 if clocked else 2)
     assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (NULL_V, False)
 
 
@@ -254,5 +256,5 @@ def test_sigterm_of_a_verb_on_the_card_ends_at_null(driver: FakeDriver, verb: st
         signal.signal(signal.SIGTERM, old)
     assert default == [], "the verb left SIGTERM to its default: the valve stayed driven"
     assert result.exit_code == 130 and inject.driving_after == 0, result.output  # as on Ctrl-C
-    assert inject.to_null(clocked=verb == "identify") <= 1
+    assert inject.to_null(clocked=verb == "identify") == 1  # the next edge, or the next write
     assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (NULL_V, False)

@@ -193,28 +193,26 @@ def test_a_core_stall_during_an_experiment_ends_it_with_the_valve_at_null(tmp_pa
     _assert_ended_at_null(_last_run(d), "core stalled")
 
 
-def test_a_core_death_during_an_experiment_ends_it_with_the_valve_at_null(tmp_path: Path) -> None:
+@pytest.mark.parametrize("dies", ["core", "supervisor"])
+def test_a_daemon_process_dying_during_an_experiment_leaves_the_valve_at_null(
+    tmp_path: Path, dies: str
+) -> None:
     d = DaemonProcess(tmp_path)
     core = d.status()["core"]["pid"]
     exp = Experiment(d)
     exp.stepping(d)
-    os.kill(core, signal.SIGKILL)
-    assert d.proc.wait(DEADLINE_S) == 1
+    if dies == "core":
+        os.kill(core, signal.SIGKILL)
+        assert d.proc.wait(DEADLINE_S) == 1
+        d.stop()
+    else:
+        kill_supervisor(d, core)  # returns once the core has gone too
     code, out = exp.result()
-    d.stop()
     assert code == 3 and _rigd_line(out).startswith("rigd: "), out  # the daemon is gone
-    _assert_ended_at_null(_last_run(d), "core died")
-
-
-def test_a_supervisor_death_during_an_experiment_leaves_the_valve_at_null(tmp_path: Path) -> None:
-    d = DaemonProcess(tmp_path)
-    core = d.status()["core"]["pid"]
-    exp = Experiment(d)
-    exp.stepping(d)
-    kill_supervisor(d, core)  # returns once the core has gone too
-    code, out = exp.result()
-    assert code == 3 and _rigd_line(out).startswith("rigd: "), out
-    assert "valve at null (5 V), core exiting" in d.log_text()  # the core's own null
+    if dies == "core":
+        _assert_ended_at_null(_last_run(d), "core died")  # the supervisor's null, the last row
+    else:
+        assert "valve at null (5 V), core exiting" in d.log_text()  # the core's own null
 
 
 # -- a command that expires, and a disk that fills ---------------------------------------------

@@ -235,7 +235,7 @@ def test_a_verb_on_the_card_ends_at_null_or_says_it_may_not_be(
         assert "a valve pulse was stopped by a loop fault" in out
     assert "backend write error" in out or "waiting for the tick" in out, out
     # identify: on the pin by the next edge; hal check: the write after the one that failed
-    # (on a fresh task), in the same tick
+    # (the null), in the same tick
     assert inject.to_null(clocked) == (1 if clocked else 2)
     assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (NULL_V, False)
 

@@ -60,6 +60,9 @@ class HeldRig:
 
 
 def _interrupt(signum: int, frame: FrameType | None) -> None:
+    # Once: a second signal (systemd's, a repeated kill) must not interrupt the null on the way out.
+    for sig in HeldRig.SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 

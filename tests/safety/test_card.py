@@ -240,8 +240,11 @@ def test_a_verb_on_the_card_ends_at_null_or_says_it_may_not_be(
     assert (driver.pins[AO0], driver.do_pins[ENABLE]) == (NULL_V, False)
 
 
+@pytest.mark.parametrize("repeated", [False, True], ids=["once", "repeated"])
 @pytest.mark.parametrize("verb", list(VERBS))
-def test_sigterm_of_a_verb_on_the_card_ends_at_null(driver: FakeDriver, verb: str) -> None:
+def test_sigterm_of_a_verb_on_the_card_ends_at_null(
+    driver: FakeDriver, verb: str, repeated: bool
+) -> None:
     # The process the verb runs in is killed as an operator or systemd would (kill, SIGTERM):
     # the verb's tick ends at null as on Ctrl-C. The test's own handler stands in for the
     # default (which ended the process with the valve at the last command), so that a verb
@@ -251,6 +254,15 @@ def test_sigterm_of_a_verb_on_the_card_ends_at_null(driver: FakeDriver, verb: st
     old = signal.signal(signal.SIGTERM, lambda signum, frame: default.append(signum))
     try:
         inject = Inject(driver, lambda d: os.kill(os.getpid(), signal.SIGTERM), after)
+        if repeated:  # SIGTERM again before every write on the way out (systemd, a kill loop)
+            write = driver.interp.write_analog_f64.side_effect
+
+            def again(*args: Any) -> Any:
+                if inject.at is not None:
+                    os.kill(os.getpid(), signal.SIGTERM)
+                return write(*args)
+
+            driver.interp.write_analog_f64.side_effect = again
         result = CliRunner().invoke(app, argv)
     finally:
         signal.signal(signal.SIGTERM, old)

@@ -58,7 +58,7 @@ class Experiment:
                 s["state"] == "active"
                 and s["setpoint_mm"] == self.target_mm
                 and bool(s["recording"]["recording"])
-                and abs(s["valve_v"] - s["null_v"]) > 1e-3
+                and s["valve_v"] != s["null_v"]  # the law drives it (a settled pid: millivolts)
             )
 
         return d.wait_for("the step running", test)

@@ -34,6 +34,7 @@ def build_app() -> typer.Typer:
             hal,
             identify,
             metrics,
+            panel,
             report,
             simulate,
             stability,

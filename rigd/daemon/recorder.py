@@ -209,6 +209,9 @@ class Recorder:
         self._close_reason = "shutdown"
         self._meta_base = self._base_meta()
         self._writer_sched = writer_scheduler
+        # Called with (buf, capacity, first, n) for each drained batch before its release: the
+        # live stream's fan-out (rigd.daemon.stream); it copies what it keeps and never blocks.
+        self.row_tap: Callable[[Any, int, int, int], None] | None = None
         self.writer_scheduling = "inherited"
         self._thread = threading.Thread(target=self._writer, name="rigd-recorder", daemon=True)
         self._thread.start()
@@ -422,6 +425,9 @@ class Recorder:
                         self._update_run(f)
                     continue
                 f.pending.append(fmt % tuple(buf[k : k + _NCOLS]))
+            tap = self.row_tap
+            if tap is not None:
+                tap(buf, cap, r, n)
             ring.release(r + n)  # frees the slots for the producer
             time.sleep(0)  # let an in-process loop thread take the GIL between batches
 

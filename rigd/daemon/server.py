@@ -48,7 +48,7 @@ from typing import Any
 
 from rigd.daemon.params import DaemonConfig
 from rigd.daemon.port import CorePort
-from rigd.daemon.verbs import DEFAULT_VERBS, Deferred, Handler, RequestError
+from rigd.daemon.verbs import DEFAULT_VERBS, Deferred, Handler, Handover, RequestError
 from rigd.protocol import PROTOCOL_VERSION
 
 Reply = dict[str, Any]
@@ -244,7 +244,7 @@ def admission_refusal(cfg: DaemonConfig, uid: int, open_total: int, open_by_uid:
 
 
 class _Conn:
-    __slots__ = ("closing", "commands", "inbuf", "last_s", "outbuf", "peer", "pending",
+    __slots__ = ("closing", "commands", "handed", "inbuf", "last_s", "outbuf", "peer", "pending",
                  "pending_counted", "sock", "waiting")  # fmt: skip
 
     def __init__(self, sock: socket.socket, peer: tuple[int, int, int]) -> None:
@@ -254,6 +254,7 @@ class _Conn:
         self.outbuf = bytearray()
         self.last_s = time.monotonic()  # the accept, then the end of each request
         self.closing = False  # refused or timed out: only the reply still goes out
+        self.handed = False  # handed over (a stream): the socket is no longer the server's
         self.pending = False  # a deferred request is being worked on
         self.pending_counted = False  # ... and it is one of the commands counted below
         # The lines after the deferred one, in order: (line, counted) or (None, reply ready).
@@ -617,6 +618,9 @@ class ApiServer:
 
     def _answer(self, conn: _Conn, line: bytes, counted: bool) -> None:
         reply = self.handle_line(line, defer=True)
+        if isinstance(reply, Handover):
+            self._hand_over(conn, reply, counted)
+            return
         if isinstance(reply, Deferred):
             conn.pending_counted = counted
             self._defer(conn, reply)
@@ -625,6 +629,25 @@ class ApiServer:
             conn.commands -= 1
         self._send(conn, reply)
         conn.last_s = time.monotonic()
+
+    def _hand_over(self, conn: _Conn, job: Handover, counted: bool) -> None:
+        """The connection leaves the server (a ``stream``): its reply is the last line the
+        server writes; the rest of its bytes and all its future go to ``job.take``."""
+        if counted:
+            conn.commands -= 1
+        pending = bytes(conn.outbuf) + self.encode(self._finish(job.reply, job.rid))
+        conn.outbuf.clear()
+        sock = conn.sock
+        with contextlib.suppress(KeyError, ValueError):
+            self._sel.unregister(sock)
+        self.conns.pop(sock.fileno(), None)
+        self._more.pop(id(conn), None)
+        conn.closing = True  # a turn still holding it reads no more lines of it
+        conn.handed = True  # ... and neither writes to it nor closes it
+        try:
+            job.take(sock, pending)
+        except BaseException as exc:
+            self._abandon(sock, exc)
 
     def _defer(self, conn: _Conn, job: Deferred) -> None:
         conn.pending = True
@@ -707,6 +730,11 @@ class ApiServer:
                     f"unknown verb {verb!r:.80}; verbs: {', '.join(sorted(self.verbs))}"
                 )
             reply = handler(self, req)
+            if isinstance(reply, Handover):
+                if not defer:
+                    raise RequestError(f"{verb!r} needs a connection of its own to stream on")
+                reply.rid = rid
+                return reply
             if isinstance(reply, Deferred):
                 if defer:
                     reply.rid = rid
@@ -756,6 +784,8 @@ class ApiServer:
             self._flush(conn)
 
     def _flush(self, conn: _Conn) -> None:
+        if conn.handed:
+            return
         try:
             while conn.outbuf:
                 n = conn.sock.send(conn.outbuf)

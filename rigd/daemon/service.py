@@ -51,6 +51,7 @@ from rigd.daemon.startup import (
     watchdog_scheduler,
     writer_scheduler,
 )
+from rigd.daemon.stream import StreamHub, install_stream
 from rigd.daemon.supervision import Supervision
 from rigd.daemon.supervisor import CoreLink, CoreSource, CoreStartError, SupervisorPort
 from rigd.loop.messages import Event
@@ -82,6 +83,7 @@ class Daemon(Reloading, Supervision, Shutdown):
             gains, cfg.compensator_friction(self.plant_kind), cfg.rig.position.mm_per_v
         )
         self.recorder: Recorder | None = None
+        self.stream: StreamHub | None = None
         self.recording = recording_place(cfg, opts.state_dir)
         self.socket_path = opts.socket_path or default_socket_path(cfg.daemon.socket_path)
         self.lock = InstanceLock(lock_path(self.socket_path))
@@ -253,6 +255,10 @@ class Daemon(Reloading, Supervision, Shutdown):
         )
         link = self.link
         assert link is not None
+        if self.recorder is not None:  # the stream rides on the recorder's drain of the ring
+            self.stream = StreamHub(self.cfg.rig.period_s, lambda: link.read_status()[0])
+            self.recorder.row_tap = self.stream.tap
+        install_stream(api, self.stream, "it rides on the recorder, which is off")
         api.status_extras["realtime"] = lambda: (
             link.realtime.as_dict() if link.realtime is not None else None
         )

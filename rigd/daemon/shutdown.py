@@ -42,6 +42,8 @@ class Shutdown(DaemonParts):
             self._log_core_events()
         if self.api is not None:
             self.api.stop()
+        if self.stream is not None:
+            self.stream.close()
         # The core has stopped writing rows: close the run with why, every row on disk.
         if rec is not None and not rec.close(self._close_reason()):
             log.error("recorder", error="the recorder did not finish writing in time")

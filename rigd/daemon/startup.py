@@ -17,6 +17,7 @@ from hal.base import BackendError, DriverNotFoundError
 from rigd.config.load import Config
 from rigd.daemon.recorder import Recorder
 from rigd.daemon.server import ApiServer
+from rigd.daemon.stream import StreamHub
 from rigd.daemon.supervisor import CoreLink, SupervisorPort
 from rigd.loop.messages import Event
 from rigd.loop.spec import CoreSpec, HwSpec, SimSpec
@@ -232,6 +233,7 @@ class DaemonParts:
         port: SupervisorPort | None
         _controllers: dict[str, PositionController]
         recorder: Recorder | None
+        stream: StreamHub | None
         recording: RecordingPlace
         socket_path: Path
         lock: InstanceLock

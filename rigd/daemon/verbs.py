@@ -47,6 +47,19 @@ class Deferred:
         self.rid: Any = None
 
 
+class Handover:
+    """What a verb returns when its connection becomes a one-way stream (``stream``): the server
+    sends ``reply`` (its ``v`` and ``id`` added), stops serving the connection and calls
+    ``take(sock, pending)`` with the socket and the reply's bytes not yet sent."""
+
+    __slots__ = ("reply", "rid", "take")
+
+    def __init__(self, reply: Reply, take: Callable[[Any, bytes], None]) -> None:
+        self.reply = reply
+        self.take = take
+        self.rid: Any = None
+
+
 class RequestError(Exception):
     """A request the server answers with an error (bad type, bad value, refused)."""
 

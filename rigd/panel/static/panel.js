@@ -11,17 +11,21 @@ const STATES = ["idle", "active", "fault"];
 const stats = { samples: 0, frames: 0, messages: 0, lastT: null, dropped: 0, source: null };
 window.panelStats = stats; // read by the browser test
 
-let token = "";
-const frag = new URLSearchParams(location.hash.slice(1));
-if (frag.get("token")) {
+const $ = (id) => document.getElementById(id);
+let token = sessionStorage.getItem("rigd-token") || "";
+function readFragment() {
+  // The URL of rigd panel --print-url carries the token after '#': never sent to the server.
+  const frag = new URLSearchParams(location.hash.slice(1));
+  if (!frag.get("token")) return false;
   token = frag.get("token");
   sessionStorage.setItem("rigd-token", token);
   history.replaceState(null, "", location.pathname); // the token does not stay in the address bar
-} else {
-  token = sessionStorage.getItem("rigd-token") || "";
+  $("token").value = token;
+  return true;
 }
-const $ = (id) => document.getElementById(id);
+readFragment();
 $("token").value = token;
+window.addEventListener("hashchange", () => { if (readFragment()) checkToken(); });
 
 // -- the data: columns of the samples kept ------------------------------------------------------
 const data = { t: [], sp: [], pos: [], valve: [], pa: [], pb: [] };

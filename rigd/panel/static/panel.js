@@ -42,6 +42,7 @@ function push(row) {
   data.pb.push(row[C.pressure_b_kpa]);
   stats.samples++;
   stats.lastT = t;
+  fresh = true;
 }
 function clear() { for (const k in data) data[k].length = 0; }
 function trim() {
@@ -94,9 +95,15 @@ function slice() {
   while (lo < hi) { const mid = (lo + hi) >> 1; if (data.t[mid] < from) lo = mid + 1; else hi = mid; }
   return [lo, n];
 }
-function draw() {
+// 30 frames a second at most, and only when samples came: enough for a scope (the issue asks
+// 20), and half the browser's drawing of a 60 Hz display for the same picture.
+const FRAME_MS = 1000 / 30;
+let lastDraw = 0, fresh = false;
+function draw(now) {
   requestAnimationFrame(draw);
-  if (paused) return;
+  if (paused || !fresh || now - lastDraw < FRAME_MS - 2) return;
+  lastDraw = now;
+  fresh = false;
   const [a, b] = slice();
   shown = [a, b];
   const t = data.t.slice(a, b);

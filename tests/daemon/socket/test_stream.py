@@ -125,7 +125,8 @@ def test_without_a_hub_the_verb_says_why(cfg: Config, tmp_path: Path) -> None:
             reply = c.request("stream")
             status = c.request("status")["status"]
     assert not reply["ok"] and "recorder, which is off" in reply["error"]
-    assert status["stream"] == {"enabled": False, "reason": "it rides on the recorder, which is off"}
+    why = "it rides on the recorder, which is off"
+    assert status["stream"] == {"enabled": False, "reason": why}
 
 
 def test_idle_status_words_keep_the_stream_moving(cfg: Config, tmp_path: Path) -> None:

@@ -34,15 +34,7 @@ from typing import Any
 
 from bench.common import BenchUnavailable, percentile, print_machine, table
 from bench.daemon import Daemon, config_sections, require_daemon, rigd_command
-from bench.loop_load import (
-    FIGURES,
-    TARGET,
-    Comparison,
-    load_scenarios,
-    rounds_table,
-    run_rounds,
-    summary_table,
-)
+from bench.loop_load import Comparison, load_scenarios, print_comparisons, run_rounds
 from hal.base import Sample
 from rigd.config.load import Config, load_config
 from rigd.controllers import make_controller
@@ -512,18 +504,7 @@ def _run_loads(ds: DaemonScenarios, round_s: float, rounds: int) -> list[Compari
     out = [done[s.name] for s in todo]
     for s in todo:
         print(f"{s.name}: {where[s.name]}")
-    print(rounds_table(out, round_s))
-    for c in out:
-        for k, note in enumerate(c.load_notes, 1):
-            print(f"{c.name}, loaded round {k}: {note}")
-    print()
-    print(summary_table(out))
-    for c in out:
-        verdict = ", ".join(
-            f"{name} {'meets' if ok else 'does NOT meet'} it"
-            for name, ok in zip(FIGURES, c.meets(), strict=True)
-        )
-        print(f"{c.name}: target {TARGET:g}: {verdict}")
+    print_comparisons(out, round_s)
     for n in ds.notes:
         print(n)
     limits = ", ".join(f"daemon.{k}: {v}" for k, v in CLIENT_LIMITS.items())

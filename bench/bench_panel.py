@@ -26,15 +26,7 @@ from typing import Any
 
 from bench.common import BenchUnavailable, machine_line
 from bench.daemon import Daemon, require_daemon
-from bench.loop_load import (
-    FIGURES,
-    TARGET,
-    Comparison,
-    LoadScenario,
-    rounds_table,
-    run_rounds,
-    summary_table,
-)
+from bench.loop_load import Comparison, LoadScenario, print_comparisons, run_rounds
 
 SETPOINT_MM = 100.0
 CLIENTS = 3
@@ -141,18 +133,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{rt.get('policy')} {rt.get('priority') or ''}, degraded: "
         f"{'; '.join(rt.get('degraded') or []) or 'none'}"
     )
-    print(rounds_table(done, round_s))
-    for c in done:
-        for k, note in enumerate(c.load_notes, 1):
-            print(f"{c.name}, loaded round {k}: {note}")
-    print()
-    print(summary_table(done))
-    for c in done:
-        verdict = ", ".join(
-            f"{name} {'meets' if ok else 'does NOT meet'} it"
-            for name, ok in zip(FIGURES, c.meets(), strict=True)
-        )
-        print(f"{c.name}: target {TARGET:g}: {verdict}")
+    print_comparisons(done, round_s)
     if missing is not None:
         print(f"the browser scenario not run: {missing}")
     return 0

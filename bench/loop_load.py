@@ -246,6 +246,22 @@ def run_rounds(
     return out
 
 
+def print_comparisons(out: Sequence[Comparison], round_s: float) -> None:
+    """The rounds, each loaded round's notes, the ratios and the verdicts against the target."""
+    print(rounds_table(out, round_s))
+    for c in out:
+        for k, note in enumerate(c.load_notes, 1):
+            print(f"{c.name}, loaded round {k}: {note}")
+    print()
+    print(summary_table(out))
+    for c in out:
+        verdict = ", ".join(
+            f"{name} {'meets' if ok else 'does NOT meet'} it"
+            for name, ok in zip(FIGURES, c.meets(), strict=True)
+        )
+        print(f"{c.name}: target {TARGET:g}: {verdict}")
+
+
 def _yes(ok: bool) -> str:
     return "yes" if ok else "NO"
 

@@ -125,7 +125,10 @@ def _wait_for_panel(host: str, port: int, proc: subprocess.Popen[bytes], timeout
 
 @app.command()
 def demo(
-    port: PortOption = DEFAULT_PORT,
+    port: Annotated[
+        int,
+        typer.Option("--port", help="The panel's TCP port (taken: any free one; 0: any).", min=0),
+    ] = DEFAULT_PORT,
     to_mm: Annotated[float, typer.Option("--to", help="The step's target in mm.")] = 100.0,
     from_mm: Annotated[float, typer.Option("--from", help="The step's start in mm.")] = 50.0,
     hold: Annotated[float, typer.Option("--hold", help="Seconds recorded after each step.")] = 5.0,

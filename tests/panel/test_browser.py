@@ -17,21 +17,11 @@ from typing import Any
 
 import pytest
 
+from bench.panel_load import CHROMIUM_ARGS
 from rigd.client.connection import Client
 from tests.daemon.test_daemon import DEADLINE_S, DaemonProcess
 
 CHROMIUM = "/usr/bin/chromium"
-# The flags that work on this kind of machine (no network but the loopback, root, no GPU).
-CHROMIUM_ARGS = [
-    "--headless",
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 pytestmark = pytest.mark.slow
 
@@ -134,5 +124,22 @@ def test_the_scope_streams_and_commands_need_the_token(
                 page, f"panelStats.samples > {n} && panelStats.source", "idle samples"
             )
             assert source in ("rows", "status")
+
+            # A fault shows as a banner with the daemon's own text.
+            with Client(daemon.socket) as c:
+                assert c.request("sim", fault="position_nan")["ok"]
+            faulted = daemon.wait_for("a fault", lambda s: s["state"] == "fault")
+            banner = wait_page(
+                page,
+                "!document.getElementById('fault').hidden && "
+                "document.getElementById('fault').textContent",
+                "the fault banner",
+            )
+            assert banner == "FAULT: " + faulted["fault"]["reason"]
+            with Client(daemon.socket) as c:
+                assert c.request("sim", fault="clear")["ok"]
+            cleared = page.evaluate("panelCommand('reset')")
+            assert cleared["status"] == 200 and cleared["doc"]["ok"], cleared
+            wait_page(page, "document.getElementById('fault').hidden", "the banner gone")
         finally:
             browser.close()

@@ -156,7 +156,7 @@ def demo(
     try:
         daemon = subprocess.Popen(
             [*rigd, "run", "--sim", "--socket", str(sock), "--state-dir", str(work / "runs"),
-             "--time-scale", repr(time_scale), "--log-level", "warning"],
+             "--time-scale", repr(time_scale), "--log-level", "error"],
         )  # fmt: skip
         procs.append(daemon)
         _wait_for_daemon(sock, daemon, 60.0)

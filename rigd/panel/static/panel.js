@@ -188,6 +188,7 @@ function showExperiment(e) {
     lastFigure = e.args.join(" ");
     $("exp-figure").src = e.figure + "?t=" + Date.now();
     $("exp-figure").hidden = false;
+    $("exp-figure").onclick = () => window.open($("exp-figure").src, "_blank"); // full size
   }
 }
 

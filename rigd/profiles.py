@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -134,4 +134,95 @@ class SineCycles:
         return np.array([self.at(float(t)) for t in t_s])
 
 
-TimedProfile = Ramp | MinJerk | SineCycles
+MULTISINE_MAX_LINES = 32
+"""The most lines a multisine may have: the tick sums one sine per line (a bounded cost)."""
+
+
+def multisine_harmonics(k_first: int, k_last: int, lines: int) -> tuple[int, ...]:
+    """The harmonics of the base frequency a multisine excites: ``lines`` log-spaced whole
+    numbers from ``k_first`` to ``k_last`` (duplicates after rounding dropped, so fewer when
+    the band is narrow). Log spacing gives each decade the same number of points on a Bode plot."""
+    if not 1 <= k_first <= k_last or lines < 1:
+        raise ValueError(f"harmonics need 1 <= k_first <= k_last and lines >= 1, got "
+                         f"{k_first}, {k_last}, {lines}")  # fmt: skip
+    if lines == 1 or k_first == k_last:
+        return (k_first,)
+    ratio = (k_last / k_first) ** (1.0 / (lines - 1))
+    out: list[int] = []
+    for j in range(lines):
+        k = round(k_first * ratio**j)
+        if not out or k > out[-1]:
+            out.append(k)
+    return tuple(out)
+
+
+@dataclass(frozen=True)
+class MultiSine:
+    """A periodic multisine around ``centre_mm`` for ``periods`` periods of ``1/base_hz``, then
+    the centre: ``centre + sum_j a [sin(2 pi k_j f0 t + phi_j) - sin(phi_j)]`` over the
+    harmonics :func:`multisine_harmonics` gives, each of amplitude ``amplitude_mm``, with
+    Schroeder's phases ``phi_j = -pi j (j - 1) / N`` (a low crest factor: the most excitation
+    for a given peak). The ``- sin(phi_j)`` terms make it start and end at the centre exactly
+    (no step at either end); they are a constant, so the record stays periodic."""
+
+    centre_mm: float
+    amplitude_mm: float
+    base_hz: float
+    harmonics: tuple[int, ...]
+    periods: int
+    # Precomputed once (the tick reads them): angular frequencies, phases, the offset.
+    _w: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _phi: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _s0: float = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not 1 <= len(self.harmonics) <= MULTISINE_MAX_LINES:
+            raise ValueError(f"a multisine has 1..{MULTISINE_MAX_LINES} lines")
+        n = len(self.harmonics)
+        w = tuple(2.0 * math.pi * k * self.base_hz for k in self.harmonics)
+        phi = tuple(-math.pi * j * (j - 1) / n for j in range(1, n + 1))
+        object.__setattr__(self, "_w", w)
+        object.__setattr__(self, "_phi", phi)
+        object.__setattr__(self, "_s0", sum(math.sin(p) for p in phi))
+
+    @property
+    def duration_s(self) -> float:
+        return self.periods / self.base_hz
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.base_hz
+
+    def bounds(self) -> tuple[float, float, float, float]:
+        """Bounds the loop can prove without sampling: the lowest and highest setpoint, the
+        peak speed and the peak acceleration (each line at its own peak at once; a Schroeder
+        multisine reaches 30 to 60 % of them)."""
+        a = self.amplitude_mm
+        n = len(self.harmonics)
+        s0 = a * self._s0
+        w = self._w
+        return (
+            self.centre_mm - n * a - s0,
+            self.centre_mm + n * a - s0,
+            a * sum(w),
+            a * sum(x * x for x in w),
+        )
+
+    def at(self, t_s: float) -> float:
+        if t_s >= self.duration_s or t_s < 0.0:
+            return self.centre_mm
+        total = 0.0
+        for w, p in zip(self._w, self._phi, strict=True):
+            total += math.sin(w * t_s + p)
+        return self.centre_mm + self.amplitude_mm * (total - self._s0)
+
+    def sample(self, t_s: np.ndarray) -> np.ndarray:
+        t = np.asarray(t_s, dtype=float)
+        w = np.asarray(self._w)
+        phi = np.asarray(self._phi)
+        total = np.sin(np.outer(t, w) + phi).sum(axis=1) - self._s0
+        inside = (t >= 0.0) & (t < self.duration_s)
+        return np.where(inside, self.centre_mm + self.amplitude_mm * total, self.centre_mm)
+
+
+TimedProfile = Ramp | MinJerk | SineCycles | MultiSine

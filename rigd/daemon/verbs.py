@@ -204,6 +204,25 @@ def verb_sine(server: ApiServer, req: dict[str, Any]) -> Reply:
     return _ask(server, "sine", {**args, "cycles": int(cycles)})
 
 
+MULTISINE_WHOLE = ("k_first", "k_last", "lines", "periods")
+
+
+def verb_multisine(server: ApiServer, req: dict[str, Any]) -> Reply:
+    """A periodic multisine on the setpoint (rigd.profiles.MultiSine; docs/protocol.md): the
+    loop checks its bounds against the soft limits and rig.motion."""
+    _only(req, "centre_mm", "amplitude_mm", "base_hz", *MULTISINE_WHOLE)
+    args: dict[str, Any] = {k: _number(req, k) for k in ("centre_mm", "amplitude_mm", "base_hz")}
+    for key in ("amplitude_mm", "base_hz"):
+        if not (args[key] or 0.0) > 0.0:
+            raise RequestError(f"{key!r} must be > 0, got {args[key]!r}")
+    for key in MULTISINE_WHOLE:
+        x = _number(req, key)
+        if x is None or x != int(x) or x < 1:
+            raise RequestError(f"{key!r} must be a whole number >= 1, got {x!r}")
+        args[key] = int(x)
+    return _ask(server, "multisine", args)
+
+
 def verb_stop(server: ApiServer, req: dict[str, Any]) -> Reply:
     _only(req)
     return _ask(server, "stop")
@@ -297,6 +316,7 @@ DEFAULT_VERBS: dict[str, Handler] = {
     "setpoint": verb_setpoint,
     "move": verb_move,
     "sine": verb_sine,
+    "multisine": verb_multisine,
     "stop": verb_stop,
     "reset": verb_reset,
     "reload": verb_reload,

@@ -23,6 +23,7 @@ IDLE, ACTIVE, FAULT = 0, 1, 2
 # Move profiles the ``move`` verb takes and the simulated faults ``sim`` forces, by code (the
 # index in rigd.protocol's tuples, which the clients check names against).
 KIND_NONE, KIND_STEP, KIND_RAMP, KIND_MIN_JERK, KIND_SINE = -1, 0, 1, 2, 3
+KIND_MULTISINE = 4
 
 
 # -- fault reasons: code, then up to three numbers (a, b, c) and, for errors, a text ---------
@@ -60,6 +61,7 @@ E_RECORD = 13  # v0: segment started (0: none)
 E_INSTALL_ERROR = 14  # the core could not build the new gains (text: why)
 E_OFF_LIMIT = 15  # v0: from mm, v1: to mm, v2: creep mm/s, v3: 1 high end / -1 low end
 E_OFF_LIMIT_CLEAR = 16  # v0: position mm where the switch read clear
+E_MULTISINE = 17  # v0: centre, v1: amplitude, v2: base Hz, v3: lines, v4: periods, v5: duration
 
 EVENT_NAMES: dict[int, str] = {
     E_READY: "ready",
@@ -78,6 +80,7 @@ EVENT_NAMES: dict[int, str] = {
     E_INSTALL_ERROR: "install_error",
     E_OFF_LIMIT: "off_limit",
     E_OFF_LIMIT_CLEAR: "off_limit_clear",
+    E_MULTISINE: "multisine",
 }
 
 # -- commands --------------------------------------------------------------------------------
@@ -95,6 +98,7 @@ VERBS: tuple[str, ...] = (
     "remove_sink",  # in-process only
     "shutdown",
     "record",
+    "multisine",
 )
 VERB_CODES: dict[str, int] = {v: k for k, v in enumerate(VERBS)}
 
@@ -126,6 +130,7 @@ R_NOT_AT_LIMIT = 23  # reset off_limit: a: the fault code (not a tripped limit s
 R_EXPIRED = 24  # taken past its deadline: not applied (the supervisor adds how long it waited)
 R_CORE_GONE = 25  # supervisor only: the core process is gone, nothing applied (text: how)
 R_RING_FULL = 26  # supervisor only: the core has not taken the earlier commands; not sent
+R_BAD_MULTISINE = 27  # a: the loop rate (Hz): the top line must have 10 ticks per cycle
 F_CORE_DIED = 16  # supervisor only: text: how the core ended
 # Supervisor only (its watchdog): a: watchdog ms, b: ms without a tick when it fired,
 # c: ms from the last tick to the valve at null; text: when the last tick ran (UTC)

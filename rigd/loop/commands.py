@@ -53,6 +53,13 @@ def encode(verb: str, args: Mapping[str, Any]) -> list[float]:
             _f(args.get("freq_hz")),
             _f(args.get("cycles")),
         ]
+    if verb == "multisine":
+        return [
+            _f(args.get(k))
+            for k in (
+                "centre_mm", "amplitude_mm", "base_hz", "k_first", "k_last", "lines", "periods",
+            )
+        ]  # fmt: skip
     if verb == "reset":
         return [_f(args.get("stats"), 0.0), _f(args.get("off_limit"), 0.0)]
     if verb == "switch":

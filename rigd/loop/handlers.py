@@ -24,7 +24,7 @@ from rigd.loop.safety import (
 )
 from rigd.loop.shm import T_FAULT, T_IO, T_LAST_FAULT
 from rigd.loop.trajectory import move_profile
-from rigd.profiles import Ramp, SineCycles
+from rigd.profiles import MULTISINE_MAX_LINES, MultiSine, Ramp, SineCycles, multisine_harmonics
 
 if TYPE_CHECKING:
     from hal.base import Backend, Sample
@@ -223,6 +223,47 @@ class CommandHandlers:
             self._activate()
         values = (centre, amp, freq, float(int(cycles_f)), profile.duration_s)
         self._emit(codes.E_SINE, *values)
+        return codes.R_OK, values, None
+
+    def _cmd_multisine(self, args: Sequence[float], obj: Any) -> NumericReply:
+        """Track a periodic multisine (:class:`rigd.profiles.MultiSine`) for whole periods, then
+        hold the centre. Refused when its proven bounds (every line at its peak at once) leave
+        the soft limits or exceed rig.motion's speed or acceleration, or when its top line has
+        fewer than ten ticks per cycle."""
+        centre, amp, base = args[0], args[1], args[2]
+        k1, k2, lines, periods = args[3], args[4], args[5], args[6]
+        rate = 1.0 / self.dt_s
+        # NaN fails every comparison, so int() below only sees finite numbers.
+        if not (
+            amp > 0.0
+            and base > 0.0
+            and 1.0 <= k1 <= k2 < 1e9
+            and 1.0 <= lines <= MULTISINE_MAX_LINES
+            and 1.0 <= periods < 1e9
+            and k2 * base <= 0.1 * rate
+            and math.isfinite(amp * base)
+        ) or not (
+            k1 == int(k1) and k2 == int(k2) and lines == int(lines) and periods == int(periods)
+        ):
+            return codes.R_BAD_MULTISINE, (rate,), None
+        profile = MultiSine(
+            centre, amp, base, multisine_harmonics(int(k1), int(k2), int(lines)), int(periods)
+        )
+        lo, hi, v_peak, a_peak = profile.bounds()
+        for mm in (centre, lo, hi):
+            why = self._refuse_target(mm)
+            if why is not None:
+                return why
+        why = self._refuse_speed(codes.KIND_MULTISINE, v_peak, a_peak) or self._refuse_step(centre)
+        if why is not None:
+            return why
+        self.trajectory.start(profile)
+        if self.state == "idle":
+            self.setpoint_mm = centre
+            self._activate()
+        n = float(len(profile.harmonics))
+        values = (centre, amp, base, n, float(profile.periods), profile.duration_s)
+        self._emit(codes.E_MULTISINE, *values)
         return codes.R_OK, values, None
 
     def _cmd_stop(self, args: Sequence[float], obj: Any) -> NumericReply:

@@ -19,6 +19,7 @@ from rigd.loop import codes
 from rigd.loop.safety import sample_fault_code, setpoint_refusal
 from rigd.loop.shm import NSTATUS, STATUS_FIELDS, T_FAULT, T_IO, T_LAST_FAULT
 from rigd.loop.timing import summary
+from rigd.profiles import MULTISINE_MAX_LINES
 
 Reply = dict[str, Any]
 Event = tuple[str, "dict[str, Any] | None"]
@@ -125,6 +126,12 @@ def reply(
         return refused("the position is not known yet; try again")
     if code == codes.R_BAD_SINE:
         return refused("a sine needs amplitude_mm > 0, freq_hz > 0 and cycles > 0")
+    if code == codes.R_BAD_MULTISINE:
+        return refused(
+            "a multisine needs amplitude_mm > 0, base_hz > 0, whole numbers 1 <= k_first <= "
+            f"k_last, 1 <= lines <= {MULTISINE_MAX_LINES}, periods >= 1, and its top line "
+            f"k_last * base_hz at most a tenth of the loop rate ({v[0] / 10:g} Hz)"
+        )
     if code == codes.R_UNKNOWN_CONTROLLER:
         return refused(f"unknown controller {args.get('controller')!r}")
     if code == codes.R_NO_CONTROLLER_IN_SET:
@@ -195,6 +202,7 @@ _PROFILE_WORDS = {
     codes.KIND_RAMP: "the ramp",
     codes.KIND_MIN_JERK: "the min_jerk move",
     codes.KIND_SINE: "the sine (2πfA; (2πf)²A)",
+    codes.KIND_MULTISINE: "the multisine (bounded by the sum over its lines of 2πfA; (2πf)²A)",
 }
 
 
@@ -223,6 +231,16 @@ def _ok(verb: str, args: Mapping[str, Any], v: list[float], text: str | None, ri
             "freq_hz": v[2],
             "cycles": int(v[3]),
             "duration_s": v[4],
+        }
+    if verb == "multisine":
+        return {
+            "ok": True,
+            "centre_mm": v[0],
+            "amplitude_mm": v[1],
+            "base_hz": v[2],
+            "lines": int(v[3]),
+            "periods": int(v[4]),
+            "duration_s": v[5],
         }
     if verb == "stop":
         return {"ok": True, "state": _state(v[0])}
@@ -294,6 +312,16 @@ def event(
             "freq_hz": v[2],
             "cycles": int(v[3]),
             "duration_s": v[4],
+            "tick": tick,
+        }
+    if code == codes.E_MULTISINE:
+        return name, {
+            "centre_mm": v[0],
+            "amplitude_mm": v[1],
+            "base_hz": v[2],
+            "lines": int(v[3]),
+            "periods": int(v[4]),
+            "duration_s": v[5],
             "tick": tick,
         }
     if code in (codes.E_SWITCH, codes.E_NEW_GAINS):

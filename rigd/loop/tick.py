@@ -161,6 +161,7 @@ class ControlLoop(CommandHandlers):
             codes.VERB_CODES["setpoint"]: self._cmd_setpoint,
             codes.VERB_CODES["move"]: self._cmd_move,
             codes.VERB_CODES["sine"]: self._cmd_sine,
+            codes.VERB_CODES["multisine"]: self._cmd_multisine,
             codes.VERB_CODES["stop"]: self._cmd_stop,
             codes.VERB_CODES["reset"]: self._cmd_reset,
             codes.VERB_CODES["switch"]: self._cmd_switch,

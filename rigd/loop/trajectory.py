@@ -6,7 +6,7 @@ import math
 from collections.abc import Sequence
 
 from rigd.loop import codes
-from rigd.profiles import MinJerk, Ramp, SineCycles, TimedProfile
+from rigd.profiles import MinJerk, MultiSine, Ramp, SineCycles, TimedProfile
 
 
 class Trajectory:
@@ -37,7 +37,9 @@ class Trajectory:
         self._table = None
         self._profile = profile
         self._t0 = math.nan
-        self.target_mm = profile.centre_mm if isinstance(profile, SineCycles) else profile.to_mm
+        self.target_mm = (
+            profile.centre_mm if isinstance(profile, SineCycles | MultiSine) else profile.to_mm
+        )
 
     def start_table(self, table: Sequence[float]) -> None:
         self._profile = None

@@ -31,6 +31,7 @@ def build_app() -> typer.Typer:
             daemon,
             experiment,
             export,
+            freq,
             hal,
             identify,
             metrics,

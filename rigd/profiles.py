@@ -159,31 +159,39 @@ def multisine_harmonics(k_first: int, k_last: int, lines: int) -> tuple[int, ...
 @dataclass(frozen=True)
 class MultiSine:
     """A periodic multisine around ``centre_mm`` for ``periods`` periods of ``1/base_hz``, then
-    the centre: ``centre + sum_j a [sin(2 pi k_j f0 t + phi_j) - sin(phi_j)]`` over the
-    harmonics :func:`multisine_harmonics` gives, each of amplitude ``amplitude_mm``, with
-    Schroeder's phases ``phi_j = -pi j (j - 1) / N`` (a low crest factor: the most excitation
-    for a given peak). The ``- sin(phi_j)`` terms make it start and end at the centre exactly
-    (no step at either end); they are a constant, so the record stays periodic."""
+    the centre: ``centre + sum_j a_j [sin(2 pi k_j f0 t + phi_j) - sin(phi_j)]`` over the
+    harmonics :func:`multisine_harmonics` gives, with Schroeder's phases
+    ``phi_j = -pi j (j - 1) / N`` (a low crest factor: the most excitation for a given peak).
+    The line amplitudes are ``a_j = amplitude_mm (k_1 / k_j) ** rolloff``: 0 gives every line
+    the same amplitude, 1 the same peak speed, 2 the same acceleration (a plant whose loop is
+    fast gets its low lines larger within the same motion limits). The ``- sin(phi_j)`` terms
+    make it start and end at the centre exactly (no step at either end); they are a constant,
+    so the record stays periodic."""
 
     centre_mm: float
     amplitude_mm: float
     base_hz: float
     harmonics: tuple[int, ...]
     periods: int
-    # Precomputed once (the tick reads them): angular frequencies, phases, the offset.
+    rolloff: float = 0.0
+    # Precomputed once (the tick reads them): angular frequencies, phases, amplitudes, offset.
     _w: tuple[float, ...] = field(init=False, repr=False, compare=False)
     _phi: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _amp: tuple[float, ...] = field(init=False, repr=False, compare=False)
     _s0: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if not 1 <= len(self.harmonics) <= MULTISINE_MAX_LINES:
             raise ValueError(f"a multisine has 1..{MULTISINE_MAX_LINES} lines")
         n = len(self.harmonics)
+        k1 = self.harmonics[0]
         w = tuple(2.0 * math.pi * k * self.base_hz for k in self.harmonics)
         phi = tuple(-math.pi * j * (j - 1) / n for j in range(1, n + 1))
+        amp = tuple(self.amplitude_mm * (k1 / k) ** self.rolloff for k in self.harmonics)
         object.__setattr__(self, "_w", w)
         object.__setattr__(self, "_phi", phi)
-        object.__setattr__(self, "_s0", sum(math.sin(p) for p in phi))
+        object.__setattr__(self, "_amp", amp)
+        object.__setattr__(self, "_s0", sum(a * math.sin(p) for a, p in zip(amp, phi, strict=True)))
 
     @property
     def duration_s(self) -> float:
@@ -193,36 +201,37 @@ class MultiSine:
     def period_s(self) -> float:
         return 1.0 / self.base_hz
 
+    @property
+    def line_amplitudes_mm(self) -> tuple[float, ...]:
+        return self._amp
+
     def bounds(self) -> tuple[float, float, float, float]:
         """Bounds the loop can prove without sampling: the lowest and highest setpoint, the
         peak speed and the peak acceleration (each line at its own peak at once; a Schroeder
         multisine reaches 30 to 60 % of them)."""
-        a = self.amplitude_mm
-        n = len(self.harmonics)
-        s0 = a * self._s0
-        w = self._w
+        amp, w = self._amp, self._w
+        total = sum(amp)
         return (
-            self.centre_mm - n * a - s0,
-            self.centre_mm + n * a - s0,
-            a * sum(w),
-            a * sum(x * x for x in w),
+            self.centre_mm - total - self._s0,
+            self.centre_mm + total - self._s0,
+            sum(a * x for a, x in zip(amp, w, strict=True)),
+            sum(a * x * x for a, x in zip(amp, w, strict=True)),
         )
 
     def at(self, t_s: float) -> float:
         if t_s >= self.duration_s or t_s < 0.0:
             return self.centre_mm
         total = 0.0
-        for w, p in zip(self._w, self._phi, strict=True):
-            total += math.sin(w * t_s + p)
-        return self.centre_mm + self.amplitude_mm * (total - self._s0)
+        for a, w, p in zip(self._amp, self._w, self._phi, strict=True):
+            total += a * math.sin(w * t_s + p)
+        return self.centre_mm + (total - self._s0)
 
     def sample(self, t_s: np.ndarray) -> np.ndarray:
         t = np.asarray(t_s, dtype=float)
-        w = np.asarray(self._w)
-        phi = np.asarray(self._phi)
-        total = np.sin(np.outer(t, w) + phi).sum(axis=1) - self._s0
+        lines = np.sin(np.outer(t, np.asarray(self._w)) + np.asarray(self._phi))
+        total = lines @ np.asarray(self._amp) - self._s0
         inside = (t >= 0.0) & (t < self.duration_s)
-        return np.where(inside, self.centre_mm + self.amplitude_mm * total, self.centre_mm)
+        return np.where(inside, self.centre_mm + total, self.centre_mm)
 
 
 TimedProfile = Ramp | MinJerk | SineCycles | MultiSine

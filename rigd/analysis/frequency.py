@@ -268,13 +268,14 @@ def design_amplitude(
     max_velocity_mm_s: float,
     max_acceleration_mm_s2: float,
     margin: float,
+    rolloff: float = 0.0,
 ) -> tuple[float, str]:
     """The largest line amplitude whose proven bounds (:meth:`rigd.profiles.MultiSine.bounds`,
     what the loop checks) keep the setpoint within ``half_window_mm`` of the centre and its
     speed and acceleration within ``margin`` times the limits; with the bound that decides."""
     from rigd.profiles import MultiSine
 
-    unit = MultiSine(0.0, 1.0, base_hz, tuple(harmonics), 1)
+    unit = MultiSine(0.0, 1.0, base_hz, tuple(harmonics), 1, rolloff)
     lo, hi, v, a = unit.bounds()
     candidates = {
         "window": half_window_mm / max(-lo, hi),
@@ -314,6 +315,8 @@ def bode_figure(
         if mod is not None and model is not None:  # the same branch of the phase as the model's
             ref = np.interp(f, model.f_hz, np.degrees(np.unwrap(np.angle(mod))))
             phase = phase - 360.0 * np.round((phase - ref) / 360.0)
+        else:  # a loop's phase lags: start in (-360, 0]
+            phase = phase - 360.0 * np.ceil(phase[0] / 360.0)
         ph.semilogx(f, phase, "o", ms=4)
         mag.set_title(name)
         mag.set_ylabel("dB")

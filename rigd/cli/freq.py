@@ -104,6 +104,16 @@ def freq(
     periods: Annotated[
         int, typer.Option("--periods", help="Periods measured (coherence: >= 2).", min=2)
     ] = 3,
+    rolloff: Annotated[
+        float,
+        typer.Option(
+            "--rolloff",
+            help="Line amplitudes fall as (k_first/k)^ROLLOFF: 0 flat, 1 equal speed, 2 equal "
+            "acceleration (a fast loop's low lines get more within the same limits).",
+            min=0.0,
+            max=2.0,
+        ),
+    ] = 0.0,
     settle: Annotated[
         int, typer.Option("--settle", help="Periods run first and not measured.", min=1)
     ] = 1,
@@ -166,13 +176,15 @@ def freq(
     harmonics = multisine_harmonics(k_first, k_last, lines)
     amplitude, bound = fr.design_amplitude(
         harmonics, base_hz, window, motion.max_velocity_mm_s, motion.max_acceleration_mm_s2,
-        MOTION_MARGIN,
+        MOTION_MARGIN, rolloff,
     )  # fmt: skip
     total = settle + periods
     duration = total / base_hz
     sess.echo(
         f"freq: {name} at {centre_mm:g} mm, {len(harmonics)} lines {harmonics[0] * base_hz:g}-"
-        f"{harmonics[-1] * base_hz:g} Hz, {amplitude:.4g} mm each (set by {bound}), "
+        f"{harmonics[-1] * base_hz:g} Hz, {amplitude:.4g} mm"
+        + (" each" if rolloff == 0 else f" at the first, rolling off as k^-{rolloff:g}")
+        + f" (set by {bound}), "
         f"{settle} + {periods} periods of {1 / base_hz:g} s ({duration:g} s)"
     )
     args = {
@@ -183,6 +195,7 @@ def freq(
         "k_last": k_last,
         "lines": lines,
         "periods": total,
+        "rolloff": rolloff,
     }
     try:
         with sess.run_bar(1):
@@ -218,26 +231,31 @@ def freq(
         )  # fmt: skip
     except fr.RecordError as exc:
         fail(f"{run.path}: {exc}", EXIT_REFUSED)
-    ident = cfg.sim.identified
-    f_fine = np.geomspace(harmonics[0] * base_hz / 3.0, harmonics[-1] * base_hz * 3.0, 2000)
-    g = fr.plant_response(ident.a, ident.b, ident.c, ident.d, 2 * np.pi * f_fine, dt)
-    model = fr.model_response(g, f_fine, law, dt)
-    label = "identified model" + ("" if plant == "identified" else f" (the plant is {plant})")
+    # The identified model is the model of the rig (and the identified sim is it); the
+    # pneumatic physics sim has no linear model to draw.
+    model = None
+    label = "identified model"
+    if plant in ("identified", "rig"):
+        ident = cfg.sim.identified
+        f_fine = np.geomspace(harmonics[0] * base_hz / 3.0, harmonics[-1] * base_hz * 3.0, 2000)
+        g = fr.plant_response(ident.a, ident.b, ident.c, ident.d, 2 * np.pi * f_fine, dt)
+        model = fr.model_response(g, f_fine, law, dt)
     fig_path = figure or run.path / "bode.png"
     fr.bode_figure(
         resp, model, fig_path,
         f"rigd experiment freq: {name} on {status.get('backend')} at {centre_mm:g} mm, "
         f"{len(harmonics)} lines, {periods} periods", label,
     )  # fmt: skip
-    mf, pf = resp.figures, model.figures
+    mf = resp.figures
+    pf = model.figures if model is not None else None
     bw_err = (
         abs(mf.bandwidth_hz / pf.bandwidth_hz - 1.0)
-        if mf.bandwidth_hz is not None and pf.bandwidth_hz is not None
+        if pf is not None and mf.bandwidth_hz is not None and pf.bandwidth_hz is not None
         else None
     )
     pm_err = (
         abs(mf.phase_margin_deg - pf.phase_margin_deg)
-        if mf.phase_margin_deg is not None and pf.phase_margin_deg is not None
+        if pf is not None and mf.phase_margin_deg is not None and pf.phase_margin_deg is not None
         else None
     )
     within = (
@@ -272,7 +290,7 @@ def freq(
         "recording": {"path": str(run.path), "rows": run.rows, "dropped": run.dropped},
         "figure": str(fig_path),
         "measured": resp.as_dict(),
-        "model": {"label": label, **model.as_dict()},
+        "model": None if model is None else {"label": label, **model.as_dict()},
         "comparison": {
             "bandwidth_relative_error": bw_err,
             "phase_margin_error_deg": pm_err,
@@ -286,17 +304,22 @@ def freq(
     if as_json:
         typer.echo(json.dumps(doc, indent=2))
         return
+
+    def pair(key: str) -> tuple[Any, Any]:
+        return getattr(mf, key), None if pf is None else getattr(pf, key)
+
     rows = (
-        ("bandwidth (-3 dB of T)", "Hz", mf.bandwidth_hz, pf.bandwidth_hz, ".4g"),
-        ("resonance peak |T|", "dB", mf.peak_db, pf.peak_db, ".3f"),
-        ("  at", "Hz", mf.peak_hz, pf.peak_hz, ".4g"),
-        ("gain crossover (|L| = 1)", "Hz", mf.gain_crossover_hz, pf.gain_crossover_hz, ".4g"),
-        ("phase margin", "deg", mf.phase_margin_deg, pf.phase_margin_deg, ".2f"),
-        ("phase crossover", "Hz", mf.phase_crossover_hz, pf.phase_crossover_hz, ".4g"),
-        ("gain margin", "dB", mf.gain_margin_db, pf.gain_margin_db, ".2f"),
+        ("bandwidth (-3 dB of T)", "Hz", "bandwidth_hz", ".4g"),
+        ("resonance peak |T|", "dB", "peak_db", ".3f"),
+        ("  at", "Hz", "peak_hz", ".4g"),
+        ("gain crossover (|L| = 1)", "Hz", "gain_crossover_hz", ".4g"),
+        ("phase margin", "deg", "phase_margin_deg", ".2f"),
+        ("phase crossover", "Hz", "phase_crossover_hz", ".4g"),
+        ("gain margin", "dB", "gain_margin_db", ".2f"),
     )
     typer.echo(f"\n{'':28} {'measured':>12} {'model':>12}")
-    for what, unit, a, b, spec in rows:
+    for what, unit, key, spec in rows:
+        a, b = pair(key)
         typer.echo(f"{what + ' (' + unit + ')':28} {_fmt(a, spec):>12} {_fmt(b, spec):>12}")
     typer.echo(
         f"coherence min {resp.coherence.min():.4f} over {len(harmonics)} lines, "

@@ -210,7 +210,7 @@ MULTISINE_WHOLE = ("k_first", "k_last", "lines", "periods")
 def verb_multisine(server: ApiServer, req: dict[str, Any]) -> Reply:
     """A periodic multisine on the setpoint (rigd.profiles.MultiSine; docs/protocol.md): the
     loop checks its bounds against the soft limits and rig.motion."""
-    _only(req, "centre_mm", "amplitude_mm", "base_hz", *MULTISINE_WHOLE)
+    _only(req, "centre_mm", "amplitude_mm", "base_hz", "rolloff", *MULTISINE_WHOLE)
     args: dict[str, Any] = {k: _number(req, k) for k in ("centre_mm", "amplitude_mm", "base_hz")}
     for key in ("amplitude_mm", "base_hz"):
         if not (args[key] or 0.0) > 0.0:
@@ -220,6 +220,10 @@ def verb_multisine(server: ApiServer, req: dict[str, Any]) -> Reply:
         if x is None or x != int(x) or x < 1:
             raise RequestError(f"{key!r} must be a whole number >= 1, got {x!r}")
         args[key] = int(x)
+    rolloff = _number(req, "rolloff", required=False)
+    if rolloff is not None and not 0.0 <= rolloff <= 2.0:
+        raise RequestError(f"'rolloff' must be from 0 to 2, got {rolloff:g}")
+    args["rolloff"] = rolloff
     return _ask(server, "multisine", args)
 
 

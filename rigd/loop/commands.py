@@ -59,7 +59,7 @@ def encode(verb: str, args: Mapping[str, Any]) -> list[float]:
             for k in (
                 "centre_mm", "amplitude_mm", "base_hz", "k_first", "k_last", "lines", "periods",
             )
-        ]  # fmt: skip
+        ] + [_f(args.get("rolloff"), 0.0)]  # fmt: skip
     if verb == "reset":
         return [_f(args.get("stats"), 0.0), _f(args.get("off_limit"), 0.0)]
     if verb == "switch":

@@ -231,7 +231,7 @@ class CommandHandlers:
         the soft limits or exceed rig.motion's speed or acceleration, or when its top line has
         fewer than ten ticks per cycle."""
         centre, amp, base = args[0], args[1], args[2]
-        k1, k2, lines, periods = args[3], args[4], args[5], args[6]
+        k1, k2, lines, periods, rolloff = args[3], args[4], args[5], args[6], args[7]
         rate = 1.0 / self.dt_s
         # NaN fails every comparison, so int() below only sees finite numbers.
         if not (
@@ -242,12 +242,18 @@ class CommandHandlers:
             and 1.0 <= periods < 1e9
             and k2 * base <= 0.1 * rate
             and math.isfinite(amp * base)
+            and 0.0 <= rolloff <= 2.0
         ) or not (
             k1 == int(k1) and k2 == int(k2) and lines == int(lines) and periods == int(periods)
         ):
             return codes.R_BAD_MULTISINE, (rate,), None
         profile = MultiSine(
-            centre, amp, base, multisine_harmonics(int(k1), int(k2), int(lines)), int(periods)
+            centre,
+            amp,
+            base,
+            multisine_harmonics(int(k1), int(k2), int(lines)),
+            int(periods),
+            rolloff,
         )
         lo, hi, v_peak, a_peak = profile.bounds()
         for mm in (centre, lo, hi):

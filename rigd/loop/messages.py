@@ -129,8 +129,9 @@ def reply(
     if code == codes.R_BAD_MULTISINE:
         return refused(
             "a multisine needs amplitude_mm > 0, base_hz > 0, whole numbers 1 <= k_first <= "
-            f"k_last, 1 <= lines <= {MULTISINE_MAX_LINES}, periods >= 1, and its top line "
-            f"k_last * base_hz at most a tenth of the loop rate ({v[0] / 10:g} Hz)"
+            f"k_last, 1 <= lines <= {MULTISINE_MAX_LINES}, periods >= 1, 0 <= rolloff <= 2, "
+            f"and its top line k_last * base_hz at most a tenth of the loop rate "
+            f"({v[0] / 10:g} Hz)"
         )
     if code == codes.R_UNKNOWN_CONTROLLER:
         return refused(f"unknown controller {args.get('controller')!r}")

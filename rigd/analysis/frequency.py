@@ -98,7 +98,7 @@ def _falls(f: np.ndarray, x: np.ndarray, level: float) -> list[tuple[int, float,
     return out
 
 
-def figures(f_hz: Sequence[float], t: np.ndarray, l_gain: np.ndarray) -> Figures:
+def figures(f_hz: Sequence[float] | np.ndarray, t: np.ndarray, l_gain: np.ndarray) -> Figures:
     """Bandwidth, peak and margins from ``T`` and ``L`` on the ascending frequencies ``f_hz``,
     interpolated between neighbouring lines in log frequency (dB, degrees). The margins are
     chosen as :func:`rigd.analysis.stability.margins` chooses them: the phase margin smallest in

@@ -38,6 +38,11 @@ daemon:
   move:                         # what rigd move does unless told otherwise
     profile: min_jerk           # step | ramp | min_jerk
     max_velocity_mm_s: 50.0     # mm/s, peak speed of ramp and min_jerk
+  relay:                        # rigd experiment relay (relay autotuning, docs/tuning.md)
+    max_amplitude_v: 2.0        # V, largest relay amplitude around the null: the valve is driven
+                                # open-loop at null +- d; at 2 V (40 % of the half range) the
+                                # pneumatic sim's limit cycle stays a few mm
+    max_cycles: 20              # most limit cycles one relay runs: a settle and ten measured
   switch:                       # rigd switch
     min_interval_s: 0.5         # s, a switch sooner than this after the last is refused: each
                                 # bumpless switch holds the valve's command for a tick, and a

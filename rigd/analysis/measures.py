@@ -403,3 +403,41 @@ def tracking_table(results: Mapping[str, TrackingMeasures]) -> str:
         ["controller", "RMSE mm", "MTE mm", "IAE mm·s", "mean |e| at rest mm", "at rest s"],
         rows,
     )
+
+
+def valve_activity(
+    valve_v: np.ndarray,
+    dt_s: float,
+    min_v: float,
+    max_v: float,
+    reversal_v: float = 0.05,
+) -> dict[str, float]:
+    """How hard the valve works over a stretch of ticks (the chatter the issue's ``valve.png``
+    shows): ``reversals_per_s``, the turns of the valve command's direction per second, a turn
+    counted once the command has gone back by more than ``reversal_v`` from its last extreme (so
+    quantisation and noise below it are no turns); ``clamp_share``, the share of ticks at
+    either end of the valve's range; ``travel_v_per_s``, the command's total variation per
+    second."""
+    v = np.asarray(valve_v, dtype=float)
+    v = v[np.isfinite(v)]
+    if v.size < 2:
+        return {"reversals_per_s": 0.0, "clamp_share": 0.0, "travel_v_per_s": 0.0}
+    turns = 0
+    direction = 0  # +1 rising, -1 falling, 0 not yet moved by reversal_v
+    start = extreme = float(v[0])
+    for x in v[1:].tolist():
+        if direction == 0:
+            if abs(x - start) > reversal_v:
+                direction, extreme = (1 if x > start else -1), x
+        elif (x - extreme) * direction > 0.0:
+            extreme = x
+        elif (extreme - x) * direction > reversal_v:
+            turns += 1
+            direction, extreme = -direction, x
+    span = (v.size - 1) * dt_s
+    at_clamp = (v <= min_v + 1e-9) | (v >= max_v - 1e-9)
+    return {
+        "reversals_per_s": turns / span,
+        "clamp_share": float(at_clamp.mean()),
+        "travel_v_per_s": float(np.abs(np.diff(v)).sum() / span),
+    }

@@ -35,6 +35,7 @@ def build_app() -> typer.Typer:
             hal,
             identify,
             metrics,
+            relay,
             report,
             simulate,
             stability,

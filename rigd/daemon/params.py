@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from hal.params import num
-from rigd.loop.params import MoveDefaults, OverrunPolicy, SwitchPolicy
+from rigd.loop.params import MoveDefaults, OverrunPolicy, RelayLimits, SwitchPolicy
 
 
 @dataclass(frozen=True)
@@ -77,6 +77,7 @@ class DaemonConfig:
     overrun: OverrunPolicy = field(default_factory=OverrunPolicy)
     move: MoveDefaults = field(default_factory=MoveDefaults)
     switch: SwitchPolicy = field(default_factory=SwitchPolicy)
+    relay: RelayLimits = field(default_factory=RelayLimits)
 
     def validate(self) -> Iterator[tuple[str, str, str]]:
         for key, ids in (("allowed_uids", self.allowed_uids), ("allowed_gids", self.allowed_gids)):

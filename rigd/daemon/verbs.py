@@ -227,6 +227,24 @@ def verb_multisine(server: ApiServer, req: dict[str, Any]) -> Reply:
     return _ask(server, "multisine", args)
 
 
+def verb_relay(server: ApiServer, req: dict[str, Any]) -> Reply:
+    """Relay autotuning's relay (rigd.loop.relay; docs/protocol.md): bounded by the loop's
+    daemon.relay limits."""
+    keys = ("centre_mm", "amplitude_v", "hysteresis_mm", "window_mm", "cycles")
+    _only(req, *keys)
+    args: dict[str, Any] = {k: _number(req, k) for k in keys}
+    cycles = args["cycles"]
+    if cycles is None or cycles != int(cycles) or cycles < 1:
+        raise RequestError(f"'cycles' must be a whole number >= 1, got {cycles!r}")
+    args["cycles"] = int(cycles)
+    for key in ("amplitude_v", "window_mm"):
+        if not (args[key] or 0.0) > 0.0:
+            raise RequestError(f"{key!r} must be > 0, got {args[key]!r}")
+    if not (args["hysteresis_mm"] or 0.0) >= 0.0:
+        raise RequestError(f"'hysteresis_mm' must be >= 0, got {args['hysteresis_mm']!r}")
+    return _ask(server, "relay", args)
+
+
 def verb_stop(server: ApiServer, req: dict[str, Any]) -> Reply:
     _only(req)
     return _ask(server, "stop")
@@ -321,6 +339,7 @@ DEFAULT_VERBS: dict[str, Handler] = {
     "move": verb_move,
     "sine": verb_sine,
     "multisine": verb_multisine,
+    "relay": verb_relay,
     "stop": verb_stop,
     "reset": verb_reset,
     "reload": verb_reload,

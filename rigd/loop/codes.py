@@ -43,6 +43,7 @@ F_BUDGET = 12  # a: budget_count, b: budget_window_s
 F_INTERNAL = 13  # text: repr of the exception
 F_STOPPED_ON = 14  # text: repr of the exception that ended the loop
 F_FOLLOWING = 15  # a: |error| mm, b: the limit mm, c: ticks beyond it
+F_RELAY_WINDOW = 18  # a: position mm, b: the relay's centre mm, c: its window mm
 
 # -- events: code, tick, then up to eight numbers --------------------------------------------
 E_READY = 1
@@ -62,6 +63,8 @@ E_INSTALL_ERROR = 14  # the core could not build the new gains (text: why)
 E_OFF_LIMIT = 15  # v0: from mm, v1: to mm, v2: creep mm/s, v3: 1 high end / -1 low end
 E_OFF_LIMIT_CLEAR = 16  # v0: position mm where the switch read clear
 E_MULTISINE = 17  # v0: centre, v1: amplitude, v2: base Hz, v3: lines, v4: periods, v5: duration
+E_RELAY = 18  # v0: centre mm, v1: d V, v2: hysteresis mm, v3: window mm, v4: cycles
+E_RELAY_END = 19  # v0: relay switches, v1: position mm
 
 EVENT_NAMES: dict[int, str] = {
     E_READY: "ready",
@@ -81,6 +84,8 @@ EVENT_NAMES: dict[int, str] = {
     E_OFF_LIMIT: "off_limit",
     E_OFF_LIMIT_CLEAR: "off_limit_clear",
     E_MULTISINE: "multisine",
+    E_RELAY: "relay",
+    E_RELAY_END: "relay_end",
 }
 
 # -- commands --------------------------------------------------------------------------------
@@ -99,6 +104,7 @@ VERBS: tuple[str, ...] = (
     "shutdown",
     "record",
     "multisine",
+    "relay",
 )
 VERB_CODES: dict[str, int] = {v: k for k, v in enumerate(VERBS)}
 
@@ -131,6 +137,8 @@ R_EXPIRED = 24  # taken past its deadline: not applied (the supervisor adds how 
 R_CORE_GONE = 25  # supervisor only: the core process is gone, nothing applied (text: how)
 R_RING_FULL = 26  # supervisor only: the core has not taken the earlier commands; not sent
 R_BAD_MULTISINE = 27  # a: the loop rate (Hz): the top line must have 10 ticks per cycle
+R_BAD_RELAY = 28  # a: daemon.relay.max_amplitude_v, b: daemon.relay.max_cycles
+R_RELAY_OUTSIDE = 29  # a: position mm, b: centre mm, c: window less the hysteresis mm
 F_CORE_DIED = 16  # supervisor only: text: how the core ended
 # Supervisor only (its watchdog): a: watchdog ms, b: ms without a tick when it fired,
 # c: ms from the last tick to the valve at null; text: when the last tick ran (UTC)

@@ -60,6 +60,11 @@ def encode(verb: str, args: Mapping[str, Any]) -> list[float]:
                 "centre_mm", "amplitude_mm", "base_hz", "k_first", "k_last", "lines", "periods",
             )
         ] + [_f(args.get("rolloff"), 0.0)]  # fmt: skip
+    if verb == "relay":
+        return [
+            _f(args.get(k))
+            for k in ("centre_mm", "amplitude_v", "hysteresis_mm", "window_mm", "cycles")
+        ]
     if verb == "reset":
         return [_f(args.get("stats"), 0.0), _f(args.get("off_limit"), 0.0)]
     if verb == "switch":

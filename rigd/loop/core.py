@@ -255,6 +255,7 @@ def main(argv: list[str]) -> int:
             following=spec.following,
             switch_min_interval_s=spec.switch_min_interval_s,
             motion=spec.motion,
+            relay=spec.relay,
             transport=Transport(
                 status=ch.status,
                 hists=ch.hists,

@@ -94,6 +94,7 @@ class CommandHandlers:
         def _emit(self, code: int, *values: float) -> None: ...
         def _set_text(self, slot: int, text: str | None) -> None: ...
         def reset_stats(self) -> None: ...
+        def _relay_off(self) -> None: ...
 
     # -- command handlers (at a tick boundary) -------------------------------------------
     def _fault_reply(self, code: int) -> NumericReply:
@@ -275,6 +276,7 @@ class CommandHandlers:
     def _cmd_stop(self, args: Sequence[float], obj: Any) -> NumericReply:
         if self.state == "active":
             self.state = "idle"
+            self._relay_off()
             self.transfer.cancel()
             self.trajectory.clear()
             self.setpoint_mm = _NAN

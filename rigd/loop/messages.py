@@ -76,6 +76,11 @@ def fault_text(rig: Any, code: int, a: float, b: float, c: float, text: str | No
         return f"internal error: {text}"
     if code == codes.F_STOPPED_ON:
         return f"the loop stopped on {text}"
+    if code == codes.F_RELAY_WINDOW:
+        return (
+            f"the relay's piston left its window: {a:.2f} mm, {abs(a - b):.2f} mm from the centre "
+            f"{b:g} mm (window ±{c:g} mm)"
+        )
     if code == codes.F_FOLLOWING:
         return (
             f"following error {a:.2f} mm beyond its limit {b:.2f} mm for {int(c)} ticks "
@@ -132,6 +137,17 @@ def reply(
             f"k_last, 1 <= lines <= {MULTISINE_MAX_LINES}, periods >= 1, 0 <= rolloff <= 2, "
             f"and its top line k_last * base_hz at most a tenth of the loop rate "
             f"({v[0] / 10:g} Hz)"
+        )
+    if code == codes.R_BAD_RELAY:
+        return refused(
+            f"a relay needs 0 < amplitude_v <= {v[0]:g} (daemon.relay.max_amplitude_v), "
+            "0 <= hysteresis_mm < window_mm, and a whole number of cycles from 1 to "
+            f"{int(v[1])} (daemon.relay.max_cycles)"
+        )
+    if code == codes.R_RELAY_OUTSIDE:
+        return refused(
+            f"the piston at {v[0]:.3f} mm is not inside the relay's window around {v[1]:g} mm "
+            f"(±{v[2]:g} mm less the hysteresis); move there first"
         )
     if code == codes.R_UNKNOWN_CONTROLLER:
         return refused(f"unknown controller {args.get('controller')!r}")
@@ -243,6 +259,15 @@ def _ok(verb: str, args: Mapping[str, Any], v: list[float], text: str | None, ri
             "periods": int(v[4]),
             "duration_s": v[5],
         }
+    if verb == "relay":
+        return {
+            "ok": True,
+            "centre_mm": v[0],
+            "amplitude_v": v[1],
+            "hysteresis_mm": v[2],
+            "window_mm": v[3],
+            "cycles": int(v[4]),
+        }
     if verb == "stop":
         return {"ok": True, "state": _state(v[0])}
     if verb == "reset":
@@ -325,6 +350,17 @@ def event(
             "duration_s": v[5],
             "tick": tick,
         }
+    if code == codes.E_RELAY:
+        return name, {
+            "centre_mm": v[0],
+            "amplitude_v": v[1],
+            "hysteresis_mm": v[2],
+            "window_mm": v[3],
+            "cycles": int(v[4]),
+            "tick": tick,
+        }
+    if code == codes.E_RELAY_END:
+        return name, {"switches": int(v[0]), "position_mm": v[1], "tick": tick}
     if code in (codes.E_SWITCH, codes.E_NEW_GAINS):
         return name, {"from": controller_name(v[0]), "to": controller_name(v[1]), "tick": tick}
     if code == codes.E_SWITCH_BUMP:

@@ -40,6 +40,26 @@ class MoveDefaults:
 
 
 @dataclass(frozen=True)
+class RelayLimits:
+    """What ``relay`` (relay autotuning, docs/tuning.md) may ask: the relay drives the valve
+    open-loop at null +- d, so its amplitude and length are bounded here, not by a law."""
+
+    max_amplitude_v: float = num(
+        2.0,
+        unit="V",
+        gt=0.0,
+        doc="largest relay amplitude d around the null: the limit cycle's speed grows with d, "
+        "and at 2 V (40 % of the valve's half range) the pneumatic sim's cycle stays a few mm",
+    )
+    max_cycles: int = num(
+        20,
+        ge=2,
+        doc="most limit cycles one relay may run: enough for a settle and ten measured cycles; "
+        "bounds how long the valve is driven by the relay",
+    )
+
+
+@dataclass(frozen=True)
 class SwitchPolicy:
     """How often the controller may be switched. A bumpless switch re-seeds the new law's
     integral so its first output is the valve's command; switching every tick or two would hold

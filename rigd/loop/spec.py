@@ -17,7 +17,7 @@ from hal.sim.backend import Plant, SensorParams, SimBackend
 from hal.sim.identified import IdentifiedPlant, IdentifiedPlantParams
 from hal.sim.pneumatic import PneumaticPlant, PneumaticPlantParams
 from rigd.controllers.params import ControllersConfig
-from rigd.loop.params import MoveDefaults, OverrunPolicy
+from rigd.loop.params import MoveDefaults, OverrunPolicy, RelayLimits
 from rigd.platform.rt import RealtimeParams
 
 
@@ -58,6 +58,7 @@ class CoreSpec:
     following: FollowingErrorLimits | None = None
     switch_min_interval_s: float = 0.0
     motion: MotionLimits | None = None
+    relay: RelayLimits | None = None
 
 
 def make_plant(

@@ -24,7 +24,8 @@ from rigd.loop.bump import T_FADING, SwitchBump, Transfer
 from rigd.loop.codes import CONTROLLER_INDEX
 from rigd.loop.commands import Command, NumericReply
 from rigd.loop.handlers import CommandHandlers
-from rigd.loop.params import MoveDefaults, OverrunPolicy
+from rigd.loop.params import MoveDefaults, OverrunPolicy, RelayLimits
+from rigd.loop.relay import RelayMode
 from rigd.loop.safety import FollowingError, following_cap_mm, sample_fault_code
 from rigd.loop.shm import NSTATUS, T_FAULT, T_IO
 from rigd.loop.timing import Histogram, OverrunRules
@@ -36,7 +37,7 @@ V_REST_MM_S = 1e-12
 _NAN = math.nan
 
 
-class ControlLoop(CommandHandlers):
+class ControlLoop(CommandHandlers, RelayMode):
     """The loop. Public per-tick fields (read by sinks and status):
 
     ``tick`` (ticks run), ``t_s`` (the sample's time), ``sample``, ``setpoint_mm`` (NaN unless
@@ -62,6 +63,7 @@ class ControlLoop(CommandHandlers):
         switch_min_interval_s: float = 0.0,
         motion: MotionLimits | None = None,
         transport: Transport | None = None,
+        relay: RelayLimits | None = None,
     ) -> None:
         if controller not in controllers:
             raise KeyError(controller)
@@ -72,6 +74,7 @@ class ControlLoop(CommandHandlers):
         self.controller = self.controllers[controller]
         self.policy = policy or OverrunPolicy()
         self.move_defaults = move or MoveDefaults()
+        self.relay_limits = relay or RelayLimits()
         self.sinks: list[TickSink] = tr.sinks
         self.events = tr.events
         outbox = tr.outbox
@@ -162,6 +165,7 @@ class ControlLoop(CommandHandlers):
             codes.VERB_CODES["move"]: self._cmd_move,
             codes.VERB_CODES["sine"]: self._cmd_sine,
             codes.VERB_CODES["multisine"]: self._cmd_multisine,
+            codes.VERB_CODES["relay"]: self._cmd_relay,
             codes.VERB_CODES["stop"]: self._cmd_stop,
             codes.VERB_CODES["reset"]: self._cmd_reset,
             codes.VERB_CODES["switch"]: self._cmd_switch,
@@ -286,6 +290,9 @@ class ControlLoop(CommandHandlers):
         if not self._sense():
             return
         if self.state == "active":
+            if self._relay_d:
+                self._relay_tick()
+                return
             if self.trajectory.moving:
                 self.setpoint_mm = self.trajectory.setpoint(self.sample.t_s)
             if self._beyond_following(self.setpoint_mm):
@@ -495,6 +502,7 @@ class ControlLoop(CommandHandlers):
     ) -> None:
         """Valve to null now (this tick) and latch the first reason until ``reset``."""
         self.backend.safe()
+        self._relay_off()
         if self._armed:
             self._armed = False
             self.backend.armed(False)  # drops the enable line; never raises

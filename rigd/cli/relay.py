@@ -106,7 +106,7 @@ def step_check(cfg: Any, plant: str, gains: dict[str, float]) -> dict[str, dict[
     lo, hi = cfg.rig.valve.min_v, cfg.rig.valve.max_v
     out: dict[str, dict[str, Any]] = {}
     for name in CONTROLLER_NAMES:
-        backend = make_sim_backend(start_cfg, plant=plant)
+        backend = make_sim_backend(start_cfg, plant=plant)  # type: ignore[arg-type]
         trace = run_offline(backend, laws[name], Step(*STEP_MM), STEP_S, cfg.rig)
         y, valve = trace.columns["position_mm"], trace.columns["valve_v"]
         target = STEP_MM[0] + RISE_SHARE * (STEP_MM[1] - STEP_MM[0])
@@ -250,11 +250,13 @@ def relay(
         "overlay": str(out),
         "recording": {"path": str(run.path), "rows": run.rows, "dropped": run.dropped},
     }
+    checked: dict[str, dict[str, Any]] | None = None
     if plant in ("identified", "pneumatic"):  # the sim's own plant: the step the gains give
+        checked = step_check(cfg, plant, gains)
         doc["step_check"] = {
             "step_mm": list(STEP_MM),
             "chatter_limit_reversals_per_s": CHATTER_LIMIT_PER_S,
-            "laws": step_check(cfg, plant, gains),
+            "laws": checked,
         }
     if as_json:
         typer.echo(json.dumps(doc, indent=2))
@@ -268,12 +270,12 @@ def relay(
         f"{rule}: kp {gains['kp']:.4g}, ki {gains['ki']:.4g}, kd {gains['kd']:.4g} "
         f"-> {out} (controllers.by_plant.{kind}.pid)"
     )
-    if "step_check" in doc:
+    if checked is not None:
         typer.echo(
             f"offline check on the {plant} sim, step {STEP_MM[0]:g} -> {STEP_MM[1]:g} mm "
             f"(valve reversals/s allowed: {CHATTER_LIMIT_PER_S:g}):"
         )
-        for name, m in doc["step_check"]["laws"].items():
+        for name, m in checked.items():
             typer.echo(
                 f"  {name:10} {'fault: ' + m['fault'] if m['fault'] else 'no fault'}, "
                 f"overshoot {m['overshoot_mm']:.2f} mm, final error {m['final_error_mm']:+.3f} mm, "

@@ -86,3 +86,44 @@ def pid_gains(rule: str, ku: float, tu_s: float) -> dict[str, float]:
     fp, fi, fd = RULES[rule]
     kp = fp * ku
     return {"kp": kp, "ki": kp / (fi * tu_s), "kd": kp * fd * tu_s}
+
+
+def relay_figure(
+    t_s: np.ndarray,
+    u_v: np.ndarray,
+    y_mm: np.ndarray,
+    cycle: LimitCycle,
+    ku: float,
+    path: object,
+    title: str,
+) -> None:
+    """The relay's record: the position around its centre and the relay's output (needs the
+    ``plot`` extra)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t = np.asarray(t_s, dtype=float)
+    u = np.asarray(u_v, dtype=float)
+    on = np.flatnonzero(np.isfinite(u) & (u != 0.0))
+    sl = slice(max(0, int(on[0]) - 200), min(len(t), int(on[-1]) + 400)) if on.size else slice(None)
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True)
+    ax1.plot(t[sl] - t[sl][0], np.asarray(y_mm)[sl], lw=0.9)
+    ax1.axhline(cycle.centre_mm + cycle.amplitude_mm, color="r", lw=0.7, ls=":")
+    ax1.axhline(cycle.centre_mm - cycle.amplitude_mm, color="r", lw=0.7, ls=":")
+    ax1.set_ylabel("position mm")
+    ax1.set_title(
+        f"a {cycle.amplitude_mm:.3g} mm, Tu {cycle.period_s:.4g} s over {cycle.cycles} cycles, "
+        f"Ku {ku:.4g} V/V",
+        fontsize=9,
+    )
+    ax2.plot(t[sl] - t[sl][0], u[sl], lw=0.9)
+    ax2.set_ylabel("relay u V (from the null)")
+    ax2.set_xlabel("s")
+    for ax in (ax1, ax2):
+        ax.grid(True, alpha=0.3)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(str(path), dpi=110)
+    plt.close(fig)

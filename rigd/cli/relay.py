@@ -154,6 +154,10 @@ def relay(
     out: Annotated[
         Path, typer.Option("--out", help="The overlay written (rigd run --config ... OUT).")
     ] = Path("relay-tuned.yaml"),
+    figure: Annotated[
+        Path | None,
+        typer.Option("--figure", help="The relay's figure (default: in the run folder)."),
+    ] = None,
     timeout: Annotated[
         float, typer.Option("--timeout", help="Stop the relay after S daemon seconds.")
     ] = 120.0,
@@ -218,6 +222,12 @@ def relay(
     except rl.RelayRecordError as exc:
         fail(f"{run.path}: {exc}", EXIT_REFUSED)
     gains = rl.pid_gains(rule, ku, cycle.period_s)
+    fig_path = figure or run.path / "relay.png"
+    rl.relay_figure(
+        c["t_s"], c["u_v"], c["position_mm"], cycle, ku, fig_path,
+        f"rigd experiment relay on {status.get('backend')}: ±{amplitude:g} V, hysteresis "
+        f"{hysteresis:g} mm at {centre_mm:g} mm",
+    )  # fmt: skip
     kind = plant if plant in ("identified", "pneumatic") else "rig"
     header = [
         f"Relay autotuning (rigd experiment relay) on {status.get('backend')}: "
@@ -248,6 +258,7 @@ def relay(
         "rule": rule,
         "gains": gains,
         "overlay": str(out),
+        "figure": str(fig_path),
         "recording": {"path": str(run.path), "rows": run.rows, "dropped": run.dropped},
     }
     checked: dict[str, dict[str, Any]] | None = None
@@ -282,4 +293,5 @@ def relay(
                 f"reversals/s rise {m['rise']['reversals_per_s']:.1f} hold "
                 f"{m['hold']['reversals_per_s']:.1f}" + ("" if m["chatter_ok"] else "  CHATTER")
             )
+    typer.echo(f"relay figure: {fig_path}")
     sess.echo("the loop is idle (valve at null)")

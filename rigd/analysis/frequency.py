@@ -131,6 +131,14 @@ def figures(f_hz: Sequence[float] | np.ndarray, t: np.ndarray, l_gain: np.ndarra
     )
 
 
+def _curve(f_hz: np.ndarray, t: np.ndarray) -> dict[str, Any]:
+    return {
+        "f_hz": f_hz.tolist(),
+        "t_mag_db": (20.0 * np.log10(np.abs(t))).tolist(),
+        "t_phase_deg": np.degrees(np.unwrap(np.angle(t))).tolist(),
+    }
+
+
 @dataclass(frozen=True)
 class Response:
     """``T`` (and ``L``) at the excited lines of a record."""
@@ -144,9 +152,7 @@ class Response:
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "f_hz": self.f_hz.tolist(),
-            "t_mag_db": (20.0 * np.log10(np.abs(self.t))).tolist(),
-            "t_phase_deg": np.degrees(np.unwrap(np.angle(self.t))).tolist(),
+            **_curve(self.f_hz, self.t),
             "coherence": self.coherence.tolist(),
             "l_mag_db": (20.0 * np.log10(np.abs(self.loop))).tolist(),
             "l_phase_deg": np.degrees(np.unwrap(np.angle(self.loop))).tolist(),
@@ -240,9 +246,7 @@ class ModelResponse:
 
     def as_dict(self) -> dict[str, Any]:
         return {
-            "f_hz": self.f_hz.tolist(),
-            "t_mag_db": (20.0 * np.log10(np.abs(self.t))).tolist(),
-            "t_phase_deg": np.degrees(np.unwrap(np.angle(self.t))).tolist(),
+            **_curve(self.f_hz, self.t),
             "figures": asdict(self.figures),
         }
 

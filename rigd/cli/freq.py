@@ -85,11 +85,14 @@ def _fmt(x: float | None, spec: str) -> str:
     return "-" if x is None else format(x, spec)
 
 
+CentreOption = Annotated[
+    float | None, typer.Option("--centre", help="Centre in mm (default: where it is).")
+]
+
+
 @experiment_app.command()
 def freq(
-    centre: Annotated[
-        float | None, typer.Option("--centre", help="Centre in mm (default: where it is).")
-    ] = None,
+    centre: CentreOption = None,
     window: Annotated[
         float, typer.Option("--window", help="The setpoint stays within ± this of the centre (mm).")
     ] = 20.0,

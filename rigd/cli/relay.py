@@ -36,7 +36,7 @@ from rigd.cli.experiment import (
     _start_position,
     experiment_app,
 )
-from rigd.cli.freq import _daemon_config
+from rigd.cli.freq import CentreOption, _daemon_config
 from rigd.cli.options import SocketOption
 from rigd.cli.simulate import parse_controllers
 
@@ -129,9 +129,7 @@ def step_check(cfg: Any, plant: str, gains: dict[str, float]) -> dict[str, dict[
 
 @experiment_app.command()
 def relay(
-    centre: Annotated[
-        float | None, typer.Option("--centre", help="Centre in mm (default: where it is).")
-    ] = None,
+    centre: CentreOption = None,
     amplitude: Annotated[
         float, typer.Option("--amplitude", help="Relay amplitude d around the null (V).")
     ] = 1.0,

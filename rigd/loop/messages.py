@@ -228,6 +228,18 @@ def _state(x: float) -> str:
     return codes.STATES[k] if 0 <= k < len(codes.STATES) else "unknown"
 
 
+# The multisine's and the relay's numbers (reply and event alike), in order; the whole ones.
+_NAMED: dict[str, tuple[str, ...]] = {
+    "multisine": ("centre_mm", "amplitude_mm", "base_hz", "lines", "periods", "duration_s"),
+    "relay": ("centre_mm", "amplitude_v", "hysteresis_mm", "window_mm", "cycles"),
+}
+_WHOLE = frozenset({"lines", "periods", "cycles"})
+
+
+def _named(names: Sequence[str], v: Sequence[float]) -> dict[str, Any]:
+    return {k: int(x) if k in _WHOLE else x for k, x in zip(names, v, strict=False)}
+
+
 def _ok(verb: str, args: Mapping[str, Any], v: list[float], text: str | None, rig: Any) -> Reply:
     if verb == "setpoint":
         return {"ok": True, "setpoint_mm": v[0], "state": _state(v[1])}
@@ -249,25 +261,8 @@ def _ok(verb: str, args: Mapping[str, Any], v: list[float], text: str | None, ri
             "cycles": int(v[3]),
             "duration_s": v[4],
         }
-    if verb == "multisine":
-        return {
-            "ok": True,
-            "centre_mm": v[0],
-            "amplitude_mm": v[1],
-            "base_hz": v[2],
-            "lines": int(v[3]),
-            "periods": int(v[4]),
-            "duration_s": v[5],
-        }
-    if verb == "relay":
-        return {
-            "ok": True,
-            "centre_mm": v[0],
-            "amplitude_v": v[1],
-            "hysteresis_mm": v[2],
-            "window_mm": v[3],
-            "cycles": int(v[4]),
-        }
+    if verb in _NAMED:
+        return {"ok": True, **_named(_NAMED[verb], v)}
     if verb == "stop":
         return {"ok": True, "state": _state(v[0])}
     if verb == "reset":
@@ -340,25 +335,8 @@ def event(
             "duration_s": v[4],
             "tick": tick,
         }
-    if code == codes.E_MULTISINE:
-        return name, {
-            "centre_mm": v[0],
-            "amplitude_mm": v[1],
-            "base_hz": v[2],
-            "lines": int(v[3]),
-            "periods": int(v[4]),
-            "duration_s": v[5],
-            "tick": tick,
-        }
-    if code == codes.E_RELAY:
-        return name, {
-            "centre_mm": v[0],
-            "amplitude_v": v[1],
-            "hysteresis_mm": v[2],
-            "window_mm": v[3],
-            "cycles": int(v[4]),
-            "tick": tick,
-        }
+    if code in (codes.E_MULTISINE, codes.E_RELAY):
+        return name, {**_named(_NAMED[name], v), "tick": tick}
     if code == codes.E_RELAY_END:
         return name, {"switches": int(v[0]), "position_mm": v[1], "tick": tick}
     if code in (codes.E_SWITCH, codes.E_NEW_GAINS):

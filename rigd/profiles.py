@@ -67,9 +67,6 @@ class Sine:
         return self.centre_mm + self.amplitude_mm * np.sin(2 * np.pi * self.frequency_hz * t_s)
 
 
-Profile = Step | MultiStep | Sine
-
-
 @dataclass(frozen=True)
 class Ramp:
     """From ``from_mm`` to ``to_mm`` at constant speed over ``duration_s``, then hold."""
@@ -235,3 +232,5 @@ class MultiSine:
 
 
 TimedProfile = Ramp | MinJerk | SineCycles | MultiSine
+
+Profile = Step | MultiStep | Sine | MultiSine

@@ -217,6 +217,47 @@ def verb_sine(server: ApiServer, req: dict[str, Any]) -> Reply:
     return _ask(server, "sine", {**args, "cycles": int(cycles)})
 
 
+MULTISINE_WHOLE = ("k_first", "k_last", "lines", "periods")
+
+
+def verb_multisine(server: ApiServer, req: dict[str, Any]) -> Reply:
+    """A periodic multisine on the setpoint (rigd.profiles.MultiSine; docs/protocol.md): the
+    loop checks its bounds against the soft limits and rig.motion."""
+    _only(req, "centre_mm", "amplitude_mm", "base_hz", "rolloff", *MULTISINE_WHOLE)
+    args: dict[str, Any] = {k: _number(req, k) for k in ("centre_mm", "amplitude_mm", "base_hz")}
+    for key in ("amplitude_mm", "base_hz"):
+        if not (args[key] or 0.0) > 0.0:
+            raise RequestError(f"{key!r} must be > 0, got {args[key]!r}")
+    for key in MULTISINE_WHOLE:
+        x = _number(req, key)
+        if x is None or x != int(x) or x < 1:
+            raise RequestError(f"{key!r} must be a whole number >= 1, got {x!r}")
+        args[key] = int(x)
+    rolloff = _number(req, "rolloff", required=False)
+    if rolloff is not None and not 0.0 <= rolloff <= 2.0:
+        raise RequestError(f"'rolloff' must be from 0 to 2, got {rolloff:g}")
+    args["rolloff"] = rolloff
+    return _ask(server, "multisine", args)
+
+
+def verb_relay(server: ApiServer, req: dict[str, Any]) -> Reply:
+    """Relay autotuning's relay (rigd.loop.relay; docs/protocol.md): bounded by the loop's
+    daemon.relay limits."""
+    keys = ("centre_mm", "amplitude_v", "hysteresis_mm", "window_mm", "cycles")
+    _only(req, *keys)
+    args: dict[str, Any] = {k: _number(req, k) for k in keys}
+    cycles = args["cycles"]
+    if cycles is None or cycles != int(cycles) or cycles < 1:
+        raise RequestError(f"'cycles' must be a whole number >= 1, got {cycles!r}")
+    args["cycles"] = int(cycles)
+    for key in ("amplitude_v", "window_mm"):
+        if not (args[key] or 0.0) > 0.0:
+            raise RequestError(f"{key!r} must be > 0, got {args[key]!r}")
+    if not (args["hysteresis_mm"] or 0.0) >= 0.0:
+        raise RequestError(f"'hysteresis_mm' must be >= 0, got {args['hysteresis_mm']!r}")
+    return _ask(server, "relay", args)
+
+
 def verb_stop(server: ApiServer, req: dict[str, Any]) -> Reply:
     _only(req)
     return _ask(server, "stop")
@@ -310,6 +351,8 @@ DEFAULT_VERBS: dict[str, Handler] = {
     "setpoint": verb_setpoint,
     "move": verb_move,
     "sine": verb_sine,
+    "multisine": verb_multisine,
+    "relay": verb_relay,
     "stop": verb_stop,
     "reset": verb_reset,
     "reload": verb_reload,

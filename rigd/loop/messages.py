@@ -19,6 +19,7 @@ from rigd.loop import codes
 from rigd.loop.safety import sample_fault_code, setpoint_refusal
 from rigd.loop.shm import NSTATUS, STATUS_FIELDS, T_FAULT, T_IO, T_LAST_FAULT
 from rigd.loop.timing import summary
+from rigd.profiles import MULTISINE_MAX_LINES
 
 Reply = dict[str, Any]
 Event = tuple[str, "dict[str, Any] | None"]
@@ -75,6 +76,11 @@ def fault_text(rig: Any, code: int, a: float, b: float, c: float, text: str | No
         return f"internal error: {text}"
     if code == codes.F_STOPPED_ON:
         return f"the loop stopped on {text}"
+    if code == codes.F_RELAY_WINDOW:
+        return (
+            f"the relay's piston left its window: {a:.2f} mm, {abs(a - b):.2f} mm from the centre "
+            f"{b:g} mm (window ±{c:g} mm)"
+        )
     if code == codes.F_FOLLOWING:
         return (
             f"following error {a:.2f} mm beyond its limit {b:.2f} mm for {int(c)} ticks "
@@ -125,6 +131,24 @@ def reply(
         return refused("the position is not known yet; try again")
     if code == codes.R_BAD_SINE:
         return refused("a sine needs amplitude_mm > 0, freq_hz > 0 and cycles > 0")
+    if code == codes.R_BAD_MULTISINE:
+        return refused(
+            "a multisine needs amplitude_mm > 0, base_hz > 0, whole numbers 1 <= k_first <= "
+            f"k_last, 1 <= lines <= {MULTISINE_MAX_LINES}, periods >= 1, 0 <= rolloff <= 2, "
+            f"and its top line k_last * base_hz at most a tenth of the loop rate "
+            f"({v[0] / 10:g} Hz)"
+        )
+    if code == codes.R_BAD_RELAY:
+        return refused(
+            f"a relay needs 0 < amplitude_v <= {v[0]:g} (daemon.relay.max_amplitude_v), "
+            "0 <= hysteresis_mm < window_mm, and a whole number of cycles from 1 to "
+            f"{int(v[1])} (daemon.relay.max_cycles)"
+        )
+    if code == codes.R_RELAY_OUTSIDE:
+        return refused(
+            f"the piston at {v[0]:.3f} mm is not inside the relay's window around {v[1]:g} mm "
+            f"(±{v[2]:g} mm less the hysteresis); move there first"
+        )
     if code == codes.R_UNKNOWN_CONTROLLER:
         return refused(f"unknown controller {args.get('controller')!r}")
     if code == codes.R_NO_CONTROLLER_IN_SET:
@@ -195,12 +219,25 @@ _PROFILE_WORDS = {
     codes.KIND_RAMP: "the ramp",
     codes.KIND_MIN_JERK: "the min_jerk move",
     codes.KIND_SINE: "the sine (2πfA; (2πf)²A)",
+    codes.KIND_MULTISINE: "the multisine (bounded by the sum over its lines of 2πfA; (2πf)²A)",
 }
 
 
 def _state(x: float) -> str:
     k = int(x) if x == x else 0
     return codes.STATES[k] if 0 <= k < len(codes.STATES) else "unknown"
+
+
+# The multisine's and the relay's numbers (reply and event alike), in order; the whole ones.
+_NAMED: dict[str, tuple[str, ...]] = {
+    "multisine": ("centre_mm", "amplitude_mm", "base_hz", "lines", "periods", "duration_s"),
+    "relay": ("centre_mm", "amplitude_v", "hysteresis_mm", "window_mm", "cycles"),
+}
+_WHOLE = frozenset({"lines", "periods", "cycles"})
+
+
+def _named(names: Sequence[str], v: Sequence[float]) -> dict[str, Any]:
+    return {k: int(x) if k in _WHOLE else x for k, x in zip(names, v, strict=False)}
 
 
 def _ok(verb: str, args: Mapping[str, Any], v: list[float], text: str | None, rig: Any) -> Reply:
@@ -224,6 +261,8 @@ def _ok(verb: str, args: Mapping[str, Any], v: list[float], text: str | None, ri
             "cycles": int(v[3]),
             "duration_s": v[4],
         }
+    if verb in _NAMED:
+        return {"ok": True, **_named(_NAMED[verb], v)}
     if verb == "stop":
         return {"ok": True, "state": _state(v[0])}
     if verb == "reset":
@@ -296,6 +335,10 @@ def event(
             "duration_s": v[4],
             "tick": tick,
         }
+    if code in (codes.E_MULTISINE, codes.E_RELAY):
+        return name, {**_named(_NAMED[name], v), "tick": tick}
+    if code == codes.E_RELAY_END:
+        return name, {"switches": int(v[0]), "position_mm": v[1], "tick": tick}
     if code in (codes.E_SWITCH, codes.E_NEW_GAINS):
         return name, {"from": controller_name(v[0]), "to": controller_name(v[1]), "tick": tick}
     if code == codes.E_SWITCH_BUMP:

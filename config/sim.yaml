@@ -33,6 +33,9 @@ sim:
     limit_min_mm: null          # mm, low limit switch made at or below; null = none fitted
     limit_max_mm: 303.8         # mm, the safety limit switch (Tezuo AZ8104), 1 mm before the stop (assumed default)
     substeps: 10                # integration sub-steps per control tick (0.1 ms at 1 kHz); see docs/plants.md
+    true_null_v: null           # V, the command at which the simulated spool is centred (a real valve's
+                                # null is its own, apart from rig.valve.null_v; rigd calibrate null
+                                # finds it); null = exactly at rig.valve.null_v
   sensors:
     position_sensor: analog     # analog (30.48 mm/V through the ADC) | encoder (quadrature counts)
     encoder_counts_per_mm: 100.0  # counts/mm after x4 decoding, encoder mode only (assumed default)

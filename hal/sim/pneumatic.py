@@ -86,6 +86,11 @@ class PneumaticPlantParams:
         303.8, unit="mm", doc="high limit switch made at or above this position; null: none"
     )
     substeps: int = num(10, ge=1, le=10000, doc="integration sub-steps per control tick")
+    true_null_v: float | None = num(
+        None,
+        unit="V",
+        doc="command at which the simulated spool is centred; null: at rig.valve.null_v",
+    )
 
     def validate(self) -> Iterator[tuple[str, str, str]]:
         if self.rod_mm >= self.bore_mm:
@@ -177,6 +182,15 @@ class PneumaticPlant(Plant):
         self.stroke_m = rig.stroke_mm * 1e-3
         valve = rig.valve
         self.null_v = valve.null_v
+        # The spool centres at the valve's own null, which a real valve has apart from the config
+        # (unit to unit, with temperature): absolute, so writing a calibrated rig.valve.null_v
+        # does not move the simulated valve with it.
+        self.spool_null_v = valve.null_v if params.true_null_v is None else params.true_null_v
+        if not valve.min_v < self.spool_null_v < valve.max_v:
+            raise ValueError(
+                f"sim.pneumatic.true_null_v: expected a voltage inside rig.valve "
+                f"({valve.min_v:g}, {valve.max_v:g}) V, found {self.spool_null_v!r}"
+            )
         self.polarity = valve.polarity
         self.inv_half_range_per_v = 2.0 / (valve.max_v - valve.min_v)
         n = params.substeps
@@ -279,7 +293,7 @@ class PneumaticPlant(Plant):
         self.pressure_b_kpa = (self.pb_pa - pe) * 1e-3
 
     def step(self, valve_v: float) -> None:
-        cmd = self.polarity * (valve_v - self.null_v) * self.inv_half_range_per_v
+        cmd = self.polarity * (valve_v - self.spool_null_v) * self.inv_half_range_per_v
         if cmd > 1.0:
             cmd = 1.0
         elif cmd < -1.0:

@@ -720,7 +720,7 @@ def _plant_vectors(plant: Any) -> tuple[int, np.ndarray, np.ndarray] | None:
         params = np.zeros(_PP_N)
         params[P_POL], params[P_NULL], params[P_INV_HALF] = (
             plant.polarity,
-            plant.null_v,
+            plant.spool_null_v,  # the spool's centre (sim.pneumatic.true_null_v), not the rig's
             plant.inv_half_range_per_v,
         )
         params[P_B], params[P_LAM_R], params[P_LAM_S] = p.valve_b, p.laminar_ratio, plant.lam_slope

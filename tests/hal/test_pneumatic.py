@@ -383,3 +383,24 @@ def test_identification_holds_the_piston_with_its_own_gains(cfg: Config, tmp_pat
         )
     assert "identify.plant.hold_gains.bench" in str(err.value)
     assert "one of identified, pneumatic, rig" in str(err.value)
+
+
+def test_the_spool_centres_at_the_true_null_not_the_configs(cfg: Config) -> None:
+    # sim.pneumatic.true_null_v: the simulated valve's own null. The same commands shifted by
+    # the offset move the piston as the centred valve does (to rounding of the shifted volts).
+    centred, off = plant(cfg), plant(cfg, true_null_v=5.3)
+    for p in (centred, off):
+        p.reset(100.0)
+    for k in range(2000):
+        v = 5.0 + 1.5 * math.sin(k * 0.005)
+        centred.step(v)
+        off.step(v + 0.3)
+    assert abs(centred.position_mm - 100.0) > 1.0
+    assert off.position_mm == pytest.approx(centred.position_mm, abs=1e-6)
+    # Held at the config's null (5 V), the off-centre valve is 0.3 V open: the piston retracts.
+    still = plant(cfg, true_null_v=5.3)
+    still.reset(150.0)
+    hold(still, 5.0, 1.0)
+    assert still.position_mm < 140.0
+    with pytest.raises(ValueError, match=r"sim\.pneumatic\.true_null_v.*found 10\.0"):
+        plant(cfg, true_null_v=10.0)

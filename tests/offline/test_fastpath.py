@@ -365,3 +365,33 @@ def test_the_encoder_counts_as_the_pure_path_far_beyond_int64(cfg: Config) -> No
     assert fast is not None and pure["position_mm"][0] == 3.0e18
     assert "outside the stroke" in pure.meta["fault"]
     assert_same(pure, fast)
+
+
+def test_the_kernel_centres_the_spool_at_the_sims_true_null(cfg: Config) -> None:
+    # sim.pneumatic.true_null_v moves the spool's centre off rig.valve.null_v: the kernel reads
+    # the plant's centre, not the rig's, so both paths step the same off-centre valve.
+    from rigd.offline.compiled import step_plant_through
+
+    pneu = dataclasses.replace(cfg.sim.pneumatic, true_null_v=5.3)
+    off = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, pneumatic=pneu))
+    valve = np.full(500, 5.0)  # the rig's null, 0.3 V below the true one: it retracts
+    plants = []
+    for compiled in (False, True):
+        p = make_sim_backend(off, "pneumatic").plant
+        p.reset(150.0)
+        if compiled:
+            step_plant_through(p, valve)
+        else:
+            for v in valve:
+                p.step(float(v))
+        plants.append(p)
+    pure, fast = plants
+    assert pure.position_mm == fast.position_mm < 149.0
+    traces = []
+    for run in (run_closed_loop, run_closed_loop_fast):
+        backend = make_sim_backend(off, "pneumatic")
+        backend.plant.reset(50.0)
+        ctrl = make_controller("pid", off.controllers_for("pneumatic"), cfg.friction, 30.48)
+        traces.append(run(backend, ctrl, Step(50.0, 80.0), 2.0, off.rig))
+    assert traces[1] is not None
+    assert_same(traces[0], traces[1])

@@ -225,6 +225,99 @@ def tracking_measures(
     )
 
 
+# A reversal of the valve command counts once it has come back this share of the valve's range
+# from its last extreme: the integrator's creep and one ADC step through the P term move the
+# command by millivolts each tick, which a spool follows without wear; a reversal of 5 % of the
+# range (0.5 V of 0-10 V) is a visible stroke of the spool.
+REVERSAL_HYSTERESIS = 0.05
+
+
+@dataclass(frozen=True)
+class ValveActivity:
+    """How hard a run works the valve: what a real proportional valve's spool and its wear see,
+    and no transient measure does (two responses can have one IAE, one of them slamming the
+    valve from clamp to clamp every tick).
+
+    ``reversals_per_s``: direction changes of the command (each beyond the hysteresis) per
+    second; ``tv_v_per_m``: the command's total variation (the sum of |Δ valve|, V) per metre
+    the piston travelled (None: it did not move); ``clamp_share``: share of ticks at a clamp;
+    ``clamp_swings``: swings from one clamp to the other (the ticks between, off both clamps,
+    do not break a swing: a bang-bang limit cycle passes a few ticks between its clamps)."""
+
+    reversals_per_s: float
+    tv_v_per_m: float | None
+    clamp_share: float
+    clamp_swings: int
+    seconds: float
+
+    def as_dict(self) -> dict[str, float | int | None]:
+        return asdict(self)
+
+
+def valve_activity(
+    t_s: np.ndarray,
+    valve_v: np.ndarray,
+    position_mm: np.ndarray,
+    min_v: float,
+    max_v: float,
+    hysteresis_v: float | None = None,
+) -> ValveActivity:
+    """The :class:`ValveActivity` of a run's valve command (V) and position (mm) over ``t_s``;
+    ``min_v``/``max_v`` the valve's clamps (rig.valve), ``hysteresis_v`` the smallest move back
+    that counts as a reversal (default :data:`REVERSAL_HYSTERESIS` of the range)."""
+    t = np.asarray(t_s, dtype=float)
+    v = np.asarray(valve_v, dtype=float)
+    y = np.asarray(position_mm, dtype=float)
+    if not t.size == v.size == y.size:
+        raise ValueError(
+            f"t_s, valve_v and position_mm differ in length: {t.size}, {v.size}, {y.size}"
+        )
+    hyst = REVERSAL_HYSTERESIS * (max_v - min_v) if hysteresis_v is None else hysteresis_v
+    eps = 1e-9 * max(1.0, abs(min_v), abs(max_v))
+    at_lo, at_hi = v <= min_v + eps, v >= max_v - eps
+    seconds = float(t[-1] - t[0]) if t.size > 1 else 0.0
+    if v.size < 2:
+        share = float(np.mean(at_lo | at_hi)) if v.size else 0.0
+        return ValveActivity(0.0, None, share, 0, seconds)
+    reversals = _reversals(v, hyst)
+    travel_m = float(np.sum(np.abs(np.diff(y)))) * 1e-3
+    tv = float(np.sum(np.abs(np.diff(v))))
+    side = np.where(at_hi, 1, np.where(at_lo, -1, 0))
+    clamped = side[side != 0]  # the clamps in the order they were hit
+    swings = int(np.sum(clamped[1:] != clamped[:-1]))
+    return ValveActivity(
+        reversals_per_s=reversals / seconds if seconds > 0.0 else 0.0,
+        tv_v_per_m=tv / travel_m if travel_m > 0.0 else None,
+        clamp_share=float(np.mean(at_lo | at_hi)),
+        clamp_swings=swings,
+        seconds=seconds,
+    )
+
+
+def _reversals(v: np.ndarray, hyst: float) -> int:
+    """Direction changes of ``v``, each counted when ``v`` has come back more than ``hyst`` from
+    the extreme of the run before it (a hysteresis: jitter smaller than it counts nothing)."""
+    count, direction = 0, 0
+    lo = hi = float(v[0])
+    for x in v[1:].tolist():  # a loop over ticks in Python floats: cheap beside the run itself
+        if direction == 0:  # no direction yet: the first move beyond the hysteresis sets it
+            lo, hi = min(lo, x), max(hi, x)
+            if x - lo > hyst:
+                direction, hi = 1, x
+            elif hi - x > hyst:
+                direction, lo = -1, x
+        elif direction > 0:
+            if x > hi:
+                hi = x
+            elif hi - x > hyst:
+                count, direction, lo = count + 1, -1, x
+        elif x < lo:
+            lo = x
+        elif x - lo > hyst:
+            count, direction, hi = count + 1, 1, x
+    return count
+
+
 def improvement_pct(value_x: float | None, value_b: float | None) -> float | None:
     """``100 (B - X) / B`` for a lower-is-better measure; None where it is undefined."""
     if value_x is None or value_b is None or value_b == 0.0:

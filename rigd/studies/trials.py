@@ -17,7 +17,12 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from rigd.analysis.measures import position_resolution_mm, step_measures, tracking_measures
+from rigd.analysis.measures import (
+    position_resolution_mm,
+    step_measures,
+    tracking_measures,
+    valve_activity,
+)
 from rigd.config.load import Config, ConfigSource, PlantKind, config_with, load_config
 from rigd.config.sections import plant_kind
 from rigd.schema import FrozenMap
@@ -90,6 +95,9 @@ AGGREGATE_MEASURES = (
     "settling_time_s",  # max over the steps; None if any step did not settle
     "sse_mm",  # max over the steps
     "valve_saturation",  # share of all ticks with the valve at a clamp
+    "valve_reversals_per_s",  # max over the references (rigd.analysis.measures.valve_activity)
+    "valve_tv_v_per_m",  # max over the references; None if one did not move
+    "valve_clamp_swings",  # sum over the references: swings from one clamp to the other
     "max_abs_error_mm",  # max |setpoint - position| over every tick
     "following_margin_mm",  # least room under the following-error limit (< 0: beyond it)
     "following_error_tripped",  # the loop's following-error check faulted the run
@@ -354,6 +362,9 @@ REFERENCE_MEASURES: Mapping[str, tuple[str, ...]] = FrozenMap(
             "final_mm",
             "sse_mm",
             "valve_saturation",
+            "valve_reversals_per_s",
+            "valve_tv_v_per_m",
+            "valve_clamp_swings",
             "max_abs_error_mm",
             "following_margin_mm",
             "ticks",
@@ -364,6 +375,9 @@ REFERENCE_MEASURES: Mapping[str, tuple[str, ...]] = FrozenMap(
             "itae_mm_s2",
             "rmse_mm",
             "valve_saturation",
+            "valve_reversals_per_s",
+            "valve_tv_v_per_m",
+            "valve_clamp_swings",
             "max_abs_error_mm",
             "following_margin_mm",
             "ticks",
@@ -393,10 +407,14 @@ def _reference_measures(
         return out
     abs_e = np.abs(r - y)
     eps = 1e-9 * max(1.0, abs(vmin), abs(vmax))
+    act = valve_activity(t, v, y, vmin, vmax)
     out.update(
         iae_mm_s=float(np.trapezoid(abs_e, t)),
         itae_mm_s2=float(np.trapezoid(t * abs_e, t)),
         valve_saturation=float(np.mean((v <= vmin + eps) | (v >= vmax - eps))),
+        valve_reversals_per_s=act.reversals_per_s,
+        valve_tv_v_per_m=act.tv_v_per_m,
+        valve_clamp_swings=act.clamp_swings,
         max_abs_error_mm=float(np.max(abs_e)),
         following_margin_mm=_following_margin_mm(r, y, trace.dt_s, limits),
     )
@@ -566,6 +584,9 @@ def run_trial(
             "settling_time_s": _aggregate(steps, "settling_time_s", max),
             "sse_mm": _aggregate(steps, "sse_mm", max),
             "valve_saturation": _aggregate(per, "valve_saturation", _mean_by(n_ticks)),
+            "valve_reversals_per_s": _aggregate(per, "valve_reversals_per_s", max),
+            "valve_tv_v_per_m": _aggregate(per, "valve_tv_v_per_m", max),
+            "valve_clamp_swings": _aggregate(per, "valve_clamp_swings", sum),
             "max_abs_error_mm": _aggregate(per, "max_abs_error_mm", max),
             "following_margin_mm": _aggregate(per, "following_margin_mm", min),
             "following_error_tripped": any("following error" in f for f in faults),

@@ -85,7 +85,8 @@ def tune(
         typer.Option(
             "--objective",
             help="iae, itae, or a weighted sum NAME=W,... of iae, itae, overshoot, settling, "
-            "sse, saturation (each per reference, averaged; IAE and ITAE per mm of step).",
+            "sse, saturation, reversals (each per reference, averaged; IAE and ITAE per mm of "
+            "step).",
         ),
     ] = "iae",
     max_overshoot: Annotated[
@@ -125,6 +126,22 @@ def tune(
             "on the slow 0 -> 270 mm ramp at 20 mm/s at most this, for each law.",
         ),
     ] = None,
+    max_valve_reversals: Annotated[
+        float | None,
+        typer.Option(
+            "--max-valve-reversals",
+            help="Constraint: the valve command's reversals per second (each beyond 5 % of the "
+            "valve's range) on every reference at most this, for each law.",
+        ),
+    ] = None,
+    strict: Annotated[
+        bool,
+        typer.Option(
+            "--strict",
+            help="When the tuned values are worse than the config's on the held-out references, "
+            "write no overlay at all (default: tuned.rejected.yaml). Either way it exits 1.",
+        ),
+    ] = False,
     sampler: Annotated[
         str,
         typer.Option(
@@ -185,11 +202,13 @@ def tune(
 
     Each trial runs the controller with one parameter set over the tuning references (steps of
     several sizes from several start positions by default) and scores it by the objective; the
-    constraints (no fault, %OS, valve saturation, the stability checks) decide which trials may
-    win. The study is seeded (same seed, same result, whatever the workers) and, with
-    --study-file, kept in SQLite: the same command continues it. The best feasible parameters
-    and the config's own are then measured on the tuning and the held-out references; --out
-    writes the report and tuned.yaml, which rigd run --config tuned.yaml takes.
+    constraints (no fault, %OS, valve saturation and reversals, the stability checks) decide
+    which trials may win. The study is seeded (same seed, same result, whatever the workers)
+    and, with --study-file, kept in SQLite: the same command continues it. The best feasible
+    parameters and the config's own are then measured on the tuning and the held-out references;
+    --out writes the report and tuned.yaml, which rigd run --config tuned.yaml takes. When the tuned
+    values are worse than the config's on the held-out references, the overlay is
+    tuned.rejected.yaml instead (--strict: none) and the command exits 1, saying where.
     """
     import json
 
@@ -217,6 +236,8 @@ def tune(
             f"--max-ramp-saturation must be a share in [0, 1], got {max_ramp_saturation:g}",
             EXIT_USAGE,
         )
+    if max_valve_reversals is not None and not max_valve_reversals >= 0.0:
+        fail(f"--max-valve-reversals must be >= 0 /s, got {max_valve_reversals:g}", EXIT_USAGE)
     if max_hold_p2p is not None and not max_hold_p2p > 0.0:
         fail(f"--max-hold-p2p must be > 0 mm, got {max_hold_p2p:g}", EXIT_USAGE)
     cfg = load_or_exit(config)
@@ -267,6 +288,7 @@ def tune(
             checks,
             max_hold_p2p,
             max_ramp_saturation,
+            max_valve_reversals,
         ),
         sampler,  # type: ignore[arg-type]
         trials,
@@ -304,7 +326,7 @@ def tune(
     except ConfigError as exc:
         exit_config_errors(exc, "rigd: the plant file or a parameter is refused:")
     if out is not None:
-        write_report(result, cfg, out, command, commit=commit)
+        write_report(result, cfg, out, command, commit=commit, strict=strict)
     if as_json:
         typer.echo(json.dumps(summary(result, command, commit), indent=2))
     else:
@@ -317,10 +339,27 @@ def tune(
                 else ""
             )
             + f") in {result.wall_s:.1f} s on {result.executor}"
-            + (f"; report and tuned.yaml in {out}" if out is not None and result.best else "")
-            + (f"; report in {out}" if out is not None and not result.best else "")
+            + (f"; report in {out}" if out is not None else "")
+            + (
+                f", the overlay {'tuned.rejected.yaml' if result.rejected else 'tuned.yaml'}"
+                if out is not None and result.best and not (result.rejected and strict)
+                else ""
+            )
         )
     if result.best is None:
+        raise typer.Exit(1)
+    if result.held_out is not None and result.rejected:
+        typer.echo(
+            f"rigd tune: rejected: {result.held_out.text()}; "
+            + (
+                "no overlay written (--strict)"
+                if strict
+                else "the overlay is tuned.rejected.yaml, not tuned.yaml"
+                if out is not None
+                else "nothing written (no --out)"
+            ),
+            err=True,
+        )
         raise typer.Exit(1)
 
 

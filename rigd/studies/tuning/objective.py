@@ -26,6 +26,7 @@ OBJECTIVE_MEASURES: Mapping[str, str] = {
     "settling": "T_S, 2 % (s; not settled: the run's duration)",
     "sse": "SSE (mm)",
     "saturation": "share of ticks with the valve at a clamp",
+    "reversals": "valve reversals per second (rigd.analysis.measures.valve_activity)",
 }
 
 
@@ -72,6 +73,8 @@ def reference_measure(row: Mapping[str, Any], i: int, ref: Any, name: str) -> An
         return None if v is None else v / scale
     if name == "saturation":
         return row.get(p + "valve_saturation")
+    if name == "reversals":
+        return row.get(p + "valve_reversals_per_s")
     if ref.kind != "step":
         return _ABSENT
     if name == "overshoot":
@@ -117,6 +120,8 @@ class Constraints:
     # peak-to-peak (mm) and the slow ramp's share of ticks with the valve at a clamp.
     max_hold_p2p_mm: float | None = None
     max_ramp_saturation: float | None = None
+    # Valve reversals per second on the worst reference (valve_activity): a spool's wear.
+    max_valve_reversals_per_s: float | None = None
 
     @property
     def needs_behaviours(self) -> bool:
@@ -128,6 +133,8 @@ class Constraints:
         out: list[Any] = [self.max_overshoot_pct, self.max_saturation, self.checks]
         if self.needs_behaviours:
             out += [self.max_hold_p2p_mm, self.max_ramp_saturation]
+        if self.max_valve_reversals_per_s is not None:
+            out += [{"max_valve_reversals_per_s": self.max_valve_reversals_per_s}]
         return out
 
     def of(self, row: Mapping[str, Any], n_refs: int) -> dict[str, float]:
@@ -141,6 +148,9 @@ class Constraints:
         if self.max_saturation is not None:
             sat = row.get("valve_saturation")
             c["saturation"] = 1.0 if sat is None else sat - self.max_saturation
+        if self.max_valve_reversals_per_s is not None:
+            rev = row.get("valve_reversals_per_s")
+            c["valve_reversals"] = 1.0 if rev is None else rev - self.max_valve_reversals_per_s
         if self.checks:
             c["checks"] = 0.0 if row.get("checks.pass") else 1.0
         for name, limit, key in (
@@ -158,6 +168,10 @@ class Constraints:
             parts.append(f"%OS <= {self.max_overshoot_pct:g} on every step")
         if self.max_saturation is not None:
             parts.append(f"valve at a clamp <= {100 * self.max_saturation:g} % of ticks")
+        if self.max_valve_reversals_per_s is not None:
+            parts.append(
+                f"valve reversals <= {self.max_valve_reversals_per_s:g} /s on every reference"
+            )
         if self.checks:
             parts.append("the checks section's stability checks pass")
         if self.max_hold_p2p_mm is not None:

@@ -98,6 +98,9 @@ def overlay_text(result: TuneResult, cfg: Any, command: str, commit: str) -> str
             f"# Held out: {' '.join(r.spec for r in spec.holdout)}: objective "
             f"{ho_a.objective:.5g} (the config's values: {ho_b.objective:.5g})."
         )
+    if result.held_out is not None and result.held_out.rejected:
+        lines.append(f"# REJECTED by the held-out guard: {result.held_out.text()}.")
+        lines.append("# Not adopted: renamed tuned.yaml only by a decision (docs/tuning.md).")
     if spec.plant not in ("identified", "pneumatic"):
         lines.append(
             f"# Tuned on the plant file {spec.plant}: run it with that plant's sim section."
@@ -120,6 +123,7 @@ _MEASURE_COLUMNS = (
     ("T_S s", "settling_time_s", 3),
     ("SSE mm", "sse_mm", 3),
     ("valve at clamp %", "valve_saturation", 3),
+    ("valve reversals /s", "valve_reversals_per_s", 3),
 )
 
 
@@ -207,6 +211,16 @@ def report_markdown(result: TuneResult, command: str, commit: str) -> str:
     ]
     if result.best is None:
         out += ["**No trial met the constraints**: the config's values stand.", ""]
+    if result.held_out is not None:
+        verdict = result.held_out
+        if verdict.rejected:
+            out += [
+                f"**Rejected by the held-out guard**: {verdict.text(limit=len(verdict.worse))}. "
+                "The overlay is tuned.rejected.yaml (none with --strict), not tuned.yaml.",
+                "",
+            ]
+        else:
+            out += [f"Held-out guard: {verdict.text()}.", ""]
     several = len(spec.laws) > 1
     if several:
         out += [
@@ -330,7 +344,9 @@ def summary(result: TuneResult, command: str, commit: str) -> dict[str, Any]:
                 "checks": c.checks,
                 "max_hold_p2p_mm": c.max_hold_p2p_mm,
                 "max_ramp_saturation": c.max_ramp_saturation,
+                "max_valve_reversals_per_s": c.max_valve_reversals_per_s,
             },
+            "held_out_guard": None if result.held_out is None else result.held_out.as_dict(),
             "sampler": spec.sampler,
             "seed": spec.seed,
             "trials": spec.trials,
@@ -512,9 +528,11 @@ def write_report(
     *,
     plots: bool = True,
     commit: str | None = None,
+    strict: bool = False,
 ) -> dict[str, Path]:
-    """Write the report directory: ``tuned.yaml`` (when a trial was feasible), ``report.md``,
-    ``summary.json``, ``trials.csv`` and, with matplotlib, ``responses.png`` and
+    """Write the report directory: ``tuned.yaml`` (when a trial was feasible and the held-out
+    guard passed it; ``tuned.rejected.yaml`` when it rejected it, none with ``strict``),
+    ``report.md``, ``summary.json``, ``trials.csv`` and, with matplotlib, ``responses.png`` and
     ``convergence.png``. Returns what was written by name. ``commit``: of the code that ran
     the study (default: the checkout's now)."""
     from rigd.analysis.report.figures import PlotUnavailableError
@@ -522,10 +540,10 @@ def write_report(
     commit = commit or source_commit()
     out_dir.mkdir(parents=True, exist_ok=True)
     written: dict[str, Path] = {}
-    if result.best is not None:
-        p = out_dir / "tuned.yaml"
+    if result.best is not None and not (result.rejected and strict):
+        p = out_dir / ("tuned.rejected.yaml" if result.rejected else "tuned.yaml")
         p.write_text(overlay_text(result, cfg, command, commit), encoding="utf-8")
-        written["overlay"] = p
+        written["rejected" if result.rejected else "overlay"] = p
     p = out_dir / "report.md"
     p.write_text(report_markdown(result, command, commit), encoding="utf-8")
     written["report"] = p

@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from rigd.studies.tuning.drivers import SamplerName, optimise
+from rigd.studies.tuning.guard import HeldOutVerdict, held_out_verdict
 from rigd.studies.tuning.objective import (
     COMBINES,
     Combine,
@@ -103,6 +104,8 @@ class TuneSpec:
             args += ["--max-hold-p2p", f"{c.max_hold_p2p_mm:g}"]
         if c.max_ramp_saturation is not None:
             args += ["--max-ramp-saturation", f"{c.max_ramp_saturation:g}"]
+        if c.max_valve_reversals_per_s is not None:
+            args += ["--max-valve-reversals", f"{c.max_valve_reversals_per_s:g}"]
         if len(self.laws) > 1:
             args += ["--combine", self.combine]
         args += ["--sampler", self.sampler, "--trials", str(self.trials)]
@@ -164,6 +167,14 @@ class TuneResult:
     # of the first law; ``law_behaviours`` the same for every law.
     behaviours: dict[str, dict[str, Any]] = field(default_factory=dict)
     law_behaviours: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+    # The best trial against the config's values on the held-out references (guard.py); None:
+    # no held-out set or no feasible trial.
+    held_out: HeldOutVerdict | None = None
+
+    @property
+    def rejected(self) -> bool:
+        """The best trial is worse than the config's values on the held-out references."""
+        return self.held_out is not None and self.held_out.rejected
 
     def trials_frame(self) -> list[dict[str, Any]]:
         """One dict per finished trial: number, batch, parameters, objective, feasibility,
@@ -301,6 +312,7 @@ def run_tuning(
         executor=describe_executor(workers, scheduler),
         behaviours=behaviours,
         law_behaviours=law_behaviours,
+        held_out=held_out_verdict(spec, before, after),
     )
 
 
@@ -317,6 +329,7 @@ def tune(
     checks: bool = True,
     max_hold_p2p_mm: float | None = None,
     max_ramp_saturation: float | None = None,
+    max_valve_reversals_per_s: float | None = None,
     combine: Combine = "worst",
     sampler: SamplerName = "pymoo",
     trials: int = 200,
@@ -340,8 +353,10 @@ def tune(
     ``controller``: one law, a comma list or ``"all"`` for parameters the laws share (each trial
     runs each; ``combine``: the worst law's objective or the sum; every constraint per law);
     ``max_hold_p2p_mm`` / ``max_ramp_saturation``: the pneumatic plant's known behaviours as
-    constraints (:func:`pneumatic_behaviours`). ``plant``: identified, pneumatic or a plant file
-    (None: the config's ``sim.plant``, as every verb)."""
+    constraints (:func:`pneumatic_behaviours`); ``max_valve_reversals_per_s``: the valve's
+    reversals per second on every reference at most this. ``.rejected``: the best trial is worse
+    than the config's values on the held-out references (``.held_out`` says where). ``plant``:
+    identified, pneumatic or a plant file (None: the config's ``sim.plant``, as every verb)."""
     from rigd.config.load import Config, load_config
     from rigd.studies.trials import parse_reference
 
@@ -361,7 +376,12 @@ def tune(
         refs(holdout) if holdout is not None else default_holdout_references(),
         parse_objective(objective),
         Constraints(
-            max_overshoot_pct, max_saturation, checks, max_hold_p2p_mm, max_ramp_saturation
+            max_overshoot_pct,
+            max_saturation,
+            checks,
+            max_hold_p2p_mm,
+            max_ramp_saturation,
+            max_valve_reversals_per_s,
         ),
         sampler,
         trials,

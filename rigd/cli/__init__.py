@@ -27,6 +27,7 @@ def build_app() -> typer.Typer:
     """The typer app with every verb registered (imports typer and each area's module), once."""
     if not _built:
         from rigd.cli import (  # noqa: F401 - registers the verbs
+            calibrate,
             check,
             daemon,
             experiment,

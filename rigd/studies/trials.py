@@ -486,7 +486,13 @@ def _checks(cfg: Config, controller: str, gains_for: str) -> dict[str, Any]:
     model (``rigd check stability``), as row columns."""
     from rigd.analysis.stability import analyse, failures
 
-    report = analyse(cfg, [controller], gains_for)
+    try:
+        report = analyse(cfg, [controller], gains_for)
+    except RuntimeError as exc:
+        # The analysis could not be computed for these gains (e.g. a Nyquist contour too coarse
+        # for a pole close to the axis): no verdict is a failed check, so a study goes on with
+        # the trial infeasible instead of ending on it.
+        return {"checks.pass": False, "checks.failures": f"not computed: {exc}"}
     (c,) = report.controllers
     fails = failures(report)
     pms = [lp.margins.phase_margin_deg for lp in c.loops if lp.margins.phase_margin_deg is not None]

@@ -126,6 +126,23 @@ def test_evaluate_on_the_identified_plant_with_the_checks(cfg: Config) -> None:
     assert strict["checks.pass"] is False and "right half plane" in strict["checks.failures"]
 
 
+def test_a_stability_analysis_that_cannot_be_computed_is_a_failed_check(
+    cfg: Config, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import rigd.analysis.stability as stability
+
+    def coarse(*args: object) -> None:
+        raise RuntimeError("Nyquist contour too coarse: a phase step of 0.71 rad")
+
+    monkeypatch.setattr(stability, "analyse", coarse)
+    row = evaluate(cfg, Trial("pid", {}, "identified", (STEP,)), checks=True)
+    assert row["checks.pass"] is False
+    assert (
+        row["checks.failures"]
+        == "not computed: Nyquist contour too coarse: a phase step of 0.71 rad"
+    )
+
+
 def test_the_same_trial_gives_the_same_row_and_the_seed_seeds_the_noise(cfg: Config) -> None:
     noisy = {"sim.sensors.position_noise_v": 0.002}
     a = Trial("pid", {}, "pneumatic", (STEP,), noisy, seed=1)

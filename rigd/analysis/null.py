@@ -6,9 +6,11 @@ the spool's overlap no edge opens, and the cylinder's static friction holds a li
 law with integral action that holds the piston stops integrating wherever in that band the piston
 sticks, so one hold gives one point of the band, which side depending on the approach and on the
 last slip. Every hold's command is one at which the piston held still, so the band holds them
-all: its centre, the null, is estimated by their midrange and the band by their half-range. If the
-band's true half-width is ``d`` and the holds span at least ``d`` of it, the null is within the
-stated half-range of the estimate.
+all: its centre, the null, is estimated by their midrange. The holds need not spread across the
+band (on the pneumatic sim with its null at 4.75 V all six landed within 0.03 V of each other,
+0.08 V above it), so their half-range alone can understate it: the stated band is the larger of
+their half-range and the valve's own dead band (its overlap, from the datasheet), which no hold
+can see into.
 """
 
 from __future__ import annotations
@@ -87,13 +89,19 @@ def _midrange(values: Sequence[float]) -> tuple[float, float]:
     return 0.5 * (lo + hi), 0.5 * (hi - lo)
 
 
-def estimate_null(holds: Sequence[NullHold]) -> NullEstimate:
-    """The midrange and half-range of the holds' commands, overall and per position."""
+def estimate_null(holds: Sequence[NullHold], dead_band_v: float = 0.0) -> NullEstimate:
+    """The midrange of the holds' commands, overall and per position, each with its band: the
+    half-range, or ``dead_band_v`` (the valve's dead band, half-width) where that is larger."""
     if len(holds) < 2:
         raise ValueError(f"the null needs at least two holds, got {len(holds)}")
-    null_v, band_v = _midrange([h.valve_v for h in holds])
+    if not dead_band_v >= 0.0:
+        raise ValueError(f"the dead band must be >= 0 V, got {dead_band_v!r}")
+
+    def centre(values: Sequence[float]) -> tuple[float, float]:
+        mid, half = _midrange(values)
+        return mid, max(half, dead_band_v)
+
+    null_v, band_v = centre([h.valve_v for h in holds])
     positions = sorted({h.position_mm for h in holds})
-    per = tuple(
-        (p, *_midrange([h.valve_v for h in holds if h.position_mm == p])) for p in positions
-    )
+    per = tuple((p, *centre([h.valve_v for h in holds if h.position_mm == p])) for p in positions)
     return NullEstimate(null_v, band_v, tuple(holds), per)

@@ -93,7 +93,7 @@ def overlay_text(est: Any, command: str, commit: str, configured_v: float, law: 
         f"# Command: {command}",
         f"# rigd commit {commit}; held with {law}, {len(est.holds)} holds.",
         f"# Null {est.null_v:.4f} V ± {est.band_v:.4f} V (the band: half the range of the holds'"
-        f" commands); the config had {configured_v:g} V.",
+        f" commands, at least the valve's dead band); the config had {configured_v:g} V.",
         f"# Per position: {per}"
         + ("; they differ beyond the band (one null is written)." if est.positions_differ else "."),
         "# Use: rigd run --config THIS_FILE. Every fault, stop and exit then writes this null.",
@@ -128,6 +128,16 @@ def null(
             "is not still: the calibration fails naming it.",
         ),
     ] = 1.0,
+    dead_band_v: Annotated[
+        float,
+        typer.Option(
+            "--dead-band",
+            help="Half-width (V) of the commands around the null at which the valve passes no "
+            "flow (its spool overlap: the datasheet's; the sim's is sim.pneumatic.overlap x half "
+            "the range = 0.1 V). A hold lands somewhere inside it, so the stated band is at least "
+            "this.",
+        ),
+    ] = 0.1,
     law: Annotated[
         str,
         typer.Option(
@@ -149,7 +159,8 @@ def null(
     step onto the position, let the law's integral settle for --settle seconds, record a
     --window, and take the mean valve command over it. The null is the midrange of the holds'
     commands, its band their half-range (the closed centre and the static friction hold the
-    piston over a band of commands, docs/rig-config.md). The loop is left idle: the valve at the
+    piston over a band of commands), at least --dead-band (docs/rig-config.md). The loop is left
+    idle: the valve at the
     daemon's configured null. --out writes rig.valve.null_v as an overlay.
     """
     from rigd.analysis.null import estimate_null
@@ -159,6 +170,8 @@ def null(
     positions = _positions(at)
     if not (approach_mm > 0 and settle_s > 0 and window_s > 0 and still_mm > 0):
         fail("--approach, --settle, --window and --still-mm must be > 0", EXIT_USAGE)
+    if not dead_band_v >= 0:
+        fail(f"--dead-band must be >= 0 V, got {dead_band_v:g}", EXIT_USAGE)
     if out is not None:
         writable_dir_or_exit(out, "--out")
     commit = source_commit()
@@ -195,10 +208,11 @@ def null(
             "not still, so its command is not the null",
             EXIT_REFUSED,
         )
-    est = estimate_null(holds)
+    est = estimate_null(holds, dead_band_v)
     command = (
         f"rigd calibrate null --at {','.join(f'{p:g}' for p in positions)} --approach "
-        f"{approach_mm:g} --settle {settle_s:g} --window {window_s:g} --law {law}"
+        f"{approach_mm:g} --settle {settle_s:g} --window {window_s:g} --dead-band "
+        f"{dead_band_v:g} --law {law}"
     )
     path = None
     if out is not None:

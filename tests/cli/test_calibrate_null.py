@@ -27,6 +27,11 @@ def test_the_null_is_the_midrange_of_the_holds_and_the_band_their_half_range() -
     assert [p for p, _, _ in est.per_position] == [50, 150] and not est.positions_differ
     far = estimate_null([_hold(50, 5.2), _hold(50, 5.22), _hold(150, 5.6), _hold(150, 5.62)])
     assert far.positions_differ  # 0.2 V apart, each position's own band 0.01 V
+    # The valve's dead band is a floor for the band: holds bunched on one side of it say nothing
+    # about where in it the null lies.
+    bunched = estimate_null([_hold(50, 4.82), _hold(150, 4.84)], dead_band_v=0.1)
+    assert bunched.null_v == pytest.approx(4.83) and bunched.band_v == 0.1
+    assert [b for _, _, b in bunched.per_position] == [0.1, 0.1]
     with pytest.raises(ValueError, match="at least two holds"):
         estimate_null([_hold(50, 5.0)])
 
@@ -50,8 +55,8 @@ def test_calibrate_finds_the_sims_null_offset_within_its_band(
         doc = json.loads(out)
         assert doc["configured_null_v"] == 5.0 and len(doc["holds"]) == 4
         assert abs(doc["null_v"] - true_null_v) <= doc["band_v"], doc
-        # The band is the valve's: the overlap (0.1 V) and the static friction, not volts.
-        assert 0.0 < doc["band_v"] < 0.2
+        # The band is the valve's: its overlap (0.1 V, the floor) and the static friction.
+        assert 0.1 <= doc["band_v"] < 0.2
         status = d.status()
         assert status["state"] == "idle" and status["valve_v"] == 5.0  # the configured null
         overlay = tmp_path / "cal" / "valve-null.yaml"

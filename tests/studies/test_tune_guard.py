@@ -101,3 +101,29 @@ def test_valve_activity_is_in_every_row_and_constrains(cfg: Config) -> None:
         if row["feasible"]:
             assert worst <= 3.0
     assert "--max-valve-reversals 3" in res.spec.command()
+
+
+def test_the_valve_constraint_gives_gains_whose_rise_does_not_slam_the_valve(
+    cfg: Config,
+) -> None:
+    # The 0 -> 100 mm rise over 1 s: the shipped gains swing the valve from clamp to clamp 13
+    # times in it (docs/tuning.md, "Valve activity"); with at most 10 reversals a second the
+    # tuned gains may not.
+    res = rigd.tune(
+        ["controllers.pid.kp=log:10:60", "controllers.pid.kd=log:0.3:5"],
+        controller="pid",
+        plant="pneumatic",
+        references=["step:0:100:1"],
+        holdout=(),
+        trials=8,
+        batch=4,
+        seed=2,
+        max_valve_reversals_per_s=10.0,
+        config=cfg,
+    )
+    before = res.before["tuning"]
+    assert before.row["ref0.valve_clamp_swings"] >= 10 and not before.feasible
+    assert res.best is not None
+    after = res.after["tuning"].row
+    assert after["valve_reversals_per_s"] <= 10.0
+    assert after["ref0.valve_clamp_swings"] <= 2 and after["fault"] is None

@@ -68,3 +68,26 @@ def test_calibrate_finds_the_sims_null_offset_within_its_band(
         assert d.proc.wait(DEADLINE_S) == 0
     finally:
         d.stop()
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--at", "80,x"], "--at: positions in mm"),
+        (["--at", "80,80"], "distinct positions"),
+        (["--window", "0"], "must be > 0"),
+        (["--dead-band", "-0.1"], "--dead-band must be >= 0 V"),
+        (["--law", "bangbang"], "bangbang"),
+    ],
+)
+def test_calibrate_usage_errors_before_connecting(
+    extra: list[str], message: str, tmp_path: Path
+) -> None:
+    from typer.testing import CliRunner
+
+    from rigd.cli import app
+
+    args = ["calibrate", "null", *extra, "--socket", str(tmp_path / "nobody.sock")]
+    res = CliRunner().invoke(app, args)
+    assert res.exit_code == 2, res.output
+    assert message in res.output

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from hal.rig import FollowingErrorLimits
+from hal.sim.backend import Plant
 from rigd.config.load import Config, PlantKind
 from rigd.controllers import CONTROLLER_NAMES, make_controller
 from rigd.controllers.params import FssOptions, LoopOptions
@@ -328,22 +329,30 @@ def test_a_profile_sampled_once_keeps_its_exact_floats(cfg: Config) -> None:
         assert np.array_equal(np.signbit(pure["setpoint_mm"]), np.signbit(fast["setpoint_mm"]))
 
 
-@pytest.mark.parametrize("plant", ["identified", "pneumatic"])
-def test_the_plant_alone_steps_as_the_plant(cfg: Config, plant: PlantKind) -> None:
+def _stepped_both_ways(
+    cfg: Config, plant: PlantKind, start_mm: float, valve: np.ndarray
+) -> tuple[Plant, Plant]:
+    """The ``plant`` of ``cfg`` from rest at ``start_mm`` stepped through ``valve``: by its own
+    step, and by the compiled kernel's (step_plant_through)."""
     from rigd.offline.compiled import step_plant_through
 
-    valve = 5.4 + 2.0 * np.sin(np.arange(700) * 0.01)
     plants = []
     for compiled in (False, True):
         p = make_sim_backend(cfg, plant).plant
-        p.reset(50.0)
+        p.reset(start_mm)
         if compiled:
             step_plant_through(p, valve)
         else:
             for v in valve:
                 p.step(float(v))
         plants.append(p)
-    pure, fast = plants
+    return plants[0], plants[1]
+
+
+@pytest.mark.parametrize("plant", ["identified", "pneumatic"])
+def test_the_plant_alone_steps_as_the_plant(cfg: Config, plant: PlantKind) -> None:
+    valve = 5.4 + 2.0 * np.sin(np.arange(700) * 0.01)
+    pure, fast = _stepped_both_ways(cfg, plant, 50.0, valve)
     assert pure.position_mm == fast.position_mm and abs(pure.position_mm - 50.0) > 1.0
     assert vars(pure).keys() == vars(fast).keys()
     for key, value in vars(pure).items():
@@ -370,22 +379,10 @@ def test_the_encoder_counts_as_the_pure_path_far_beyond_int64(cfg: Config) -> No
 def test_the_kernel_centres_the_spool_at_the_sims_true_null(cfg: Config) -> None:
     # sim.pneumatic.true_null_v moves the spool's centre off rig.valve.null_v: the kernel reads
     # the plant's centre, not the rig's, so both paths step the same off-centre valve.
-    from rigd.offline.compiled import step_plant_through
-
     pneu = dataclasses.replace(cfg.sim.pneumatic, true_null_v=5.3)
     off = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, pneumatic=pneu))
     valve = np.full(500, 5.0)  # the rig's null, 0.3 V below the true one: it retracts
-    plants = []
-    for compiled in (False, True):
-        p = make_sim_backend(off, "pneumatic").plant
-        p.reset(150.0)
-        if compiled:
-            step_plant_through(p, valve)
-        else:
-            for v in valve:
-                p.step(float(v))
-        plants.append(p)
-    pure, fast = plants
+    pure, fast = _stepped_both_ways(off, "pneumatic", 150.0, valve)
     assert pure.position_mm == fast.position_mm < 149.0
     traces = []
     for run in (run_closed_loop, run_closed_loop_fast):

@@ -12,6 +12,7 @@ import rigd
 from rigd.cli import app
 from rigd.config.load import Config
 from rigd.studies.tuning.report import write_report
+from rigd.studies.tuning.run import TuneResult
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 REFS = ["step:0:30:1", "step:150:-20:1"]
@@ -19,6 +20,14 @@ HOLDOUT = ["step:60:10:1", "step:200:-40:1"]
 # A space far below the shipped kp (50): every trial is a softer, slower loop, so the best of
 # them is worse than the config's values on the held-out steps, whatever the sampler draws.
 SOFT = ["controllers.pid.kp=log:2:4"]
+
+
+def _pid(cfg: Config, params: list[str], **kw: Any) -> TuneResult:
+    """A small pid tuning on the pneumatic plant (the tests' references unless given)."""
+    args: dict[str, Any] = dict(
+        controller="pid", plant="pneumatic", references=REFS, trials=4, batch=2, seed=1
+    )
+    return rigd.tune(params, **{**args, **kw, "config": cfg})
 
 
 def _args(out: Path, *extra: str) -> list[str]:
@@ -60,17 +69,7 @@ def test_a_tuning_worse_on_held_out_is_rejected_and_says_where(
 def test_a_tuning_better_on_held_out_passes_the_guard(cfg: Config, tmp_path: Path) -> None:
     # The shipped kp inside a narrow range: the trials are near it; the guard compares the best
     # with the config's values on the held-out steps and writes tuned.yaml only if not worse.
-    res = rigd.tune(
-        ["controllers.pid.kd=log:2:8"],
-        controller="pid",
-        plant="pneumatic",
-        references=REFS,
-        holdout=HOLDOUT,
-        trials=4,
-        batch=2,
-        seed=1,
-        config=cfg,
-    )
+    res = _pid(cfg, ["controllers.pid.kd=log:2:8"], holdout=HOLDOUT)
     assert res.held_out is not None and res.best is not None
     b, a = res.before["holdout"], res.after["holdout"]
     assert res.rejected == (a.objective > b.objective or (b.feasible and not a.feasible))
@@ -79,18 +78,7 @@ def test_a_tuning_better_on_held_out_passes_the_guard(cfg: Config, tmp_path: Pat
 
 
 def test_valve_activity_is_in_every_row_and_constrains(cfg: Config) -> None:
-    res = rigd.tune(
-        ["controllers.pid.kp=log:5:80"],
-        controller="pid",
-        plant="pneumatic",
-        references=REFS,
-        holdout=(),
-        trials=4,
-        batch=2,
-        seed=1,
-        max_valve_reversals_per_s=3.0,
-        config=cfg,
-    )
+    res = _pid(cfg, ["controllers.pid.kp=log:5:80"], holdout=(), max_valve_reversals_per_s=3.0)
     frame = res.trials_frame()
     for row in frame:
         assert {"valve_reversals_per_s", "valve_tv_v_per_m", "valve_clamp_swings"} <= set(row)
@@ -109,17 +97,15 @@ def test_the_valve_constraint_gives_gains_whose_rise_does_not_slam_the_valve(
     # The 0 -> 100 mm rise over 1 s: the shipped gains swing the valve from clamp to clamp 13
     # times in it (docs/tuning.md, "Valve activity"); with at most 10 reversals a second the
     # tuned gains may not.
-    res = rigd.tune(
+    res = _pid(
+        cfg,
         ["controllers.pid.kp=log:10:60", "controllers.pid.kd=log:0.3:5"],
-        controller="pid",
-        plant="pneumatic",
         references=["step:0:100:1"],
         holdout=(),
         trials=8,
         batch=4,
         seed=2,
         max_valve_reversals_per_s=10.0,
-        config=cfg,
     )
     before = res.before["tuning"]
     assert before.row["ref0.valve_clamp_swings"] >= 10 and not before.feasible

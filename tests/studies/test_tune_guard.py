@@ -113,3 +113,17 @@ def test_the_valve_constraint_gives_gains_whose_rise_does_not_slam_the_valve(
     after = res.after["tuning"].row
     assert after["valve_reversals_per_s"] <= 10.0
     assert after["ref0.valve_clamp_swings"] <= 2 and after["fault"] is None
+
+
+def test_a_passed_guard_still_names_what_got_worse() -> None:
+    from rigd.studies.tuning.guard import HeldOutVerdict, Worse
+
+    worse = (Worse(None, "step:150:5:10", "settling", 0.337, 10.0),)
+    verdict = HeldOutVerdict(0.28571, 0.28122, True, True, worse)
+    assert not verdict.rejected
+    assert verdict.text() == (
+        "held-out objective 0.28571 -> 0.28122 (-1.6 %): not worse than the config's values, "
+        "though worse at: step:150:5:10: settling 0.337 -> 10"
+    )
+    assert HeldOutVerdict(0.2, 0.2, True, False, ()).rejected  # a constraint broken
+    assert HeldOutVerdict(0.2, float("nan"), False, False, ()).rejected

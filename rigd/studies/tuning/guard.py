@@ -87,11 +87,15 @@ class HeldOutVerdict:
             + ("" if pct is None else f" ({pct:+.1f} %)")
             + ("" if self.feasible_after or not self.feasible_before else "; constraints broken")
         )
-        if not self.rejected:
-            return f"{head}: not worse than the config's values"
         where = "; ".join(w.text() for w in self.worse[:limit])
         more = len(self.worse) - limit
         where += f"; {more} more in report.md" if more > 0 else ""
+        if not self.rejected:
+            # Passed on the objective, but a measure the objective weighs lightly may still
+            # have got worse (a small step that no longer settles): said, not hidden.
+            return f"{head}: not worse than the config's values" + (
+                f", though worse at: {where}" if where else ""
+            )
         return f"{head}: WORSE than the config's values" + (f"; where: {where}" if where else "")
 
     def as_dict(self) -> dict[str, Any]:

@@ -112,17 +112,18 @@ def step_check(cfg: Any, plant: str, gains: dict[str, float]) -> dict[str, dict[
         target = STEP_MM[0] + RISE_SHARE * (STEP_MM[1] - STEP_MM[0])
         reached = np.flatnonzero(y >= target)
         k = int(reached[0]) if reached.size else len(y) - 1
-        rise = valve_activity(valve[: k + 1], trace.dt_s, lo, hi)
-        hold = valve_activity(valve[k:], trace.dt_s, lo, hi)
+        t = trace.columns["t_s"]
+        rise = valve_activity(t[: k + 1], valve[: k + 1], y[: k + 1], lo, hi)
+        hold = valve_activity(t[k:], valve[k:], y[k:], lo, hi)
         out[name] = {
             "fault": trace.meta.get("fault"),
             "rise_s": float(k * trace.dt_s) if reached.size else None,
             "overshoot_mm": float(y.max() - STEP_MM[1]),
             "final_error_mm": float(y[-1] - STEP_MM[1]),
-            "rise": rise,
-            "hold": hold,
-            "chatter_ok": rise["reversals_per_s"] <= CHATTER_LIMIT_PER_S
-            and hold["reversals_per_s"] <= CHATTER_LIMIT_PER_S,
+            "rise": rise.as_dict(),
+            "hold": hold.as_dict(),
+            "chatter_ok": rise.reversals_per_s <= CHATTER_LIMIT_PER_S
+            and hold.reversals_per_s <= CHATTER_LIMIT_PER_S,
         }
     return out
 

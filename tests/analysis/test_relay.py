@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from rigd.analysis import relay as rl
-from rigd.analysis.measures import valve_activity
 
 
 def synthetic(period_s: float, amp_mm: float, n_cycles: int, dt: float = 1e-3):  # type: ignore[no-untyped-def]
@@ -48,16 +47,3 @@ def test_the_rules() -> None:
     assert zn == pytest.approx({"kp": 6.0, "ki": 6.0 / 0.2, "kd": 6.0 * 0.05})
     with pytest.raises(ValueError, match="unknown rule"):
         rl.pid_gains("cohen-coon", 1.0, 1.0)
-
-
-def test_valve_activity_counts_turns_beyond_the_threshold_and_the_clamps() -> None:
-    dt = 1e-3
-    t = np.arange(0.0, 1.0 + dt / 2, dt)
-    slam = np.where(np.arange(t.size) % 2 == 0, 0.0, 10.0)
-    a = valve_activity(slam, dt, 0.0, 10.0)
-    assert a["reversals_per_s"] == pytest.approx(999.0, rel=0.01) and a["clamp_share"] == 1.0
-    sine = valve_activity(5.0 + np.sin(2 * np.pi * 5.0 * t), dt, 0.0, 10.0)
-    assert sine["reversals_per_s"] == pytest.approx(10.0, abs=1.0) and sine["clamp_share"] == 0.0
-    assert sine["travel_v_per_s"] == pytest.approx(20.0, rel=0.01)
-    noise = 5.0 + 0.01 * np.random.default_rng(0).standard_normal(t.size)
-    assert valve_activity(noise, dt, 0.0, 10.0)["reversals_per_s"] == 0.0

@@ -1,4 +1,5 @@
-"""``rigd check stability``: poles, margins, Nyquist and Popov of the four laws on the model."""
+"""``rigd check stability``: poles, margins, Nyquist and Popov of the four laws on the model of
+the plant they control."""
 
 from __future__ import annotations
 
@@ -21,35 +22,44 @@ GAIN_SETS = ("identified", "pneumatic", "rig")
 def check_stability(
     controller: ControllersOption = "all",
     gains: Annotated[
-        str,
+        str | None,
         typer.Option(
             "--gains",
-            help="Whose gains to check on the model: identified, pneumatic or rig "
-            "(controllers.by_plant).",
+            help="The plant: its gains (controllers.by_plant) are checked on its model "
+            "(identified: sim.identified; pneumatic: the pneumatic plant linearised at "
+            "mid-stroke; rig: checks.rig_model). Default: sim.plant, what `rigd run --sim` checks.",
+            show_default=False,
         ),
-    ] = "identified",
+    ] = None,
     as_json: Annotated[bool, typer.Option("--json", help="Print the results as JSON.")] = False,
     config: ConfigOption = None,
 ) -> None:
-    """Stability of each controller on the identified plant (cfg.sim.identified).
+    """Stability of each controller on the model of the plant it controls.
 
     Closed-loop poles of the linear loop (PID; T-NPID frozen at K(0) and K(e_max)), gain and phase
     margins, the Nyquist count Z = N + P checked against the poles, and the Popov sector of each
-    T-NPID term. Exits 1 if a check the ``checks`` section enforces fails.
+    T-NPID term. Each verdict is pass, fail or advisory and names the model; exits 1 if a check
+    fails (the ``checks`` section says which are enforced).
     """
-    from rigd.analysis.stability import analyse, failures, format_report
+    from rigd.analysis.stability import analyse, format_report, overall, summary, verdicts
 
     cfg = load_or_exit(config)
     names = parse_controllers(controller)
+    if gains is None:
+        gains = cfg.sim.plant
     if gains not in GAIN_SETS:
         fail(f"--gains must be one of {', '.join(GAIN_SETS)}, got {gains!r}", EXIT_USAGE)
     try:
         report = analyse(cfg, names, gains)
     except ValueError as exc:
         fail(f"stability check: {exc}", EXIT_USAGE)
-    fails = failures(report)
+    vs = verdicts(report)
+    fails = [v.text() for v in vs if v.status == "fail"]
     if as_json:
         doc = report.as_dict()
+        doc["verdict"] = overall(vs)
+        doc["summary"] = summary(vs)
+        doc["verdicts"] = [v.as_dict() for v in vs]
         doc["failures"] = fails
         typer.echo(json.dumps(doc, indent=2))
     else:
@@ -61,13 +71,16 @@ def check_stability(
 def refuse_unless_checks_pass(cfg: Config, gains_for: str, force: bool) -> None:
     """For ``rigd run``: exit 1 listing every failed check of the ``checks`` section, unless
     ``force`` (then the failures are printed as a warning and the run goes on)."""
-    from rigd.analysis.stability import enforce
+    from rigd.analysis.stability import analyse, summary, verdicts
 
-    problems = enforce(cfg, gains_for=gains_for)
+    vs = verdicts(analyse(cfg, gains_for=gains_for))
+    problems = [v.text() for v in vs if v.status == "fail"]
     if not problems:
+        if any(v.status == "advisory" for v in vs):
+            typer.echo(f"rigd: stability checks {summary(vs)}", err=True)
         return
     head = "stability checks failed" + (" (running anyway: --force)" if force else "")
-    typer.echo(f"rigd: {head}:", err=True)
+    typer.echo(f"rigd: {head}: {summary(vs)}:", err=True)
     for msg in problems:
         typer.echo(f"  {msg}", err=True)
     if not force:

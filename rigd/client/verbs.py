@@ -282,7 +282,8 @@ def reload(socket: Path | None) -> None:
         if r.get("restart_needed")
         else ""
     )
-    echo(f"reloaded (config {str(r.get('digest'))[:12]} running){extra}")
+    checks = f"; stability checks {r['checks']}" if r.get("checks") else ""
+    echo(f"reloaded (config {str(r.get('digest'))[:12]} running){extra}{checks}")
 
 
 def sim_fault(fault: str, kpa: float | None, socket: Path | None) -> None:

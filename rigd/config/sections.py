@@ -32,6 +32,7 @@ SIM_OVERRUN_OFF = OverrunPolicy(max_consecutive=None, budget_count=None, max_sta
 
 __all__ = [
     "ChecksConfig",
+    "ChecksRules",
     "CompensatorConfig",
     "CompensatorFriction",
     "PlantKind",
@@ -103,8 +104,8 @@ class RecorderConfig:
 
 
 @dataclass(frozen=True)
-class ChecksConfig:
-    """The ``checks`` section: which stability checks ``rigd run`` enforces (``--force`` skips)."""
+class ChecksRules:
+    """Which stability checks ``rigd run`` enforces on one plant's model (``--force`` skips)."""
 
     require_popov: bool = field(
         default=True,
@@ -134,6 +135,35 @@ class ChecksConfig:
     def validate(self) -> Iterator[tuple[str, str, str]]:
         if self.allow_rhp_poles and not self.rhp_reason.strip():
             yield "rhp_reason", "a reason when allow_rhp_poles is true", "empty"
+
+    def rules(self) -> ChecksRules:
+        return ChecksRules(
+            **{f.name: getattr(self, f.name) for f in dataclasses.fields(ChecksRules)}
+        )
+
+
+@dataclass(frozen=True)
+class ChecksConfig(ChecksRules):
+    """The ``checks`` section: the rules (for every plant unless ``by_plant.<plant>`` replaces
+    them whole for that plant's model) and the rig's own model."""
+
+    # The model `rigd run` on the rig is checked on: the sim.identified that `rigd identify plant`
+    # fitted on this rig. Null: there is no model of this rig, and its checks are advisory.
+    rig_model: IdentifiedPlantParams | None = None
+    by_plant: FrozenMap[str, ChecksRules] = field(default_factory=FrozenMap)
+
+    def validate(self) -> Iterator[tuple[str, str, str]]:
+        from rigd.controllers.params import PLANT_TARGETS
+
+        yield from super().validate()
+        for plant in self.by_plant:
+            if plant not in PLANT_TARGETS:
+                yield f"by_plant.{plant}", f"one of {', '.join(PLANT_TARGETS)}", repr(plant)
+
+    def for_plant(self, plant: str) -> ChecksRules:
+        """The rules for ``plant``'s model: ``by_plant.<plant>`` if given, else this section's."""
+        over = self.by_plant.get(plant)
+        return over if over is not None else self.rules()
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-from rigd.analysis.stability import enforce
+from rigd.analysis.stability import analyse, summary, verdicts
 from rigd.config.load import Config, ConfigError, load_config
 from rigd.controllers import build_controllers
 from rigd.daemon.startup import DaemonParts
@@ -65,14 +65,17 @@ class Reloading(DaemonParts):
                     ),
                     "issues": issues,
                 }
-            problems = [] if self.opts.force else enforce(new, gains_for=self.plant_kind)
-            if problems:
+            vs = verdicts(analyse(new, gains_for=self.plant_kind))
+            checks = {"summary": summary(vs), "verdicts": [v.as_dict() for v in vs]}
+            problems = [v.text() for v in vs if v.status == "fail"]
+            if problems and not self.opts.force:
                 return {
                     **refused(
-                        "stability checks failed, nothing changed (rigd check stability): "
-                        + "; ".join(problems)
+                        f"stability checks failed, nothing changed (rigd check stability): "
+                        f"{checks['summary']}: " + "; ".join(problems)
                     ),
                     "checks": problems,
+                    "verdicts": checks["verdicts"],
                 }
             gains = new.controllers_for(self.plant_kind)
             try:
@@ -109,4 +112,6 @@ class Reloading(DaemonParts):
                 "digest": self.cfg.digest,
                 "on_disk_digest": new.digest,
                 "restart_needed": restart,
+                "checks": checks["summary"],
+                "verdicts": checks["verdicts"],
             }

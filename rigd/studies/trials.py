@@ -464,16 +464,20 @@ def check_trial(base: Config, trial: Trial, *, plant_loaded: bool = False) -> Co
 
 
 def _checks(cfg: Config, controller: str, gains_for: str) -> dict[str, Any]:
-    """The stability checks of the ``checks`` section for this trial's gains, on the identified
-    model (``rigd check stability``), as row columns."""
-    from rigd.analysis.stability import analyse, failures
+    """The stability checks of the ``checks`` section for this trial's gains, on the model of
+    the trial's plant (``rigd check stability``; its verdicts' words), as row columns."""
+    from rigd.analysis.stability import analyse, overall, summary, verdicts
 
     report = analyse(cfg, [controller], gains_for)
     (c,) = report.controllers
-    fails = failures(report)
+    vs = verdicts(report)
+    fails = [v.text() for v in vs if v.status == "fail"]
     pms = [lp.margins.phase_margin_deg for lp in c.loops if lp.margins.phase_margin_deg is not None]
     gms = [lp.margins.gain_margin_db for lp in c.loops if lp.margins.gain_margin_db is not None]
     return {
+        "checks.verdict": overall(vs),
+        "checks.summary": summary(vs),
+        "checks.model": report.model.name,
         "checks.pass": not fails,
         "checks.failures": "; ".join(fails) if fails else None,
         "checks.rhp_poles": max(len(lp.rhp_poles) for lp in c.loops),

@@ -290,8 +290,9 @@ def test_enforce_shipped_config_passes_and_rhp_is_refused_when_not_allowed(cfg: 
     no_rhp = dataclasses.replace(cfg, checks=ChecksConfig(allow_rhp_poles=False))
     msgs = enforce(no_rhp, ["pid"])
     assert msgs and "+0.0137381" in msgs[0] and "allow_rhp_poles" in msgs[0]
+    assert "[identified model (sim.identified)]" in msgs[0]
     pm = dataclasses.replace(cfg, checks=dataclasses.replace(cfg.checks, min_phase_margin_deg=40.0))
-    assert any("phase margin 31.9 deg" in m for m in enforce(pm, ["pid"]))
+    assert any("phase margin: 31.9 deg" in m for m in enforce(pm, ["pid"]))
 
 
 def _config_copy(tmp_path: Path, checks_yaml: str) -> Path:
@@ -312,35 +313,73 @@ def test_checks_section_validation(tmp_path: Path) -> None:
 
 def test_cli_check_stability_prints_the_pole_and_exits_by_the_checks(tmp_path: Path) -> None:
     runner = CliRunner()
-    res = runner.invoke(app, ["check", "stability", "--config", str(CONFIG_DIR)])
+    ident = ["--gains", "identified"]
+    res = runner.invoke(app, ["check", "stability", "--config", str(CONFIG_DIR), *ident])
     assert res.exit_code == 0, res.output
     assert "UNSTABLE: right-half-plane pole +0.0137381 s^-1 (time constant 72.8 s)" in res.output
-    assert "Z = N + P = 1" in res.output and "all configured checks pass" in res.output
+    assert "Z = N + P = 1" in res.output and "all configured checks pass" not in res.output
+    # The RHP pole is beside an advisory verdict that names the key allowing it and its reason.
+    assert "ADVISORY pid: PID: closed-loop poles: right-half-plane pole(s) at +0.0137381" in (
+        res.output.replace("\n   ", "")
+    )
+    verdict = res.output[res.output.index("Verdict: ") :].replace("\n ", "")
+    assert verdict.startswith("Verdict: advisory:") and "checks.allow_rhp_poles" in verdict
+    assert "(model: identified model (sim.identified))" in verdict
     d = _config_copy(tmp_path, "checks:\n  allow_rhp_poles: false\n")
-    res = runner.invoke(app, ["check", "stability", "--config", str(d), "--controller", "pid"])
+    res = runner.invoke(
+        app, ["check", "stability", "--config", str(d), "--controller", "pid", *ident]
+    )
     assert res.exit_code == 1
-    assert "FAIL pid: PID: closed-loop pole(s) in the right half plane at +0.0137381" in res.output
-    res = runner.invoke(app, ["check", "stability", "--config", str(CONFIG_DIR), "--json"])
+    assert "FAIL pid: PID: closed-loop poles: right-half-plane pole(s) at +0.0137381" in res.output
+    assert "Verdict: fail: 1 of 2 checks pass, 1 fail" in res.output
+    res = runner.invoke(app, ["check", "stability", "--config", str(CONFIG_DIR), "--json", *ident])
     doc = json.loads(res.output)
-    assert doc["failures"] == []
+    assert doc["failures"] == [] and doc["verdict"] == "advisory"
+    assert doc["model"]["name"] == "identified model (sim.identified)"
+    rhp = [v for v in doc["verdicts"] if v["check"] == "closed-loop poles"]
+    assert rhp and all(v["status"] == "advisory" for v in rhp)
+    assert all(v["because"].startswith("allowed by checks.allow_rhp_poles") for v in rhp)
     pid = doc["controllers"][0]
     assert pid["name"] == "pid" and pid["loops"][0]["rhp_poles"][0]["re"] == pytest.approx(
         0.0137381, abs=1e-7
     )
 
 
-def test_gains_for_another_plant_are_checked_on_the_identified_model(cfg: Config) -> None:
+def test_the_pneumatic_gains_are_checked_on_the_pneumatic_plants_linearisation(
+    cfg: Config,
+) -> None:
+    from hal.sim.pneumatic_linear import linearise
+
     g = cfg.controllers_for("pneumatic").pid
     assert g != cfg.controllers_for("identified").pid  # the shipped by_plant override
     rep = analyse(cfg, ["pid"], gains_for="pneumatic")
-    assert rep.gains_for == "pneumatic"
+    assert rep.gains_for == "pneumatic" and rep.model.name.startswith("pneumatic plant linearised")
     (loop,) = rep.controllers[0].loops
     assert (loop.kp, loop.ki, loop.kd) == (g.kp, g.ki, g.kd)
-    assert_roots_close(loop.poles, hand_poles(*hand_plant(cfg), g.kp, g.ki, g.kd))
+    # The loop's poles are those of the linearised state space closed by the PID, built here
+    # independently: the plant (A, B, C) with the controller's integrator state, u = -C(s) y.
+    lp = linearise(cfg.sim.pneumatic, cfg.rig, cfg.friction)
+    a, b, c = np.array(lp.a), np.array(lp.b), np.array(lp.c)
+    n = a.shape[0]
+    # States (x, z = integral of y): u = -(kp y + ki z + kd dy/dt), dy/dt = c a x (c b = 0).
+    acl = np.zeros((n + 1, n + 1))
+    acl[:n, :n] = a - np.outer(b, g.kp * c + g.kd * (c @ a))
+    acl[:n, n] = -b * g.ki
+    acl[n, :n] = c
+    assert abs(float(c @ b)) == 0.0
+    assert_roots_close(loop.poles, np.sort_complex(np.linalg.eigvals(acl)), rel=1e-6)
+    # Not the study's identified model's poles (those are the identified gains' check).
+    ident = analyse(cfg, ["pid"], gains_for="identified")
+    assert ident.model.name == "identified model (sim.identified)"
+    assert rep.plant.poles != ident.plant.poles
     res = CliRunner().invoke(
         app, ["check", "stability", "--config", str(CONFIG_DIR), "--gains", "pneumatic"]
     )
     assert "gains: controllers_for('pneumatic')" in res.output
+    assert "Model: pneumatic plant linearised at 152.4 mm" in res.output
+    # The default is the plant `rigd run --sim` drives (sim.plant).
+    default = CliRunner().invoke(app, ["check", "stability", "--config", str(CONFIG_DIR)])
+    assert cfg.sim.plant == "pneumatic" and default.output == res.output
     bad = CliRunner().invoke(app, ["check", "stability", "--gains", "moon"])
     assert bad.exit_code == 2 and "--gains must be one of identified, pneumatic, rig" in bad.output
 
@@ -351,7 +390,8 @@ def test_run_refusal_helper(cfg: Config, capsys: pytest.CaptureFixture[str]) -> 
     from rigd.cli.stability import refuse_unless_checks_pass
 
     refuse_unless_checks_pass(cfg, "identified", force=False)  # the shipped config may run
-    assert capsys.readouterr().err == ""
+    err = capsys.readouterr().err
+    assert err.startswith("rigd: stability checks advisory:") and "allow_rhp_poles" in err
     strict = dataclasses.replace(cfg, checks=ChecksConfig(allow_rhp_poles=False))
     with pytest.raises(typer.Exit) as exc:
         refuse_unless_checks_pass(strict, "identified", force=False)

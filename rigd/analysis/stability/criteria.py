@@ -1,15 +1,19 @@
-"""The stability criteria of the four controllers on the identified plant (docs/model.md §2, §7).
+"""The stability criteria of the four controllers on a linear model of the plant (docs/model.md
+§2, §7; docs/stability.md).
 
 For each law: the closed-loop poles of the linear loop (PID, and T-NPID with its gains frozen at
 K(0) and at K(e_max)), gain and phase margins, the Nyquist encirclement count of -1 with the
 open-loop right-half-plane pole count, and for T-NPID the Popov sector test of each nonlinear
-term. Everything is continuous time on the identified model ``G(s) = C (sI - A)^-1 B + D``; the
-1 kHz discretisation is far faster than any pole here and is left out.
+term. Everything is continuous time on the model ``G(s) = N(s)/D(s)`` of the plant controlled
+(:func:`rigd.analysis.stability.models.model_for`: the identified model, the pneumatic plant's
+linearisation, or the rig's own model); the 1 kHz discretisation is far faster than any pole here
+and is left out.
 
-What this plant gives (and the checks report, never hide): the model's zero at +0.01386 s^-1 and
-its negative DC gain put a slow real closed-loop pole in the right half plane for every loop with
-proportional or integral action (docs/model.md §2). Because that pole is also a pole of every Popov
-linear part, the Popov frequency condition alone cannot prove absolute stability here.
+What the study's identified plant gives (and the checks report, never hide): the model's zero at
++0.01386 s^-1 and its negative DC gain put a slow real closed-loop pole in the right half plane for
+every loop with proportional or integral action (docs/model.md §2). Because that pole is also a
+pole of every Popov linear part, the Popov frequency condition alone cannot prove absolute
+stability there.
 """
 
 from __future__ import annotations
@@ -21,7 +25,8 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from rigd.config.sections import ChecksConfig
+from rigd.analysis.stability.models import PlantModel, model_for, state_space_polynomials
+from rigd.config.sections import ChecksRules
 from rigd.controllers import CONTROLLER_NAMES, gain_d, gain_i, gain_p
 from rigd.controllers.params import ControllersConfig, TNPIDParams
 
@@ -42,21 +47,8 @@ _W_MIN, _W_MAX, _W_PER_DECADE = 1e-6, 1e6, 2000
 
 
 def plant_polynomials(ident: IdentifiedPlantParams) -> tuple[Poly, Poly]:
-    """``G(s) = N(s)/D(s)`` from ``A, B, C, D``: ``D = det(sI - A)``, ``N = C adj(sI - A) B + D``.
-
-    Uses ``det(sI - A + B C) = det(sI - A)(1 + C (sI - A)^-1 B)``, exact for any order.
-    """
-    a = np.array(ident.a, dtype=float)
-    b = np.array(ident.b, dtype=float).reshape(-1, 1)
-    c = np.array(ident.c, dtype=float).reshape(1, -1)
-    den = np.poly(a)
-    num = np.polysub(np.poly(a - b @ c), den) + ident.d * den
-    # The subtraction leaves rounding residue (~1e-16) in place of exact zero leading terms;
-    # left in, it would be a zero near -1e16.
-    big = float(np.max(np.abs(num))) if num.size else 0.0
-    while num.size > 1 and abs(num[0]) <= 1e-12 * big:
-        num = num[1:]
-    return num, den
+    """``G(s) = N(s)/D(s)`` of the identified model's ``A, B, C, D``."""
+    return state_space_polynomials(np.array(ident.a), np.array(ident.b), np.array(ident.c), ident.d)
 
 
 def _poly_product(*polys: Poly) -> Poly:
@@ -478,11 +470,20 @@ class ControllerStability:
 class StabilityReport:
     plant: PlantFacts
     controllers: tuple[ControllerStability, ...]
-    checks: ChecksConfig
-    gains_for: str = "identified"  # whose gains: cfg.controllers_for(gains_for)
+    checks: ChecksRules  # the checks section's rules for that plant (checks.by_plant)
+    gains_for: str  # whose gains (cfg.controllers_for(gains_for)), and whose model
+    model: PlantModel  # the model of that plant every check ran on
 
     def as_dict(self) -> dict[str, Any]:
         doc: dict[str, Any] = _json_safe(asdict(self))
+        m = self.model
+        doc["model"] = {
+            "name": m.name,
+            "source": m.source,
+            "leaves_out": list(m.leaves_out),
+            "advisory": m.advisory,
+            "advisory_reason": m.advisory_reason or None,
+        }
         # The derived verdicts, spelled out for readers of the JSON.
         for c, cd in zip(self.controllers, doc["controllers"], strict=True):
             for loop, ld in zip(c.loops, cd["loops"], strict=True):
@@ -519,10 +520,10 @@ OPTIONS_NOTE = (
 def analyse(
     cfg: Config, names: Sequence[str] = CONTROLLER_NAMES, gains_for: str = "identified"
 ) -> StabilityReport:
-    """Every check for the named controllers on ``cfg.sim.identified``, with the gains
-    ``cfg.controllers_for(gains_for)`` (the identified model is the only linear model of the
-    rig, so the gains meant for the pneumatic sim or the rig are checked on it too)."""
-    num, den = plant_polynomials(cfg.sim.identified)
+    """Every check for the named controllers with the gains ``cfg.controllers_for(gains_for)``,
+    on the model of that plant (:func:`~rigd.analysis.stability.models.model_for`)."""
+    model = model_for(cfg, gains_for)
+    num, den = model.numerator, model.denominator
     ctrl = cfg.controllers_for(gains_for)
     opts = ctrl.options
     d_tau = 1.0 / (2.0 * math.pi * opts.derivative_filter_hz) if opts.derivative_filter_hz else 0.0
@@ -560,4 +561,6 @@ def analyse(
         if comp == "fss":
             notes.insert(0, FSS_NOTE)
         out.append(ControllerStability(name, base, comp == "fss", loops, pop, tuple(notes)))
-    return StabilityReport(plant_facts(num, den), tuple(out), cfg.checks, gains_for)
+    return StabilityReport(
+        plant_facts(num, den), tuple(out), cfg.checks.for_plant(gains_for), gains_for, model
+    )

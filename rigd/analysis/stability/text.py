@@ -1,5 +1,5 @@
-"""The stability report as text (``rigd check stability``): the plant, each loop's poles,
-margins and Nyquist count, the Popov table, and the verdicts."""
+"""The stability report as text (``rigd check stability``): the model, each loop's poles,
+margins and Nyquist count, the Popov table, and the verdicts (:mod:`.verdicts`' words)."""
 
 from __future__ import annotations
 
@@ -7,18 +7,32 @@ import textwrap
 from collections.abc import Sequence
 
 from rigd.analysis.stability.criteria import LoopCheck, PopovTerm, StabilityReport, root_text
-from rigd.analysis.stability.verdicts import findings, number_text
+from rigd.analysis.stability.verdicts import number_text, summary, verdicts
 
 
 def _time_constant(p: complex) -> str:
-    return f"time constant {1.0 / p.real:.1f} s" if p.real > 0 else ""
+    if p.real <= 0:
+        return ""
+    tc = f"time constant {1.0 / p.real:.3g} s"
+    return tc if p.imag == 0 else f"{tc}, {abs(p.imag) / (2 * 3.141592653589793):.3g} Hz"
 
 
 def format_report(rep: StabilityReport) -> str:
-    pf = rep.plant
+    pf, model = rep.plant, rep.model
     lines = [
-        f"Identified plant G(s) = N(s)/D(s) (cfg.sim.identified); gains: "
-        f"controllers_for({rep.gains_for!r})",
+        f"Model: {model.name}, G(s) = N(s)/D(s); gains: controllers_for({rep.gains_for!r})",
+        f"  from {model.source}",
+    ]
+    if model.leaves_out:
+        lines.append("  left out of the linear model: " + "; ".join(model.leaves_out))
+    if model.advisory:
+        lines.append(f"  every verdict is advisory: {model.advisory_reason}")
+    why_rhp = (
+        " (docs/model.md §2: the model's RHP zero and negative DC gain)"
+        if pf.dc_gain is not None and pf.dc_gain < 0 and any(z.real > 0 for z in pf.zeros)
+        else ""
+    )
+    lines += [
         "  poles " + ", ".join(root_text(p) for p in pf.poles),
         "  zeros " + ", ".join(root_text(z) + (" (RHP)" if z.real > 0 else "") for z in pf.zeros),
         f"  DC gain {number_text(pf.dc_gain, 5)}, high-frequency gain sign "
@@ -35,11 +49,11 @@ def format_report(rep: StabilityReport) -> str:
             continue
         done[c.base] = c.name
         for loop in c.loops:
-            lines.extend(_format_loop(loop))
+            lines.extend(_format_loop(loop, why_rhp))
         if c.popov:
             lines.extend(_format_popov(c.popov))
         lines.append(f"  note: {c.notes[-1]}")
-    fails, info = findings(rep)
+    vs = verdicts(rep)
     chk = rep.checks
     lines.append("")
     lines.append(
@@ -49,13 +63,8 @@ def format_report(rep: StabilityReport) -> str:
         f"{number_text(chk.min_phase_margin_deg, 3, 'null')}, min_gain_margin_db "
         f"{number_text(chk.min_gain_margin_db, 3, 'null')})"
     )
-    if chk.allow_rhp_poles and any(loop.rhp_poles for c in rep.controllers for loop in c.loops):
-        lines.append(f"  RHP poles accepted: {chk.rhp_reason.strip()}")
-    lines.extend(f"  note {m}" for m in info)
-    if fails:
-        lines.extend(f"  FAIL {m}" for m in fails)
-    else:
-        lines.append("  all configured checks pass")
+    lines.extend(f"  {v.status.upper()} {v.text()}" for v in vs if v.status != "pass")
+    lines.append(f"Verdict: {summary(vs)}")
     return "\n".join(_wrap(line) for line in lines)
 
 
@@ -69,7 +78,7 @@ def _wrap(line: str, width: int = 100) -> str:
     )
 
 
-def _format_loop(loop: LoopCheck) -> list[str]:
+def _format_loop(loop: LoopCheck, why_rhp: str) -> list[str]:
     m, ny = loop.margins, loop.nyquist
     out = [
         f"  {loop.label}: Kp {loop.kp:.6g}, Ki {loop.ki:.6g}, Kd {loop.kd:.6g}"
@@ -80,7 +89,7 @@ def _format_loop(loop: LoopCheck) -> list[str]:
         out.append(
             "    UNSTABLE: right-half-plane pole "
             + ", ".join(f"{root_text(p)} s^-1 ({_time_constant(p)})" for p in loop.rhp_poles)
-            + " (docs/model.md §2: the model's RHP zero and negative DC gain)"
+            + why_rhp
         )
     else:
         out.append("    stable: every closed-loop pole in the left half plane")

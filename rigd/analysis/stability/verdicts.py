@@ -1,10 +1,19 @@
-"""The verdicts of the stability checks: which of the ``checks`` section's rules a report fails,
-one message each, and :func:`enforce`, what the daemon and ``rigd run`` refuse to start on."""
+"""The verdicts of the stability checks, in one vocabulary for every place that reports them
+(``rigd check stability``, ``rigd tune``'s rows and report, ``rigd run``'s refusal and
+``rigd reload``): one :class:`Verdict` per check, each ``pass``, ``fail`` or ``advisory`` and
+naming the model it was judged on, and :func:`summary`, the one line that sums them up.
+
+``advisory``: the criterion is not met, but nothing refuses a run on it; the record says which key
+of the ``checks`` section allows it and why (``checks.allow_rhp_poles`` with its
+``rhp_reason``, a Popov test that ``require_popov``/``popov_strict`` do not enforce), or that the
+model is not one of the plant controlled (``rigd run`` on a rig without ``checks.rig_model``).
+"""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from dataclasses import asdict, dataclass
+from typing import TYPE_CHECKING, Any, Literal
 
 from rigd.analysis.stability.criteria import StabilityReport, analyse, root_text
 from rigd.controllers import CONTROLLER_NAMES
@@ -12,75 +21,188 @@ from rigd.controllers import CONTROLLER_NAMES
 if TYPE_CHECKING:
     from rigd.config.load import Config
 
+Status = Literal["pass", "fail", "advisory"]
+
 
 def number_text(x: float | None, digits: int, none: str = "inf") -> str:
     return none if x is None else f"{x:.{digits}g}"
 
 
-def failures(report: StabilityReport) -> list[str]:
-    """The configured checks that fail, one message each (empty: all pass)."""
-    return findings(report)[0]
+@dataclass(frozen=True)
+class Verdict:
+    """One check of one controller: ``check`` is ``closed-loop poles``, ``Nyquist count``,
+    ``phase margin``, ``gain margin``, ``Popov <term> (rest at <point>)`` or ``Popov premise
+    <term> (rest at <point>)``; ``finding`` what was found; ``because`` the key that makes a failed
+    criterion a fail, or why it is only advisory (empty for a pass)."""
+
+    controller: str
+    loop: str
+    check: str
+    status: Status
+    finding: str
+    model: str
+    because: str = ""
+
+    def text(self) -> str:
+        """``controller: loop: check: finding`` with the reason and the model (no status word)."""
+        why = f" ({self.because})" if self.because else ""
+        return f"{self.controller}: {self.loop}: {self.check}: {self.finding}{why} [{self.model}]"
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
 
 
-def findings(report: StabilityReport) -> tuple[list[str], list[str]]:
-    """(failures of enforced checks, failures of checks the config does not enforce)."""
-    chk = report.checks
-    msgs: list[str] = []
-    info: list[str] = []
+def verdicts(report: StabilityReport) -> list[Verdict]:
+    """Every check of the report with its verdict, on ``report.model``."""
+    chk, model = report.checks, report.model
+    out: list[Verdict] = []
+
+    def add(
+        c: str,
+        loop: str,
+        check: str,
+        ok: bool,
+        enforced: str | None,
+        finding: str,
+        key: str = "",
+    ) -> None:
+        """``enforced``: None when the config enforces the check (``key`` says how), else why it
+        does not."""
+        if ok:
+            status: Status = "pass"
+            because = ""
+        elif enforced is not None:
+            status, because = "advisory", enforced
+        elif model.advisory:
+            status, because = "advisory", model.advisory_reason
+        else:
+            status, because = "fail", key
+        out.append(Verdict(c, loop, check, status, finding, model.name, because))
+
+    if model.advisory:
+        out.append(
+            Verdict("all", "all", "model", "advisory", model.advisory_reason, model.name, "")
+        )
+    rhp_allowed = f"allowed by checks.allow_rhp_poles: {chk.rhp_reason.strip()}"
     for c in report.controllers:
         for loop in c.loops:
-            if loop.rhp_poles and not chk.allow_rhp_poles:
-                msgs.append(
-                    f"{c.name}: {loop.label}: closed-loop pole(s) in the right half plane at "
-                    + ", ".join(root_text(p) for p in loop.rhp_poles)
-                    + " s^-1 (checks.allow_rhp_poles is false)"
-                )
-            if not loop.nyquist.consistent:
-                msgs.append(
-                    f"{c.name}: {loop.label}: Nyquist count Z = {loop.nyquist.closed_loop_rhp} "
-                    f"disagrees with the poles ({loop.nyquist.rhp_from_poles} in the RHP); "
+            poles = ", ".join(root_text(p) for p in loop.rhp_poles)
+            add(
+                c.name,
+                loop.label,
+                "closed-loop poles",
+                not loop.rhp_poles,
+                rhp_allowed if chk.allow_rhp_poles else None,
+                f"right-half-plane pole(s) at {poles} s^-1"
+                if loop.rhp_poles
+                else "every pole in the left half plane",
+                "checks.allow_rhp_poles is false",
+            )
+            ny = loop.nyquist
+            add(
+                c.name,
+                loop.label,
+                "Nyquist count",
+                ny.consistent,
+                None,
+                f"Z = N + P = {ny.closed_loop_rhp}"
+                + (
+                    f", the poles give {ny.rhp_from_poles}"
+                    if ny.consistent
+                    else f" disagrees with the poles ({ny.rhp_from_poles} in the RHP): "
                     "the check cannot be trusted"
-                )
+                ),
+            )
             m = loop.margins
-            if chk.min_phase_margin_deg is not None and (
-                m.phase_margin_deg is None or m.phase_margin_deg < chk.min_phase_margin_deg
-            ):
-                msgs.append(
-                    f"{c.name}: {loop.label}: phase margin "
-                    + ("none" if m.phase_margin_deg is None else f"{m.phase_margin_deg:.1f}")
-                    + " deg "
-                    f"< checks.min_phase_margin_deg {chk.min_phase_margin_deg:g}"
+            if chk.min_phase_margin_deg is not None:
+                pm = m.phase_margin_deg
+                add(
+                    c.name,
+                    loop.label,
+                    "phase margin",
+                    pm is not None and pm >= chk.min_phase_margin_deg,
+                    None,
+                    ("none" if pm is None else f"{pm:.1f}")
+                    + f" deg, checks.min_phase_margin_deg {chk.min_phase_margin_deg:g}",
                 )
-            if (
-                chk.min_gain_margin_db is not None
-                and m.gain_margin_db is not None
-                and m.gain_margin_db < chk.min_gain_margin_db
-            ):
-                msgs.append(
-                    f"{c.name}: {loop.label}: gain margin {m.gain_margin_db:.1f} dB "
-                    f"< checks.min_gain_margin_db {chk.min_gain_margin_db:g}"
+            if chk.min_gain_margin_db is not None:
+                gm = m.gain_margin_db
+                add(
+                    c.name,
+                    loop.label,
+                    "gain margin",
+                    gm is None or gm >= chk.min_gain_margin_db,
+                    None,
+                    ("inf" if gm is None else f"{gm:.1f}")
+                    + f" dB, checks.min_gain_margin_db {chk.min_gain_margin_db:g}",
                 )
         for p in c.popov:
             enforced = chk.require_popov and (chk.popov_strict or p.rest_at == "K(0)")
-            if not p.inside:
-                (msgs if enforced else info).append(
-                    f"{c.name}: Popov, {p.term} term (rest at {p.rest_at}): K over "
-                    f"[{p.k_range[0]:.5g}, {p.k_range[1]:.5g}] is not inside the sector "
-                    f"(0, {number_text(p.k_max if p.term != 'D' else p.k_max_circle, 5)})"
-                    + (
-                        " (checks.require_popov)"
-                        if enforced
-                        else " (not enforced: checks.require_popov / popov_strict)"
-                    )
-                )
-            if p.linear_part_rhp and enforced and not chk.allow_rhp_poles:
-                msgs.append(
-                    f"{c.name}: Popov, {p.term} term (rest at {p.rest_at}): the linear part "
-                    "has RHP pole(s) at "
+            not_enforced = (
+                None
+                if enforced
+                else "not enforced: checks.require_popov is false"
+                if not chk.require_popov
+                else "not enforced: checks.popov_strict is false"
+            )
+            k = p.k_max if p.term != "D" else p.k_max_circle
+            add(
+                c.name,
+                "T-NPID",
+                f"Popov {p.term} term (rest at {p.rest_at})",
+                p.inside,
+                not_enforced,
+                f"K over [{p.k_range[0]:.5g}, {p.k_range[1]:.5g}] "
+                + ("inside" if p.inside else "is not inside")
+                + f" the sector (0, {number_text(k, 5)})",
+                "checks.require_popov",
+            )
+            if p.linear_part_rhp:
+                add(
+                    c.name,
+                    "T-NPID",
+                    f"Popov premise {p.term} term (rest at {p.rest_at})",
+                    False,
+                    not_enforced or (rhp_allowed if chk.allow_rhp_poles else None),
+                    "the linear part has RHP pole(s) at "
                     + ", ".join(root_text(r) for r in p.linear_part_rhp)
-                    + ", so the criterion does not apply (checks.allow_rhp_poles is false)"
+                    + ", so the criterion does not apply",
+                    "checks.allow_rhp_poles is false",
                 )
-    return msgs, info
+    return out
+
+
+def overall(vs: Sequence[Verdict]) -> Status:
+    """``fail`` if any check fails, else ``advisory`` if any is advisory, else ``pass``."""
+    statuses = {v.status for v in vs}
+    return "fail" if "fail" in statuses else "advisory" if "advisory" in statuses else "pass"
+
+
+def summary(vs: Sequence[Verdict]) -> str:
+    """The one line every place prints: the overall verdict, the counts, the model(s), and for
+    each distinct reason a failed criterion is allowed, that reason (never "all pass" alone
+    beside a right-half-plane pole)."""
+    n = len(vs)
+    fails = sum(v.status == "fail" for v in vs)
+    adv = [v for v in vs if v.status == "advisory"]
+    models = ", ".join(dict.fromkeys(v.model for v in vs))
+    head = f"{overall(vs)}: {n - fails - len(adv)} of {n} checks pass"
+    if fails:
+        head += f", {fails} fail"
+    if adv:
+        head += f", {len(adv)} advisory"
+    head += f" (model: {models})"
+    reasons = dict.fromkeys(v.because for v in adv)
+    if reasons:
+        head += "; advisory because " + "; ".join(
+            f"{sum(v.because == r for v in adv)} {r}" for r in reasons
+        )
+    return head
+
+
+def failures(report: StabilityReport) -> list[str]:
+    """The failed checks, one message each (empty: nothing refuses a run)."""
+    return [v.text() for v in verdicts(report) if v.status == "fail"]
 
 
 def enforce(
@@ -88,6 +210,6 @@ def enforce(
 ) -> list[str]:
     """Failure messages of the checks the ``checks`` section enforces (empty: may run).
 
-    ``gains_for`` is the plant the run drives ("identified", "pneumatic" or "rig"): its gains
-    are the ones checked, always on the identified model."""
+    ``gains_for`` is the plant the run drives ("identified", "pneumatic" or "rig"): its gains,
+    on its model (:func:`~rigd.analysis.stability.models.model_for`)."""
     return failures(analyse(cfg, names, gains_for))

@@ -166,12 +166,15 @@ def set_table(spec: TuneSpec, which: str, before: Evaluated, after: Evaluated | 
 
 
 def stability_text(ev: Evaluated) -> str:
-    """The stability checks' verdicts of one parameter set (``rigd check stability``)."""
+    """The stability checks' verdicts of one parameter set, in ``rigd check stability``'s words
+    (its ``Verdict:`` line), then the figures behind them."""
     r = ev.row
     if "checks.pass" not in r:
         return "not checked"
-    parts = [
-        "pass" if r["checks.pass"] else f"FAIL ({r.get('checks.failures')})",
+    parts = [str(r.get("checks.summary"))]
+    if r.get("checks.failures"):
+        parts.append(f"failing: {r['checks.failures']}")
+    parts += [
         f"RHP poles {r.get('checks.rhp_poles')}",
         f"largest pole real part {r.get('checks.max_pole_real'):+.5g} s^-1",
     ]

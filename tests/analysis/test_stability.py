@@ -25,6 +25,7 @@ from rigd.analysis.stability import (
 from rigd.cli import app
 from rigd.config.load import Config, ConfigError, load_config
 from rigd.controllers import gain_d, gain_i, gain_p
+from rigd.schema import FrozenMap
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
@@ -415,3 +416,58 @@ def test_derivative_filter_is_part_of_the_loop(cfg: Config) -> None:
     assert loop.derivative_tau_s == pytest.approx(tau)
     assert_roots_close(loop.poles, np.sort_complex(np.roots(char)))
     assert loop.nyquist.consistent and loop.nyquist.closed_loop_rhp == len(loop.rhp_poles)
+
+
+def test_the_rig_without_a_model_is_advisory_and_with_one_is_judged(cfg: Config) -> None:
+    from rigd.analysis.stability import overall, summary, verdicts
+
+    strict = dataclasses.replace(cfg, checks=ChecksConfig(allow_rhp_poles=False))
+    rep = analyse(strict, ["pid"], gains_for="rig")
+    assert rep.model.advisory and "no model of this rig" in rep.model.name
+    vs = verdicts(rep)
+    # The RHP pole that fails on the identified plant is advisory here: no model of this rig.
+    assert overall(vs) == "advisory" and not [v for v in vs if v.status == "fail"]
+    assert vs[0].check == "model" and "checks.rig_model is null" in vs[0].finding
+    assert enforce(strict, ["pid"], gains_for="rig") == []
+    assert enforce(strict, ["pid"], gains_for="identified") != []
+    assert "no model of this rig" in summary(vs)
+    # With the rig's own model (here the identified one under its rig name), it is enforced.
+    own = dataclasses.replace(
+        strict, checks=dataclasses.replace(strict.checks, rig_model=cfg.sim.identified)
+    )
+    msgs = enforce(own, ["pid"], gains_for="rig")
+    assert msgs and msgs[0].endswith("[rig's identified model (checks.rig_model)]")
+
+
+def test_by_plant_rules_replace_the_section_for_that_plant(cfg: Config) -> None:
+    from rigd.analysis.stability import ChecksRules
+
+    assert cfg.checks.for_plant("pneumatic") != cfg.checks.rules()  # the shipped override
+    rules = ChecksRules(min_phase_margin_deg=10.0)
+    chk = dataclasses.replace(cfg.checks, by_plant=FrozenMap({"pneumatic": rules}))
+    c2 = dataclasses.replace(cfg, checks=chk)
+    msgs = enforce(c2, ["pid"], gains_for="pneumatic")
+    # The shipped pneumatic gains: phase margin -14.8 deg and the 36 Hz RHP pair, both enforced.
+    assert any("phase margin: -14.8 deg" in m for m in msgs)
+    assert any("+24.3843-228.55j" in m and "allow_rhp_poles is false" in m for m in msgs)
+    assert enforce(c2, ["pid"], gains_for="identified") == []  # the section's own rules
+
+
+def test_tune_rows_say_the_verdict_in_check_stabilitys_words(cfg: Config) -> None:
+    from rigd.analysis.stability import summary, verdicts
+    from rigd.studies.trials import _checks
+    from rigd.studies.tuning.report import stability_text
+
+    row = _checks(cfg, "tnpid", "pneumatic")
+    rep = analyse(cfg, ["tnpid"], gains_for="pneumatic")
+    assert row["checks.summary"] == summary(verdicts(rep))
+    assert row["checks.verdict"] == "advisory" and row["checks.model"] == rep.model.name
+    assert row["checks.rhp_poles"] == 2
+
+    class _Ev:
+        def __init__(self, row: dict[str, object]) -> None:
+            self.row = row
+
+    text = stability_text(_Ev(row))  # type: ignore[arg-type]
+    assert text.startswith(row["checks.summary"] + "; RHP poles 2")
+    assert "pass; RHP poles" not in text

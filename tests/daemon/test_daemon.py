@@ -502,13 +502,17 @@ def test_reload_failing_the_stability_checks_is_refused(daemon: DaemonProcess) -
         (daemon.config / "checks.yaml").write_text(NO_RHP_CHECKS)
         code, out = cli(daemon, "reload")
         assert code == 1, out
-        assert "stability checks failed, nothing changed" in out and "right half plane" in out
+        assert "stability checks failed, nothing changed" in out and "right-half-plane" in out
+        # The same words as rigd check stability: the verdict line, then each failed check with
+        # the model it was judged on (the daemon's sim plant: the pneumatic plant linearised).
+        assert "fail: " in out and "[pneumatic plant linearised at 152.4 mm]" in out
         assert len(out.strip().splitlines()) == 1
         assert daemon.status()["config_digest"] == digest0
     finally:
         shutil.copy(CONFIG_DIR / "checks.yaml", daemon.config / "checks.yaml")
     code, out = cli(daemon, "reload")
     assert code == 0 and out.startswith("reloaded"), out
+    assert "; stability checks advisory: " in out and "checks.allow_rhp_poles" in out
 
 
 @pytest.mark.slow
@@ -523,7 +527,7 @@ def test_run_refuses_a_config_failing_the_stability_checks_unless_forced(tmp_pat
     res = CliRunner().invoke(app, ["run", "--sim", "--config", str(cfg), "--socket", str(sock)])
     assert res.exit_code == 1, res.output
     assert "rigd: stability checks failed:" in res.output
-    assert "closed-loop pole(s) in the right half plane" in res.output
+    assert "closed-loop poles: right-half-plane pole(s)" in res.output
     assert "--force" in res.output and not sock.exists()
     d = DaemonProcess(tmp_path / "forced", extra=["--force"], prepare=no_rhp)
     try:

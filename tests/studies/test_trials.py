@@ -123,7 +123,8 @@ def test_evaluate_on_the_identified_plant_with_the_checks(cfg: Config) -> None:
         Trial("tnpid", {"checks.allow_rhp_poles": False}, "identified", (STEP,)),
         checks=True,
     )
-    assert strict["checks.pass"] is False and "right half plane" in strict["checks.failures"]
+    assert strict["checks.pass"] is False and "right-half-plane" in strict["checks.failures"]
+    assert strict["checks.verdict"] == "fail" and strict["checks.model"].startswith("identified")
 
 
 def test_the_same_trial_gives_the_same_row_and_the_seed_seeds_the_noise(cfg: Config) -> None:

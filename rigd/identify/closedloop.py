@@ -457,7 +457,7 @@ def fit_closed_loop(
         notes.append(
             f"best fit (validation) {chosen.fit_validation_pct:.2f} % is below the 90 % acceptance"
         )
-    if chosen.cancellation < 0.1:
+    if chosen.cancellation < CANCELLATION:
         notes.append("the chosen model has a near pole/zero cancellation")
     return ClosedLoopFit(results, chosen, T, base, y_v, exc_for_tests, split, tuple(notes))
 
@@ -515,13 +515,22 @@ def _jacobian(
     return np.column_stack(cols)
 
 
+# A pole and a zero closer than this (|p - z| / |p|) are a cancellation: that order's extra
+# dynamics are not in the data.
+CANCELLATION = 0.1
+
+
 def _choose_order(results: list[OrderResult]) -> OrderResult:
-    """The lowest order within 1 point of the best validation fit, without a cancellation."""
-    top = max(r.fit_validation_pct for r in results)
-    for r in sorted(results, key=lambda r: r.order):
-        if r.fit_validation_pct >= top - 1.0 and r.cancellation >= 0.1:
-            return r
-    return max(results, key=lambda r: r.fit_validation_pct)
+    """The best validation fit among the orders without a near pole/zero cancellation.
+
+    The validation record is one the fit did not see, so it penalises an order that fits the
+    estimation record's noise; no tolerance is added. The rule this replaced (the lowest order
+    within 1 point of the best) sat on its own threshold on the pneumatic plant: order 3's lead
+    over order 2 is 0.6-1.5 points from seed to seed, so it chose 2 or 3 by the seed
+    (docs/identification.md, "Order selection"). Every order cancelling: the best fit of all.
+    """
+    clean = [r for r in results if r.cancellation >= CANCELLATION] or results
+    return max(clean, key=lambda r: r.fit_validation_pct)
 
 
 # -- the model's step against the plant's own (sim) -------------------------------------------

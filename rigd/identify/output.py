@@ -216,8 +216,8 @@ def closed_loop_report(rec: ClosedLoopRecord, fit: ClosedLoopFit) -> str:
     lines += [
         f"  (the setpoint itself as the prediction scores {fit.setpoint_fit_pct:.2f} % on the "
         "validation record: the loop tracks it; 'on r - y' scores the tracking error alone)",
-        f"chosen: order {c.order} (the lowest within 1 point of the best validation fit, "
-        "no pole/zero pair within 10 %)",
+        f"chosen: order {c.order} (the best validation fit among the orders with no pole/zero "
+        "pair within 10 %)",
         transfer_function(c.model),
         f"poles: {format_poles(c.model.poles())}",
     ]

@@ -466,7 +466,7 @@ def check_trial(base: Config, trial: Trial, *, plant_loaded: bool = False) -> Co
 def _checks(cfg: Config, controller: str, gains_for: str) -> dict[str, Any]:
     """The stability checks of the ``checks`` section for this trial's gains, on the model of
     the trial's plant (``rigd check stability``; its verdicts' words), as row columns."""
-    from rigd.analysis.stability import analyse, overall, summary, verdicts
+    from rigd.analysis.stability import analyse, overall, summary, verdicts, violation
 
     report = analyse(cfg, [controller], gains_for)
     (c,) = report.controllers
@@ -480,6 +480,7 @@ def _checks(cfg: Config, controller: str, gains_for: str) -> dict[str, Any]:
         "checks.model": report.model.name,
         "checks.pass": not fails,
         "checks.failures": "; ".join(fails) if fails else None,
+        "checks.violation": violation(vs),
         "checks.rhp_poles": max(len(lp.rhp_poles) for lp in c.loops),
         "checks.max_pole_real": max(max(p.real for p in lp.poles) for lp in c.loops),
         "checks.phase_margin_deg": min(pms, key=abs) if pms else None,

@@ -439,6 +439,22 @@ def test_the_rig_without_a_model_is_advisory_and_with_one_is_judged(cfg: Config)
     assert msgs and msgs[0].endswith("[rig's identified model (checks.rig_model)]")
 
 
+def test_a_failed_checks_excess_grades_how_far_it_fails(cfg: Config) -> None:
+    from rigd.analysis.stability import verdicts, violation
+
+    strict = dataclasses.replace(cfg, checks=dataclasses.replace(cfg.checks, popov_strict=True))
+    rep = analyse(strict, ["tnpid"], gains_for="identified")
+    vs = verdicts(rep)
+    (fail,) = [v for v in vs if v.status == "fail"]
+    p = next(t for t in rep.controllers[0].popov if t.term == "P" and t.rest_at == "K(e_max)")
+    assert p.k_max is not None
+    assert fail.excess == pytest.approx(math.log(p.k_range[1] / p.k_max))  # ln(2.46 / 2.23)
+    assert violation(vs) == fail.excess and all(v.excess == 0.0 for v in vs if v.status == "pass")
+    no_rhp = dataclasses.replace(cfg, checks=ChecksConfig(allow_rhp_poles=False))
+    (rhp,) = [v for v in verdicts(analyse(no_rhp, ["pid"])) if v.status == "fail"]
+    assert rhp.excess == pytest.approx(0.0137381, abs=1e-7)  # the RHP pole's real part
+
+
 def test_by_plant_rules_replace_the_section_for_that_plant(cfg: Config) -> None:
     from rigd.analysis.stability import ChecksRules
 

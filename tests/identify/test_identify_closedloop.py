@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -12,6 +13,8 @@ from rigd.config.load import Config
 from rigd.controllers import make_controller
 from rigd.identify.closedloop import (
     Design,
+    OrderResult,
+    _choose_order,
     fit_closed_loop,
     law_u_range,
     simulate_loop,
@@ -121,3 +124,39 @@ def test_closed_loop_record_stays_near_its_start_and_the_fit_beats_the_setpoint(
     # not just repeat the setpoint.
     assert r.fit_validation_pct > fit.setpoint_fit_pct + 30.0
     assert r.fit_validation_pct >= 80.0
+
+
+def _result(order: int, fit_val: float, canc: float) -> OrderResult:
+    w = whiteness(np.sin(np.arange(200.0)), np.cos(np.arange(200.0)), 5)
+    model = LinearModel(tuple(1.0 for _ in range(order)), tuple(1.0 for _ in range(order)))
+    return OrderResult(order, model, None, fit_val, fit_val, fit_val, w, canc, None, None,
+                       np.zeros(1))  # fmt: skip
+
+
+def test_the_order_is_the_best_validation_fit_without_a_cancellation() -> None:
+    # The pneumatic plant's figures that the old 1-point rule answered with order 2 (94.64 %
+    # against 93.88 %): the best validation fit is order 3.
+    r = [_result(1, 62.5, math.inf), _result(2, 93.88, 15.2), _result(3, 94.64, 4.17)]
+    assert _choose_order(r).order == 3
+    # A near pole/zero cancellation rules an order out, however well it fits.
+    r[2] = _result(3, 94.64, 0.05)
+    assert _choose_order(r).order == 2
+    # Every order cancelling: the best fit of all.
+    assert _choose_order([_result(2, 90.0, 0.01), _result(3, 91.0, 0.02)]).order == 3
+
+
+@pytest.mark.slow
+def test_the_order_choice_is_the_same_for_every_seed(cfg: Config) -> None:
+    """Re-runs of the closed-loop identification with other excitation seeds choose one order:
+    the old rule chose order 2 for each of these seeds at 30 s (order 3 ahead by 0.61 and 0.76
+    points) and order 3 on the shipped record (ahead by 1.49 points)."""
+    chosen = []
+    for seed in (1, 2, 3):
+        plant = dataclasses.replace(cfg.identify.plant, duration_s=30.0, seed=seed, orders=(2, 3))
+        ident = dataclasses.replace(cfg.identify, plant=plant)
+        rec, session, law = record_closed_loop(cfg, ident, 304.8)
+        fit = fit_closed_loop(rec, law, (2, 3), plant.fit_period_s, law_u_range(session), 30.48)
+        lead = fit.results[1].fit_validation_pct - fit.results[0].fit_validation_pct
+        assert lead > 0.0, (seed, lead)  # order 3 fits the unseen record better, every seed
+        chosen.append(fit.chosen.order)
+    assert chosen == [3, 3, 3]

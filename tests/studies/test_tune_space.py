@@ -132,4 +132,6 @@ def test_constraints_values() -> None:
     bad = {"overshoot_pct": 9.0, "valve_saturation": 0.5, "checks.pass": False, "ref0.fault": "x"}
     v = c.of(bad, 1)
     assert v["fault"] == 1.0 and v["saturation"] > 0 and v["checks"] == 1.0
+    # Graded by the failed checks' excess when the row has it (nearer stability: smaller).
+    assert c.of({**bad, "checks.violation": 0.25}, 1)["checks"] == 0.25
     assert Constraints(None, None, False).of(ok, 1) == {"fault": 0.0}

@@ -31,6 +31,7 @@ from rigd.analysis.stability.verdicts import (
     overall,
     summary,
     verdicts,
+    violation,
 )
 from rigd.config.sections import ChecksConfig, ChecksRules
 
@@ -57,4 +58,5 @@ __all__ = [
     "popov_sector",
     "summary",
     "verdicts",
+    "violation",
 ]

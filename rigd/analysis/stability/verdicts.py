@@ -11,6 +11,7 @@ model is not one of the plant controlled (``rigd run`` on a rig without ``checks
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import TYPE_CHECKING, Any, Literal
@@ -42,6 +43,11 @@ class Verdict:
     finding: str
     model: str
     because: str = ""
+    # How far past its limit a failed criterion is, dimensionless and > 0 (0 for a pass): the
+    # log of K's top over the Popov sector, the margin's shortfall over its limit, the largest
+    # RHP real part in s^-1, 1 for a Nyquist count that disagrees. Tuning's constraint sums it
+    # over the fails, so a sampler can tell a nearly stable trial from a far one.
+    excess: float = 0.0
 
     def text(self) -> str:
         """``controller: loop: check: finding`` with the reason and the model (no status word)."""
@@ -65,6 +71,7 @@ def verdicts(report: StabilityReport) -> list[Verdict]:
         enforced: str | None,
         finding: str,
         key: str = "",
+        excess: float = 1.0,
     ) -> None:
         """``enforced``: None when the config enforces the check (``key`` says how), else why it
         does not."""
@@ -77,7 +84,8 @@ def verdicts(report: StabilityReport) -> list[Verdict]:
             status, because = "advisory", model.advisory_reason
         else:
             status, because = "fail", key
-        out.append(Verdict(c, loop, check, status, finding, model.name, because))
+        size = 0.0 if ok else max(excess, _MIN_EXCESS)
+        out.append(Verdict(c, loop, check, status, finding, model.name, because, size))
 
     if model.advisory:
         out.append(
@@ -97,6 +105,7 @@ def verdicts(report: StabilityReport) -> list[Verdict]:
                 if loop.rhp_poles
                 else "every pole in the left half plane",
                 "checks.allow_rhp_poles is false",
+                max((p.real for p in loop.rhp_poles), default=0.0),
             )
             ny = loop.nyquist
             add(
@@ -124,6 +133,7 @@ def verdicts(report: StabilityReport) -> list[Verdict]:
                     None,
                     ("none" if pm is None else f"{pm:.1f}")
                     + f" deg, checks.min_phase_margin_deg {chk.min_phase_margin_deg:g}",
+                    excess=_shortfall(pm, chk.min_phase_margin_deg),
                 )
             if chk.min_gain_margin_db is not None:
                 gm = m.gain_margin_db
@@ -135,6 +145,7 @@ def verdicts(report: StabilityReport) -> list[Verdict]:
                     None,
                     ("inf" if gm is None else f"{gm:.1f}")
                     + f" dB, checks.min_gain_margin_db {chk.min_gain_margin_db:g}",
+                    excess=_shortfall(gm, chk.min_gain_margin_db),
                 )
         for p in c.popov:
             enforced = chk.require_popov and (chk.popov_strict or p.rest_at == "K(0)")
@@ -156,6 +167,9 @@ def verdicts(report: StabilityReport) -> list[Verdict]:
                 + ("inside" if p.inside else "is not inside")
                 + f" the sector (0, {number_text(k, 5)})",
                 "checks.require_popov",
+                math.log(p.k_range[1] / k)
+                if k is not None and k > 0.0 and p.k_range[0] > 0
+                else 1.0,
             )
             if p.linear_part_rhp:
                 add(
@@ -168,8 +182,24 @@ def verdicts(report: StabilityReport) -> list[Verdict]:
                     + ", ".join(root_text(r) for r in p.linear_part_rhp)
                     + ", so the criterion does not apply",
                     "checks.allow_rhp_poles is false",
+                    max(r.real for r in p.linear_part_rhp),
                 )
     return out
+
+
+_MIN_EXCESS = 1e-6
+
+
+def _shortfall(value: float | None, limit: float) -> float:
+    """A margin's shortfall under its limit, relative to the limit's size (1 when none)."""
+    if value is None:
+        return 1.0
+    return (limit - value) / max(abs(limit), 1.0)
+
+
+def violation(vs: Sequence[Verdict]) -> float:
+    """The failed checks' total excess (0: none fails)."""
+    return sum(v.excess for v in vs if v.status == "fail")
 
 
 def overall(vs: Sequence[Verdict]) -> Status:

@@ -142,7 +142,11 @@ class Constraints:
             sat = row.get("valve_saturation")
             c["saturation"] = 1.0 if sat is None else sat - self.max_saturation
         if self.checks:
-            c["checks"] = 0.0 if row.get("checks.pass") else 1.0
+            # Graded (the failed checks' excess), so c-TPE and the GAs can move towards
+            # stability; a row without the column (an older study) counts 1 per failure.
+            c["checks"] = (
+                0.0 if row.get("checks.pass") else float(row.get("checks.violation") or 1.0)
+            )
         for name, limit, key in (
             ("hold_p2p", self.max_hold_p2p_mm, "behaviour.hold_p2p_mm"),
             ("ramp_saturation", self.max_ramp_saturation, "behaviour.ramp_saturation"),
@@ -159,7 +163,7 @@ class Constraints:
         if self.max_saturation is not None:
             parts.append(f"valve at a clamp <= {100 * self.max_saturation:g} % of ticks")
         if self.checks:
-            parts.append("the checks section's stability checks pass")
+            parts.append("no stability check fails (the checks section, on the plant's model)")
         if self.max_hold_p2p_mm is not None:
             parts.append(f"0 -> 100 mm hold peak-to-peak <= {self.max_hold_p2p_mm:g} mm")
         if self.max_ramp_saturation is not None:

@@ -81,7 +81,7 @@ def run(
     path = tuple(config) if config else (default_config_path(),)
     # Every config error, exit 2, before anything starts; on the rig, every hardware key given.
     cfg = load_or_exit(path, for_rig=not sim)
-    # The gains this run uses, checked on the identified model, before anything starts.
+    # The gains this run uses, checked on the model of its plant, before anything starts.
     refuse_unless_checks_pass(cfg, cfg.sim.plant if sim else "rig", force)
     opts = daemon.RunOptions(
         path, sim, socket_path, controller, time_scale, state_dir, force=force, log_level=log_level

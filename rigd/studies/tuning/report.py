@@ -240,7 +240,7 @@ def report_markdown(result: TuneResult, command: str, commit: str) -> str:
             behaviours_table(by_law),
             "",
         ]
-    out += ["## Stability checks (on the identified model)", ""]
+    out += ["## Stability checks (rigd check stability's verdicts, on the plant's model)", ""]
     for law in spec.laws:
         pre = f"{law}, " if several else ""
 

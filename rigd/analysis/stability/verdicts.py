@@ -123,29 +123,24 @@ def verdicts(report: StabilityReport) -> list[Verdict]:
                 ),
             )
             m = loop.margins
-            if chk.min_phase_margin_deg is not None:
-                pm = m.phase_margin_deg
+            # (check, value, limit, unit, key, whether no crossover passes, its text)
+            for name, value, limit, unit, key, none_ok, none_text in (
+                ("phase margin", m.phase_margin_deg, chk.min_phase_margin_deg, "deg",
+                 "min_phase_margin_deg", False, "none"),
+                ("gain margin", m.gain_margin_db, chk.min_gain_margin_db, "dB",
+                 "min_gain_margin_db", True, "inf"),
+            ):  # fmt: skip
+                if limit is None:
+                    continue
                 add(
                     c.name,
                     loop.label,
-                    "phase margin",
-                    pm is not None and pm >= chk.min_phase_margin_deg,
+                    name,
+                    none_ok if value is None else value >= limit,
                     None,
-                    ("none" if pm is None else f"{pm:.1f}")
-                    + f" deg, checks.min_phase_margin_deg {chk.min_phase_margin_deg:g}",
-                    excess=_shortfall(pm, chk.min_phase_margin_deg),
-                )
-            if chk.min_gain_margin_db is not None:
-                gm = m.gain_margin_db
-                add(
-                    c.name,
-                    loop.label,
-                    "gain margin",
-                    gm is None or gm >= chk.min_gain_margin_db,
-                    None,
-                    ("inf" if gm is None else f"{gm:.1f}")
-                    + f" dB, checks.min_gain_margin_db {chk.min_gain_margin_db:g}",
-                    excess=_shortfall(gm, chk.min_gain_margin_db),
+                    (none_text if value is None else f"{value:.1f}")
+                    + f" {unit}, checks.{key} {limit:g}",
+                    excess=_shortfall(value, limit),
                 )
         for p in c.popov:
             enforced = chk.require_popov and (chk.popov_strict or p.rest_at == "K(0)")

@@ -487,3 +487,15 @@ def test_tune_rows_say_the_verdict_in_check_stabilitys_words(cfg: Config) -> Non
     text = stability_text(_Ev(row))  # type: ignore[arg-type]
     assert text.startswith(row["checks.summary"] + "; RHP poles 2")
     assert "pass; RHP poles" not in text
+
+
+@pytest.mark.parametrize(("factor", "z"), [(1.0 - 1e-7, 0), (1.0 + 1e-7, 2)])
+def test_nyquist_resolves_a_pole_pair_next_to_the_axis(factor: float, z: int) -> None:
+    from rigd.analysis.stability.criteria import nyquist
+
+    # L = K / (s (s + 1)(s + 2)): K = 6 puts the closed-loop pair on +-j sqrt(2); 1e-7 either
+    # side leaves it 1e-8 s^-1 from the axis, far inside the contour's grid spacing there.
+    num, den = np.array([6.0 * factor]), np.poly([0.0, -1.0, -2.0])
+    poles = np.roots(np.polyadd(den, num))
+    ny = nyquist(num, den, poles)
+    assert ny.consistent and ny.closed_loop_rhp == z == ny.rhp_from_poles

@@ -218,6 +218,12 @@ class Nyquist:
     min_distance_to_minus_one: float  # on the contour; near 0 means a pole on the axis
 
 
+# The largest phase step of 1 + L between contour points the winding count trusts (rad), and how
+# many times the contour is refined where it is exceeded (each halves the local step).
+_MAX_PHASE_STEP = 0.5
+_REFINE_ROUNDS = 60
+
+
 def _contour(eps: float, radius: float) -> np.ndarray:
     """The clockwise D contour: up the jw axis from -jR to +jR, around s = 0 on a half circle of
     radius ``eps`` to the right, then back along the big half circle through the RHP."""
@@ -249,10 +255,19 @@ def nyquist(num: Poly, den: Poly, closed_loop_poles: np.ndarray) -> Nyquist:
     radius = 1e4 * scale
     s = _contour(eps, radius)
     f = 1.0 + np.polyval(num, s) / np.polyval(den, s)
+    # A closed-loop pole close to the imaginary axis (a lightly damped loop, common in tuning)
+    # turns the phase of 1 + L faster than the grid: halve the contour's steps where it does.
+    for _ in range(_REFINE_ROUNDS):
+        jumps = np.flatnonzero(np.abs(np.angle(f[1:] / f[:-1])) > _MAX_PHASE_STEP)
+        if not jumps.size:
+            break
+        mid = 0.5 * (s[jumps] + s[jumps + 1])
+        s = np.insert(s, jumps + 1, mid)
+        f = np.insert(f, jumps + 1, 1.0 + np.polyval(num, mid) / np.polyval(den, mid))
     ang = np.unwrap(np.angle(f))
-    step = np.max(np.abs(np.diff(ang)))
-    if step > 0.5:  # pragma: no cover - a guard: a loop whose poles outrun the contour
-        raise RuntimeError(f"Nyquist contour too coarse: a phase step of {step:.2f} rad")
+    # Still too coarse: a closed-loop pole on the contour to rounding; the count cannot be had,
+    # and the verdict says so (inconsistent) rather than guess.
+    resolved = bool(np.max(np.abs(np.diff(ang))) <= _MAX_PHASE_STEP)
     winding_ccw = (ang[-1] - ang[0]) / (2 * math.pi)
     n_cw = round(-winding_ccw)
     z_from_poles = int(_rhp(closed_loop_poles).size)
@@ -262,7 +277,7 @@ def nyquist(num: Poly, den: Poly, closed_loop_poles: np.ndarray) -> Nyquist:
         encirclements_cw=n_cw,
         closed_loop_rhp=n_cw + p_rhp,
         rhp_from_poles=z_from_poles,
-        consistent=n_cw + p_rhp == z_from_poles,
+        consistent=resolved and n_cw + p_rhp == z_from_poles,
         min_distance_to_minus_one=float(np.min(np.abs(f))),
     )
 

@@ -82,9 +82,17 @@ def run(
     # Every config error, exit 2, before anything starts; on the rig, every hardware key given.
     cfg = load_or_exit(path, for_rig=not sim)
     # The gains this run uses, checked on the model of its plant, before anything starts.
-    refuse_unless_checks_pass(cfg, cfg.sim.plant if sim else "rig", force)
+    checks = refuse_unless_checks_pass(cfg, cfg.sim.plant if sim else "rig", force)
     opts = daemon.RunOptions(
-        path, sim, socket_path, controller, time_scale, state_dir, force=force, log_level=log_level
+        path,
+        sim,
+        socket_path,
+        controller,
+        time_scale,
+        state_dir,
+        force=force,
+        log_level=log_level,
+        checks=checks,
     )
     try:
         code = daemon.run(opts, cfg)

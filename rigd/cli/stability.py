@@ -68,17 +68,16 @@ def check_stability(
         raise typer.Exit(EXIT_REFUSED)
 
 
-def refuse_unless_checks_pass(cfg: Config, gains_for: str, force: bool) -> None:
+def refuse_unless_checks_pass(cfg: Config, gains_for: str, force: bool) -> str:
     """For ``rigd run``: exit 1 listing every failed check of the ``checks`` section, unless
-    ``force`` (then the failures are printed as a warning and the run goes on)."""
+    ``force`` (then the failures are printed as a warning and the run goes on). Returns the
+    verdict line (``rigd check stability``'s words), which the daemon logs when it starts."""
     from rigd.analysis.stability import analyse, summary, verdicts
 
     vs = verdicts(analyse(cfg, gains_for=gains_for))
     problems = [v.text() for v in vs if v.status == "fail"]
     if not problems:
-        if any(v.status == "advisory" for v in vs):
-            typer.echo(f"rigd: stability checks {summary(vs)}", err=True)
-        return
+        return summary(vs)
     head = "stability checks failed" + (" (running anyway: --force)" if force else "")
     typer.echo(f"rigd: {head}: {summary(vs)}:", err=True)
     for msg in problems:
@@ -89,3 +88,4 @@ def refuse_unless_checks_pass(cfg: Config, gains_for: str, force: bool) -> None:
             err=True,
         )
         raise typer.Exit(EXIT_REFUSED)
+    return summary(vs)

@@ -291,6 +291,9 @@ class Daemon(Reloading, Supervision, Shutdown):
             watchdog_interval_s=self.notifier.watchdog_interval_s,
             recordings=self.info["state_dir"],
         )
+        if self.opts.checks:
+            # rigd check stability's verdict line: advisory on a rig without a model of its own.
+            log.info("stability_checks", verdict=self.opts.checks)
         for w in self.standing_warnings():
             log.warning("wiring", message=w)
         place = self.recording

@@ -135,6 +135,7 @@ class RunOptions:
     )
     force: bool = False  # run and reload even if the configured stability checks fail
     log_level: str = "info"  # the least severe level logged (rigd.daemon.logs.LEVELS)
+    checks: str = ""  # the stability checks' verdict line, computed before the start (logged)
 
 
 def core_spec(cfg: Config, opts: RunOptions, plant_kind: str) -> CoreSpec:

@@ -390,9 +390,11 @@ def test_run_refusal_helper(cfg: Config, capsys: pytest.CaptureFixture[str]) -> 
 
     from rigd.cli.stability import refuse_unless_checks_pass
 
-    refuse_unless_checks_pass(cfg, "identified", force=False)  # the shipped config may run
-    err = capsys.readouterr().err
-    assert err.startswith("rigd: stability checks advisory:") and "allow_rhp_poles" in err
+    # The shipped config may run; the verdict line comes back for the daemon's log.
+    line = refuse_unless_checks_pass(cfg, "identified", force=False)
+    assert capsys.readouterr().err == ""
+    assert line.startswith("advisory:") and "allow_rhp_poles" in line
+    assert "no model of this rig" in refuse_unless_checks_pass(cfg, "rig", force=False)
     strict = dataclasses.replace(cfg, checks=ChecksConfig(allow_rhp_poles=False))
     with pytest.raises(typer.Exit) as exc:
         refuse_unless_checks_pass(strict, "identified", force=False)
@@ -427,7 +429,7 @@ def test_the_rig_without_a_model_is_advisory_and_with_one_is_judged(cfg: Config)
     vs = verdicts(rep)
     # The RHP pole that fails on the identified plant is advisory here: no model of this rig.
     assert overall(vs) == "advisory" and not [v for v in vs if v.status == "fail"]
-    assert vs[0].check == "model" and "checks.rig_model is null" in vs[0].finding
+    assert vs[0].check == "model" and "checks.rig_model is null" in vs[0].because
     assert enforce(strict, ["pid"], gains_for="rig") == []
     assert enforce(strict, ["pid"], gains_for="identified") != []
     assert "no model of this rig" in summary(vs)

@@ -533,6 +533,8 @@ def test_run_refuses_a_config_failing_the_stability_checks_unless_forced(tmp_pat
     try:
         assert d.status()["state"] == "idle"
         assert "running anyway: --force" in d.log_text()
+        # The daemon's log has the checks' verdict line, in check stability's words.
+        assert "stability_checks" in d.log_text() and "fail: " in d.log_text()
     finally:
         assert d.stop() == 0
 

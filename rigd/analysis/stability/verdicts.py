@@ -89,7 +89,16 @@ def verdicts(report: StabilityReport) -> list[Verdict]:
 
     if model.advisory:
         out.append(
-            Verdict("all", "all", "model", "advisory", model.advisory_reason, model.name, "")
+            Verdict(
+                "all",
+                "all",
+                "model",
+                "advisory",
+                "no model of this rig",
+                model.name,
+                model.advisory_reason,
+                1.0,
+            )
         )
     rhp_allowed = f"allowed by checks.allow_rhp_poles: {chk.rhp_reason.strip()}"
     for c in report.controllers:

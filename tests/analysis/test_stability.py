@@ -25,6 +25,7 @@ from rigd.analysis.stability import (
 from rigd.cli import app
 from rigd.config.load import Config, ConfigError, load_config
 from rigd.controllers import gain_d, gain_i, gain_p
+from rigd.schema import FrozenMap
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
@@ -290,8 +291,9 @@ def test_enforce_shipped_config_passes_and_rhp_is_refused_when_not_allowed(cfg: 
     no_rhp = dataclasses.replace(cfg, checks=ChecksConfig(allow_rhp_poles=False))
     msgs = enforce(no_rhp, ["pid"])
     assert msgs and "+0.0137381" in msgs[0] and "allow_rhp_poles" in msgs[0]
+    assert "[identified model (sim.identified)]" in msgs[0]
     pm = dataclasses.replace(cfg, checks=dataclasses.replace(cfg.checks, min_phase_margin_deg=40.0))
-    assert any("phase margin 31.9 deg" in m for m in enforce(pm, ["pid"]))
+    assert any("phase margin: 31.9 deg" in m for m in enforce(pm, ["pid"]))
 
 
 def _config_copy(tmp_path: Path, checks_yaml: str) -> Path:
@@ -312,35 +314,73 @@ def test_checks_section_validation(tmp_path: Path) -> None:
 
 def test_cli_check_stability_prints_the_pole_and_exits_by_the_checks(tmp_path: Path) -> None:
     runner = CliRunner()
-    res = runner.invoke(app, ["check", "stability", "--config", str(CONFIG_DIR)])
+    ident = ["--gains", "identified"]
+    res = runner.invoke(app, ["check", "stability", "--config", str(CONFIG_DIR), *ident])
     assert res.exit_code == 0, res.output
     assert "UNSTABLE: right-half-plane pole +0.0137381 s^-1 (time constant 72.8 s)" in res.output
-    assert "Z = N + P = 1" in res.output and "all configured checks pass" in res.output
+    assert "Z = N + P = 1" in res.output and "all configured checks pass" not in res.output
+    # The RHP pole is beside an advisory verdict that names the key allowing it and its reason.
+    assert "ADVISORY pid: PID: closed-loop poles: right-half-plane pole(s) at +0.0137381" in (
+        res.output.replace("\n   ", "")
+    )
+    verdict = res.output[res.output.index("Verdict: ") :].replace("\n ", "")
+    assert verdict.startswith("Verdict: advisory:") and "checks.allow_rhp_poles" in verdict
+    assert "(model: identified model (sim.identified))" in verdict
     d = _config_copy(tmp_path, "checks:\n  allow_rhp_poles: false\n")
-    res = runner.invoke(app, ["check", "stability", "--config", str(d), "--controller", "pid"])
+    res = runner.invoke(
+        app, ["check", "stability", "--config", str(d), "--controller", "pid", *ident]
+    )
     assert res.exit_code == 1
-    assert "FAIL pid: PID: closed-loop pole(s) in the right half plane at +0.0137381" in res.output
-    res = runner.invoke(app, ["check", "stability", "--config", str(CONFIG_DIR), "--json"])
+    assert "FAIL pid: PID: closed-loop poles: right-half-plane pole(s) at +0.0137381" in res.output
+    assert "Verdict: fail: 1 of 2 checks pass, 1 fail" in res.output
+    res = runner.invoke(app, ["check", "stability", "--config", str(CONFIG_DIR), "--json", *ident])
     doc = json.loads(res.output)
-    assert doc["failures"] == []
+    assert doc["failures"] == [] and doc["verdict"] == "advisory"
+    assert doc["model"]["name"] == "identified model (sim.identified)"
+    rhp = [v for v in doc["verdicts"] if v["check"] == "closed-loop poles"]
+    assert rhp and all(v["status"] == "advisory" for v in rhp)
+    assert all(v["because"].startswith("allowed by checks.allow_rhp_poles") for v in rhp)
     pid = doc["controllers"][0]
     assert pid["name"] == "pid" and pid["loops"][0]["rhp_poles"][0]["re"] == pytest.approx(
         0.0137381, abs=1e-7
     )
 
 
-def test_gains_for_another_plant_are_checked_on_the_identified_model(cfg: Config) -> None:
+def test_the_pneumatic_gains_are_checked_on_the_pneumatic_plants_linearisation(
+    cfg: Config,
+) -> None:
+    from hal.sim.pneumatic_linear import linearise
+
     g = cfg.controllers_for("pneumatic").pid
     assert g != cfg.controllers_for("identified").pid  # the shipped by_plant override
     rep = analyse(cfg, ["pid"], gains_for="pneumatic")
-    assert rep.gains_for == "pneumatic"
+    assert rep.gains_for == "pneumatic" and rep.model.name.startswith("pneumatic plant linearised")
     (loop,) = rep.controllers[0].loops
     assert (loop.kp, loop.ki, loop.kd) == (g.kp, g.ki, g.kd)
-    assert_roots_close(loop.poles, hand_poles(*hand_plant(cfg), g.kp, g.ki, g.kd))
+    # The loop's poles are those of the linearised state space closed by the PID, built here
+    # independently: the plant (A, B, C) with the controller's integrator state, u = -C(s) y.
+    lp = linearise(cfg.sim.pneumatic, cfg.rig, cfg.friction)
+    a, b, c = np.array(lp.a), np.array(lp.b), np.array(lp.c)
+    n = a.shape[0]
+    # States (x, z = integral of y): u = -(kp y + ki z + kd dy/dt), dy/dt = c a x (c b = 0).
+    acl = np.zeros((n + 1, n + 1))
+    acl[:n, :n] = a - np.outer(b, g.kp * c + g.kd * (c @ a))
+    acl[:n, n] = -b * g.ki
+    acl[n, :n] = c
+    assert abs(float(c @ b)) == 0.0
+    assert_roots_close(loop.poles, np.sort_complex(np.linalg.eigvals(acl)), rel=1e-6)
+    # Not the study's identified model's poles (those are the identified gains' check).
+    ident = analyse(cfg, ["pid"], gains_for="identified")
+    assert ident.model.name == "identified model (sim.identified)"
+    assert rep.plant.poles != ident.plant.poles
     res = CliRunner().invoke(
         app, ["check", "stability", "--config", str(CONFIG_DIR), "--gains", "pneumatic"]
     )
     assert "gains: controllers_for('pneumatic')" in res.output
+    assert "Model: pneumatic plant linearised at 152.4 mm" in res.output
+    # The default is the plant `rigd run --sim` drives (sim.plant).
+    default = CliRunner().invoke(app, ["check", "stability", "--config", str(CONFIG_DIR)])
+    assert cfg.sim.plant == "pneumatic" and default.output == res.output
     bad = CliRunner().invoke(app, ["check", "stability", "--gains", "moon"])
     assert bad.exit_code == 2 and "--gains must be one of identified, pneumatic, rig" in bad.output
 
@@ -350,8 +390,11 @@ def test_run_refusal_helper(cfg: Config, capsys: pytest.CaptureFixture[str]) -> 
 
     from rigd.cli.stability import refuse_unless_checks_pass
 
-    refuse_unless_checks_pass(cfg, "identified", force=False)  # the shipped config may run
+    # The shipped config may run; the verdict line comes back for the daemon's log.
+    line = refuse_unless_checks_pass(cfg, "identified", force=False)
     assert capsys.readouterr().err == ""
+    assert line.startswith("advisory:") and "allow_rhp_poles" in line
+    assert "no model of this rig" in refuse_unless_checks_pass(cfg, "rig", force=False)
     strict = dataclasses.replace(cfg, checks=ChecksConfig(allow_rhp_poles=False))
     with pytest.raises(typer.Exit) as exc:
         refuse_unless_checks_pass(strict, "identified", force=False)
@@ -375,3 +418,86 @@ def test_derivative_filter_is_part_of_the_loop(cfg: Config) -> None:
     assert loop.derivative_tau_s == pytest.approx(tau)
     assert_roots_close(loop.poles, np.sort_complex(np.roots(char)))
     assert loop.nyquist.consistent and loop.nyquist.closed_loop_rhp == len(loop.rhp_poles)
+
+
+def test_the_rig_without_a_model_is_advisory_and_with_one_is_judged(cfg: Config) -> None:
+    from rigd.analysis.stability import overall, summary, verdicts
+
+    strict = dataclasses.replace(cfg, checks=ChecksConfig(allow_rhp_poles=False))
+    rep = analyse(strict, ["pid"], gains_for="rig")
+    assert rep.model.advisory and "no model of this rig" in rep.model.name
+    vs = verdicts(rep)
+    # The RHP pole that fails on the identified plant is advisory here: no model of this rig.
+    assert overall(vs) == "advisory" and not [v for v in vs if v.status == "fail"]
+    assert vs[0].check == "model" and "checks.rig_model is null" in vs[0].because
+    assert enforce(strict, ["pid"], gains_for="rig") == []
+    assert enforce(strict, ["pid"], gains_for="identified") != []
+    assert "no model of this rig" in summary(vs)
+    # With the rig's own model (here the identified one under its rig name), it is enforced.
+    own = dataclasses.replace(
+        strict, checks=dataclasses.replace(strict.checks, rig_model=cfg.sim.identified)
+    )
+    msgs = enforce(own, ["pid"], gains_for="rig")
+    assert msgs and msgs[0].endswith("[rig's identified model (checks.rig_model)]")
+
+
+def test_a_failed_checks_excess_grades_how_far_it_fails(cfg: Config) -> None:
+    from rigd.analysis.stability import verdicts, violation
+
+    strict = dataclasses.replace(cfg, checks=dataclasses.replace(cfg.checks, popov_strict=True))
+    rep = analyse(strict, ["tnpid"], gains_for="identified")
+    vs = verdicts(rep)
+    (fail,) = [v for v in vs if v.status == "fail"]
+    p = next(t for t in rep.controllers[0].popov if t.term == "P" and t.rest_at == "K(e_max)")
+    assert p.k_max is not None
+    assert fail.excess == pytest.approx(math.log(p.k_range[1] / p.k_max))  # ln(2.46 / 2.23)
+    assert violation(vs) == fail.excess and all(v.excess == 0.0 for v in vs if v.status == "pass")
+    no_rhp = dataclasses.replace(cfg, checks=ChecksConfig(allow_rhp_poles=False))
+    (rhp,) = [v for v in verdicts(analyse(no_rhp, ["pid"])) if v.status == "fail"]
+    assert rhp.excess == pytest.approx(0.0137381, abs=1e-7)  # the RHP pole's real part
+
+
+def test_by_plant_rules_replace_the_section_for_that_plant(cfg: Config) -> None:
+    from rigd.analysis.stability import ChecksRules
+
+    assert cfg.checks.for_plant("pneumatic") != cfg.checks.rules()  # the shipped override
+    rules = ChecksRules(min_phase_margin_deg=10.0)
+    chk = dataclasses.replace(cfg.checks, by_plant=FrozenMap({"pneumatic": rules}))
+    c2 = dataclasses.replace(cfg, checks=chk)
+    msgs = enforce(c2, ["pid"], gains_for="pneumatic")
+    # The shipped pneumatic gains: phase margin -14.8 deg and the 36 Hz RHP pair, both enforced.
+    assert any("phase margin: -14.8 deg" in m for m in msgs)
+    assert any("+24.3843-228.55j" in m and "allow_rhp_poles is false" in m for m in msgs)
+    assert enforce(c2, ["pid"], gains_for="identified") == []  # the section's own rules
+
+
+def test_tune_rows_say_the_verdict_in_check_stabilitys_words(cfg: Config) -> None:
+    from rigd.analysis.stability import summary, verdicts
+    from rigd.studies.trials import _checks
+    from rigd.studies.tuning.report import stability_text
+
+    row = _checks(cfg, "tnpid", "pneumatic")
+    rep = analyse(cfg, ["tnpid"], gains_for="pneumatic")
+    assert row["checks.summary"] == summary(verdicts(rep))
+    assert row["checks.verdict"] == "advisory" and row["checks.model"] == rep.model.name
+    assert row["checks.rhp_poles"] == 2
+
+    class _Ev:
+        def __init__(self, row: dict[str, object]) -> None:
+            self.row = row
+
+    text = stability_text(_Ev(row))  # type: ignore[arg-type]
+    assert text.startswith(row["checks.summary"] + "; RHP poles 2")
+    assert "pass; RHP poles" not in text
+
+
+@pytest.mark.parametrize(("factor", "z"), [(1.0 - 1e-7, 0), (1.0 + 1e-7, 2)])
+def test_nyquist_resolves_a_pole_pair_next_to_the_axis(factor: float, z: int) -> None:
+    from rigd.analysis.stability.criteria import nyquist
+
+    # L = K / (s (s + 1)(s + 2)): K = 6 puts the closed-loop pair on +-j sqrt(2); 1e-7 either
+    # side leaves it 1e-8 s^-1 from the axis, far inside the contour's grid spacing there.
+    num, den = np.array([6.0 * factor]), np.poly([0.0, -1.0, -2.0])
+    poles = np.roots(np.polyadd(den, num))
+    ny = nyquist(num, den, poles)
+    assert ny.consistent and ny.closed_loop_rhp == z == ny.rhp_from_poles

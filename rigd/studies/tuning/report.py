@@ -170,12 +170,15 @@ def set_table(spec: TuneSpec, which: str, before: Evaluated, after: Evaluated | 
 
 
 def stability_text(ev: Evaluated) -> str:
-    """The stability checks' verdicts of one parameter set (``rigd check stability``)."""
+    """The stability checks' verdicts of one parameter set, in ``rigd check stability``'s words
+    (its ``Verdict:`` line), then the figures behind them."""
     r = ev.row
     if "checks.pass" not in r:
         return "not checked"
-    parts = [
-        "pass" if r["checks.pass"] else f"FAIL ({r.get('checks.failures')})",
+    parts = [str(r.get("checks.summary"))]
+    if r.get("checks.failures"):
+        parts.append(f"failing: {r['checks.failures']}")
+    parts += [
         f"RHP poles {r.get('checks.rhp_poles')}",
         f"largest pole real part {r.get('checks.max_pole_real'):+.5g} s^-1",
     ]
@@ -251,7 +254,7 @@ def report_markdown(result: TuneResult, command: str, commit: str) -> str:
             behaviours_table(by_law),
             "",
         ]
-    out += ["## Stability checks (on the identified model)", ""]
+    out += ["## Stability checks (rigd check stability's verdicts, on the plant's model)", ""]
     for law in spec.laws:
         pre = f"{law}, " if several else ""
 

@@ -195,8 +195,16 @@ def recording_text(rec: dict[str, Any]) -> str:
         f"{rec.get('rows_written', 0)} rows, {rec.get('rows_dropped', 0)} dropped, "
         f"{rec.get('rows_lost', 0)} lost"
     )
+    if rec.get("rows_lost_total"):
+        counts += f" ({rec['rows_lost_total']} since start)"
+    held = ""
+    if rec.get("max_total_mb") is not None:
+        held = f"; runs hold {rec.get('total_mb', 0):g} of {rec['max_total_mb']:g} MB"
+        if rec.get("pruned_runs"):
+            held += f", {rec['pruned_runs']} pruned ({rec.get('pruned_mb', 0):g} MB)"
+    full = f"; DISK FULL since {rec.get('disk_full_since')}" if rec.get("disk_full") else ""
     error = f"; ERROR: {rec['error']}" if rec.get("error") else ""
-    return f"{head} ({counts}){error}"
+    return f"{head} ({counts}){held}{full}{error}"
 
 
 # -- the verbs' bodies (the typer verbs of rigd.cli.daemon and rigd.cli.experiment call these) --
@@ -365,10 +373,12 @@ def record(what: str, label: str | None, as_json: bool, socket: Path | None) -> 
         echo("not recording")
     # The recorder as it stands now: a failing disk shows here at once, not after the run.
     rec = ask(socket, "status").get("status", {}).get("recording") or {}
-    if rec.get("error"):
+    if rec.get("error") or rec.get("disk_full"):
         echo(
             f"recorder: {rec.get('rows_written', 0)} rows written, {rec.get('rows_lost', 0)} "
-            f"lost; ERROR: {rec['error']}"
+            f"lost ({rec.get('rows_lost_total', 0)} since start)"
+            + (f"; DISK FULL since {rec.get('disk_full_since')}" if rec.get("disk_full") else "")
+            + f"; ERROR: {rec.get('error')}"
         )
 
 

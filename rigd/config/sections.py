@@ -100,6 +100,20 @@ class RecorderConfig:
     # a writer preempted by ordinary processes while it holds the GIL stalls the loop
     # (docs/recording.md has the lateness with and without it).
     writer_realtime: bool = True
+    max_total_mb: float | None = num(
+        None,
+        unit="MB",
+        gt=0.0,
+        doc="most the run folders may hold on disk, the oldest complete runs pruned first; null: "
+        "20% of the state directory's filesystem (docs/recording.md says why)",
+    )
+    idle_stop_s: float | None = num(
+        30.0,
+        unit="s",
+        ge=0.0,
+        doc="a run the loop started (not `record on`) ends once the loop has not been active "
+        "this long (0: at the stop, a run per activation); null: never",
+    )
 
 
 @dataclass(frozen=True)

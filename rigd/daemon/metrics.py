@@ -205,6 +205,15 @@ def families(status: Mapping[str, Any] | None) -> list[Metric]:
         counter("recorder_rows_lost", "rows queued but never written", rec.get("rows_lost_total"))
         gauge("recorder_rows_pending", "rows queued, not yet written", rec.get("rows_pending"))
         gauge("recorder_error", "1 while the recorder reports an error", bool(rec.get("error")))
+        mb = {k: rec.get(k) for k in ("total_mb", "max_total_mb", "pruned_mb")}
+        b = {k: None if v is None else float(v) * 1e6 for k, v in mb.items()}
+        gauge("recorder_held_bytes", "bytes the run folders hold on disk", b["total_mb"])
+        gauge("recorder_max_held_bytes", "recorder.max_total_mb, in bytes", b["max_total_mb"])
+        counter("recorder_pruned_runs", "complete runs deleted to stay under max_total_mb",
+                rec.get("pruned_runs"))  # fmt: skip
+        counter("recorder_pruned_bytes", "bytes of the runs deleted", b["pruned_mb"])
+        gauge("recorder_disk_full", "1 from a write the full disk refused until it has room",
+              rec.get("disk_full"))  # fmt: skip
 
     health = status.get("core")
     if isinstance(health, Mapping):

@@ -3,16 +3,23 @@
 The rows come through a single-producer single-consumer ring (:mod:`rigd.loop.rows`): in the
 daemon the core process's shared ring, filled by the core's tick; in-process (tests, tools) a
 local one that :meth:`Recorder.push` fills once per tick. A writer thread here drains it: every
-stretch of recorded ticks (an activation, or a requested recording) is a *segment*, numbered by
-the producer; the writer opens a run folder ``<state_dir>/<UTC time>_<controller>/`` (``run.csv``
-+ ``meta.json``) when it meets a new segment and closes it at the segment's end marker. A full
-ring drops rows and counts them, never silently.
+stretch of recorded ticks (a ``record on``, or activity until ``recorder.idle_stop_s`` of idle) is a
+*segment*, numbered by the producer; the writer opens a run folder
+``<state_dir>/<UTC time>_<controller>/`` (``run.csv`` + ``meta.json``) when it meets a new segment
+and closes it at the segment's end marker. A full ring drops rows and counts them, never silently.
+
+The folders stay under ``recorder.max_total_mb``: before each write the writer prunes the oldest
+complete runs (logged and counted, never the run being written), and a run that reaches a quarter
+of the cap goes on in a new folder (its meta says where it continues and came from), so it too
+can be pruned later, a part at a time.
 
 The writer formats whole lines and hands them to the kernel with ``os.write`` every
 ``flush_interval_s`` (and ``fsync`` if configured), so a crash loses at most the last interval and
 leaves a file of whole lines; a failed write is cut back to the last whole line. A write error
 (disk full, directory unwritable) stops that run with a clear message in :meth:`Recorder.status`
 (rows written and lost, while it lasts); the tick goes on and the next run tries the disk again.
+A full disk (ENOSPC, EDQUOT) stays in the status until the filesystem has room again
+(:data:`ROOM_BYTES` free), whatever runs start meanwhile.
 """
 
 from __future__ import annotations
@@ -24,6 +31,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import socket
 import threading
 import time
@@ -36,7 +44,16 @@ from typing import TYPE_CHECKING, Any
 from rigd import __version__
 from rigd.config.sections import RecorderConfig
 from rigd.controllers import CONTROLLER_NAMES
-from rigd.loop.rows import COL_CONTROLLER, NCOLS, RECORD_COLUMNS, SEG, STRIDE, RowProducer, RowRing
+from rigd.loop.rows import (
+    COL_CONTROLLER,
+    NCOLS,
+    RECORD_COLUMNS,
+    SEG,
+    STRIDE,
+    RowProducer,
+    RowRing,
+    idle_stop_ticks,
+)
 from rigd.loop.shm import END_REASONS
 from rigd.platform.rt import RealtimeParams, current_scheduling, set_thread_scheduler
 from rigd.trace import CSV_NAME, META_NAME, NON_FINITE_CSV, spell_non_finite
@@ -68,6 +85,15 @@ _INT_COLUMNS = frozenset({"tick", "controller", "state"})
 _LINE_FORMAT = ",".join("%d" if c in _INT_COLUMNS else "%r" for c in RECORD_COLUMNS) + "\n"
 _KEEP_RUNS = 64  # runs whose status the recorder keeps (wait_run, status)
 _HEADER = (",".join(RECORD_COLUMNS) + "\n").encode()
+MB = 1_000_000
+# recorder.max_total_mb: null -> this share of the state directory's filesystem. journald keeps its
+# own files to 10% of theirs; the recordings are what the rig is for, so twice that, and 80% stays
+# for the system, its logs and the copies operators make (docs/recording.md).
+DEFAULT_DISK_SHARE = 0.20
+RUN_SHARE = 4  # a run goes on in a new folder once it holds 1/RUN_SHARE of the cap
+# A full disk is over once this much is free again (a few minutes of rows at 1 kHz).
+ROOM_BYTES = 64 * MB
+_DISK_FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
 
 
 def resolve_state_dir(
@@ -101,6 +127,35 @@ def _jsonable(value: Any) -> Any:
     if isinstance(value, float) and not math.isfinite(value):
         return None
     return value
+
+
+def _free_bytes(path: Path) -> int:
+    """Bytes an unprivileged writer may still put on ``path``'s filesystem (a seam for tests)."""
+    return shutil.disk_usage(path).free
+
+
+def _existing(path: Path) -> Path:
+    while not path.exists() and path != path.parent:
+        path = path.parent
+    return path
+
+
+def _folder_bytes(folder: Path) -> int:
+    total = 0
+    with contextlib.suppress(OSError):
+        for p in folder.iterdir():
+            with contextlib.suppress(OSError):
+                total += p.lstat().st_size
+    return total
+
+
+def _is_run_complete(folder: Path) -> bool | None:
+    """True/False from the sidecar's ``complete``; None: not a run folder we can read."""
+    try:
+        meta = json.loads((folder / META_NAME).read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return bool(meta.get("complete")) if isinstance(meta, dict) else None
 
 
 def _write_all(fd: int, data: bytes) -> None:
@@ -148,6 +203,9 @@ class _RunFile:
         self.error: str | None = None
         self.lost = 0  # rows of this run not written because of an error
         self.closed = False
+        self.meta_bytes = 0  # the sidecar's size as last written
+        self.split = False  # reached its share of the cap: the segment goes on in a new folder
+        self.part = 1
 
 
 class Recorder:
@@ -184,7 +242,9 @@ class Recorder:
         self.events = events  # run opened/closed and errors, for the daemon's log (writer thread)
         self.ring = ring if ring is not None else RowRing(self.cfg.capacity_rows)
         self.capacity = self.ring.capacity
-        self._producer = RowProducer(self.ring) if ring is None else None
+        period = config.rig.period_s
+        idle = idle_stop_ticks(self.cfg.idle_stop_s, period)
+        self._producer = RowProducer(self.ring, period, idle) if ring is None else None
         self._source = source if source is not None else self._producer
         self._control = control
         self._fault_reason = fault_reason
@@ -205,6 +265,21 @@ class Recorder:
         self._runs: dict[int, dict[str, Any]] = {}  # segment -> status of its run folder
         self.error: str | None = None
         self.rows_lost = 0
+        # The budget (writer thread): complete runs on disk, oldest first, and what was pruned.
+        self.max_total_bytes, self.max_total_from = self._cap()
+        # At most this many rows wait for a flush (a row is ~300 bytes): a batch stays well under
+        # a run part however fast rows come (a sim at a high time scale).
+        self._flush_rows = max(16, self.max_total_bytes // RUN_SHARE // 1024)
+        self._held: list[tuple[Path, int]] = []
+        self._held_bytes = 0
+        self._foreign_bytes = 0  # run folders not complete and not ours: counted, never pruned
+        self.pruned_runs = 0
+        self.pruned_bytes = 0
+        self.last_pruned: str | None = None
+        self.max_held_bytes = 0  # the most the folders held after any write (tests, bench)
+        self.disk_full: str | None = None  # set by ENOSPC/EDQUOT, cleared by free space only
+        self.disk_full_since: str | None = None
+        self._next_room_check = 0.0
         self._stopping = False
         self._close_reason = "shutdown"
         self._meta_base = self._base_meta()
@@ -338,6 +413,7 @@ class Recorder:
             "error": self.error,
             "writer": self.writer_scheduling,
         }
+        doc.update(self.budget())
         if run is not None:
             doc.update(
                 path=run["path"],
@@ -350,7 +426,25 @@ class Recorder:
             )
         if is_open and src is not None:
             doc["rows_dropped"] = int(src.seg_dropped)
+        if self.disk_full is not None and doc["error"] is None:
+            doc["error"] = self.disk_full
         return doc
+
+    def budget(self) -> dict[str, Any]:
+        """What the run folders hold against ``recorder.max_total_mb``, what was pruned, and
+        whether the disk is full (status and metrics)."""
+        f = self._file
+        return {
+            "total_mb": round(self._total_bytes(f) / MB, 3),
+            "max_total_mb": round(self.max_total_bytes / MB, 3),
+            "max_total_from": self.max_total_from,
+            "runs_held": len(self._held) + (1 if f is not None else 0),
+            "pruned_runs": self.pruned_runs,
+            "pruned_mb": round(self.pruned_bytes / MB, 3),
+            "last_pruned": self.last_pruned,
+            "disk_full": self.disk_full is not None,
+            "disk_full_since": self.disk_full_since,
+        }
 
     # -- the writer thread --------------------------------------------------------------------
     def _writer(self) -> None:
@@ -363,9 +457,12 @@ class Recorder:
         interval = self.cfg.flush_interval_s
         poll = self.cfg.poll_interval_s
         next_flush = time.monotonic() + interval
+        self._scan()
         while True:
             stopping = self._stopping  # read before draining: rows before it are drained
             try:
+                if self.disk_full is not None:
+                    self._check_room(interval)
                 self._drain()
                 f = self._file
                 now = time.monotonic()
@@ -378,6 +475,8 @@ class Recorder:
                         self._write_meta(f, final=False)
             except Exception as exc:  # never die silently: status says why recording stopped
                 self.error = f"recorder writer failed: {type(exc).__name__}: {exc}"
+                if isinstance(exc, OSError) and exc.errno in _DISK_FULL:
+                    self._set_disk_full(self.error)
                 f = self._file
                 if f is not None:
                     f.error = f.error or self.error
@@ -407,11 +506,12 @@ class Recorder:
                     self._segment_ended(seg, int(buf[k + 1]), int(buf[k + 2]))
                     continue
                 f = self._file
-                if f is None or f.segment != seg:
+                if f is None or f.segment != seg or f.split:
+                    prev = f if f is not None and f.segment == seg else None
                     if f is not None:
                         self._end_file(f, None)
                     f = (
-                        self._open_file(seg, int(buf[k + COL_CONTROLLER]))
+                        self._open_file(seg, int(buf[k + COL_CONTROLLER]), prev)
                         if seg != self._skip_seg
                         else None
                     )
@@ -422,6 +522,8 @@ class Recorder:
                         self._update_run(f)
                     continue
                 f.pending.append(fmt % tuple(buf[k : k + _NCOLS]))
+                if len(f.pending) >= self._flush_rows:  # a fast sim: keep batches under the cap
+                    self._flush(f)
             ring.release(r + n)  # frees the slots for the producer
             time.sleep(0)  # let an in-process loop thread take the GIL between batches
 
@@ -453,7 +555,9 @@ class Recorder:
                 return name
         return f"controller{code}"
 
-    def _open_file(self, seg: int, controller_code: int) -> _RunFile | None:
+    def _open_file(
+        self, seg: int, controller_code: int, prev: _RunFile | None = None
+    ) -> _RunFile | None:
         with self._req_lock:  # a requested run's label is in _seg_info before it opens
             info = dict(self._seg_info.get(seg, {}))
         now = datetime.now(UTC)
@@ -470,6 +574,8 @@ class Recorder:
                 raise
         except OSError as exc:
             self.error = f"cannot record in {exc.filename or self.state_dir}: {exc.strerror or exc}"
+            if exc.errno in _DISK_FULL:
+                self._set_disk_full(self.error)
             self._event("recording_error", {"segment": seg, "error": self.error})
             self._skip_seg = seg
             self._runs[seg] = {
@@ -491,7 +597,14 @@ class Recorder:
             "segment": seg,
             "started_utc": _utc(now),
         }
+        if prev is not None:
+            meta.update(part=prev.part + 1, continues_from=prev.folder.name)
         f = _RunFile(seg, folder, fd, meta)
+        if prev is not None:
+            f.part = prev.part + 1
+            prev.meta["continued_in"] = folder.name
+            with contextlib.suppress(OSError):
+                self._write_meta(prev, final=True)
         self._event("run_opened", {"path": str(folder), "controller": controller})
         f.bytes = len(_HEADER)
         self._file = f
@@ -507,6 +620,16 @@ class Recorder:
         data = spell_non_finite("".join(f.pending)).encode()
         lines = len(f.pending)
         f.pending.clear()
+        if not self._make_room(f, len(data)):
+            cap = self.max_total_bytes / MB
+            held = self._foreign_bytes / MB
+            self._stop_run(
+                f,
+                lines,
+                f"recording stopped: recorder.max_total_mb ({cap:g} MB) reached; {held:.1f} MB "
+                f"of it held by run folders in {self.state_dir} that are not complete",
+            )
+            return
         try:
             _write_all(f.fd, data)
             if self.cfg.fsync:
@@ -515,16 +638,114 @@ class Recorder:
             # Keep the file to whole lines: cut back whatever part of this batch got in.
             with contextlib.suppress(OSError):
                 os.ftruncate(f.fd, f.bytes)
-            f.error = f"recording stopped: cannot write {f.csv_path}: {exc.strerror or exc}"
-            f.lost += lines
-            self.rows_lost += lines
-            self.error = f.error
-            self._event("recording_error", {"path": str(f.folder), "error": f.error})
-            self._update_run(f)
+            why = f"recording stopped: cannot write {f.csv_path}: {exc.strerror or exc}"
+            if exc.errno in _DISK_FULL:
+                self._set_disk_full(why)
+            self._stop_run(f, lines, why)
             return
         f.bytes += len(data)
         f.rows += lines
+        self.max_held_bytes = max(self.max_held_bytes, self._total_bytes(f))
+        if f.bytes + f.meta_bytes >= self.max_total_bytes // RUN_SHARE:
+            f.split = True  # the segment's next row opens the next part
         self._update_run(f)
+
+    def _stop_run(self, f: _RunFile, lines: int, why: str) -> None:
+        f.error = why
+        f.lost += lines
+        self.rows_lost += lines
+        self.error = f.error
+        self._event("recording_error", {"path": str(f.folder), "error": f.error})
+        self._update_run(f)
+
+    # -- the budget (writer thread) ---------------------------------------------------------
+    def _cap(self) -> tuple[int, str]:
+        mb = self.cfg.max_total_mb
+        if mb is not None:
+            return int(mb * MB), "recorder.max_total_mb"
+        where = _existing(self.state_dir)
+        try:
+            size = shutil.disk_usage(where).total
+        except OSError:
+            return 1000 * MB, f"1000 MB (the size of {where}'s filesystem is unknown)"
+        share = f"{DEFAULT_DISK_SHARE:.0%}"
+        return int(
+            size * DEFAULT_DISK_SHARE
+        ), f"{share} of {where}'s filesystem ({size / MB:.0f} MB)"
+
+    def _total_bytes(self, f: _RunFile | None) -> int:
+        running = f.bytes + f.meta_bytes if f is not None else 0
+        return self._held_bytes + self._foreign_bytes + running
+
+    def _scan(self) -> None:
+        """Count the run folders already in the state directory (oldest first by name, which is
+        their UTC start); folders that are not runs are neither counted nor touched."""
+        try:
+            folders = sorted(p for p in self.state_dir.iterdir() if p.is_dir())
+        except OSError:
+            return
+        for folder in folders:
+            complete = _is_run_complete(folder)
+            if complete is None:
+                continue
+            size = _folder_bytes(folder)
+            if complete:
+                self._held.append((folder, size))
+                self._held_bytes += size
+            else:  # another writer's, or one close_abandoned_runs could not close
+                self._foreign_bytes += size
+
+    def _make_room(self, f: _RunFile, need: int) -> bool:
+        """Prune the oldest complete runs until ``need`` more bytes of ``f`` fit under the cap
+        (with room for its sidecar's atomic rewrite); False if they cannot."""
+        cap = self.max_total_bytes
+        extra = need + f.meta_bytes + 1024
+        while self._held and self._total_bytes(f) + extra > cap:
+            folder, size = self._held.pop(0)
+            self._held_bytes -= size
+            try:
+                shutil.rmtree(folder)
+            except OSError as exc:
+                self._foreign_bytes += _folder_bytes(folder)
+                self._event("prune_failed", {"path": str(folder), "error": str(exc)})
+                continue
+            self.pruned_runs += 1
+            self.pruned_bytes += size
+            self.last_pruned = folder.name
+            self._event(
+                "run_pruned",
+                {
+                    "path": str(folder),
+                    "mb": round(size / MB, 3),
+                    "total_mb": round(self._total_bytes(f) / MB, 3),
+                    "max_total_mb": round(cap / MB, 3),
+                },
+            )
+        return self._total_bytes(f) + extra <= cap
+
+    def _set_disk_full(self, why: str) -> None:
+        if self.disk_full is None:
+            self.disk_full_since = _utc(datetime.now(UTC))
+            self._event("recording_disk_full", {"error": why})
+        self.disk_full = why
+
+    def _check_room(self, interval_s: float) -> None:
+        """A full disk is over once the filesystem has room for a run part again."""
+        now = time.monotonic()
+        if now < self._next_room_check:
+            return
+        self._next_room_check = now + interval_s
+        try:
+            free = _free_bytes(_existing(self.state_dir))
+        except OSError:
+            return
+        if free >= min(ROOM_BYTES, self.max_total_bytes // RUN_SHARE):
+            self._event(
+                "recording_disk_ok",
+                {"free_mb": round(free / MB, 1), "full_since": self.disk_full_since},
+            )
+            self.disk_full = None
+            self.disk_full_since = None
 
     def _close_file(self, f: _RunFile) -> None:
         with contextlib.suppress(OSError):
@@ -537,19 +758,21 @@ class Recorder:
             self.error = f.error
         self._file = None
         self._update_run(f)
+        size = _folder_bytes(f.folder)
+        self._held.append((f.folder, size))  # complete now: the budget may prune it later
+        self._held_bytes += size
         run = self._runs[f.segment]
         # Keep the bookkeeping of the last runs only (a daemon may run for months).
         oldest = f.segment - _KEEP_RUNS
         for book in (self._runs, self._seg_info):
             for seg in [k for k in list(book) if k < oldest]:
                 book.pop(seg, None)
-        self._event(
-            "run_closed",
-            {
-                k: run[k]
-                for k in ("path", "rows_written", "rows_dropped", "rows_lost", "end_reason")
-            },
-        )
+        fields = {
+            k: run[k] for k in ("path", "rows_written", "rows_dropped", "rows_lost", "end_reason")
+        }
+        if f.split:  # the segment goes on: not closed for wait_run, logged as a part
+            fields.update(path=str(f.folder), rows_written=f.rows, end_reason="continued")
+        self._event("run_continued" if f.split else "run_closed", fields)
 
     def _event(self, name: str, fields: dict[str, Any]) -> None:
         if self.events is not None:
@@ -572,14 +795,16 @@ class Recorder:
             "rows_written": f.rows,
             "rows_dropped": self._seg_dropped(f.segment),
             "rows_lost": f.lost,
-            "closed": f.closed,
-            "end_reason": info.get("end_reason") if f.closed else None,
+            "closed": f.closed and not f.split,
+            "end_reason": info.get("end_reason") if f.closed and not f.split else None,
             "error": f.error,
         }
 
     def _write_meta(self, f: _RunFile, final: bool) -> None:
         info = self._seg_info.get(f.segment, {})
         end_reason = info.get("end_reason") if final else None
+        if final and f.split:
+            end_reason = f"continued (a part holds at most 1/{RUN_SHARE} of max_total_mb)"
         if final and f.error is not None:
             end_reason = f"error ({end_reason})" if end_reason else "error"
         meta = {
@@ -595,8 +820,10 @@ class Recorder:
             "updated_utc": _utc(datetime.now(UTC)),
         }
         tmp = f.meta_path.with_name(META_NAME + ".tmp")
-        tmp.write_text(json.dumps(meta, indent=2, allow_nan=False) + "\n", encoding="utf-8")
+        text = (json.dumps(meta, indent=2, allow_nan=False) + "\n").encode()
+        tmp.write_bytes(text)
         os.replace(tmp, f.meta_path)  # atomic: the sidecar is always whole
+        f.meta_bytes = len(text)
 
     def _base_meta(self) -> dict[str, Any]:
         from rigd.config.provenance import provenance

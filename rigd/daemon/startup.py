@@ -158,6 +158,7 @@ def core_spec(cfg: Config, opts: RunOptions, plant_kind: str) -> CoreSpec:
         following=cfg.rig.following_error.for_plant(plant_kind),
         switch_min_interval_s=cfg.daemon.switch.min_interval_s,
         motion=cfg.rig.motion.for_plant(plant_kind),
+        record_idle_stop_s=cfg.recorder.idle_stop_s,
     )
 
 

@@ -32,6 +32,8 @@ def fault_kind(code: int) -> str:
 # Loop events logged as warnings (the rest are info, faults are errors).
 _WARNINGS = frozenset(
     {"overrun", "degraded", "sink_error", "watchdog_error", "recording_error", "recording_degraded"}
+    # The recorder deleted a run to stay under its cap, or the disk is full: never silent.
+    | {"run_pruned", "prune_failed", "recording_disk_full"}
 )
 
 

@@ -27,7 +27,7 @@ from hal.base import EnableLine
 from hal.sim.backend import SimBackend
 from rigd.controllers import build_controllers
 from rigd.loop import codes
-from rigd.loop.rows import RowProducer, RowRing, core_layout
+from rigd.loop.rows import RowProducer, RowRing, core_layout, idle_stop_ticks
 from rigd.loop.shm import (
     BLOB_BYTES,
     CMD_ARGS,
@@ -242,7 +242,10 @@ def main(argv: list[str]) -> int:
     try:
         comp = spec.compensator_friction
         controllers = build_controllers(spec.gains, comp, spec.rig.position.mm_per_v)
-        rows = RowProducer(RowRing.shared(ch), spec.rig.period_s)
+        period = spec.rig.period_s
+        rows = RowProducer(
+            RowRing.shared(ch), period, idle_stop_ticks(spec.record_idle_stop_s, period)
+        )
         rows.null_v = backend.null_v
         loop = ControlLoop(
             backend,

@@ -5,10 +5,12 @@ into the ring and advances the head; the consumer (the recorder's writer) advanc
 drains rows to disk. Monotonic counters, one writer each: no lock, no allocation per row. A full
 ring drops the row and counts it, never silently.
 
-Runs: every stretch of recorded ticks (an activation, or a requested recording) is a *segment*,
-numbered by the producer; each row carries its segment. The producer ends a segment with a
-marker row (tick -1, the end reason and the rows the segment dropped), so the consumer closes
-its run in order, after the run's last row.
+Runs: every stretch of recorded ticks is a *segment*, numbered by the producer; each row carries
+its segment. A ``record on`` starts one (also while idle) and ``record off`` ends it; otherwise a
+segment starts when the loop becomes active and goes on through stops and moves until the loop has
+been idle for ``idle_stop_ticks`` (or faults), so a storm of moves is one run, not one per move.
+The producer ends a segment with a marker row (tick -1, the end reason and the rows the segment
+dropped), so the consumer closes its run in order, after the run's last row.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from typing import Any
 from rigd.loop.codes import CONTROLLER_INDEX, STATE_CODE
 from rigd.loop.shm import (
     END_FAULT,
+    END_IDLE,
     END_RECORD_OFF,
     END_RECORD_ON,
     END_SHUTDOWN,
@@ -125,12 +128,16 @@ class RowProducer:
     """The tick's side of the recorder: which ticks are recorded and in which segment.
 
     Every ``active`` tick is recorded; :meth:`request` (``record on``/``off``, applied at a tick
-    boundary) starts a run also while idle, or ends it. Called once per tick as a sink.
+    boundary) starts a run also while idle, or ends it. A run that was not requested records the
+    ticks that are not active too, and ends after ``idle_stop_ticks`` of them in a row (0: at the
+    tick that left active; negative: never) or at a fault. Called once per tick as a sink.
     """
 
-    def __init__(self, ring: RowRing, dt_s: float = 0.0) -> None:
+    def __init__(self, ring: RowRing, dt_s: float = 0.0, idle_stop_ticks: int = 0) -> None:
         self.ring = ring
         self.dt_s = dt_s  # the tick's period: the row of the null comes one period after the last
+        self.idle_stop_ticks = idle_stop_ticks
+        self.idle_ticks = 0  # ticks in a row the open run has recorded with the loop not active
         self.segment = 0  # number of the current/last segment (0: none yet)
         self.open = False
         self.manual = False
@@ -143,9 +150,9 @@ class RowProducer:
     def request(self, on: bool, active: bool) -> int:
         """``record on``/``off`` now: the current run (if any) ends; ``on`` (or an active loop)
         starts a new one. Returns the segment started (0: none)."""
-        self.manual = on
         if self.open:
             self._end(END_RECORD_ON if on else END_RECORD_OFF)
+        self.manual = on
         if on or active:
             self._begin()
         return self.segment if self.open else 0
@@ -157,14 +164,24 @@ class RowProducer:
                 self.ring.counters[self.ring.i_dropped] += 1
                 self.seg_dropped += 1
             return
-        want = self.manual or state == "active"
-        if want and not self.open:
+        active = state == "active"
+        if not self.open:
+            if not (active or self.manual):
+                return
             self._begin()
-        elif not self.open:
-            return
         self._row(loop, state)
-        if not want:  # the tick that left active (stop, fault) is the run's last row
-            self._end(END_FAULT if state == "fault" else END_STOP)
+        if active:
+            self.idle_ticks = 0
+            return
+        if self.manual:  # a requested run lasts until ``record off``
+            return
+        if state == "fault":  # the tick that faulted is the run's last row
+            self._end(END_FAULT)
+            return
+        self.idle_ticks += 1
+        limit = self.idle_stop_ticks
+        if limit >= 0 and self.idle_ticks > limit:
+            self._end(END_STOP if limit == 0 else END_IDLE)
 
     def shutdown(self, wait_s: float = 0.5) -> None:
         """The loop stops (the valve is already at its null): end the open run. An end marker
@@ -190,9 +207,11 @@ class RowProducer:
         self.segment += 1
         self.open = True
         self.seg_dropped = 0
+        self.idle_ticks = 0
 
     def _end(self, reason: int) -> None:
         self.open = False
+        self.manual = False
         if not self._marker(reason, self.seg_dropped, self.segment):
             self._pending = (reason, self.seg_dropped, self.segment)
 
@@ -216,6 +235,12 @@ class RowProducer:
         buf[k + _AT_LATENESS] = loop.lateness_s
         buf[k + SEG] = self.segment
         c[ring.i_head] = w + 1  # last: the row is whole before the consumer sees it
+
+
+def idle_stop_ticks(idle_stop_s: float | None, period_s: float) -> int:
+    """``recorder.idle_stop_s`` in ticks of ``period_s`` for :class:`RowProducer` (None: -1,
+    never)."""
+    return -1 if idle_stop_s is None else round(idle_stop_s / period_s)
 
 
 def put_trace_row(buf: Any, at: int, t_s: float, loop: Any) -> None:

@@ -180,10 +180,20 @@ REPLY_TEXT_LEN = struct.Struct("<I")  # the length before each reply's text
 
 # The recorder's rows: its columns, then the segment number. A row whose tick is -1 marks the end
 # of its segment: column 1 holds the end reason code (END_*), column 2 the rows dropped in it.
-# The last two are written by the supervisor, after the core is gone.
+# CORE_DIED and CORE_STALLED are written by the supervisor, after the core is gone; IDLE ends a run
+# after ``recorder.idle_stop_s`` of ticks that were not active.
 END_STOP, END_FAULT, END_RECORD_ON, END_RECORD_OFF, END_SHUTDOWN = 0, 1, 2, 3, 4
-END_CORE_DIED, END_CORE_STALLED = 5, 6
-END_REASONS = ("stop", "fault", "record on", "record off", "shutdown", "core died", "core stalled")
+END_CORE_DIED, END_CORE_STALLED, END_IDLE = 5, 6, 7
+END_REASONS = (
+    "stop",
+    "fault",
+    "record on",
+    "record off",
+    "shutdown",
+    "core died",
+    "core stalled",
+    "idle",
+)
 
 
 def _align(n: int) -> int:

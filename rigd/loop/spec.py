@@ -58,6 +58,7 @@ class CoreSpec:
     following: FollowingErrorLimits | None = None
     switch_min_interval_s: float = 0.0
     motion: MotionLimits | None = None
+    record_idle_stop_s: float | None = 0.0  # recorder.idle_stop_s (None: a run never ends idle)
 
 
 def make_plant(

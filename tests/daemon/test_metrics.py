@@ -89,7 +89,9 @@ def test_rendered_status_parses_with_prometheus_client(stopped: Running) -> None
     s = fetch_status(stopped.server.path)
     assert s is not None
     s["recording"] = {"enabled": True, "recording": True, "rows_written": 12,
-                      "rows_dropped_total": 1, "rows_lost_total": 0, "rows_pending": 3}  # fmt: skip
+                      "rows_dropped_total": 1, "rows_lost_total": 0, "rows_pending": 3,
+                      "total_mb": 1.5, "max_total_mb": 4.0, "pruned_runs": 3,
+                      "pruned_mb": 2.25, "disk_full": True}  # fmt: skip
     s["faults_by_kind"] = {"limit": 2, "stall": 1}
     assert s["position_mm"] is not None  # the loop ran: real readings
     s["pressure_a_kpa"], s["pressure_b_kpa"] = 310.5, None  # one chamber unread: no sample
@@ -117,6 +119,11 @@ def test_rendered_status_parses_with_prometheus_client(stopped: Running) -> None
         assert value(f, "rigd_valve_volts") == pytest.approx(s["valve_v"])
         assert value(f, "rigd_recorder_run_rows_written") == 12.0
         assert value(f, "rigd_recorder_rows_dropped", "rigd_recorder_rows_dropped_total") == 1.0
+        assert value(f, "rigd_recorder_held_bytes") == 1.5e6
+        assert value(f, "rigd_recorder_max_held_bytes") == 4e6
+        assert value(f, "rigd_recorder_pruned_runs", "rigd_recorder_pruned_runs_total") == 3.0
+        assert value(f, "rigd_recorder_pruned_bytes", "rigd_recorder_pruned_bytes_total") == 2.25e6
+        assert value(f, "rigd_recorder_disk_full") == 1.0
         assert value(f, "rigd_api_requests", "rigd_api_requests_total") >= 1.0
         assert "rigd_setpoint_mm" not in f  # idle: no setpoint, no sample (not NaN)
 

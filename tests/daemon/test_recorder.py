@@ -108,6 +108,9 @@ class FakeLoop:
 
 
 def _recorder(cfg: Config, tmp_path: Path, **overrides: object) -> Recorder:
+    # idle_stop_s 0: a run per activation, ended at the stop (the runs these tests count); the
+    # default policy, runs through stops, is tested in test_recorder_budget.py.
+    overrides.setdefault("idle_stop_s", 0.0)
     rcfg = dataclasses.replace(RecorderConfig(), fsync=False, poll_interval_s=0.005, **overrides)
     return Recorder(
         dataclasses.replace(cfg, recorder=rcfg),

@@ -48,7 +48,7 @@ def _runs(state_dir: Path) -> list[Path]:
 
 
 def test_the_loop_recorded_tick_for_tick(cfg: Config, tmp_path: Path) -> None:
-    rcfg = RecorderConfig(fsync=False, poll_interval_s=0.005)
+    rcfg = RecorderConfig(fsync=False, poll_interval_s=0.005, idle_stop_s=0.0)  # ends at the stop
     rec = Recorder(
         dataclasses.replace(cfg, recorder=rcfg),
         state_dir=tmp_path,

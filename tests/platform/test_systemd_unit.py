@@ -61,6 +61,35 @@ def test_systemd_analyze_verify_and_security() -> None:
     assert float(levels["rigd.service"]) <= 1.5, levels
 
 
+@pytest.mark.skipif(
+    shutil.which("systemd-analyze") is None or shutil.which("systemd-sysusers") is None,
+    reason="systemd-analyze/systemd-sysusers not installed (Debian package systemd)",
+)
+def test_the_documented_way_to_verify_a_checkout_works(tmp_path: Path) -> None:
+    """docs/service.md: on a checkout run ``systemd/check-unit`` (no argument: the checkout's
+    .venv, else rigd on PATH), because plain verify fails there for the reason it quotes."""
+    doc = (REPO / "docs" / "service.md").read_text()
+    assert "    systemd/check-unit [PATH_TO_RIGD]" in doc
+    plain = subprocess.run(
+        ["systemd-analyze", "verify", str(UNIT)], capture_output=True, text=True, timeout=60
+    )
+    quoted = "Command /opt/rigd/bin/rigd is not executable"
+    assert plain.returncode != 0 and quoted in plain.stderr and quoted in doc, plain.stderr
+    # A copy of systemd/ with no .venv beside it: the rigd on PATH is found.
+    shutil.copytree(REPO / "systemd", tmp_path / "systemd")
+    env = {"PATH": f"{RIGD_BIN.parent}:/usr/bin:/bin:/usr/sbin:/sbin"}
+    out = subprocess.run(
+        [str(tmp_path / "systemd" / "check-unit")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert out.stdout.count("ok: exit 0, nothing on stderr") == 2
+    assert f"ExecStart={RIGD_BIN.resolve()}" in out.stdout
+
+
 def test_reload_is_synchronous_and_memory_has_a_ceiling() -> None:
     one = {k: v[-1] for k, v in _unit()["Service"].items()}
     reload, start = one["ExecReload"].split(), one["ExecStart"].split()

@@ -90,6 +90,22 @@ def test_the_documented_way_to_verify_a_checkout_works(tmp_path: Path) -> None:
     assert f"ExecStart={RIGD_BIN.resolve()}" in out.stdout
 
 
+def test_the_units_documentation_exists_after_the_documented_install() -> None:
+    """Each ``Documentation=file://`` of the units is a page that docs/install.md's step copies
+    to where the unit points (it named /opt/rigd/share/doc/rigd/metrics.md, which no install
+    made)."""
+    install = (REPO / "docs" / "install.md").read_text()
+    assert "    install -m 0644 docs/*.md /opt/rigd/share/doc/rigd/" in install
+    assert "(install.md)" in (REPO / "docs" / "service.md").read_text()
+    for unit in (UNIT, REPO / "systemd" / "rigd-exporter.service"):
+        docs = _unit(unit)["Unit"]["Documentation"]
+        assert docs, unit
+        for url in docs:
+            prefix = "file:///opt/rigd/share/doc/rigd/"
+            assert url.startswith(prefix), url
+            assert (REPO / "docs" / url.removeprefix(prefix)).is_file(), url
+
+
 def test_reload_is_synchronous_and_memory_has_a_ceiling() -> None:
     one = {k: v[-1] for k, v in _unit()["Service"].items()}
     reload, start = one["ExecReload"].split(), one["ExecStart"].split()

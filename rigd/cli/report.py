@@ -29,6 +29,20 @@ def report(
         Path | None,
         typer.Option("--plot", help="Write the figures to DIR (needs the plot extra)."),
     ] = None,
+    window: Annotated[
+        str | None,
+        typer.Option(
+            "--window",
+            help="Time window of the figures, T0:T1 in s (from the step; an end may be left "
+            "empty). Default: a step's transient for the responses and pressures, the whole "
+            "run for the rest.",
+            metavar="T0:T1",
+        ),
+    ] = None,
+    show: Annotated[
+        bool,
+        typer.Option("--show", help="Open the figures in windows (needs a display)."),
+    ] = False,
     fmt: Annotated[str, typer.Option("--format", help="Figure format: png, pdf or svg.")] = "png",
     dpi: Annotated[
         float, typer.Option("--dpi", help="Figure resolution (png; pdf/svg embed it).", min=20)
@@ -55,21 +69,30 @@ def report(
         PlotUnavailableError,
         RunError,
         load_runs,
+        parse_window,
         plot_runs,
         report_dict,
         report_text,
+        show_figures,
     )
 
     if fmt not in FORMATS:
         fail(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}", EXIT_USAGE)
     if resolution_mm is not None and not resolution_mm > 0:
         fail(f"--resolution-mm must be > 0, got {resolution_mm:g}", EXIT_USAGE)
+    try:
+        span = None if window is None else parse_window(window)
+    except ValueError as exc:
+        fail(str(exc), EXIT_USAGE)
+    if window is not None and plot is None and not show:
+        fail("--window sets the figures' time axis: give --plot DIR or --show", EXIT_USAGE)
+    figures = plot is not None or show
     from rigd.progress import progress_bar
 
     notes: list[str] = []
     written: list[Path] = []
     # Two steps on a bar (a state directory of many runs, and the figures, take a while).
-    with progress_bar(1 + (plot is not None), "report: reading the runs") as bar:
+    with progress_bar(1 + figures, "report: reading the runs") as bar:
         try:
             loaded = load_runs(runs, notes, resolution_mm)
         except RunError as exc:
@@ -82,10 +105,10 @@ def report(
                 f"{', '.join(labels) or 'none'}",
                 EXIT_USAGE,
             )
-        if plot is not None:
+        if figures:
             bar.update(description=f"report: drawing the figures of {len(loaded)} runs")
             try:
-                written = plot_runs(loaded, plot, fmt, dpi)
+                written = plot_runs(loaded, plot, fmt, dpi, span, show)
             except PlotUnavailableError as exc:
                 fail(str(exc), EXIT_USAGE)
             except OSError as exc:
@@ -100,8 +123,12 @@ def report(
         )
         doc["figures"] = [str(p) for p in written]
         typer.echo(json.dumps(doc, indent=2))
+        if show:
+            show_figures()
         return
     typer.echo(report_text(loaded, baseline, notes))
     if written:
         typer.echo("")
         typer.echo(f"figures: {', '.join(str(p) for p in written)}")
+    if show:
+        show_figures()

@@ -12,8 +12,11 @@ from rigd.analysis.report.figures import (
     FORMATS,
     PLOT_FIGURES,
     PLOT_FILES,
+    PRESSURE_FIGURE,
     PlotUnavailableError,
+    parse_window,
     plot_runs,
+    show_figures,
 )
 from rigd.analysis.report.runs import (
     IdleRunError,
@@ -35,6 +38,7 @@ __all__ = [
     "FORMATS",
     "PLOT_FIGURES",
     "PLOT_FILES",
+    "PRESSURE_FIGURE",
     "SCHEMA",
     "IdleRunError",
     "PlotUnavailableError",
@@ -48,9 +52,11 @@ __all__ = [
     "label_runs",
     "load_run",
     "load_runs",
+    "parse_window",
     "plot_runs",
     "read_meta",
     "report_dict",
     "report_text",
     "run_from_trace",
+    "show_figures",
 ]

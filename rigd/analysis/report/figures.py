@@ -1,9 +1,17 @@
-"""The figures of a report (``rigd report --plot``): per group of runs the responses, the
-transient, the error, the valve and the IAE. matplotlib is imported when a figure is drawn."""
+"""The figures of a report (``rigd report --plot``, ``--show``): per group of runs the responses,
+the transient, the chambers' pressures (when recorded), the error, the valve and the IAE.
+matplotlib is imported when a figure is drawn.
+
+The time axis: ``--window T0:T1`` for every figure over time; without it a step group's responses
+and pressures show the transient (from the step to 1.5 x the latest settling time), since a rise
+of 0.6 s on the 10 s of a whole run is a vertical line. Runs differ in colour and line style (the
+T-NPID laws with and without +Fss coincide for most of a step, and a colour alone hid one under
+the other)."""
 
 from __future__ import annotations
 
 import math
+import os
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -15,24 +23,77 @@ import numpy as np
 from rigd.analysis.measures import StepMeasures
 from rigd.analysis.report.runs import Run, group_runs
 
-# The figures --plot writes for a step group, in this order (a tracking group has no iae).
+# The figures --plot writes for a step group, in this order (a tracking group has no iae), and
+# "pressure" after the transient where the runs have the chambers' pressures.
 PLOT_FIGURES: tuple[str, ...] = ("responses", "transient", "error", "valve", "iae")
 PLOT_FILES: tuple[str, ...] = tuple(f"{name}.png" for name in PLOT_FIGURES)
+PRESSURE_FIGURE = "pressure"
 FORMATS: tuple[str, ...] = ("png", "pdf", "svg")
+# One line style per run (with its colour): solid, dashed, dotted, dash-dot, dash-dot-dot. Later
+# runs are drawn on top, broken, so a run they coincide with shows through the gaps.
+LINE_STYLES: tuple[Any, ...] = (
+    "-",
+    (0, (5.0, 2.0)),
+    (0, (1.0, 1.6)),
+    (0, (6.0, 2.0, 1.2, 2.0)),
+    (0, (4.0, 1.5, 1.0, 1.5, 1.0, 1.5)),
+)
+# matplotlib's backends that draw to files only: --show needs another.
+_FILE_BACKENDS = frozenset({"agg", "pdf", "ps", "svg", "pgf", "cairo", "template"})
+
+Window = tuple[float | None, float | None]
+
+
+def parse_window(text: str) -> Window:
+    """``T0:T1`` (seconds on the figures' time axis; either side may be left empty)."""
+    parts = text.split(":")
+    if len(parts) != 2:
+        raise ValueError(f"--window takes T0:T1 (seconds, e.g. 0:2 or 1.5:), got {text!r}")
+    out: list[float | None] = []
+    for part in parts:
+        if not part.strip():
+            out.append(None)
+            continue
+        try:
+            x = float(part)
+        except ValueError:
+            raise ValueError(f"--window: {part!r} is not a number of seconds") from None
+        if not math.isfinite(x):
+            raise ValueError(f"--window: {part!r} is not a finite number of seconds")
+        out.append(x)
+    t0, t1 = out
+    if t0 is not None and t1 is not None and not t1 > t0:
+        raise ValueError(f"--window: T1 must be after T0, got {text!r}")
+    return t0, t1
 
 
 class PlotUnavailableError(RuntimeError):
     pass
 
 
-def pyplot() -> Any:
+def pyplot(show: bool = False) -> Any:
+    """matplotlib's pyplot: drawing to files (Agg), or with ``show`` to windows, which needs a
+    display and an interactive backend (each missing one is a clear error)."""
+    opt = "--show" if show else "--plot"
     try:
         import matplotlib
     except ImportError:
-        raise PlotUnavailableError("--plot needs matplotlib: pip install 'rigd[plot]'") from None
-    matplotlib.use("Agg")  # files only; never a window
+        raise PlotUnavailableError(f"{opt} needs matplotlib: pip install 'rigd[plot]'") from None
+    if not show:
+        matplotlib.use("Agg")  # files only; never a window
+    elif not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise PlotUnavailableError(
+            "--show needs a display: neither $DISPLAY nor $WAYLAND_DISPLAY is set (on the rig "
+            "PC's desktop it is; over ssh use ssh -X); --plot DIR writes the figures to files"
+        )
     import matplotlib.pyplot as plt
 
+    backend = str(matplotlib.get_backend()).lower()
+    if show and backend in _FILE_BACKENDS:
+        raise PlotUnavailableError(
+            f"--show: matplotlib has no interactive backend here (it chose {backend!r}); "
+            "install Tk (apt install python3-tk) or PyQt, or write files with --plot DIR"
+        )
     return plt
 
 
@@ -126,21 +187,37 @@ def envelope(t: np.ndarray, v: np.ndarray, bins: int) -> tuple[np.ndarray, ...]:
 
 
 def plot_runs(
-    runs: Sequence[Run], out_dir: Path, fmt: str = "png", dpi: float = 110.0
+    runs: Sequence[Run],
+    out_dir: Path | None,
+    fmt: str = "png",
+    dpi: float = 110.0,
+    window: Window | None = None,
+    show: bool = False,
 ) -> list[Path]:
     """Write the figures of each group into ``out_dir``: :data:`PLOT_FIGURES` for a step group
-    (no ``iae`` for a tracking group), named ``<figure>.<fmt>`` when there is one group and
-    ``<group>_<figure>.<fmt>`` otherwise. Returns their paths."""
+    (no ``iae`` for a tracking group; ``pressure`` too where recorded), named
+    ``<figure>.<fmt>`` when there is one group and ``<group>_<figure>.<fmt>`` otherwise, over
+    ``window`` (s) if given. ``show``: keep them open for :func:`show_figures` (a display is
+    checked for first); ``out_dir`` None writes nothing. Returns the paths written."""
     if fmt not in FORMATS:
         raise ValueError(f"--format must be one of {', '.join(FORMATS)}, got {fmt!r}")
-    plt = pyplot()
-    out_dir.mkdir(parents=True, exist_ok=True)
+    plt = pyplot(show)
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
     groups = group_runs(runs)
     written: list[Path] = []
     for name, members in groups.items():
         prefix = "" if len(groups) == 1 else _slug(name) + "_"
-        written += _plot_group(plt, members, out_dir, prefix, fmt, dpi)
+        figures = _GroupFigures(plt, members, out_dir, prefix, fmt, dpi, window, show)
+        figures.draw()
+        written += figures.paths
     return written
+
+
+def show_figures() -> None:
+    """Open the figures :func:`plot_runs` drew with ``show`` in windows; returns once every
+    window is closed."""
+    pyplot(show=True).show()
 
 
 @dataclass
@@ -150,29 +227,73 @@ class _GroupFigures:
 
     plt: Any
     runs: Sequence[Run]
-    out_dir: Path
+    out_dir: Path | None
     prefix: str
     fmt: str
     dpi: float
+    window: Window | None = None
+    show: bool = False
     paths: list[Path] = field(default_factory=list)
+    # What each figure drew, per axes: (label, line style, x, y) of every line, and the time
+    # axis's limits (the tests read them; the figures are closed once saved).
+    drawn: dict[str, list[list[tuple[str, Any, np.ndarray, np.ndarray]]]] = field(
+        default_factory=dict
+    )
+    xlims: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.is_step = self.runs[0].step is not None
         self.colours = {r.label: f"C{k % 10}" for k, r in enumerate(self.runs)}
+        self.styles = {r.label: LINE_STYLES[k % len(LINE_STYLES)] for k, r in enumerate(self.runs)}
         self.xlabel = (
             "time from the step (s)" if self.is_step else "time from the first active tick (s)"
         )
         self.n = len(self.runs)
         self.base = self.runs[0]
 
+    def draw(self) -> None:
+        self.responses()
+        t_end = self.transient()
+        self.pressure()
+        self.error(t_end)
+        self.valve()
+        self.iae()
+
+    def span(self, auto: tuple[float, float] | None = None) -> tuple[float, float]:
+        """The time window of a figure: ``--window`` (its open ends the runs' own), else
+        ``auto``, else the whole of the runs."""
+        first = min(float(r.t_s[0]) for r in self.runs)
+        last = max(float(r.t_s[-1]) for r in self.runs)
+        if self.window is not None:
+            t0, t1 = self.window
+            return (first if t0 is None else t0), (last if t1 is None else t1)
+        return auto if auto is not None else (first, last)
+
+    def window_text(self, t0: float, t1: float, auto: bool) -> str:
+        if self.window is not None:
+            return f"--window {t0:.3g}:{t1:.3g} s"
+        return f"{t0:.3g}–{t1:.3g} s" + (", the transient" if auto else "")
+
     def save(self, fig: Any, figname: str, extra: str = "") -> None:
         fig.text(
             0.01, 0.005, caption(self.runs, extra), fontsize="x-small", color="0.3", va="bottom"
         )
-        path = self.out_dir / f"{self.prefix}{figname}.{self.fmt}"
-        fig.savefig(path, dpi=self.dpi)
-        self.plt.close(fig)
-        self.paths.append(path)
+        self.drawn[figname] = [
+            [
+                (str(ln.get_label()), ln.get_linestyle(), ln.get_xdata(), ln.get_ydata())
+                for ln in ax.lines
+            ]
+            for ax in fig.axes
+        ]
+        self.xlims[figname] = fig.axes[0].get_xlim()
+        if self.out_dir is not None:
+            path = self.out_dir / f"{self.prefix}{figname}.{self.fmt}"
+            fig.savefig(path, dpi=self.dpi)
+            self.paths.append(path)
+        if self.show:
+            fig.canvas.manager.set_window_title(f"rigd report: {self.prefix}{figname}")
+        else:
+            self.plt.close(fig)
 
     @staticmethod
     def legend_above(fig: Any, axes: Any) -> None:
@@ -192,33 +313,49 @@ class _GroupFigures:
             bbox_to_anchor=(0.5, 1.0),
         )
 
+    def auto_window(self) -> tuple[float, float] | None:
+        """A step group's transient, from the step: where a rise is readable."""
+        return (0.0, _transient_end_s(self.runs)) if self.is_step else None
+
     def responses(self) -> None:
         """Responses: all overlaid with the setpoint, and each run's difference from the first
-        (curves that coincide to within a line width are told apart only there)."""
+        (curves that coincide to within a line width are told apart only there). The difference
+        is taken at the first run's ticks, the other run interpolated to them, so runs whose
+        ticks do not line up one for one (a dropped row, another start) still compare."""
+        t0, t1 = self.span(self.auto_window())
         fig, (ax, dax) = self.plt.subplots(
             2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [3, 2]}
         )
+        b = self.base
+        bsel = (b.t_s >= t0) & (b.t_s <= t1)
         ax.plot(
-            self.base.t_s,
-            self.base.setpoint_mm,
-            color="k",
-            ls=(0, (2, 2)),
-            lw=1.0,
-            label="setpoint",
+            b.t_s[bsel], b.setpoint_mm[bsel], color="k", ls=(0, (2, 2)), lw=1.0, label="setpoint"
         )
         for r in self.runs:
-            ax.plot(r.t_s, r.position_mm, lw=1.2, color=self.colours[r.label], label=r.label)
+            sel = (r.t_s >= t0) & (r.t_s <= t1)
+            ax.plot(
+                r.t_s[sel],
+                r.position_mm[sel],
+                lw=1.4,
+                color=self.colours[r.label],
+                ls=self.styles[r.label],
+                label=r.label,
+            )
         ax.set_ylabel("position y (mm)")
         ax.grid(True, alpha=0.3)
+        tb = b.t_s[bsel]
         for r in self.runs[1:]:
-            m = min(r.t_s.size, self.base.t_s.size)
+            inside = (tb >= r.t_s[0]) & (tb <= r.t_s[-1])
+            y = np.interp(tb[inside], r.t_s, r.position_mm)
             dax.plot(
-                r.t_s[:m],
-                r.position_mm[:m] - self.base.position_mm[:m],
-                lw=1.0,
+                tb[inside],
+                y - b.position_mm[bsel][inside],
+                lw=1.2,
                 color=self.colours[r.label],
+                ls=self.styles[r.label],
             )
-        dax.axhline(0.0, color=self.colours[self.base.label], lw=1.0)
+        dax.axhline(0.0, color=self.colours[b.label], lw=1.0)
+        dax.set_xlim(t0, t1)
         dax.set_ylabel(f"y − y[{self.base.label}] (mm)")
         dax.set_xlabel(self.xlabel)
         dax.grid(True, alpha=0.3)
@@ -226,12 +363,48 @@ class _GroupFigures:
             dax.text(0.5, 0.5, "one run: nothing to compare", transform=dax.transAxes, ha="center")
         self.legend_above(fig, [ax])
         fig.tight_layout(rect=(0, 0.03, 1, 0.94))
-        self.save(fig, "responses")
+        self.save(fig, "responses", self.window_text(t0, t1, self.auto_window() is not None))
+
+    def pressure(self) -> None:
+        """Both chambers' pressures, a panel each, every run overlaid (only where recorded)."""
+        runs = [
+            r for r in self.runs if r.pressure_a_kpa is not None or r.pressure_b_kpa is not None
+        ]
+        if not runs:
+            return
+        t0, t1 = self.span(self.auto_window())
+        fig, axes = self.plt.subplots(2, 1, figsize=(8, 6), sharex=True, squeeze=False)
+        for ax, (chamber, key) in zip(
+            axes[:, 0], (("A", "pressure_a_kpa"), ("B", "pressure_b_kpa")), strict=True
+        ):
+            for r in runs:
+                p = getattr(r, key)
+                if p is None:
+                    continue
+                sel = (r.t_s >= t0) & (r.t_s <= t1)
+                ax.plot(
+                    r.t_s[sel],
+                    p[sel],
+                    lw=1.2,
+                    color=self.colours[r.label],
+                    ls=self.styles[r.label],
+                    label=r.label,
+                )
+            ax.set_ylabel(f"chamber {chamber} (kPa)")
+            ax.grid(True, alpha=0.3)
+        axes[-1, 0].set_xlabel(self.xlabel)
+        axes[-1, 0].set_xlim(t0, t1)
+        self.legend_above(fig, axes[:, 0])
+        fig.tight_layout(rect=(0, 0.03, 1, 0.93))
+        self.save(fig, PRESSURE_FIGURE, self.window_text(t0, t1, self.auto_window() is not None))
 
     def transient(self) -> float:
         """The transient, one small panel per run (shared axes), the first run in grey behind.
         Returns where the window ends (s): the error figure starts from it."""
-        t_end = _transient_end_s(self.runs) if self.is_step else min(float(self.base.t_s[-1]), 10.0)
+        auto_end = (
+            _transient_end_s(self.runs) if self.is_step else min(float(self.base.t_s[-1]), 10.0)
+        )
+        t_begin, t_end = self.span((0.0, auto_end))
         cols = min(self.n, 2)
         rows = math.ceil(self.n / cols)
         fig, axes = self.plt.subplots(
@@ -242,8 +415,8 @@ class _GroupFigures:
                 ax.set_visible(False)
                 continue
             r = self.runs[k]
-            sel = r.t_s <= t_end
-            bsel = self.base.t_s <= t_end
+            sel = (r.t_s >= t_begin) & (r.t_s <= t_end)
+            bsel = (self.base.t_s >= t_begin) & (self.base.t_s <= t_end)
             ax.plot(
                 self.base.t_s[bsel],
                 self.base.setpoint_mm[bsel],
@@ -280,23 +453,23 @@ class _GroupFigures:
             if k >= self.n - cols:
                 ax.set_xlabel(self.xlabel)
         ax0 = axes.ravel()[0]
-        ax0.set_xlim(0.0, t_end)
+        ax0.set_xlim(t_begin, t_end)
         ax0.xaxis.set_major_locator(self.plt.MaxNLocator(5))
         self.legend_above(fig, axes)
         fig.tight_layout(rect=(0, 0.03, 1, 0.93))
-        self.save(fig, "transient", f"first {t_end:.3g} s")
-        return t_end
+        self.save(fig, "transient", self.window_text(t_begin, t_end, False))
+        return auto_end
 
     def error(self, t_end: float) -> None:
         """The error e = r - y after the transient, per run, with ± one sensor step shaded."""
         longest = max(float(r.t_s[-1]) for r in self.runs)
-        t_ss = min(t_end, 0.5 * longest) if self.is_step else 0.0
+        t_ss, t_last = self.span((min(t_end, 0.5 * longest) if self.is_step else 0.0, longest))
         res = self.base.measures.resolution_mm
         fig, axes = self.plt.subplots(
             self.n, 1, figsize=(8, 1.3 + 1.6 * self.n), sharex=True, sharey=True, squeeze=False
         )
         for ax, r in zip(axes[:, 0], self.runs, strict=True):
-            sel = r.t_s >= t_ss
+            sel = (r.t_s >= t_ss) & (r.t_s <= t_last)
             e = r.setpoint_mm[sel] - r.position_mm[sel]
             tc, lo, hi, mean = envelope(r.t_s[sel], e, 1500)
             ax.fill_between(
@@ -311,11 +484,11 @@ class _GroupFigures:
             ax.set_title(r.label, loc="left", fontsize="small", color=self.colours[r.label])
             ax.grid(True, alpha=0.3)
         axes[-1, 0].set_xlabel(self.xlabel)
-        axes[0, 0].set_xlim(t_ss, longest)
+        axes[0, 0].set_xlim(t_ss, t_last)
         fig.suptitle(f"error e = setpoint − position, from {t_ss:.3g} s", fontsize="small", y=0.955)
         self.legend_above(fig, axes[:1, 0])
         fig.tight_layout(rect=(0, 0.03, 1, 0.93))
-        self.save(fig, "error")
+        self.save(fig, "error", self.window_text(t_ss, t_last, False) if self.window else "")
 
     def valve(self) -> None:
         """The valve, u = valve − null, per run: min/max envelope, dead band and clamp shaded."""
@@ -332,10 +505,12 @@ class _GroupFigures:
             k, 1, figsize=(8, 1.3 + 1.7 * k), sharex=True, sharey=True, squeeze=False
         )
         dead = valve["dead_band_v"]
+        t0, t1 = self.span()
         for ax, r in zip(axes[:, 0], with_valve, strict=False):
             assert r.valve_v is not None
-            u = r.valve_v - null
-            tc, lo, hi, mean = envelope(r.t_s, u, 1500)
+            sel = (r.t_s >= t0) & (r.t_s <= t1)
+            u = r.valve_v[sel] - null
+            tc, lo, hi, mean = envelope(r.t_s[sel], u, 1500)
             ax.fill_between(
                 tc,
                 lo,
@@ -360,7 +535,8 @@ class _GroupFigures:
             ax.axhspan(lo_lim - pad, lo_lim, color="tab:red", alpha=0.3, lw=0)
             ax.axhline(hi_lim, color="tab:red", lw=1.5, label=f"clamp ({vmin:g} / {vmax:g} V)")
             ax.axhline(lo_lim, color="tab:red", lw=1.5)
-            sat = float(np.mean((r.valve_v <= vmin) | (r.valve_v >= vmax)))
+            vw = r.valve_v[sel]
+            sat = float(np.mean((vw <= vmin) | (vw >= vmax))) if vw.size else 0.0
             ax.set_title(
                 f"{r.label}: at the clamp {100 * sat:.1f} % of ticks", loc="left", fontsize="small"
             )
@@ -383,11 +559,9 @@ class _GroupFigures:
         )
         self.legend_above(fig, axes[:1, 0])
         fig.tight_layout(rect=(0, 0.03, 1, 0.93))
-        self.save(
-            fig,
-            "valve",
-            "dead band not known" if dead is None else ("no dead band" if not dead else ""),
-        )
+        band = "dead band not known" if dead is None else ("no dead band" if not dead else "")
+        shown = self.window_text(t0, t1, False) if self.window else ""
+        self.save(fig, "valve", " · ".join(x for x in (band, shown) if x))
 
     def iae(self) -> None:
         """IAE bars: steps of one group only (a sine's IAE is not a step's)."""
@@ -402,14 +576,3 @@ class _GroupFigures:
             ax.grid(True, axis="y", alpha=0.3)
             fig.tight_layout(rect=(0, 0.04, 1, 1))
             self.save(fig, "iae")
-
-
-def _plot_group(
-    plt: Any, runs: Sequence[Run], out_dir: Path, prefix: str, fmt: str, dpi: float
-) -> list[Path]:
-    figures = _GroupFigures(plt, runs, out_dir, prefix, fmt, dpi)
-    figures.responses()
-    figures.error(figures.transient())
-    figures.valve()
-    figures.iae()
-    return figures.paths

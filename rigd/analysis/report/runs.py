@@ -77,6 +77,9 @@ class Run:
     position_mm: np.ndarray = field(repr=False)
     valve_v: np.ndarray | None = field(repr=False)
     id: str = ""  # unique among the runs of one report (the label, or label [group])
+    # The chambers' pressures (kPa) over the same window; None where the run has no such column.
+    pressure_a_kpa: np.ndarray | None = field(default=None, repr=False)
+    pressure_b_kpa: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def kind(self) -> str:
@@ -250,8 +253,10 @@ def measure(
     resolution_mm: float | None = None,
     use_meta_step: bool = True,
     segment: tuple[float, float] | None = None,
+    pressures: tuple[np.ndarray | None, np.ndarray | None] = (None, None),
 ) -> Run:
-    """Measure one active stretch (every sample has a setpoint): a step or tracking run."""
+    """Measure one active stretch (every sample has a setpoint): a step or tracking run;
+    ``pressures`` (chamber a, b; kPa) are kept for the figures over the same window."""
     where = str(csv) if csv is not None else controller
     if len(t) < 2:
         raise RunError(f"{where}: {len(t)} active row(s); a run needs at least two")
@@ -298,6 +303,8 @@ def measure(
         setpoint_mm=sp[keep],
         position_mm=y[keep],
         valve_v=None if valve is None else valve[keep],
+        pressure_a_kpa=None if pressures[0] is None else pressures[0][keep],
+        pressure_b_kpa=None if pressures[1] is None else pressures[1][keep],
     )
     run.group = _group_of(step, reason, meta if use_meta_step else {})
     return run
@@ -385,6 +392,7 @@ def load_run(
             resolution_mm=res,
             use_meta_step=n == 0,
             segment=seg,
+            pressures=_pressures(trace, a, b),
         )
         if seg is not None:
             run.label = run.controller = ctrl
@@ -420,7 +428,19 @@ def run_from_trace(
         csv=csv,
         meta_path=meta_path,
         resolution_mm=position_resolution_mm(y),
+        pressures=_pressures(trace, 0, len(y)),
     )
+
+
+def _pressures(trace: Trace, a: int, b: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The chambers' pressure columns from row ``a`` to ``b``; None for a column that is absent
+    or never finite (the identified model has no pressure sensors)."""
+    out: list[np.ndarray | None] = []
+    for name in ("pressure_a_kpa", "pressure_b_kpa"):
+        col = trace.columns.get(name)
+        part = None if col is None else col[a:b]
+        out.append(part if part is not None and np.isfinite(part).any() else None)
+    return out[0], out[1]
 
 
 def _is_experiment(meta_path: Path | None) -> bool:

@@ -21,6 +21,7 @@ import pytest
 import yaml
 
 import rigd.daemon.recorder as recorder_mod
+from rigd.client.connection import Client
 from rigd.config.load import Config
 from rigd.controllers import CONTROLLER_NAMES
 from rigd.daemon.recorder import MB, META_NAME, Recorder, RecorderConfig, read_recording
@@ -340,3 +341,28 @@ def test_the_daemon_keeps_under_the_cap_and_shows_a_full_disk(tmp_path: Path) ->
     events = [e["event"] for e in d.log_events()]
     assert "run_pruned" in events and "recording_disk_full" in events
     assert "recording_disk_ok" in events
+
+
+@pytest.mark.slow
+def test_a_storm_of_moves_is_one_run_folder(tmp_path: Path) -> None:
+    """The report of issue 26: a storm of moves made 784 folders in 10 s (one per activation).
+    Now moves and stops less than recorder.idle_stop_s apart share one, which ends "idle"."""
+
+    def short_idle(config: Path) -> None:
+        doc = yaml.safe_load((config / "recorder.yaml").read_text())
+        doc["recorder"].update(idle_stop_s=2.0, fsync=False)
+        (config / "recorder.yaml").write_text(yaml.safe_dump(doc))
+
+    d = DaemonProcess(tmp_path, prepare=short_idle)
+    runs = tmp_path / "state" / "runs"
+    try:
+        with Client(d.socket) as c:
+            for k in range(60):
+                assert c.request("move", mm=60.0 + 5.0 * (k % 2))["ok"]
+                assert c.request("stop")["ok"]
+        assert d.status()["recording"]["recording"]
+        d.wait_for("the idle end", lambda s: not s["recording"]["recording"])
+    finally:
+        d.stop()
+    (meta,) = _metas(runs)
+    assert meta["end_reason"] == "idle" and meta["complete"] and meta["rows_lost"] == 0

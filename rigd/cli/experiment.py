@@ -51,8 +51,9 @@ def record(
 ) -> None:
     """Record every tick into a new run folder now (also while idle), or end that recording.
 
-    While the loop is active every tick is recorded anyway, one run folder per activation;
-    ``on`` starts a new folder at once, ``off`` ends it (an active loop goes on in a new one).
+    While the loop is active every tick is recorded anyway, in a folder that goes on through
+    stops and moves until recorder.idle_stop_s of idle; ``on`` starts a new folder at once,
+    ``off`` ends it (an active loop goes on in a new one).
     """
     client_verbs.record(what, label, as_json, socket)
 

@@ -179,7 +179,9 @@ def test_grafana_dashboard_uses_only_metrics_the_exporter_serves(stopped: Runnin
     s = fetch_status(stopped.server.path)
     assert s is not None
     s["recording"] = {"enabled": True, "rows_written": 0, "rows_dropped_total": 0,
-                      "rows_lost_total": 0, "rows_pending": 0}  # fmt: skip
+                      "rows_lost_total": 0, "rows_pending": 0, "total_mb": 0.0,
+                      "max_total_mb": 4.0, "pruned_runs": 0, "pruned_mb": 0.0,
+                      "disk_full": False}  # fmt: skip
     s["faults_by_kind"] = {"limit": 1}
     s["setpoint_mm"] = s["target_mm"] = s["pressure_a_kpa"] = 100.0
     # What the two-process daemon adds (the in-process loop here has no core process).

@@ -161,6 +161,7 @@ def core_spec(cfg: Config, opts: RunOptions, plant_kind: str) -> CoreSpec:
         switch_min_interval_s=cfg.daemon.switch.min_interval_s,
         motion=cfg.rig.motion.for_plant(plant_kind),
         relay=cfg.daemon.relay,
+        record_idle_stop_s=cfg.recorder.idle_stop_s,
     )
 
 

@@ -59,6 +59,7 @@ class CoreSpec:
     switch_min_interval_s: float = 0.0
     motion: MotionLimits | None = None
     relay: RelayLimits | None = None
+    record_idle_stop_s: float | None = 0.0  # recorder.idle_stop_s (None: a run never ends idle)
 
 
 def make_plant(

@@ -484,3 +484,105 @@ def _plant_open_loop(
         refused = "the fitted model is unstable; not writing it"
         output.finish(None, out, "sim section", refused, "see the warnings above")
     output.finish(plant_yaml(fit, cfg), out, "sim section")
+
+
+FromOption = Annotated[
+    list[Path] | None,
+    typer.Option(
+        "--from",
+        help="Fit these earlier recordings (run folders of `rigd experiment` / `record on`) "
+        "instead of running the experiment.",
+        show_default=False,
+    ),
+]
+FigureOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--figure", help="Save measured vs twin on the held-out records (PNG; plot extra).",
+        show_default=False,
+    ),
+]  # fmt: skip
+
+
+@identify_app.command("physics")
+def physics_cmd(
+    config: ConfigOption = None,
+    out: OutOption = None,
+    sim: SimOption = False,
+    from_runs: FromOption = None,
+    figure: FigureOption = None,
+    boot: Annotated[
+        int, typer.Option("--boot", min=0, help="Bootstrap refits over segments (intervals).")
+    ] = 20,
+    short: Annotated[
+        bool, typer.Option("--short", help="The shorter designed sequence (tests, a quick look).")
+    ] = False,
+    as_json: JsonOption = False,
+) -> None:
+    """Grey-box identification of the pneumatic model: valve, mass and friction, with intervals.
+
+    Writes a config overlay of the fitted keys (docs/identification.md, "The twin").
+    """
+    import sys
+
+    from rigd.identify.physics.experiment import Design
+    from rigd.identify.physics.output import overlay_yaml
+    from rigd.identify.physics.run import fit_and_validate, run_sim_experiment
+    from rigd.studies.tuning.report import source_commit
+
+    if from_runs:
+        fail("--from: fitting earlier recordings is not built yet; use --sim", EXIT_USAGE)
+    if not sim:
+        fail(
+            "identify physics runs on the simulated rig (--sim); the rig's sequence through "
+            "the daemon is not built yet",
+            EXIT_USAGE,
+        )
+    cfg = _prepare(load_or_exit(config, for_rig=False), sim, "pneumatic", None, out)
+    design = Design.short() if short else Design()
+    output = Output(as_json, "identify physics", _source(cfg, sim))
+    output.say(f"physics identification on {_source(cfg, sim)}: the designed sequence ...")
+    try:
+        exp = run_sim_experiment(cfg, design)
+    except Exception as exc:  # IdentifyError, BackendError: the valve is at null
+        from rigd.identify.session import IdentifyError
+
+        if not isinstance(exc, IdentifyError | BackendError):
+            raise
+        fail(f"physics identification stopped, valve at null: {exc}", EXIT_REFUSED)
+    output.say(
+        f"recorded {len(exp.segments)} segments, {exp.duration_s:.1f} s, positions "
+        f"{exp.min_position_mm:.1f}-{exp.max_position_mm:.1f} mm"
+    )
+    fit, validation = fit_and_validate(cfg, exp, boot=boot, plant_cfg=cfg, say=output.say)
+    for key, iv in fit.intervals.items():
+        flag = "" if iv.resolved else "  (not resolved)"
+        output.say(f"  {key:34s} {iv.value:10.5g}  [{iv.lo:.5g}, {iv.hi:.5g}]{flag}")
+    output.say(
+        f"fit: {fit.fit_s:.1f} s, {fit.evaluations} replays, {fit.simulated_s:.0f} s simulated; "
+        f"rms position {fit.rms['position_mm']:.3f} mm, pressures "
+        f"{fit.rms['pressure_a_kpa']:.2f}/{fit.rms['pressure_b_kpa']:.2f} kPa"
+    )
+    for law, v in validation.get("laws", {}).items():
+        output.say(f"  validation {law:10s} {'ok' if v['ok'] else 'FAILS'}")
+    records = [s.name for s in exp.segments]
+    command = "rigd " + " ".join(sys.argv[1:]) if sys.argv else "rigd identify physics"
+    text = overlay_yaml(fit, [f"sim: {len(records)} segments"], command, source_commit(), fit.notes)
+    output.doc.update(
+        fit=fit.fit_dict(),
+        validation=validation,
+        records=records,
+        stages=fit.stages,
+        fit_time_s=fit.fit_s,
+        simulated_s=fit.simulated_s,
+    )
+    if figure is not None:
+
+        def draw() -> None:
+            from rigd.identify.physics.model import Twin
+            from rigd.identify.physics.plots import twin_plot
+
+            twin_plot(Twin(cfg.sim.pneumatic, cfg.friction, cfg.rig), fit.values, exp, figure)
+
+        _plot(draw, figure, output)
+    output.finish(text, out, "twin overlay")

@@ -624,6 +624,42 @@ def step_plant_through(plant: Any, valve_v: np.ndarray) -> None:
     _write_back_plant(plant, kind, plant_state)
 
 
+@_njit
+def _replay(plant_params: Any, starts: Any, states: Any, valve_v: Any, out: Any) -> None:
+    pe = plant_params[P_PE]
+    for s in range(starts.shape[0] - 1):
+        st = states[s]
+        now = (st[0], st[1], st[2], st[3], st[4], st[5], 0.0, 0.0)
+        for k in range(starts[s], starts[s + 1]):
+            out[k, 0] = now[3] * 1e3
+            out[k, 1] = (now[1] - pe) * 1e-3
+            out[k, 2] = (now[2] - pe) * 1e-3
+            now = step_pneumatic(plant_params, now, valve_v[k])
+
+
+def replay_pneumatic(
+    plant: Any, starts: np.ndarray, states: np.ndarray, valve_v: np.ndarray
+) -> np.ndarray:
+    """Open-loop replay of recorded valve voltages on a pneumatic plant, compiled, segment by
+    segment: segment ``s`` covers ticks ``starts[s]:starts[s + 1]`` and begins in
+    ``states[s]`` (the plant's :meth:`state` order). Returns per tick what the plant reads
+    before that tick's command (position mm, pressures A and B kPa gauge), as the backend's
+    sensors would without their noise and quantisation. The plant itself is left untouched."""
+    vectors = _plant_vectors(plant)
+    if vectors is None or vectors[0] != 1 or not _HAVE_NUMBA:
+        raise ValueError(f"no compiled replay for a {type(plant).__name__} here")
+    valve = np.ascontiguousarray(valve_v, dtype=float)
+    out = np.empty((valve.shape[0], 3))
+    _replay(
+        tuple(vectors[1].tolist()),
+        np.ascontiguousarray(starts, dtype=np.int64),
+        np.ascontiguousarray(states, dtype=float),
+        valve,
+        out,
+    )
+    return out
+
+
 def _controller_vectors(ctrl: PositionController) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     params = np.zeros(C_N)
     g, o = ctrl.gains, ctrl.options

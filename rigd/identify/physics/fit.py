@@ -1,0 +1,448 @@
+"""The staged grey-box fit of the pneumatic model and its 95 % intervals.
+
+(a) valve: conductance, critical ratio, overlap and leakage from the ``pressure`` segments up
+    to the breakaway, replayed with the piston held (static friction out of reach): the chamber
+    pressures alone; the breakaway's pressure force starts Fs;
+(b) friction and mass: the force balance of the ``slide`` segments (measured pressures,
+    velocity and acceleration from the position by Savitzky-Golay): linear least squares in
+    ``m``, ``Fc``, ``Fv``;
+(c) joint output error: every fitted parameter at once, the recorded valve command replayed
+    open loop from each segment's rest state (compiled), residuals on position and both
+    pressures over all fit segments; scipy ``least_squares`` (trust region, bounded).
+
+Intervals: a bootstrap over segments (resampled within each kind, refitted from the optimum)
+and the Gauss-Newton interval of (c) with the residuals' lag-one correlation counted (fewer
+independent samples than ticks); the wider of the two is reported, so neither a flat cost
+nor a few segments makes it narrow. A parameter is ``resolved`` when that interval's half
+width is within :data:`RESOLVED_REL` of its value and it stays off the search bounds; else its
+interval is the bound the data give.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import least_squares
+
+from hal.physics import FrictionParams
+from hal.rig import RigParams
+from hal.sim.pneumatic import PneumaticPlantParams
+from rigd.identify.friction import Areas
+from rigd.identify.physics.experiment import Experiment
+from rigd.identify.physics.model import INDEX, KEYS, PARAMS, START, Data, Twin, data_of
+from rigd.identify.signals import derivative
+
+# Residual scales: a millimetre of position weighs as much as this many kPa of pressure.
+SIGMA_MM = 0.5
+SIGMA_KPA = 2.0
+# Ticks between residuals used in the fit (the replay itself runs every tick).
+DECIMATE = 4
+RESOLVED_REL = 0.25
+BOOT_DEFAULT = 20
+FIT_KINDS = ("pressure", "excite")
+_MOVED_MM = 0.2  # motion that ends a pressure segment's held part
+
+
+@dataclass
+class Interval:
+    value: float
+    lo: float
+    hi: float
+    resolved: bool
+    boot: tuple[float, float] | None = None
+    gauss_newton: tuple[float, float] | None = None
+
+
+@dataclass
+class PhysicsFit:
+    values: np.ndarray
+    intervals: dict[str, Interval]
+    stages: dict[str, dict[str, float]]
+    cost: float
+    rms: dict[str, float]  # fit records: position mm, pressures kPa
+    evaluations: int
+    simulated_s: float
+    fit_s: float
+    notes: list[str] = field(default_factory=list)
+
+    def fit_dict(self) -> dict[str, dict[str, object]]:
+        return {
+            k: {"value": iv.value, "ci95": [iv.lo, iv.hi], "resolved": iv.resolved}
+            for k, iv in self.intervals.items()
+        }
+
+
+# -- the internal vector: logs where a parameter spans decades, fs as fs - fc -------------------
+def _to_z(values: np.ndarray) -> np.ndarray:
+    z = values.astype(float).copy()
+    z[INDEX["friction.fs_n"]] = values[INDEX["friction.fs_n"]] - values[INDEX["friction.fc_n"]]
+    for i, p in enumerate(PARAMS):
+        if p.log:
+            z[i] = math.log(values[i])
+    return z
+
+
+def _from_z(z: np.ndarray) -> np.ndarray:
+    v = z.astype(float).copy()
+    for i, p in enumerate(PARAMS):
+        if p.log:
+            v[i] = math.exp(z[i])
+    v[INDEX["friction.fs_n"]] = v[INDEX["friction.fc_n"]] + max(0.0, z[INDEX["friction.fs_n"]])
+    return v
+
+
+def _z_bounds(c_max: float) -> tuple[np.ndarray, np.ndarray]:
+    lo, hi = [], []
+    for p in PARAMS:
+        a, b = p.lo, p.hi
+        if p.key == "sim.pneumatic.valve_c_dm3_s_bar":
+            b = min(b, c_max)
+        if p.log:
+            a, b = math.log(a), math.log(b)
+        lo.append(a)
+        hi.append(b)
+    return np.array(lo), np.array(hi)
+
+
+class _Objective:
+    """Residuals of a parameter subset (the rest fixed), counting evaluations and ticks."""
+
+    def __init__(
+        self,
+        twin: Twin,
+        data: Data,
+        free: list[int],
+        base_z: np.ndarray,
+        channels: tuple[int, ...] = (0, 1, 2),
+        override: Callable[[np.ndarray], np.ndarray] | None = None,
+    ) -> None:
+        self.twin, self.data, self.free = twin, data, free
+        self.base_z = base_z.copy()
+        self.channels = channels
+        self.override = override
+        self.scale = np.array([SIGMA_MM, SIGMA_KPA, SIGMA_KPA])[list(channels)]
+        self.meas = data.measured[::DECIMATE][:, list(channels)]
+        self.evals = 0
+        self.ticks = 0
+
+    def values(self, zf: np.ndarray) -> np.ndarray:
+        z = self.base_z.copy()
+        z[self.free] = zf
+        v = _from_z(z)
+        return self.override(v) if self.override is not None else v
+
+    def __call__(self, zf: np.ndarray) -> np.ndarray:
+        self.evals += 1
+        self.ticks += len(self.data.valve_v)
+        sim = self.twin.replay(self.values(zf), self.data)[::DECIMATE][:, list(self.channels)]
+        r = (sim - self.meas) / self.scale
+        r[~np.isfinite(r)] = 1e3
+        return np.asarray(r.ravel())
+
+
+def _solve(
+    obj: _Objective,
+    z0: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    nfev: int,
+    diff_step: float = 1e-2,
+) -> np.ndarray:
+    f = obj.free
+    x0 = np.clip(z0[f], lo[f] + 1e-9, hi[f] - 1e-9)
+    res = least_squares(
+        obj, x0, bounds=(lo[f], hi[f]), method="trf", x_scale="jac", diff_step=diff_step,
+        max_nfev=nfev,
+    )  # fmt: skip
+    z = obj.base_z.copy()
+    z[f] = res.x
+    return z
+
+
+def _cost(obj: _Objective, z: np.ndarray) -> float:
+    r = obj(z[obj.free])
+    return float(0.5 * r @ r)
+
+
+def _held_lengths(exp_segments: list, threshold_mm: float) -> list[int]:
+    out = []
+    for seg in exp_segments:
+        # A running mean: single noisy readings cross a fraction of a millimetre often.
+        x = np.convolve(seg.record.position_mm, np.ones(15) / 15.0, mode="valid")
+        x0 = float(x[0])
+        moved = np.flatnonzero(np.abs(x - x0) > threshold_mm)
+        out.append(int(moved[0]) - 5 if len(moved) else len(x))
+    return out
+
+
+def _areas(pn: PneumaticPlantParams) -> Areas:
+    return Areas.from_diameters(pn.bore_mm, pn.rod_mm)
+
+
+def stage_valve(
+    twin: Twin, exp: Experiment, z0: np.ndarray, lo: np.ndarray, hi: np.ndarray
+) -> tuple[np.ndarray, float | None, int]:
+    """Stage (a): the valve from the held part of the pressure segments; Fs from the breakaways."""
+    segs = exp.of("pressure")
+    if not segs:
+        return z0, None, 0
+    held = _held_lengths(segs, _MOVED_MM)
+    keep = [i for i, n in enumerate(held) if n > 40]
+    data = data_of([segs[i] for i in keep], twin.pn.atmosphere_kpa, [held[i] for i in keep])
+    big = 1e6
+
+    def pinned(v: np.ndarray) -> np.ndarray:
+        v = v.copy()
+        v[INDEX["friction.fc_n"]] = v[INDEX["friction.fs_n"]] = big
+        return v
+
+    free = [INDEX[k] for k in KEYS if k.startswith("sim.pneumatic.") and "mass" not in k]
+    obj = _Objective(twin, data, free, z0, channels=(1, 2), override=pinned)
+    z = _solve(obj, z0, lo, hi, 60)
+    areas = _areas(twin.pn)
+    forces = []
+    for i, seg in enumerate(segs):
+        r = seg.record
+        if held[i] + 5 < len(r):  # it broke away
+            k = held[i] + 5
+            f = areas.force_n(r.pressure_a_kpa[k - 3 : k + 1], r.pressure_b_kpa[k - 3 : k + 1])
+            forces.append(abs(float(np.mean(f)) + twin.pn.external_force_n))
+    fs = float(np.median(forces)) if forces else None
+    return z, fs, obj.evals
+
+
+def stage_friction(twin: Twin, exp: Experiment) -> tuple[float | None, float | None, float | None]:
+    """Stage (b): ``m a + Fc sgn(v) + Fv v = F_pressure`` on the sliding parts (None: no data)."""
+    rows, rhs = [], []
+    areas = _areas(twin.pn)
+    dt = exp.dt_s
+    for seg in exp.of("slide"):
+        r = seg.record
+        v = derivative(r.position_mm, dt, 0.05)  # mm/s
+        a = derivative(v, dt, 0.1) * 1e-3  # m/s²
+        f = areas.force_n(r.pressure_a_kpa, r.pressure_b_kpa) + twin.pn.external_force_n
+        m = np.abs(v) > 3.0
+        rows.append(np.column_stack([a[m], np.sign(v[m]), v[m]]))
+        rhs.append(f[m])
+    if not rows or sum(len(x) for x in rhs) < 50:
+        return None, None, None
+    sol, *_ = np.linalg.lstsq(np.concatenate(rows), np.concatenate(rhs), rcond=None)
+    mass, fc, fv = (float(x) for x in sol)
+    return mass, fc, fv
+
+
+def _gauss_newton(obj: _Objective, z: np.ndarray) -> np.ndarray | None:
+    """Standard errors of the free z at ``z`` (NaN where the Jacobian cannot tell)."""
+    f = obj.free
+    r0 = obj(z[f])
+    n_p = len(f)
+    jac = np.empty((len(r0), n_p))
+    for j in range(n_p):
+        step = 1e-3 * max(1.0, abs(z[f][j]))
+        zp = z[f].copy()
+        zp[j] += step
+        jac[:, j] = (obj(zp) - r0) / step
+    dof = max(1, len(r0) - n_p)
+    s2 = float(r0 @ r0) / dof
+    # Lag-one correlation of each channel's residuals: n (1 - rho) / (1 + rho) independent ones.
+    ch = r0.reshape(-1, len(obj.channels))
+    rhos = []
+    for c in range(ch.shape[1]):
+        x = ch[:, c] - ch[:, c].mean()
+        den = float(x @ x)
+        rhos.append(float(x[1:] @ x[:-1]) / den if den > 0 else 0.0)
+    rho = min(0.999, max(0.0, max(rhos)))
+    inflate = (1.0 + rho) / (1.0 - rho)
+    try:
+        cov = np.linalg.pinv(jac.T @ jac) * s2 * inflate
+    except np.linalg.LinAlgError:
+        return None
+    return np.sqrt(np.maximum(np.diag(cov), 0.0))
+
+
+def _stratified(kinds: list[str], rng: np.random.Generator) -> list[int]:
+    idx: list[int] = []
+    for kind in dict.fromkeys(kinds):
+        members = [i for i, k in enumerate(kinds) if k == kind]
+        idx.extend(int(x) for x in rng.choice(members, size=len(members), replace=True))
+    return idx
+
+
+def _z_interval(values: np.ndarray, zs: np.ndarray) -> np.ndarray:
+    """Values of the parameters for rows of internal vectors ``zs``."""
+    return np.array([_from_z(z) for z in zs])
+
+
+def _grid_starts(
+    obj: _Objective, z: np.ndarray, fs_break: float | None, lo: np.ndarray, hi: np.ndarray
+) -> list[np.ndarray]:
+    v = _from_z(z)
+    fs = fs_break if fs_break is not None else v[INDEX["friction.fs_n"]]
+    scored = []
+    for mass in (0.5, 1.0, 2.0, 4.0, 8.0, 16.0):
+        for ratio in (0.4, 0.6, 0.8, 0.95):
+            w = v.copy()
+            w[INDEX["sim.pneumatic.moving_mass_kg"]] = mass
+            w[INDEX["friction.fs_n"]] = fs
+            w[INDEX["friction.fc_n"]] = ratio * fs
+            zc = np.clip(_to_z(w), lo, hi)
+            scored.append((_cost(obj, zc), zc))
+    scored.sort(key=lambda t: t[0])
+    return [scored[0][1], scored[1][1]]
+
+
+def _with_friction_of(values: np.ndarray, other: np.ndarray) -> np.ndarray:
+    """``values`` with the mass and friction of ``other``."""
+    out = values.copy()
+    for k in KEYS:
+        if k.startswith("friction.") or k.endswith("moving_mass_kg"):
+            out[INDEX[k]] = other[INDEX[k]]
+    return out
+
+
+def fit_physics(
+    exp: Experiment,
+    pn: PneumaticPlantParams,
+    fr: FrictionParams,
+    rig: RigParams,
+    boot: int = BOOT_DEFAULT,
+    seed: int = 0,
+    compiled: bool = True,
+    progress: Callable[[str], None] | None = None,
+) -> PhysicsFit:
+    """Fit :data:`~rigd.identify.physics.model.PARAMS` to ``exp`` (its non-held-out segments);
+    ``pn``/``fr`` give the known geometry and the start of the search."""
+    t0 = time.perf_counter()
+    say = progress or (lambda _s: None)
+    twin = Twin(pn, fr, rig, compiled)
+    lo, hi = _z_bounds(twin.max_conductance())
+    z0 = np.clip(_to_z(np.array(START)), lo, hi)
+    stages: dict[str, dict[str, float]] = {}
+    notes: list[str] = []
+    evals = ticks = 0
+
+    say("stage a: valve from the held pressure transients")
+    za, fs_break, n_a = stage_valve(twin, exp, z0, lo, hi)
+    evals += n_a
+    va = _from_z(za)
+    stages["valve"] = {k: float(va[INDEX[k]]) for k in KEYS if k.startswith("sim.pneumatic.")}
+    z = za.copy()
+    say("stage b: friction and mass from the force balance")
+    mass, fc, fv = stage_friction(twin, exp)
+    if fs_break is not None:
+        stages["valve"]["breakaway_fs_n"] = fs_break
+    vb = _from_z(z)
+    if fc is not None and fc > 0.0:
+        vb[INDEX["friction.fc_n"]] = fc
+    if fv is not None and fv >= 0.0:
+        vb[INDEX["friction.fv_n_s_per_mm"]] = fv
+    if mass is not None and PARAMS[INDEX["sim.pneumatic.moving_mass_kg"]].lo < mass < 100.0:
+        vb[INDEX["sim.pneumatic.moving_mass_kg"]] = mass
+    if fs_break is not None:
+        vb[INDEX["friction.fs_n"]] = max(fs_break, vb[INDEX["friction.fc_n"]])
+    stages["friction"] = {
+        "moving_mass_kg": float(vb[INDEX["sim.pneumatic.moving_mass_kg"]]),
+        "fc_n": float(vb[INDEX["friction.fc_n"]]),
+        "fs_n": float(vb[INDEX["friction.fs_n"]]),
+        "fv_n_s_per_mm": float(vb[INDEX["friction.fv_n_s_per_mm"]]),
+    }
+    z = np.clip(_to_z(vb), lo, hi)
+
+    say("stage c: joint output error on position and both pressures")
+    # Not the slides: a slow open-loop run stick-slips, and over seconds its replay's breakaway
+    # times drift apart from the record's, which makes the cost a staircase no local step
+    # descends (measured: from the default start the fit stalled at 10x the truth's cost with
+    # them, and reached the truth's without). The force balance (b) uses them.
+    fit_segments = exp.of(*FIT_KINDS)
+    data = data_of(fit_segments, pn.atmosphere_kpa)
+    free = list(range(len(PARAMS)))
+    obj = _Objective(twin, data, free, z)
+    # Stick-slip makes the cost a landscape of terraces: a local search from one start can stop
+    # on a terrace at many times the noise floor. Three starts (the force balance's, and the two
+    # best of a coarse grid over the mass and Fc/Fs with Fs at the breakaway), each a coarse
+    # pass (wide difference steps see over the terraces) and a fine one; the lowest cost wins.
+    starts = [z, *_grid_starts(obj, z, fs_break, lo, hi)]
+    best: tuple[float, np.ndarray] | None = None
+    for z_start in starts:
+        zc = _solve(obj, z_start, lo, hi, 100, diff_step=3e-2)
+        zc = _solve(obj, zc, lo, hi, 60, diff_step=1e-2)
+        c = _cost(obj, zc)
+        stages.setdefault("starts", {})[f"cost_{len(stages['starts'])}"] = c
+        if best is None or c < best[0]:
+            best = (c, zc)
+    assert best is not None
+    z = best[1]
+    obj.base_z = z.copy()
+    evals += obj.evals
+    ticks += obj.ticks
+    values = _from_z(z)
+
+    say(f"intervals: {boot} bootstrap refits over segments")
+    se = _gauss_newton(obj, z)
+    rng = np.random.default_rng(seed)
+    boots = []
+    for _ in range(boot):
+        idx = _stratified(data.kinds, rng)
+        bobj = _Objective(twin, data.subset(idx), free, z)
+        boots.append(_solve(bobj, z, lo, hi, 12))
+        evals += bobj.evals
+        ticks += bobj.ticks
+    bvals = _z_interval(values, np.array(boots)) if boots else None
+    intervals: dict[str, Interval] = {}
+    for i, p in enumerate(PARAMS):
+        v = float(values[i])
+        cand_lo, cand_hi = v, v
+        bt = gn = None
+        if bvals is not None:
+            b_lo, b_hi = (float(x) for x in np.percentile(bvals[:, i], [2.5, 97.5]))
+            bt = (b_lo, b_hi)
+            cand_lo, cand_hi = min(cand_lo, b_lo), max(cand_hi, b_hi)
+        if se is not None and math.isfinite(se[i]):
+            zl, zh = z[i] - 1.96 * se[i], z[i] + 1.96 * se[i]
+            if p.log:
+                g_lo, g_hi = math.exp(zl), math.exp(zh)
+            elif p.key == "friction.fs_n":
+                g_lo, g_hi = v - 1.96 * se[i], v + 1.96 * se[i]
+            else:
+                g_lo, g_hi = zl, zh
+            gn = (g_lo, g_hi)
+            cand_lo, cand_hi = min(cand_lo, g_lo), max(cand_hi, g_hi)
+        b_lo_p, b_hi_p = p.lo, p.hi
+        if p.key == "sim.pneumatic.valve_c_dm3_s_bar":
+            b_hi_p = min(b_hi_p, math.exp(hi[i]))
+        cand_lo, cand_hi = max(cand_lo, b_lo_p), min(cand_hi, b_hi_p)
+        span = 1e-6 * (b_hi_p - b_lo_p)
+        at_bound = cand_lo <= b_lo_p + span or cand_hi >= b_hi_p - span
+        half = 0.5 * (cand_hi - cand_lo)
+        resolved = not at_bound and half <= RESOLVED_REL * abs(v)
+        if not resolved and (cand_lo <= b_lo_p + span):
+            notes.append(f"{p.key}: the data bound it above only (<= {cand_hi:.4g})")
+        elif not resolved and cand_hi >= b_hi_p - span:
+            notes.append(f"{p.key}: the data bound it below only (>= {cand_lo:.4g})")
+        elif not resolved:
+            notes.append(f"{p.key}: the data leave it within [{cand_lo:.4g}, {cand_hi:.4g}]")
+        intervals[p.key] = Interval(v, cand_lo, cand_hi, resolved, bt, gn)
+
+    sim = twin.replay(values, data)
+    err = sim - data.measured
+    rms = {
+        "position_mm": float(np.sqrt(np.mean(err[:, 0] ** 2))),
+        "pressure_a_kpa": float(np.sqrt(np.mean(err[:, 1] ** 2))),
+        "pressure_b_kpa": float(np.sqrt(np.mean(err[:, 2] ** 2))),
+    }
+    r = obj(z)
+    return PhysicsFit(
+        values=values,
+        intervals=intervals,
+        stages=stages,
+        cost=float(0.5 * r @ r),
+        rms=rms,
+        evaluations=evals,
+        simulated_s=ticks * exp.dt_s,
+        fit_s=time.perf_counter() - t0,
+        notes=notes,
+    )

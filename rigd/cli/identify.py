@@ -528,33 +528,51 @@ def physics_cmd(
     from rigd.identify.physics.experiment import Design
     from rigd.identify.physics.output import overlay_yaml
     from rigd.identify.physics.run import fit_and_validate, run_sim_experiment
+    from rigd.identify.session import IdentifyError
     from rigd.studies.tuning.report import source_commit
 
-    if from_runs:
-        fail("--from: fitting earlier recordings is not built yet; use --sim", EXIT_USAGE)
-    if not sim:
+    if from_runs and sim:
+        fail("--from fits recordings; --sim runs the experiment: give one of them", EXIT_USAGE)
+    if not from_runs and not sim:
         fail(
-            "identify physics runs on the simulated rig (--sim); the rig's sequence through "
-            "the daemon is not built yet",
+            "give --sim (the designed sequence on the simulated rig) or --from RUN...; on the "
+            "rig, record the sequence through the daemon first (docs/identification.md)",
             EXIT_USAGE,
         )
-    cfg = _prepare(load_or_exit(config, for_rig=False), sim, "pneumatic", None, out)
+    cfg = load_or_exit(config, for_rig=False)
+    if sim:
+        cfg = _prepare(cfg, sim, "pneumatic", None, out)
+    else:
+        cfg = _prepare(cfg, False, None, None, out)
     design = Design.short() if short else Design()
-    output = Output(as_json, "identify physics", _source(cfg, sim))
-    output.say(f"physics identification on {_source(cfg, sim)}: the designed sequence ...")
-    try:
-        exp = run_sim_experiment(cfg, design)
-    except Exception as exc:  # IdentifyError, BackendError: the valve is at null
-        from rigd.identify.session import IdentifyError
+    output = Output(as_json, "identify physics", _source(cfg, sim) if sim else "recordings")
+    if from_runs:
+        from rigd.analysis.report.runs import RunError
+        from rigd.identify.physics.records import experiment_from_runs
 
-        if not isinstance(exc, IdentifyError | BackendError):
-            raise
-        fail(f"physics identification stopped, valve at null: {exc}", EXIT_REFUSED)
+        try:
+            exp = experiment_from_runs(list(from_runs))
+        except RunError as exc:
+            fail(str(exc), EXIT_USAGE)
+        if abs(exp.dt_s - cfg.rig.period_s) > 1e-6 * cfg.rig.period_s:
+            fail(
+                f"--from: the recordings tick every {exp.dt_s:g} s, rig.loop_rate_hz gives "
+                f"{cfg.rig.period_s:g} s; fit with the config they were recorded with",
+                EXIT_USAGE,
+            )
+    else:
+        output.say(f"physics identification on {_source(cfg, sim)}: the designed sequence ...")
+        try:
+            exp = run_sim_experiment(cfg, design)
+        except (IdentifyError, BackendError) as exc:
+            fail(f"physics identification stopped, valve at null: {exc}", EXIT_REFUSED)
     output.say(
-        f"recorded {len(exp.segments)} segments, {exp.duration_s:.1f} s, positions "
+        f"{len(exp.segments)} segments, {exp.duration_s:.1f} s, positions "
         f"{exp.min_position_mm:.1f}-{exp.max_position_mm:.1f} mm"
     )
-    fit, validation = fit_and_validate(cfg, exp, boot=boot, plant_cfg=cfg, say=output.say)
+    fit, validation = fit_and_validate(
+        cfg, exp, boot=boot, plant_cfg=cfg if sim else None, say=output.say
+    )
     for key, iv in fit.intervals.items():
         flag = "" if iv.resolved else "  (not resolved)"
         output.say(f"  {key:34s} {iv.value:10.5g}  [{iv.lo:.5g}, {iv.hi:.5g}]{flag}")
@@ -567,7 +585,12 @@ def physics_cmd(
         output.say(f"  validation {law:10s} {'ok' if v['ok'] else 'FAILS'}")
     records = [s.name for s in exp.segments]
     command = "rigd " + " ".join(sys.argv[1:]) if sys.argv else "rigd identify physics"
-    text = overlay_yaml(fit, [f"sim: {len(records)} segments"], command, source_commit(), fit.notes)
+    named = (
+        list(dict.fromkeys(str(p) for p in from_runs))
+        if from_runs
+        else [f"the designed sequence on the sim ({len(records)} segments)"]
+    )
+    text = overlay_yaml(fit, named, command, source_commit(), fit.notes)
     output.doc.update(
         fit=fit.fit_dict(),
         validation=validation,
@@ -585,4 +608,14 @@ def physics_cmd(
             twin_plot(Twin(cfg.sim.pneumatic, cfg.friction, cfg.rig), fit.values, exp, figure)
 
         _plot(draw, figure, output)
+    held = validation["heldout"]
+    if held and not all(
+        m["position_rms_mm"] < validation["heldout_rms_limit_mm"] for m in held.values()
+    ):
+        worst = max(m["position_rms_mm"] for m in held.values())
+        refused = (
+            f"the twin misses the held-out records (position RMS up to {worst:.2f} mm, the "
+            f"criterion is {validation['heldout_rms_limit_mm']:g} mm); not writing it"
+        )
+        output.finish(None, out, "twin overlay", refused, "see docs/identification.md")
     output.finish(text, out, "twin overlay")

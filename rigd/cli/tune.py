@@ -179,6 +179,29 @@ def tune(
     seeds: Annotated[
         str, typer.Option("--seeds", help="With --compare: the seeds, comma-separated.")
     ] = "0,1,2",
+    perturb_from: Annotated[
+        Path | None,
+        typer.Option(
+            "--perturb-from",
+            help="Robust tuning: a twin overlay of `rigd identify physics`; each trial also "
+            "runs on plant parameters drawn inside its 95 % intervals (docs/tuning.md).",
+            show_default=False,
+        ),
+    ] = None,
+    perturb_draws: Annotated[
+        int, typer.Option("--perturb-draws", min=1, help="With --perturb-from: draws per trial.")
+    ] = 4,
+    perturb_combine: Annotated[
+        str,
+        typer.Option(
+            "--perturb-combine",
+            help="With --perturb-from: the trial's objective is the worst draw's or the mean.",
+            autocompletion=complete_from("worst", "mean"),
+        ),
+    ] = "worst",
+    perturb_seed: Annotated[
+        int, typer.Option("--perturb-seed", help="With --perturb-from: the draws' seed.")
+    ] = 0,
     config: ConfigOption = None,
 ) -> None:
     """Tune a controller's parameters on a simulated plant and write the result as an overlay.
@@ -212,6 +235,19 @@ def tune(
         fail(str(exc), 2)
     if combine not in ("worst", "sum"):
         fail(f"--combine must be worst or sum, got {combine!r}", EXIT_USAGE)
+    if perturb_combine not in ("worst", "mean"):
+        fail(f"--perturb-combine must be worst or mean, got {perturb_combine!r}", EXIT_USAGE)
+    draws: tuple[tuple[tuple[str, float], ...], ...] = ()
+    if perturb_from is not None:
+        from rigd.identify.physics.output import IntervalsError, draw, read_intervals
+
+        try:
+            intervals = read_intervals(perturb_from)
+        except IntervalsError as exc:
+            fail(f"--perturb-from: {exc}", EXIT_USAGE)
+        draws = tuple(
+            tuple(sorted(d.items())) for d in draw(intervals, perturb_draws, perturb_seed)
+        )
     if max_ramp_saturation is not None and not 0.0 <= max_ramp_saturation <= 1.0:
         fail(
             f"--max-ramp-saturation must be a share in [0, 1], got {max_ramp_saturation:g}",
@@ -274,6 +310,10 @@ def tune(
         seed,
         rate,
         combine,  # type: ignore[arg-type]
+        None if perturb_from is None else str(perturb_from),
+        draws,
+        perturb_combine,  # type: ignore[arg-type]
+        perturb_seed,
     )
     if out is not None:
         writable_dir_or_exit(out, "--out")

@@ -43,7 +43,8 @@ SIGMA_KPA = 2.0
 DECIMATE = 4
 RESOLVED_REL = 0.25
 BOOT_DEFAULT = 20
-FIT_KINDS = ("pressure", "excite")
+FIT_KINDS = ("pressure", "slide", "excite")
+SLIDE_KEPT_S = 1.5
 _MOVED_MM = 0.2  # motion that ends a pressure segment's held part
 
 
@@ -257,11 +258,20 @@ def _gauss_newton(obj: _Objective, z: np.ndarray) -> np.ndarray | None:
         rhos.append(float(x[1:] @ x[:-1]) / den if den > 0 else 0.0)
     rho = min(0.999, max(0.0, max(rhos)))
     inflate = (1.0 + rho) / (1.0 - rho)
+    # A direction the data do not see has a zero singular value: its parameters get an
+    # infinite variance (pinv would give them none, and call them exact).
     try:
-        cov = np.linalg.pinv(jac.T @ jac) * s2 * inflate
+        _, sv, vt = np.linalg.svd(jac, full_matrices=False)
     except np.linalg.LinAlgError:
         return None
-    return np.sqrt(np.maximum(np.diag(cov), 0.0))
+    blind = sv <= 1e-8 * max(float(sv[0]), 1e-300)
+    var = np.zeros(n_p)
+    for k in range(n_p):
+        if blind[k]:
+            var[np.abs(vt[k]) > 1e-6] = math.inf
+        else:
+            var += vt[k] ** 2 / sv[k] ** 2
+    return np.sqrt(var * s2 * inflate)
 
 
 def _stratified(kinds: list[str], rng: np.random.Generator) -> list[int]:
@@ -293,6 +303,44 @@ def _grid_starts(
             scored.append((_cost(obj, zc), zc))
     scored.sort(key=lambda t: t[0])
     return [scored[0][1], scored[1][1]]
+
+
+# The global stage's box for the mass and friction (wider than any bench cylinder's).
+_MECH_BOX = {
+    "sim.pneumatic.moving_mass_kg": (math.log(0.2), math.log(30.0)),
+    "friction.fc_n": (0.0, 150.0),
+    "friction.fs_n": (0.0, 100.0),  # fs - fc
+    "friction.fv_n_s_per_mm": (0.0, 1.0),
+    "friction.vs_mm_s": (math.log(0.02), math.log(20.0)),
+}
+GLOBAL_GENERATIONS = 30
+
+
+def _global_mechanics(
+    obj: _Objective, z: np.ndarray, lo: np.ndarray, hi: np.ndarray, seed: int
+) -> np.ndarray:
+    """CMA-ES over the mass and friction, the valve held at ``z``'s: the cost's terraces stop
+    a local search, not a population."""
+    from cmaes import CMA
+
+    idx = [INDEX[k] for k in _MECH_BOX]
+    box_lo = np.array([max(_MECH_BOX[k][0], lo[INDEX[k]]) for k in _MECH_BOX])
+    box_hi = np.array([min(_MECH_BOX[k][1], hi[INDEX[k]]) for k in _MECH_BOX])
+    u0 = np.clip((z[idx] - box_lo) / (box_hi - box_lo), 0.05, 0.95)
+    opt = CMA(mean=u0, sigma=0.25, bounds=np.array([[0.0, 1.0]] * len(idx)), seed=seed)
+    best = (_cost(obj, z), z)
+    for _ in range(GLOBAL_GENERATIONS):
+        told = []
+        for _ in range(opt.population_size):
+            u = opt.ask()
+            zc = z.copy()
+            zc[idx] = box_lo + u * (box_hi - box_lo)
+            c = _cost(obj, zc)
+            told.append((u, c))
+            if c < best[0]:
+                best = (c, zc)
+        opt.tell(told)
+    return best[1]
 
 
 def _with_friction_of(values: np.ndarray, other: np.ndarray) -> np.ndarray:
@@ -353,19 +401,25 @@ def fit_physics(
     z = np.clip(_to_z(vb), lo, hi)
 
     say("stage c: joint output error on position and both pressures")
-    # Not the slides: a slow open-loop run stick-slips, and over seconds its replay's breakaway
-    # times drift apart from the record's, which makes the cost a staircase no local step
-    # descends (measured: from the default start the fit stalled at 10x the truth's cost with
-    # them, and reached the truth's without). The force balance (b) uses them.
+    # The slides' first SLIDE_KEPT_S only: a slow open-loop run stick-slips, and over seconds
+    # its replay's breakaway times drift apart from the record's, which makes the cost a
+    # staircase no local step descends (measured: with whole slides the fit stalled at 10x the
+    # truth's cost; without any, Fc and Fv traded against each other at the excitation's
+    # velocities). Their start (breakaway, the first second of sliding) holds Fc apart from Fv.
     fit_segments = exp.of(*FIT_KINDS)
-    data = data_of(fit_segments, pn.atmosphere_kpa)
+    keep = [
+        len(seg.record) if seg.kind != "slide" else round(SLIDE_KEPT_S / exp.dt_s)
+        for seg in fit_segments
+    ]
+    data = data_of(fit_segments, pn.atmosphere_kpa, keep)
     free = list(range(len(PARAMS)))
     obj = _Objective(twin, data, free, z)
     # Stick-slip makes the cost a landscape of terraces: a local search from one start can stop
     # on a terrace at many times the noise floor. Three starts (the force balance's, and the two
     # best of a coarse grid over the mass and Fc/Fs with Fs at the breakaway), each a coarse
     # pass (wide difference steps see over the terraces) and a fine one; the lowest cost wins.
-    starts = [z, *_grid_starts(obj, z, fs_break, lo, hi)]
+    z1 = _solve(obj, z, lo, hi, 100, diff_step=3e-2)
+    starts = [z1, _global_mechanics(obj, z1, lo, hi, seed)]
     best: tuple[float, np.ndarray] | None = None
     for z_start in starts:
         zc = _solve(obj, z_start, lo, hi, 100, diff_step=3e-2)
@@ -401,7 +455,9 @@ def fit_physics(
             b_lo, b_hi = (float(x) for x in np.percentile(bvals[:, i], [2.5, 97.5]))
             bt = (b_lo, b_hi)
             cand_lo, cand_hi = min(cand_lo, b_lo), max(cand_hi, b_hi)
-        if se is not None and math.isfinite(se[i]):
+        if se is not None and not math.isfinite(se[i]):
+            cand_lo, cand_hi = -math.inf, math.inf  # the data do not see it: the bounds
+        elif se is not None:
             zl, zh = z[i] - 1.96 * se[i], z[i] + 1.96 * se[i]
             if p.log:
                 g_lo, g_hi = math.exp(zl), math.exp(zh)
@@ -415,11 +471,19 @@ def fit_physics(
         if p.key == "sim.pneumatic.valve_c_dm3_s_bar":
             b_hi_p = min(b_hi_p, math.exp(hi[i]))
         cand_lo, cand_hi = max(cand_lo, b_lo_p), min(cand_hi, b_hi_p)
-        span = 1e-6 * (b_hi_p - b_lo_p)
-        at_bound = cand_lo <= b_lo_p + span or cand_hi >= b_hi_p - span
+        if p.log:
+            at_bound = cand_lo <= b_lo_p * 1.001 or cand_hi >= b_hi_p / 1.001
+            span = 0.0
+        else:
+            span = 1e-3 * (b_hi_p - b_lo_p)
+            at_bound = cand_lo <= b_lo_p + span or cand_hi >= b_hi_p - span
         half = 0.5 * (cand_hi - cand_lo)
         resolved = not at_bound and half <= RESOLVED_REL * abs(v)
-        if not resolved and (cand_lo <= b_lo_p + span):
+        if not resolved and cand_lo <= b_lo_p + span and cand_hi >= b_hi_p - span:
+            notes.append(
+                f"{p.key}: the data do not bound it inside the search's [{b_lo_p:g}, {b_hi_p:g}]"
+            )
+        elif not resolved and cand_lo <= b_lo_p + span:
             notes.append(f"{p.key}: the data bound it above only (<= {cand_hi:.4g})")
         elif not resolved and cand_hi >= b_hi_p - span:
             notes.append(f"{p.key}: the data bound it below only (>= {cand_lo:.4g})")

@@ -10,7 +10,7 @@ from rigd.config.load import Config, config_with
 from rigd.identify.physics.experiment import Design, Experiment, run_physics_experiment
 from rigd.identify.physics.fit import BOOT_DEFAULT, PhysicsFit, fit_physics
 from rigd.identify.physics.model import Twin
-from rigd.identify.physics.validate import heldout_rms, validate_laws
+from rigd.identify.physics.validate import HELDOUT_RMS_MM, heldout_rms, validate_laws
 from rigd.identify.session import Session
 
 
@@ -57,10 +57,15 @@ def fit_and_validate(
     pn, fr = cfg.sim.pneumatic, cfg.friction
     fit = fit_physics(exp, pn, fr, cfg.rig, boot=boot, progress=say)
     twin = Twin(pn, fr, cfg.rig)
-    validation: dict[str, Any] = {"heldout": heldout_rms(twin, fit.values, exp)}
+    held = heldout_rms(twin, fit.values, exp)
+    validation: dict[str, Any] = {
+        "heldout": held,
+        "heldout_rms_limit_mm": HELDOUT_RMS_MM,
+        "ok": bool(held) and all(m["position_rms_mm"] < HELDOUT_RMS_MM for m in held.values()),
+    }
     if plant_cfg is not None:
         if say is not None:
             say(f"validation: {nudges} nudged steps per law on the plant and on the twin")
         validation["laws"] = validate_laws(plant_cfg, twin_config(cfg, fit), nudges)
-        validation["ok"] = all(v["ok"] for v in validation["laws"].values())
+        validation["ok"] = validation["ok"] and all(v["ok"] for v in validation["laws"].values())
     return fit, validation

@@ -32,6 +32,9 @@ STEP_FROM_MM = 100.0
 STEP_TO_MM = 150.0
 STEP_S = 4.0
 MEASURES = ("overshoot_pct", "rise_time_s", "iae_mm_s")
+# A held-out record replayed open loop must follow the measured position this closely (RMS):
+# a few times the stick-slip jump of the piston at null (about 0.8 mm on the sim).
+HELDOUT_RMS_MM = 1.0
 
 
 @dataclass

@@ -211,6 +211,11 @@ class TrialObjective:
     # worker on another machine need not have the file.
     plant_loaded: bool = False
     combine: Combine = "worst"
+    # Robust tuning (``rigd tune --perturb-from twin.yaml``): plant parameter sets (dotted
+    # keys) each trial also runs on; the trial's objective is the worst or the mean over them,
+    # each constraint the worst.
+    perturb: tuple[tuple[tuple[str, float], ...], ...] = ()
+    perturb_combine: Literal["worst", "mean"] = "worst"
 
     @property
     def laws(self) -> tuple[str, ...]:
@@ -238,7 +243,22 @@ class TrialObjective:
         return row
 
     def measured(self, params: Mapping[str, Any], checks: bool | None = None) -> Measured:
-        """Every law measured: its row, objective and constraints, and the combination."""
+        """Every law measured: its row, objective and constraints, and the combination (over
+        the ``perturb`` draws too, when there are any: the first draw's row is kept)."""
+        if not self.perturb:
+            return self._measured(params, checks)
+        each = [self._measured({**params, **dict(d)}, checks) for d in self.perturb]
+        values = [m.objective for m in each]
+        value = max(values) if self.perturb_combine == "worst" else sum(values) / len(values)
+        cons: dict[str, float] = {}
+        for m in each:
+            for k, v in m.constraints.items():
+                cons[k] = max(cons.get(k, -math.inf), v)
+        row = dict(each[0].row)
+        row.update({f"perturb{i}:objective": v for i, v in enumerate(values)})
+        return Measured(value, cons, row, each[0].per_law)
+
+    def _measured(self, params: Mapping[str, Any], checks: bool | None = None) -> Measured:
         rows = {law: self.row(params, checks, law) for law in self.laws}
         n = len(self.references)
         per = {

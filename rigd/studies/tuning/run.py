@@ -8,7 +8,7 @@ import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from rigd.studies.tuning.drivers import SamplerName, optimise
 from rigd.studies.tuning.objective import (
@@ -57,6 +57,12 @@ class TuneSpec:
     rate_hz: float | None = None
     # Several laws (``controller`` a comma list): how their objectives make the trial's.
     combine: Combine = "worst"
+    # Robust tuning: the twin overlay whose intervals gave ``perturb`` (drawn parameter sets)
+    # and how the draws' objectives combine (TrialObjective.perturb).
+    perturb_from: str | None = None
+    perturb: tuple[tuple[tuple[str, float], ...], ...] = ()
+    perturb_combine: Literal["worst", "mean"] = "worst"
+    perturb_seed: int = 0
 
     @property
     def laws(self) -> tuple[str, ...]:
@@ -75,6 +81,9 @@ class TuneSpec:
         }
         if len(self.laws) > 1:
             out["combine"] = self.combine
+        if self.perturb:
+            out["perturb"] = [dict(d) for d in self.perturb]
+            out["perturb_combine"] = self.perturb_combine
         return out
 
     def command(self, config: Sequence[Path | str] = ()) -> str:
@@ -109,6 +118,10 @@ class TuneSpec:
         args += ["--batch", str(self.batch), "--seed", str(self.seed)]
         if self.rate_hz is not None:
             args += ["--rate", f"{self.rate_hz:g}"]
+        if self.perturb_from is not None:
+            args += ["--perturb-from", self.perturb_from, "--perturb-draws", str(len(self.perturb))]
+            args += ["--perturb-combine", self.perturb_combine]
+            args += ["--perturb-seed", str(self.perturb_seed)]
         for path in config:
             args += ["--config", str(path)]
         return shlex.join(args)
@@ -127,6 +140,8 @@ class TuneSpec:
             self.rate_hz,
             plant_loaded,
             self.combine,
+            self.perturb,
+            self.perturb_combine,
         )
 
 

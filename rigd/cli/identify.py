@@ -567,7 +567,9 @@ def physics_cmd(
         except (IdentifyError, BackendError) as exc:
             fail(f"physics identification stopped, valve at null: {exc}", EXIT_REFUSED)
     output.say(
-        f"{len(exp.segments)} segments, {exp.duration_s:.1f} s, positions "
+        f"{len(exp.segments)} segments, {exp.duration_s:.1f} s"
+        + (f" of a {exp.session_s:.1f} s sequence" if exp.session_s else "")
+        + f", positions "
         f"{exp.min_position_mm:.1f}-{exp.max_position_mm:.1f} mm"
     )
     fit, validation = fit_and_validate(

@@ -88,6 +88,7 @@ class Experiment:
     dt_s: float = 0.001
     min_position_mm: float = math.inf
     max_position_mm: float = -math.inf
+    session_s: float = 0.0  # the whole sequence, moves between segments included
 
     def of(self, *kinds: str) -> list[Segment]:
         return [s for s in self.segments if s.kind in kinds]
@@ -138,7 +139,7 @@ def run_physics_experiment(
                         start = session.position_mm
                         # Ends at the breakaway (plus a little motion) or after pressure_s.
                         session.run(
-                            lambda k, u=u: u,
+                            lambda k: u,
                             lambda k: abs(session.position_mm - start) > 3.0,
                             design.pressure_s,
                         )
@@ -154,7 +155,7 @@ def run_physics_experiment(
                     # Stop early enough to coast to rest inside the window.
                     margin = 0.1 * (hi - lo)
                     session.run(
-                        lambda k, u=u: u,
+                        lambda k: u,
                         lambda k: (
                             (session.position_mm - (end - math.copysign(margin, u))) * u > 0.0
                         ),
@@ -201,6 +202,7 @@ def run_physics_experiment(
     finally:
         exp.min_position_mm = session.min_seen_mm
         exp.max_position_mm = session.max_seen_mm
+        exp.session_s = session.ticks * dt
         session.close()
     return exp
 

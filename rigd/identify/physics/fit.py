@@ -96,6 +96,27 @@ def _from_z(z: np.ndarray) -> np.ndarray:
     return v
 
 
+VS_RESOLUTION_FACTOR = 3.0
+
+
+def velocity_resolution_mm_s(exp: Experiment) -> float:
+    """The spread of the velocity the fit's differentiator reads off the position at rest (the
+    first ticks of every segment, where the piston waits at null)."""
+    spreads = []
+    for seg in exp.segments:
+        x = seg.record.position_mm[: round(0.25 / exp.dt_s)]
+        if len(x) >= 50:
+            spreads.append(float(np.std(derivative(x, exp.dt_s, 0.05))))
+    return float(np.median(spreads)) if spreads else math.inf
+
+
+def _from_z_one(z: np.ndarray, i: int, zi: float) -> float:
+    """Parameter ``i``'s value with its z at ``zi`` (the others at ``z``)."""
+    zc = z.copy()
+    zc[i] = zi
+    return float(_from_z(zc)[i])
+
+
 def _z_bounds(c_max: float) -> tuple[np.ndarray, np.ndarray]:
     lo, hi = [], []
     for p in PARAMS:
@@ -236,8 +257,10 @@ def stage_friction(twin: Twin, exp: Experiment) -> tuple[float | None, float | N
     return mass, fc, fv
 
 
-def _gauss_newton(obj: _Objective, z: np.ndarray) -> np.ndarray | None:
-    """Standard errors of the free z at ``z`` (NaN where the Jacobian cannot tell)."""
+def _gauss_newton(obj: _Objective, z: np.ndarray) -> tuple[np.ndarray | None, float]:
+    """Standard errors of the free z at ``z`` (inf where the Jacobian cannot tell), and the
+    cost rise that is significant at 95 % (one parameter: half the chi-square quantile, in the
+    cost's units, with the residuals' variance and correlation)."""
     f = obj.free
     r0 = obj(z[f])
     n_p = len(f)
@@ -258,12 +281,13 @@ def _gauss_newton(obj: _Objective, z: np.ndarray) -> np.ndarray | None:
         rhos.append(float(x[1:] @ x[:-1]) / den if den > 0 else 0.0)
     rho = min(0.999, max(0.0, max(rhos)))
     inflate = (1.0 + rho) / (1.0 - rho)
+    threshold = 0.5 * 3.84 * s2 * inflate
     # A direction the data do not see has a zero singular value: its parameters get an
     # infinite variance (pinv would give them none, and call them exact).
     try:
         _, sv, vt = np.linalg.svd(jac, full_matrices=False)
     except np.linalg.LinAlgError:
-        return None
+        return None, threshold
     blind = sv <= 1e-8 * max(float(sv[0]), 1e-300)
     var = np.zeros(n_p)
     for k in range(n_p):
@@ -271,7 +295,42 @@ def _gauss_newton(obj: _Objective, z: np.ndarray) -> np.ndarray | None:
             var[np.abs(vt[k]) > 1e-6] = math.inf
         else:
             var += vt[k] ** 2 / sv[k] ** 2
-    return np.sqrt(var * s2 * inflate)
+    return np.sqrt(var * s2 * inflate), threshold
+
+
+def _slice(
+    obj: _Objective, z: np.ndarray, i: int, lo: np.ndarray, hi: np.ndarray, threshold: float
+) -> tuple[float, float]:
+    """How far parameter ``i`` moves (in z, the others held) before the cost rises by
+    ``threshold``, each way: a flat direction runs to the search bound. Holding the others
+    makes this narrower than a profile, so it only widens the other intervals, never narrows."""
+    base = _cost(obj, z)
+    out = []
+    for sign in (-1.0, 1.0):
+        step = 0.05 * max(abs(z[i]), 0.05 * (hi[i] - lo[i])) if not PARAMS[i].log else 0.1
+        edge = lo[i] if sign < 0 else hi[i]
+        reach = edge
+        inside = z[i]
+        for _ in range(14):
+            zc = z.copy()
+            zc[i] = min(max(z[i] + sign * step, lo[i]), hi[i])
+            if _cost(obj, zc) - base > threshold:
+                # Between the last point inside and this one: three halvings.
+                outside = zc[i]
+                for _ in range(3):
+                    zc[i] = 0.5 * (inside + outside)
+                    if _cost(obj, zc) - base > threshold:
+                        outside = zc[i]
+                    else:
+                        inside = zc[i]
+                reach = outside
+                break
+            inside = zc[i]
+            if zc[i] == edge:
+                break
+            step *= 1.6
+        out.append(reach)
+    return out[0], out[1]
 
 
 def _stratified(kinds: list[str], rng: np.random.Generator) -> list[int]:
@@ -318,10 +377,13 @@ GLOBAL_GENERATIONS = 30
 
 def _global_mechanics(
     obj: _Objective, z: np.ndarray, lo: np.ndarray, hi: np.ndarray, seed: int
-) -> np.ndarray:
+) -> np.ndarray | None:
     """CMA-ES over the mass and friction, the valve held at ``z``'s: the cost's terraces stop
-    a local search, not a population."""
-    from cmaes import CMA
+    a local search, not a population. None without the ``cmaes`` package (the study extra)."""
+    try:
+        from cmaes import CMA
+    except ImportError:
+        return None
 
     idx = [INDEX[k] for k in _MECH_BOX]
     box_lo = np.array([max(_MECH_BOX[k][0], lo[INDEX[k]]) for k in _MECH_BOX])
@@ -419,7 +481,12 @@ def fit_physics(
     # best of a coarse grid over the mass and Fc/Fs with Fs at the breakaway), each a coarse
     # pass (wide difference steps see over the terraces) and a fine one; the lowest cost wins.
     z1 = _solve(obj, z, lo, hi, 100, diff_step=3e-2)
-    starts = [z1, _global_mechanics(obj, z1, lo, hi, seed)]
+    z_global = _global_mechanics(obj, z1, lo, hi, seed)
+    starts = [z1]
+    if z_global is None:
+        notes.append("no global stage: pip install -e '.[study]' for cmaes (one start only)")
+    else:
+        starts.append(z_global)
     best: tuple[float, np.ndarray] | None = None
     for z_start in starts:
         zc = _solve(obj, z_start, lo, hi, 100, diff_step=3e-2)
@@ -436,7 +503,9 @@ def fit_physics(
     values = _from_z(z)
 
     say(f"intervals: {boot} bootstrap refits over segments")
-    se = _gauss_newton(obj, z)
+    se, threshold = _gauss_newton(obj, z)
+    say("intervals: a slice through each parameter")
+    slices = [_slice(obj, z, i, lo, hi, threshold) for i in range(len(PARAMS))]
     rng = np.random.default_rng(seed)
     boots = []
     for _ in range(boot):
@@ -446,6 +515,7 @@ def fit_physics(
         evals += bobj.evals
         ticks += bobj.ticks
     bvals = _z_interval(values, np.array(boots)) if boots else None
+    v_res = velocity_resolution_mm_s(exp)
     intervals: dict[str, Interval] = {}
     for i, p in enumerate(PARAMS):
         v = float(values[i])
@@ -467,6 +537,8 @@ def fit_physics(
                 g_lo, g_hi = zl, zh
             gn = (g_lo, g_hi)
             cand_lo, cand_hi = min(cand_lo, g_lo), max(cand_hi, g_hi)
+        s_lo, s_hi = _from_z_one(z, i, slices[i][0]), _from_z_one(z, i, slices[i][1])
+        cand_lo, cand_hi = min(cand_lo, s_lo), max(cand_hi, s_hi)
         b_lo_p, b_hi_p = p.lo, p.hi
         if p.key == "sim.pneumatic.valve_c_dm3_s_bar":
             b_hi_p = min(b_hi_p, math.exp(hi[i]))
@@ -489,6 +561,16 @@ def fit_physics(
             notes.append(f"{p.key}: the data bound it below only (>= {cand_lo:.4g})")
         elif not resolved:
             notes.append(f"{p.key}: the data leave it within [{cand_lo:.4g}, {cand_hi:.4g}]")
+        if p.key == "friction.vs_mm_s" and cand_hi < VS_RESOLUTION_FACTOR * v_res:
+            # The Stribeck drop happens below the velocities the position sensor can tell
+            # apart: the records bound vs only from above, by that resolution.
+            cand_lo, cand_hi = b_lo_p, max(cand_hi, VS_RESOLUTION_FACTOR * v_res)
+            resolved = False
+            notes[:] = [n for n in notes if not n.startswith(p.key + ":")]
+            notes.append(
+                f"{p.key}: below the velocity the position resolves ({v_res:.2g} mm/s); "
+                f"the data bound it above only (<= {cand_hi:.4g})"
+            )
         intervals[p.key] = Interval(v, cand_lo, cand_hi, resolved, bt, gn)
 
     sim = twin.replay(values, data)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -62,8 +63,8 @@ def values_of(pn: PneumaticPlantParams, fr: FrictionParams) -> np.ndarray:
 def with_values(
     pn: PneumaticPlantParams, fr: FrictionParams, values: np.ndarray
 ) -> tuple[PneumaticPlantParams, FrictionParams]:
-    pk: dict[str, float] = {}
-    fk: dict[str, float] = {}
+    pk: dict[str, Any] = {}
+    fk: dict[str, Any] = {}
     for p, v in zip(PARAMS, values, strict=True):
         section, name = p.key.rsplit(".", 1)
         (pk if section == "sim.pneumatic" else fk)[name] = float(v)

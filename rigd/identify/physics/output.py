@@ -16,6 +16,7 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import yaml
 
@@ -53,12 +54,12 @@ def overlay_yaml(
             f"# ci95: {key} {iv.lo:.6g} {iv.hi:.6g} {'resolved' if iv.resolved else 'unresolved'}"
         )
     lines.extend(f"# note: {n}" for n in notes)
-    tree: dict[str, dict[str, object]] = {}
+    tree: dict[str, Any] = {}
     for key, iv in fit.intervals.items():
         parts = key.split(".")
-        node: dict[str, object] = tree
+        node = tree
         for p in parts[:-1]:
-            node = node.setdefault(p, {})  # type: ignore[assignment]
+            node = node.setdefault(p, {})
         node[parts[-1]] = float(f"{iv.value:.6g}")
     body = yaml.safe_dump(tree, sort_keys=False, default_flow_style=False)
     return "\n".join(lines) + "\n" + body

@@ -15,12 +15,14 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from rigd.analysis.measures import step_measures
 from rigd.config.load import Config
 from rigd.controllers import CONTROLLER_NAMES, make_controller
+from rigd.controllers.params import ControllersConfig
 from rigd.identify.physics.experiment import Experiment
 from rigd.identify.physics.model import Twin, data_of
 from rigd.profiles import Step
@@ -52,7 +54,7 @@ class Band:
         return cls(p5, p50, p95)
 
 
-def _scaled_gains(cfg: Config, plant: str, scale: float) -> object:
+def _scaled_gains(cfg: Config, plant: str, scale: float) -> ControllersConfig:
     c = cfg.controllers_for(plant)
     pid = dataclasses.replace(c.pid, kp=c.pid.kp * scale, ki=c.pid.ki * scale, kd=c.pid.kd * scale)
     return dataclasses.replace(c, pid=pid)
@@ -76,7 +78,7 @@ def step_bands(
             law,
             gains,
             cfg.compensator_friction("pneumatic"),
-            cfg.rig.position.mm_per_v,  # type: ignore[arg-type]
+            cfg.rig.position.mm_per_v,
         )
         with backend:
             trace = run_offline(backend, ctrl, Step(start, target), STEP_S, cfg.rig)
@@ -108,9 +110,11 @@ def heldout_rms(twin: Twin, values: np.ndarray, exp: Experiment) -> dict[str, di
     return out
 
 
-def validate_laws(plant_cfg: Config, twin_cfg: Config, nudges: int = NUDGES) -> dict[str, object]:
+def validate_laws(
+    plant_cfg: Config, twin_cfg: Config, nudges: int = NUDGES
+) -> dict[str, dict[str, Any]]:
     """Per law: the plant's and the twin's bands, and whether every measure's bands agree."""
-    out: dict[str, object] = {}
+    out: dict[str, dict[str, Any]] = {}
     for law in CONTROLLER_NAMES:
         p = step_bands(plant_cfg, law, nudges=nudges)
         t = step_bands(twin_cfg, law, nudges=nudges)

@@ -533,19 +533,27 @@ def physics_cmd(
 
     if from_runs and sim:
         fail("--from fits recordings; --sim runs the experiment: give one of them", EXIT_USAGE)
-    if not from_runs and not sim:
-        fail(
-            "give --sim (the designed sequence on the simulated rig) or --from RUN...; on the "
-            "rig, record the sequence through the daemon first (docs/identification.md)",
-            EXIT_USAGE,
-        )
-    cfg = load_or_exit(config, for_rig=False)
+    rig = not sim and not from_runs
+    cfg = load_or_exit(config, for_rig=rig)
+    if rig:
+        # The fit takes the geometry as known from sim.pneumatic (the twin's section): it must
+        # be the rig's, as identify.bore_mm/rod_mm say.
+        ident, pn = cfg.identify, cfg.sim.pneumatic
+        if ident.bore_mm is None or ident.rod_mm is None:
+            fail("set identify.bore_mm and identify.rod_mm (the rig's cylinder) first", EXIT_USAGE)
+        if (ident.bore_mm, ident.rod_mm) != (pn.bore_mm, pn.rod_mm):
+            fail(
+                f"identify.bore_mm/rod_mm ({ident.bore_mm:g}/{ident.rod_mm:g} mm) differ from "
+                f"sim.pneumatic.bore_mm/rod_mm ({pn.bore_mm:g}/{pn.rod_mm:g} mm): the twin "
+                "takes the rig's geometry (and dead volumes, supply) from sim.pneumatic; set it",
+                EXIT_USAGE,
+            )
     if sim:
         cfg = _prepare(cfg, sim, "pneumatic", None, out)
     else:
         cfg = _prepare(cfg, False, None, None, out)
     design = Design.short() if short else Design()
-    output = Output(as_json, "identify physics", _source(cfg, sim) if sim else "recordings")
+    output = Output(as_json, "identify physics", "recordings" if from_runs else _source(cfg, sim))
     if from_runs:
         from rigd.analysis.report.runs import RunError
         from rigd.identify.physics.records import experiment_from_runs
@@ -563,7 +571,20 @@ def physics_cmd(
     else:
         output.say(f"physics identification on {_source(cfg, sim)}: the designed sequence ...")
         try:
-            exp = run_sim_experiment(cfg, design)
+            if sim:
+                exp = run_sim_experiment(cfg, design)
+            else:
+                from rigd.identify.physics.experiment import run_physics_experiment
+
+                backend, rig_held = _backend(cfg, False, "identify physics")
+                if not backend.has_pressure:
+                    with rig_held:
+                        fail("this backend reads no chamber pressures; the twin needs them", 1)
+                session = _session(cfg, backend, False)
+                with rig_held, backend:
+                    exp = run_physics_experiment(session, cfg.identify, design)
+        except DriverNotFoundError as exc:
+            fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
         except (IdentifyError, BackendError) as exc:
             fail(f"physics identification stopped, valve at null: {exc}", EXIT_REFUSED)
     output.say(

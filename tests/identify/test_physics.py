@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 from pathlib import Path
@@ -86,7 +87,7 @@ def test_the_compiled_replay_steps_as_the_plant(cfg: Config) -> None:
     plant.reset(150.0)
     rng = np.random.default_rng(0)
     valve = cfg.rig.valve.null_v + np.repeat(rng.uniform(-0.6, 0.6, 40), 25)
-    state = np.array([plant.state()[:5] + (1.0,), plant.state()[:5] + (1.0,)])
+    state = np.array([(*plant.state()[:5], 1.0), (*plant.state()[:5], 1.0)])
     starts = np.array([0, 600, len(valve)])
     got = compiled.replay_pneumatic(plant, starts, state, valve)
     want = np.empty_like(got)
@@ -198,14 +199,14 @@ def test_cli_writes_a_twin_that_simulate_and_tune_take(tmp_path: Path, monkeypat
     assert math.isfinite(json.loads(sim.output)["measures"]["pid"]["iae_mm_s"])
     tune = CliRunner().invoke(
         app,
-        ["tune", "--config", str(out), "--controller", "pid", "--plant", "pneumatic"]
-        + ["--trials", "2", "--batch", "2", "--workers", "1", "--reference", "step:0:30:1"]
-        + ["--param", "controllers.pid.kp=log:20:80", "--out", str(tmp_path / "tune")]
-        + ["--holdout", "none", "--perturb-from", str(out), "--perturb-draws", "2"],
+        [
+            *("tune", "--config", str(out), "--controller", "pid", "--plant", "pneumatic"),
+            *("--trials", "2", "--batch", "2", "--workers", "1", "--reference", "step:0:30:1"),
+            *("--param", "controllers.pid.kp=log:20:80", "--out", str(tmp_path / "tune")),
+            *("--holdout", "none", "--perturb-from", str(out), "--perturb-draws", "2"),
+        ],
     )
     assert tune.exit_code == 0, tune.output
-    import csv
-
     with (tmp_path / "tune" / "trials.csv").open() as fh:
         rows = list(csv.DictReader(fh))
     # The worst of the draws is the trial's objective.
@@ -220,18 +221,44 @@ def test_perturb_from_refuses_a_file_without_intervals(tmp_path: Path, monkeypat
     plain.write_text("friction:\n  fc_n: 20.0\n")
     res = CliRunner().invoke(
         app,
-        ["tune", "--trials", "2", "--batch", "2", "--param", "controllers.pid.kp=5:20"]
-        + ["--perturb-from", str(plain)],
+        [
+            *("tune", "--trials", "2", "--batch", "2", "--param", "controllers.pid.kp=5:20"),
+            *("--perturb-from", str(plain)),
+        ],
     )
     assert res.exit_code == 2, res.output
     assert "no '# ci95:' lines" in res.output
 
 
 def test_data_of_starts_each_segment_at_rest(cfg: Config) -> None:
-    exp = run_sim_experiment(cfg, Design(pressure_v=(0.3,), pressure_positions=(0.5,),
-                                         slide_v=(), excite_positions=(), heldout_steps_mm=()))  # fmt: skip
+    few = Design(
+        pressure_v=(0.3,),
+        pressure_positions=(0.5,),
+        slide_v=(),
+        excite_positions=(),
+        heldout_steps_mm=(),
+    )
+    exp = run_sim_experiment(cfg, few)
     data = data_of(exp.segments, cfg.sim.pneumatic.atmosphere_kpa)
     assert data.segments == len(exp.segments) == 3  # two pulses and the held-out sine
     assert np.all(data.states[:, 4] == 0.0) and np.all(data.states[:, 5] == 1.0)
     x0 = np.array([s.record.position_mm[0] for s in exp.segments])
     assert np.allclose(data.states[:, 3] * 1e3, x0, atol=0.05)
+
+
+def test_on_the_rig_the_twin_needs_the_rigs_geometry(monkeypatch: Any) -> None:
+    monkeypatch.setenv("RIGD_CONFIG", str(CONFIG_DIR))
+    res = CliRunner().invoke(app, ["identify", "physics"])
+    assert res.exit_code == 2, res.output
+    assert "identify.bore_mm" in res.output
+
+
+def test_from_names_the_file_and_the_missing_column(tmp_path: Path, monkeypatch: Any) -> None:
+    monkeypatch.setenv("RIGD_CONFIG", str(CONFIG_DIR))
+    run = tmp_path / "run"
+    run.mkdir()
+    rows = "\n".join(f"{k * 0.001},{k * 0.01},5.0" for k in range(60))
+    (run / "pid.csv").write_text("t_s,position_mm,valve_v\n" + rows + "\n")
+    res = CliRunner().invoke(app, ["identify", "physics", "--from", str(run)])
+    assert res.exit_code == 2, res.output
+    assert "pid.csv" in res.output and "pressure_a_kpa" in res.output

@@ -333,6 +333,20 @@ def _slice(
     return out[0], out[1]
 
 
+def _start_state_sd(data: Data) -> np.ndarray:
+    """Per segment, the standard error of its start state (the mean of the first ticks):
+    position (m) and pressures (Pa); spool, velocity and the stick flag are exact at rest."""
+    out = np.zeros_like(data.states)
+    n = 20
+    for s in range(data.segments):
+        head = data.measured[int(data.starts[s]) : int(data.starts[s]) + n]
+        sd = head.std(axis=0) / math.sqrt(max(1, len(head)))
+        out[s, 3] = 1e-3 * sd[0]
+        out[s, 1] = 1e3 * sd[1]
+        out[s, 2] = 1e3 * sd[2]
+    return out
+
+
 def _stratified(kinds: list[str], rng: np.random.Generator) -> list[int]:
     idx: list[int] = []
     for kind in dict.fromkeys(kinds):
@@ -508,10 +522,20 @@ def fit_physics(
     slices = [_slice(obj, z, i, lo, hi, threshold) for i in range(len(PARAMS))]
     rng = np.random.default_rng(seed)
     boots = []
+    state_sd = _start_state_sd(data)
     for _ in range(boot):
         idx = _stratified(data.kinds, rng)
-        bobj = _Objective(twin, data.subset(idx), free, z)
-        boots.append(_solve(bobj, z, lo, hi, 12))
+        sub = data.subset(idx)
+        # Each replica's start states drawn within their own measurement error, and its refit
+        # started off the optimum by the Gauss-Newton error: a replica that only re-descends
+        # to the same terrace says nothing about the others.
+        sub.states = sub.states + rng.standard_normal(sub.states.shape) * state_sd[idx]
+        z_start = z.copy()
+        if se is not None:
+            jitter = np.where(np.isfinite(se), se, 0.0)
+            z_start = np.clip(z + rng.standard_normal(len(z)) * jitter, lo, hi)
+        bobj = _Objective(twin, sub, free, z)
+        boots.append(_solve(bobj, z_start, lo, hi, 20))
         evals += bobj.evals
         ticks += bobj.ticks
     bvals = _z_interval(values, np.array(boots)) if boots else None
@@ -523,6 +547,14 @@ def fit_physics(
         bt = gn = None
         if bvals is not None:
             b_lo, b_hi = (float(x) for x in np.percentile(bvals[:, i], [2.5, 97.5]))
+            # With the basic interval (the percentiles reflected through the estimate, in the
+            # search's coordinate): the refits' spread on both sides, where the optimum sits
+            # off-centre on a terrace of the cost.
+            if p.log and v > 0.0 and b_lo > 0.0:
+                r_lo, r_hi = v * v / b_hi, v * v / b_lo
+            else:
+                r_lo, r_hi = 2.0 * v - b_hi, 2.0 * v - b_lo
+            b_lo, b_hi = min(b_lo, r_lo), max(b_hi, r_hi)
             bt = (b_lo, b_hi)
             cand_lo, cand_hi = min(cand_lo, b_lo), max(cand_hi, b_hi)
         if se is not None and not math.isfinite(se[i]):

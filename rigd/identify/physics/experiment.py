@@ -205,13 +205,3 @@ def run_physics_experiment(
         exp.session_s = session.ticks * dt
         session.close()
     return exp
-
-
-def segment_count(design: Design) -> int:
-    return (
-        2 * len(design.pressure_positions) * len(design.pressure_v)
-        + 2 * len(design.slide_v)
-        + len(design.excite_positions) * design.excite_bursts
-        + len(design.heldout_steps_mm)
-        + 1
-    )

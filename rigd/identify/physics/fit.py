@@ -360,24 +360,6 @@ def _z_interval(values: np.ndarray, zs: np.ndarray) -> np.ndarray:
     return np.array([_from_z(z) for z in zs])
 
 
-def _grid_starts(
-    obj: _Objective, z: np.ndarray, fs_break: float | None, lo: np.ndarray, hi: np.ndarray
-) -> list[np.ndarray]:
-    v = _from_z(z)
-    fs = fs_break if fs_break is not None else v[INDEX["friction.fs_n"]]
-    scored = []
-    for mass in (0.5, 1.0, 2.0, 4.0, 8.0, 16.0):
-        for ratio in (0.4, 0.6, 0.8, 0.95):
-            w = v.copy()
-            w[INDEX["sim.pneumatic.moving_mass_kg"]] = mass
-            w[INDEX["friction.fs_n"]] = fs
-            w[INDEX["friction.fc_n"]] = ratio * fs
-            zc = np.clip(_to_z(w), lo, hi)
-            scored.append((_cost(obj, zc), zc))
-    scored.sort(key=lambda t: t[0])
-    return [scored[0][1], scored[1][1]]
-
-
 # The global stage's box for the mass and friction (wider than any bench cylinder's).
 _MECH_BOX = {
     "sim.pneumatic.moving_mass_kg": (math.log(0.2), math.log(30.0)),
@@ -417,15 +399,6 @@ def _global_mechanics(
                 best = (c, zc)
         opt.tell(told)
     return best[1]
-
-
-def _with_friction_of(values: np.ndarray, other: np.ndarray) -> np.ndarray:
-    """``values`` with the mass and friction of ``other``."""
-    out = values.copy()
-    for k in KEYS:
-        if k.startswith("friction.") or k.endswith("moving_mass_kg"):
-            out[INDEX[k]] = other[INDEX[k]]
-    return out
 
 
 def fit_physics(

@@ -517,3 +517,161 @@ def _plant_open_loop(
         refused = "the fitted model is unstable; not writing it"
         output.finish(None, out, "sim section", refused, "see the warnings above")
     output.finish(plant_yaml(fit, cfg), out, "sim section")
+
+
+FromOption = Annotated[
+    list[Path] | None,
+    typer.Option(
+        "--from",
+        help="Fit these earlier recordings (run folders of `rigd experiment` / `record on`) "
+        "instead of running the experiment.",
+        show_default=False,
+    ),
+]
+FigureOption = Annotated[
+    Path | None,
+    typer.Option(
+        "--figure", help="Save measured vs twin on the held-out records (PNG; plot extra).",
+        show_default=False,
+    ),
+]  # fmt: skip
+
+
+@identify_app.command("physics")
+def physics_cmd(
+    config: ConfigOption = None,
+    out: OutOption = None,
+    sim: SimOption = False,
+    from_runs: FromOption = None,
+    figure: FigureOption = None,
+    boot: Annotated[
+        int, typer.Option("--boot", min=0, help="Bootstrap refits over segments (intervals).")
+    ] = 20,
+    short: Annotated[
+        bool, typer.Option("--short", help="The shorter designed sequence (tests, a quick look).")
+    ] = False,
+    as_json: JsonOption = False,
+) -> None:
+    """Grey-box identification of the pneumatic model: valve, mass and friction, with intervals.
+
+    Writes a config overlay of the fitted keys (docs/identification.md, "The twin").
+    """
+    import sys
+
+    from rigd.identify.physics.experiment import Design
+    from rigd.identify.physics.output import overlay_yaml
+    from rigd.identify.physics.run import fit_and_validate, run_sim_experiment
+    from rigd.identify.session import IdentifyError
+    from rigd.studies.tuning.report import source_commit
+
+    if from_runs and sim:
+        fail("--from fits recordings; --sim runs the experiment: give one of them", EXIT_USAGE)
+    rig = not sim and not from_runs
+    cfg = load_or_exit(config, for_rig=rig)
+    if rig:
+        # The fit takes the geometry as known from sim.pneumatic (the twin's section): it must
+        # be the rig's, as identify.bore_mm/rod_mm say.
+        ident, pn = cfg.identify, cfg.sim.pneumatic
+        if ident.bore_mm is None or ident.rod_mm is None:
+            fail("set identify.bore_mm and identify.rod_mm (the rig's cylinder) first", EXIT_USAGE)
+        if (ident.bore_mm, ident.rod_mm) != (pn.bore_mm, pn.rod_mm):
+            fail(
+                f"identify.bore_mm/rod_mm ({ident.bore_mm:g}/{ident.rod_mm:g} mm) differ from "
+                f"sim.pneumatic.bore_mm/rod_mm ({pn.bore_mm:g}/{pn.rod_mm:g} mm): the twin "
+                "takes the rig's geometry (and dead volumes, supply) from sim.pneumatic; set it",
+                EXIT_USAGE,
+            )
+    if sim:
+        cfg = _prepare(cfg, sim, "pneumatic", None, out)
+    else:
+        cfg = _prepare(cfg, False, None, None, out)
+    design = Design.short() if short else Design()
+    output = Output(as_json, "identify physics", "recordings" if from_runs else _source(cfg, sim))
+    if from_runs:
+        from rigd.analysis.report.runs import RunError
+        from rigd.identify.physics.records import experiment_from_runs
+
+        try:
+            exp = experiment_from_runs(list(from_runs))
+        except RunError as exc:
+            fail(str(exc), EXIT_USAGE)
+        if abs(exp.dt_s - cfg.rig.period_s) > 1e-6 * cfg.rig.period_s:
+            fail(
+                f"--from: the recordings tick every {exp.dt_s:g} s, rig.loop_rate_hz gives "
+                f"{cfg.rig.period_s:g} s; fit with the config they were recorded with",
+                EXIT_USAGE,
+            )
+    else:
+        output.say(f"physics identification on {_source(cfg, sim)}: the designed sequence ...")
+        try:
+            if sim:
+                exp = run_sim_experiment(cfg, design)
+            else:
+                from rigd.identify.physics.experiment import run_physics_experiment
+
+                backend, rig_held = _backend(cfg, False, "identify physics")
+                if not backend.has_pressure:
+                    with rig_held:
+                        fail("this backend reads no chamber pressures; the twin needs them", 1)
+                session = _session(cfg, backend, False)
+                with rig_held, backend:
+                    exp = run_physics_experiment(session, cfg.identify, design)
+        except DriverNotFoundError as exc:
+            fail(_first_line(exc, "the NI-DAQmx driver is not installed"), EXIT_REFUSED)
+        except (IdentifyError, BackendError) as exc:
+            fail(f"physics identification stopped, valve at null: {exc}", EXIT_REFUSED)
+    output.say(
+        f"{len(exp.segments)} segments, {exp.duration_s:.1f} s"
+        + (f" of a {exp.session_s:.1f} s sequence" if exp.session_s else "")
+        + f", positions "
+        f"{exp.min_position_mm:.1f}-{exp.max_position_mm:.1f} mm"
+    )
+    fit, validation = fit_and_validate(
+        cfg, exp, boot=boot, plant_cfg=cfg if sim else None, say=output.say
+    )
+    for key, iv in fit.intervals.items():
+        flag = "" if iv.resolved else "  (not resolved)"
+        output.say(f"  {key:34s} {iv.value:10.5g}  [{iv.lo:.5g}, {iv.hi:.5g}]{flag}")
+    output.say(
+        f"fit: {fit.fit_s:.1f} s, {fit.evaluations} replays, {fit.simulated_s:.0f} s simulated; "
+        f"rms position {fit.rms['position_mm']:.3f} mm, pressures "
+        f"{fit.rms['pressure_a_kpa']:.2f}/{fit.rms['pressure_b_kpa']:.2f} kPa"
+    )
+    for law, v in validation.get("laws", {}).items():
+        output.say(f"  validation {law:10s} {'ok' if v['ok'] else 'FAILS'}")
+    records = [s.name for s in exp.segments]
+    command = "rigd " + " ".join(sys.argv[1:]) if sys.argv else "rigd identify physics"
+    named = (
+        list(dict.fromkeys(str(p) for p in from_runs))
+        if from_runs
+        else [f"the designed sequence on the sim ({len(records)} segments)"]
+    )
+    text = overlay_yaml(fit, named, command, source_commit(), fit.notes)
+    output.doc.update(
+        fit=fit.fit_dict(),
+        validation=validation,
+        records=records,
+        stages=fit.stages,
+        fit_time_s=fit.fit_s,
+        simulated_s=fit.simulated_s,
+    )
+    if figure is not None:
+
+        def draw() -> None:
+            from rigd.identify.physics.model import Twin
+            from rigd.identify.physics.plots import twin_plot
+
+            twin_plot(Twin(cfg.sim.pneumatic, cfg.friction, cfg.rig), fit.values, exp, figure)
+
+        _plot(draw, figure, output)
+    held = validation["heldout"]
+    if held and not all(
+        m["position_rms_mm"] < validation["heldout_rms_limit_mm"] for m in held.values()
+    ):
+        worst = max(m["position_rms_mm"] for m in held.values())
+        refused = (
+            f"the twin misses the held-out records (position RMS up to {worst:.2f} mm, the "
+            f"criterion is {validation['heldout_rms_limit_mm']:g} mm); not writing it"
+        )
+        output.finish(None, out, "twin overlay", refused, "see docs/identification.md")
+    output.finish(text, out, "twin overlay")

@@ -256,8 +256,9 @@ class _Conn:
         self.closing = False  # refused or timed out: only the reply still goes out
         self.pending = False  # a deferred request is being worked on
         self.pending_counted = False  # ... and it is one of the commands counted below
-        # The lines after the deferred one, in order: (line, counted) or (None, reply ready).
-        self.waiting: deque[tuple[bytes | None, Any]] = deque()
+        # The lines after the deferred one, in order: (line, counted, received) or (None, reply
+        # ready, received); received: time.monotonic() when the line was taken from the socket.
+        self.waiting: deque[tuple[bytes | None, Any, float]] = deque()
         self.commands = 0  # commands accepted on this connection and not yet answered
 
     @property
@@ -345,6 +346,9 @@ class ApiServer:
         self._more: dict[int, _Conn] = {}  # connections with complete lines left for next turn
         self._batch = False  # in a connection's turn (server thread): replies sent at its end
         self._wake_r.setblocking(False)
+        # When the line being answered was received (time.monotonic(), server thread; None out
+        # of a connection's turn, i.e. now): a command's deadline starts there.
+        self.line_received_s: float | None = None
         self._stop = False
         self._thread: threading.Thread | None = None
 
@@ -537,11 +541,11 @@ class ApiServer:
                 self._more[id(conn)] = conn
                 return
             budget -= 1
-            line, x = conn.waiting.popleft()
+            line, x, received = conn.waiting.popleft()
             if line is None:
                 self._send(conn, x)
             else:
-                self._answer(conn, line, x)
+                self._answer(conn, line, x, received)
         while not conn.closing:
             if budget == 0:
                 if b"\n" in conn.inbuf:
@@ -555,6 +559,7 @@ class ApiServer:
                 return
             line = bytes(conn.inbuf[:nl])
             del conn.inbuf[: nl + 1]
+            received = time.monotonic()
             if len(line) > limit:
                 self._refuse(conn, f"request larger than {limit} bytes")
                 return
@@ -564,14 +569,14 @@ class ApiServer:
             verb, rid = self._command_of(line)
             if verb is not None:
                 if conn.commands >= self.cfg.max_commands_in_flight:
-                    self._queue_or_send(conn, None, self._over_bound(conn, verb, rid))
+                    self._queue_or_send(conn, None, self._over_bound(conn, verb, rid), received)
                     continue
                 conn.commands += 1
                 counted = True
             if conn.pending or conn.waiting:
-                self._queue_or_send(conn, line, counted)
+                self._queue_or_send(conn, line, counted, received)
             else:
-                self._answer(conn, line, counted)
+                self._answer(conn, line, counted, received)
 
     def _command_of(self, line: bytes) -> tuple[str | None, Any]:
         """``(verb, id)`` when the line is a command (a known verb that may wait for the loop),
@@ -601,7 +606,7 @@ class ApiServer:
             rid,
         )
 
-    def _queue_or_send(self, conn: _Conn, line: bytes | None, x: Any) -> None:
+    def _queue_or_send(self, conn: _Conn, line: bytes | None, x: Any, received: float) -> None:
         """Keep a line (or a reply ready, ``line`` None) in the connection's turn."""
         if not (conn.pending or conn.waiting):
             self._send(conn, x)  # a reply ready, nothing ahead of it
@@ -613,10 +618,14 @@ class ApiServer:
                 "not read its replies); closing",
             )
             return
-        conn.waiting.append((line, x))
+        conn.waiting.append((line, x, received))
 
-    def _answer(self, conn: _Conn, line: bytes, counted: bool) -> None:
-        reply = self.handle_line(line, defer=True)
+    def _answer(self, conn: _Conn, line: bytes, counted: bool, received: float) -> None:
+        self.line_received_s = received
+        try:
+            reply = self.handle_line(line, defer=True)
+        finally:
+            self.line_received_s = None
         if isinstance(reply, Deferred):
             conn.pending_counted = counted
             self._defer(conn, reply)

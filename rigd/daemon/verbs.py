@@ -10,6 +10,7 @@ docs/protocol.md.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections.abc import Callable, Mapping
 from typing import TYPE_CHECKING, Any
@@ -37,7 +38,7 @@ class Deferred:
 
     ``core``: the work waits for the loop (a command): it runs on the server's one command
     thread, which takes the connections' commands in turn; otherwise (a reload: YAML and
-    stability checks) in a thread of its own."""
+    stability checks; a record: the run folder's files) in a thread of its own."""
 
     __slots__ = ("core", "rid", "work")
 
@@ -119,13 +120,21 @@ def _target(server: ApiServer, req: Mapping[str, Any]) -> float:
 
 def _ask(server: ApiServer, verb: str, args: Mapping[str, Any] | None = None) -> Reply:
     """The command for the loop, validated: run on the server's command thread (a reply
-    that waits for the loop never holds up the server's other clients)."""
-    return Deferred(lambda: _ask_now(server, verb, args), core=True)  # type: ignore[return-value]
+    that waits for the loop never holds up the server's other clients). Its deadline runs from
+    when the server received the line, so the time it waits for its turn counts."""
+    received = server.line_received_s
+    deadline = (time.monotonic() if received is None else received) + server.cfg.reply_timeout_s
+    return Deferred(lambda: _ask_now(server, verb, args, deadline), core=True)  # type: ignore[return-value]
 
 
-def _ask_now(server: ApiServer, verb: str, args: Mapping[str, Any] | None) -> Reply:
+def _ask_now(
+    server: ApiServer, verb: str, args: Mapping[str, Any] | None, deadline: float
+) -> Reply:
     timeout = server.cfg.reply_timeout_s
-    reply = server.port.ask(verb, args or {}, timeout)
+    left = deadline - time.monotonic()
+    if left <= 0.0:  # it waited its turn past its deadline: the loop never sees it
+        return expired(verb, timeout, "it waited behind other commands")
+    reply = server.port.ask(verb, args or {}, left)
     if reply is None:  # an in-process loop refuses it when it gets to it: it never runs
         return expired(verb, timeout)
     return reply
@@ -273,12 +282,20 @@ def install_record(
     """Add the ``record`` verb and ``status["recording"]`` to a server (None: disabled, for
     ``off_reason``), and ``status["soft_limits_mm"]``."""
     why = off_reason or "recorder.enabled: false"
+    # Record requests take turns among themselves (the recorder takes one at a time).
+    one_at_a_time = threading.Lock()
+
+    def record(s: ApiServer, req: dict[str, Any]) -> Reply:
+        with one_at_a_time:
+            assert recorder is not None
+            return verb_record(recorder, s, req)
 
     def handler(s: ApiServer, req: dict[str, Any]) -> Reply:
         if recorder is None:
             raise RequestError(f"recording is disabled in this daemon ({why})")
-        # It waits for the loop and for the run folder: a command, off the server's thread.
-        return Deferred(lambda: verb_record(recorder, s, req), core=True)  # type: ignore[return-value]
+        # It waits for the loop and for the run folder's files: in a thread of its own, so
+        # neither the server's thread nor the command thread (other clients' commands) waits.
+        return Deferred(lambda: record(s, req))  # type: ignore[return-value]
 
     server.verbs["record"] = handler
     server.status_extras["recording"] = (

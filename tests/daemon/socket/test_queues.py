@@ -7,6 +7,7 @@ import json
 import os
 import signal
 import socket
+import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -123,3 +124,76 @@ def test_status_answers_while_the_core_is_stopped(tmp_path: Path) -> None:
         assert sum(1 for g in got if "not executed" in g.get("error", "")) >= 20 - bound
     finally:
         d.stop()
+
+
+def test_a_command_queued_behind_a_slow_one_expires_by_its_own_deadline(
+    cfg: Config, tmp_path: Path
+) -> None:
+    # The loop does not tick: a's command waits its whole reply timeout on the command thread,
+    # b's waits its turn behind it. b's deadline runs from when the server received it, so once
+    # that has passed the loop must refuse it however soon it ticks again.
+    timeout_s = 0.5
+    dcfg = DaemonConfig(max_clients_per_uid=64, reply_timeout_s=timeout_s)
+    path = tmp_path / "d.sock"
+    with Running(cfg, path, dcfg, run_loop=False) as r:
+        a, b = raw(path), raw(path)
+        a.sendall(b'{"v": 1, "verb": "setpoint", "mm": 40, "id": "a"}\n')
+        wait_for("a's line handled", lambda: r.server.requests >= 1)
+        b.sendall(b'{"v": 1, "verb": "setpoint", "mm": 60, "id": "b"}\n')
+        wait_for("b's line handled", lambda: r.server.requests >= 2)
+        b_deadline = time.monotonic() + timeout_s  # no earlier than b's own deadline
+        (got_a,) = replies(a, 1)
+        while time.monotonic() <= b_deadline:  # an order of events, not a timing assertion
+            time.sleep(0.01)
+        r.thread.start()  # the loop ticks again, after b's deadline
+        (got_b,) = replies(b, 1)
+        with Client(path, timeout_s=DEADLINE_S) as other:
+            tick = other.request("status")["status"]["tick"]
+            status = wait_for(
+                "ticks after b's reply",
+                lambda: (s := other.request("status")["status"])["tick"] > tick + 10 and s,
+            )
+    for got in (got_a, got_b):
+        assert not got["ok"] and got["expired"], got
+        assert got["error"].startswith("expired, not executed"), got
+    assert status["setpoint_mm"] not in (40.0, 60.0), status
+
+
+class _SlowRecorder:
+    """A recorder whose ``record`` takes as long as the test says (its run folder's files)."""
+
+    def __init__(self) -> None:
+        self.entered = threading.Event()
+        self.release = threading.Event()
+        self.current_segment = 0
+
+    def status(self) -> dict[str, Any]:
+        return {"enabled": True, "recording": False}
+
+    def request(self, on: bool, label: Any, meta: Any, timeout_s: float) -> int:
+        self.entered.set()
+        self.release.wait(3 * DEADLINE_S)  # longer than the client waits for its stop
+        return 0
+
+
+def test_a_slow_record_does_not_hold_up_another_clients_command(
+    cfg: Config, tmp_path: Path
+) -> None:
+    from rigd.daemon.verbs import install_record
+
+    dcfg = DaemonConfig(max_clients_per_uid=64, reply_timeout_s=DEADLINE_S)
+    path = tmp_path / "r.sock"
+    recorder = _SlowRecorder()
+    with Running(cfg, path, dcfg) as r:
+        install_record(r.server, recorder)  # type: ignore[arg-type]
+        a = raw(path)
+        a.sendall(b'{"v": 1, "verb": "record", "on": false, "id": "rec"}\n')
+        assert recorder.entered.wait(DEADLINE_S)
+        try:
+            with Client(path, timeout_s=DEADLINE_S) as other:
+                stop = other.request("stop")
+        finally:
+            recorder.release.set()
+        (rec,) = replies(a, 1)
+    assert stop["ok"], stop
+    assert rec["ok"] and rec["id"] == "rec" and rec["segment"] == 0

@@ -108,6 +108,9 @@ class CoreLink:
         self.watchdog_scheduling = "inherited"
         self.stall: Stall | None = None
         self._wd_off = threading.Event()
+        # A trip, the watchdog standing down and the death's notice take turns: a trip either
+        # comes before them (the death callbacks see its stall) or not at all.
+        self._trip_lock = threading.Lock()
         self.layout = core_layout(spec.row_capacity)
         self.ch, self._shm_fd = Channels.create(self.layout)
         h = self.ch.header
@@ -178,7 +181,8 @@ class CoreLink:
                 pass
         self.died_at = time.monotonic()
         self._reap(2.0)
-        self.died.set()
+        with self._trip_lock:
+            self.died.set()
         for fn in list(self._on_death):
             with contextlib.suppress(Exception):
                 fn()
@@ -203,24 +207,31 @@ class CoreLink:
                 self.trip(beat, now, f"no tick completed for {self.watchdog_s * 1e3:g} ms")
                 return
 
-    def trip(self, beat_ns: int, now_ns: int, why: str) -> None:
+    def trip(self, beat_ns: int, now_ns: int, why: str) -> bool:
         """Take the valve from the core: the simulated enable line down (the plant sees it),
         the core killed and reaped (its DAQ tasks released for the supervisor's null). The
-        on-death callbacks then see :attr:`stall` set."""
-        if self.stall is not None or self.died.is_set() or self._wd_off.is_set():
-            return
-        ago_s = (time.monotonic_ns() - beat_ns) / 1e9
-        last = datetime.fromtimestamp(time.time() - ago_s, UTC)
-        self.stall = Stall(beat_ns, now_ns, last.isoformat(timespec="milliseconds"), why)
-        if self.enable is not None:
-            self.enable.set(False)
-        with contextlib.suppress(ProcessLookupError):
-            self.proc.kill()
+        on-death callbacks then see :attr:`stall` set. False (nothing done) when the core is
+        already gone (its death is not a stall), another trip came first, or the watchdog
+        stood down."""
+        with self._trip_lock:
+            if self.stall is not None or self.died.is_set() or self._wd_off.is_set():
+                return False
+            if self.proc.poll() is not None:  # it exited; the watcher has not noticed yet
+                return False
+            ago_s = (time.monotonic_ns() - beat_ns) / 1e9
+            last = datetime.fromtimestamp(time.time() - ago_s, UTC)
+            self.stall = Stall(beat_ns, now_ns, last.isoformat(timespec="milliseconds"), why)
+            if self.enable is not None:
+                self.enable.set(False)
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.kill()
         self._reap(5.0)
+        return True
 
     def stand_down(self) -> None:
-        """The watchdog stops watching (the supervisor is stopping the core itself)."""
-        self._wd_off.set()
+        """The watchdog stops watching; no trip is under way once this returns."""
+        with self._trip_lock:
+            self._wd_off.set()
 
     def latch_stall(self, null_v: float, null_after_ms: float) -> None:
         """After the watchdog killed the core (the status block's writer is gone): the status
@@ -380,8 +391,13 @@ class CoreLink:
 
     # -- stopping ---------------------------------------------------------------------------
     def stop(self, timeout_s: float = 10.0, signal_it: bool = True) -> int | None:
-        """Ask the core to stop (SIGTERM: its valve to null, its backend closed) and wait."""
-        self.stand_down()
+        """Ask the core to stop (SIGTERM: its valve to null, its backend closed) and wait.
+
+        The watchdog keeps watching meanwhile: a core that takes the signal stands it down
+        itself (its heartbeat -1) before it nulls the valve and closes the card, however long
+        that takes; one that cannot take it (stopped, stuck in a driver call) is killed by the
+        watchdog within ``watchdog_s``, not after ``timeout_s``, and its exit code (-9) tells
+        the caller to null the valve from outside."""
         if self.proc.poll() is None and signal_it:
             with contextlib.suppress(ProcessLookupError):
                 self.proc.send_signal(signal.SIGTERM)
@@ -390,6 +406,8 @@ class CoreLink:
         except subprocess.TimeoutExpired:
             self.proc.kill()
             self.exit_code = self.proc.wait(5.0)
+        finally:
+            self.stand_down()
         return self.exit_code
 
     def close(self) -> None:

@@ -6,6 +6,7 @@ CLI and the server, so both ends name the same choices.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import stat
 from pathlib import Path
@@ -57,11 +58,27 @@ def runtime_dir() -> Path | None:
     return Path(xdg) / "rigd" if xdg else Path(f"/tmp/rigd-{uid}")
 
 
+# The control socket's configured place (``daemon.socket_path``'s default, rigd.daemon.params) and
+# the variable naming another; the client, which reads no config, starts from these.
+DEFAULT_SOCKET = Path("/run/rigd/rigd.sock")
+SOCKET_ENV = "RIGD_SOCKET"
+
+
 def default_socket_path(configured: Path) -> Path:
     """Where the socket is when no --socket (nor $RIGD_SOCKET) names it: ``configured``'s name
-    in :func:`runtime_dir`, else ``configured``. The daemon and the client agree on it."""
+    in :func:`runtime_dir`, else ``configured``."""
     d = runtime_dir()
     return configured if d is None else d / configured.name
+
+
+def socket_path(given: Path | None = None, configured: Path = DEFAULT_SOCKET) -> Path:
+    """The control socket, the one definition the daemon, the client verbs, the exporter and
+    the rig lock resolve it by: ``given`` (--socket), else ``$RIGD_SOCKET``, else
+    :func:`default_socket_path` of ``configured`` (``daemon.socket_path``)."""
+    if given is not None:
+        return given
+    env = os.environ.get(SOCKET_ENV)
+    return Path(env) if env else default_socket_path(configured)
 
 
 def private_dir_problem(path: Path) -> str | None:
@@ -78,3 +95,18 @@ def private_dir_problem(path: Path) -> str | None:
     if st.st_mode & 0o022:
         return "others may write in it"
     return None
+
+
+def make_runtime_dir(directory: Path) -> str | None:
+    """Make ``directory`` for the socket or the lock to sit in; why it is not to be trusted,
+    else None. The runtime directory (:func:`runtime_dir`) is made 0700 and must be a directory
+    of this uid's own, not a symlink (/tmp/rigd-UID may have been planted by another user);
+    another (``--socket``, ``daemon.socket_path``: the administrator's choice) is made with the
+    umask, as any directory. Every path that makes the socket or the lock goes through here."""
+    if directory != runtime_dir():
+        directory.mkdir(parents=True, exist_ok=True)
+        return None
+    with contextlib.suppress(FileExistsError):
+        directory.mkdir(mode=0o700, parents=True)
+    problem = private_dir_problem(directory)
+    return None if problem is None else f"the runtime directory {directory}: {problem}"

@@ -4,12 +4,11 @@ while a daemon drives the rig, and a daemon started meanwhile is refused while t
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from rigd.platform.lock import RigLock, RigLockHeld, RigLockRefused, lock_path
-from rigd.protocol import default_socket_path
+from rigd.protocol import socket_path
 
 if TYPE_CHECKING:
     from rigd.config.load import Config
@@ -20,10 +19,10 @@ class RigBusyError(Exception):
 
 
 def rig_lock_path(cfg: Config) -> Path:
-    """The lock of the daemon ``rigd run`` would start: its socket is ``$RIGD_SOCKET``, else
-    ``daemon.socket_path``'s name in rigd's runtime directory (:func:`default_socket_path`)."""
-    env = os.environ.get("RIGD_SOCKET")
-    return lock_path(Path(env) if env else default_socket_path(cfg.daemon.socket_path))
+    """The lock of the daemon ``rigd run`` would start: beside its socket
+    (:func:`rigd.protocol.socket_path`: ``$RIGD_SOCKET``, else ``daemon.socket_path``'s name in
+    rigd's runtime directory)."""
+    return lock_path(socket_path(configured=cfg.daemon.socket_path))
 
 
 def take_rig_lock(cfg: Config, verb: str) -> RigLock:

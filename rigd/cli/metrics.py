@@ -12,6 +12,7 @@ import typer
 from rigd.cli.app import EXIT_USAGE, app, fail, load_or_exit
 from rigd.cli.options import ConfigOption, SocketOption
 from rigd.client.connection import Client, DaemonUnreachableError
+from rigd.protocol import socket_path
 
 
 def fetch_status(path: Path, timeout_s: float = 2.0) -> dict[str, Any] | None:
@@ -78,7 +79,7 @@ def exporter(
     if not 0 <= port <= 65535:
         fail(f"--port must be 0..65535, got {port}", EXIT_USAGE)
     addr = address or dcfg.metrics_address
-    sock = socket or dcfg.socket_path
+    sock = socket_path(socket, dcfg.socket_path)
     stop = threading.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())

@@ -26,7 +26,8 @@ from pathlib import Path
 from typing import Any, NoReturn
 
 from rigd.client.connection import Client, DaemonUnreachableError
-from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, default_socket_path, timer_slack_text
+from rigd.protocol import MOVE_PROFILES, SIM_FAULTS, SOCKET_ENV, timer_slack_text
+from rigd.protocol import socket_path as resolve_socket
 
 # Exit codes, the same for every verb (rigd.cli.app re-exports them).
 EXIT_OK = 0
@@ -34,11 +35,9 @@ EXIT_REFUSED = 1  # the daemon (or a check) said no
 EXIT_USAGE = 2  # bad arguments or a bad config
 EXIT_UNREACHABLE = 3  # the daemon is not there
 
-# rigd.controllers.CONTROLLER_NAMES and DaemonConfig().socket_path, spelt here because importing
-# them takes the controllers' and the config's dataclasses; a test holds each pair equal.
+# rigd.controllers.CONTROLLER_NAMES, spelt here because importing it takes the controllers'
+# dataclasses; a test holds the two equal.
 CONTROLLER_NAMES: tuple[str, ...] = ("pid", "pid+fss", "tnpid", "tnpid+fss")
-DEFAULT_SOCKET = Path("/run/rigd/rigd.sock")
-SOCKET_ENV = "RIGD_SOCKET"
 
 STATUS_FORMATS = ("text", "json", "prometheus")
 RELOAD_TIMEOUT_S = 60.0  # YAML and the stability checks, on a loaded rig PC
@@ -65,7 +64,9 @@ def refuse(message: str) -> NoReturn:
 
 
 def socket_path(path: Path | None) -> Path:
-    return path or default_socket_path(DEFAULT_SOCKET)
+    """The control socket (:func:`rigd.protocol.socket_path`: --socket, $RIGD_SOCKET, the
+    runtime directory)."""
+    return resolve_socket(path)
 
 
 def ask(
@@ -493,7 +494,7 @@ def parse(argv: list[str]) -> tuple[str, dict[str, Any]] | None:
                 raise _ForTyper  # typer refuses NaN there too
     except _ForTyper:
         return None
-    if "socket" not in given:
+    if "socket" not in given:  # as typer's envvar gives it
         env = os.environ.get(SOCKET_ENV)
         given["socket"] = Path(env) if env else None
     return verb, {**defaults, **given}

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from hal.params import num
 from rigd.loop.params import MoveDefaults, OverrunPolicy, SwitchPolicy
+from rigd.protocol import DEFAULT_SOCKET
 
 
 @dataclass(frozen=True)
@@ -16,7 +17,7 @@ class DaemonConfig:
     """The ``daemon`` section of the config."""
 
     socket_path: Path = field(
-        default=Path("/run/rigd/rigd.sock"), metadata={"doc": "control socket (--socket overrides)"}
+        default=DEFAULT_SOCKET, metadata={"doc": "control socket (--socket overrides)"}
     )
     socket_group: str | None = field(
         default=None, metadata={"doc": "group owning the socket (mode 0660); null: the daemon's"}

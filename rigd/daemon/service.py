@@ -57,7 +57,7 @@ from rigd.loop.messages import Event
 from rigd.platform.lock import lock_path
 from rigd.platform.notify import Notifier
 from rigd.platform.rt import leave_realtime
-from rigd.protocol import default_socket_path
+from rigd.protocol import socket_path
 
 __all__ = ["Daemon", "RunOptions", "StartError", "run"]
 
@@ -83,7 +83,7 @@ class Daemon(Reloading, Supervision, Shutdown):
         )
         self.recorder: Recorder | None = None
         self.recording = recording_place(cfg, opts.state_dir)
-        self.socket_path = opts.socket_path or default_socket_path(cfg.daemon.socket_path)
+        self.socket_path = socket_path(opts.socket_path, cfg.daemon.socket_path)
         self.lock = InstanceLock(lock_path(self.socket_path))
         self.api: ApiServer | None = None
         self.info: dict[str, Any] = {
@@ -158,6 +158,7 @@ class Daemon(Reloading, Supervision, Shutdown):
                 core_spec(self.cfg, self.opts, self.plant_kind),
                 watchdog_s,
                 watchdog_scheduler=watchdog_scheduler(self.cfg),
+                lock_fd=self.lock.fileno(),
             )
         except CoreStartError as exc:
             raise StartError(f"cannot open the backend: {exc}") from None

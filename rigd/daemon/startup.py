@@ -4,7 +4,6 @@ written from outside the core when the core is gone."""
 
 from __future__ import annotations
 
-import contextlib
 import dataclasses
 import os
 import threading
@@ -24,7 +23,7 @@ from rigd.offline.backends import sim_spec
 from rigd.platform.lock import RigLock, RigLockHeld, RigLockRefused
 from rigd.platform.notify import Notifier
 from rigd.platform.rt import RealtimeParams
-from rigd.protocol import private_dir_problem, runtime_dir
+from rigd.protocol import make_runtime_dir
 
 if TYPE_CHECKING:
     from rigd.controllers import PositionController
@@ -193,16 +192,12 @@ def null_from_outside(cfg: Config, opts: RunOptions, link: CoreLink | None = Non
 
 
 def own_runtime_dir(directory: Path) -> None:
-    """Make rigd's runtime directory (0700) when it is the one the environment names, and
-    refuse one that is not this uid's own: the socket and the lock must not sit where another
-    user can plant a link or a fake socket."""
-    if directory != runtime_dir():
-        return
-    with contextlib.suppress(FileExistsError):
-        directory.mkdir(mode=0o700, parents=True)
-    problem = private_dir_problem(directory)
+    """The socket's directory made, and refused when it is rigd's runtime directory but not
+    this uid's own (:func:`rigd.protocol.make_runtime_dir`): the socket and the lock must not
+    sit where another user can plant a link or a fake socket."""
+    problem = make_runtime_dir(directory)
     if problem is not None:
-        raise StartError(f"refusing the runtime directory {directory}: {problem}")
+        raise StartError(f"refusing {problem}")
 
 
 class InstanceLock(RigLock):

@@ -93,7 +93,9 @@ class Stall:
 
 class CoreLink:
     """One core process and its shared memory, and the watchdog over it (``watchdog_s``: the
-    longest the core may go without completing a tick)."""
+    longest the core may go without completing a tick). ``lock_fd``: the rig lock's descriptor,
+    which the core holds too (a ``flock`` is the open file's), so the lock stays held while the
+    core has the card open, also after the supervisor's death."""
 
     def __init__(
         self,
@@ -101,6 +103,7 @@ class CoreLink:
         watchdog_s: float = 0.02,
         start_timeout_s: float = 60.0,
         watchdog_scheduler: RealtimeParams | None = None,
+        lock_fd: int | None = None,
     ) -> None:
         self.spec = spec
         self.watchdog_s = watchdog_s
@@ -137,7 +140,7 @@ class CoreLink:
             self.proc = subprocess.Popen(
                 [sys.executable, "-m", "rigd.loop.core", str(self._shm_fd), str(life_w)],
                 stdin=subprocess.PIPE,
-                pass_fds=(self._shm_fd, life_w),
+                pass_fds=(self._shm_fd, life_w) + (() if lock_fd is None else (lock_fd,)),
                 close_fds=True,
                 env=_core_environment(),
             )

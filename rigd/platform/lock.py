@@ -16,6 +16,8 @@ import os
 import stat
 from pathlib import Path
 
+from rigd.protocol import make_runtime_dir
+
 
 class RigLockHeld(Exception):
     """Another process holds the rig lock: ``pid`` (as it wrote it) drives the rig."""
@@ -51,8 +53,16 @@ class RigLock:
     def held(self) -> bool:
         return self._fd is not None
 
+    def fileno(self) -> int:
+        """The held lock's descriptor: a child given it (``pass_fds``) holds the lock too, until
+        both it and this process have let go (``flock`` belongs to the open file)."""
+        assert self._fd is not None, "the rig lock is not held"
+        return self._fd
+
     def acquire(self) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        problem = make_runtime_dir(self.path.parent)
+        if problem is not None:
+            raise RigLockRefused(self.path, problem)
         fd = self._open()
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

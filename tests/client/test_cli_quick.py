@@ -194,7 +194,6 @@ def test_the_spelt_constants_are_the_packages() -> None:
 
     assert isinstance(app_module, type(app))  # the package's app is the typer app
     assert client_verbs.CONTROLLER_NAMES == CONTROLLER_NAMES
-    assert DaemonConfig().socket_path == client_verbs.DEFAULT_SOCKET
     assert (
         client_verbs.EXIT_OK,
         client_verbs.EXIT_REFUSED,

@@ -196,3 +196,19 @@ def test_a_tripped_watchdog_is_a_gauge(stopped: Running) -> None:
             x.name: x.value for f in text_string_to_metric_families(render(s)) for x in f.samples
         }
         assert samples["rigd_core_watchdog_tripped"] == value
+
+
+def test_exporter_finds_the_socket_where_the_daemon_binds_it(
+    monkeypatch: pytest.MonkeyPatch, tmp_path: Path
+) -> None:
+    import rigd.cli.metrics as metrics_cli
+
+    monkeypatch.setenv("RUNTIME_DIRECTORY", str(tmp_path / "rt"))
+    monkeypatch.delenv("RIGD_SOCKET", raising=False)
+    asked: list[Path] = []
+    monkeypatch.setattr(
+        metrics_cli, "serve", lambda addr, port, sock, stop, ready: asked.append(sock)
+    )
+    res = CliRunner().invoke(app, ["exporter", "--port", "0"])
+    assert res.exit_code == 0, res.output
+    assert asked == [tmp_path / "rt" / "rigd.sock"]  # the runtime directory, as rigd run's

@@ -85,3 +85,30 @@ def test_a_trip_after_the_core_exited_on_its_own_records_no_stall(link: CoreLink
         release.set()
     assert gate.wait(DEADLINE_S)
     assert seen == [None]  # the death's callbacks saw a death, not a stall
+
+
+@pytest.mark.slow
+def test_the_core_holds_the_rig_lock_until_it_has_let_go_of_the_card(
+    cfg: Config, tmp_path: Path
+) -> None:
+    from rigd.platform.lock import RigLock, RigLockHeld
+
+    path = tmp_path / "rigd.sock.lock"
+    lock = RigLock(path)
+    lock.acquire()
+    spec = core_spec(cfg, RunOptions(CONFIG_DIR, sim=True), cfg.sim.plant)
+    link = CoreLink(spec, watchdog_s=WATCHDOG_S, lock_fd=lock.fileno())
+    try:
+        # The supervisor's hold ends (as at its SIGKILL) while the core still has the card: a
+        # second program must not take the lock and open the card beside it.
+        os.close(lock.fileno())
+        with pytest.raises(RigLockHeld):
+            RigLock(path).acquire()
+        assert link.stop(timeout_s=DEADLINE_S) == 0
+        with RigLock(path) as again:
+            assert again.held
+    finally:
+        if link.proc.poll() is None:
+            link.proc.kill()
+            link.proc.wait(DEADLINE_S)
+        link.close()

@@ -68,9 +68,14 @@ _BOMS = (
 )
 # Verbs answered on the server's thread at once, never counted as commands in flight.
 IMMEDIATE_VERBS = frozenset({"status"})
-# Lines one connection may have waiting behind its commands (their replies are kept in order);
-# beyond this the client is not reading its replies or floods without end: the connection closes.
-MAX_WAITING_LINES = 65536
+# Bytes of requests one connection, and all connections together, may have waiting behind their
+# commands (their replies are kept in order), counted by _cost; beyond either the client does not
+# read its replies or floods without end: that connection gets an error line and closes, the rest
+# are served on. With the default max_clients (16) the total bounds the server's memory first.
+MAX_WAITING_BYTES = 1 << 20
+MAX_WAITING_BYTES_TOTAL = 1 << 24
+# What a waiting reply (an over-bound command's error) is counted for.
+READY_REPLY_COST = 512
 # Lines of one connection taken in one turn of the server's loop: a flood's lines are taken a few
 # at a time, every other connection's between them (status waits for a few lines' work at most).
 LINES_PER_TURN = 4
@@ -152,6 +157,27 @@ def parse_request(line: bytes) -> Any:
         raise RequestError(f"request nested deeper than {MAX_DEPTH} levels of [ and {{") from None
     except ValueError as exc:  # JSONDecodeError is one
         raise RequestError(f"bad JSON: {exc}") from None
+
+
+# A request line parsed: its value, or why it is not one.
+Parsed = tuple[Any, RequestError | None]
+
+
+def parse_line(line: bytes) -> Parsed:
+    """:func:`parse_request` that returns its refusal instead of raising it."""
+    try:
+        return parse_request(line), None
+    except RequestError as exc:
+        return None, exc
+
+
+def _cost(line: bytes) -> int:
+    """An upper estimate of the memory a waiting request takes: the line's parsed value holds up
+    to about 24 times the line's bytes (1,300 empty objects in a 4 KiB line take 92 KB), about
+    one Python object (at most 96 bytes, with its slot) per value, and a value per separator or
+    opening bracket."""
+    values = line.count(b",") + line.count(b"[") + line.count(b"{") + 1
+    return 2 * len(line) + 96 * values
 
 
 def _speaks_version(v: Any) -> bool:
@@ -245,7 +271,7 @@ def admission_refusal(cfg: DaemonConfig, uid: int, open_total: int, open_by_uid:
 
 class _Conn:
     __slots__ = ("closing", "commands", "inbuf", "last_s", "outbuf", "peer", "pending",
-                 "pending_counted", "sock", "waiting")  # fmt: skip
+                 "pending_counted", "sock", "waiting", "waiting_bytes")  # fmt: skip
 
     def __init__(self, sock: socket.socket, peer: tuple[int, int, int]) -> None:
         self.sock = sock
@@ -256,9 +282,11 @@ class _Conn:
         self.closing = False  # refused or timed out: only the reply still goes out
         self.pending = False  # a deferred request is being worked on
         self.pending_counted = False  # ... and it is one of the commands counted below
-        # The lines after the deferred one, in order: (line, counted, received) or (None, reply
-        # ready, received); received: time.monotonic() when the line was taken from the socket.
-        self.waiting: deque[tuple[bytes | None, Any, float]] = deque()
+        # The requests after the deferred one, in order: (parsed, counted, received, cost) or
+        # (None, reply ready, received, cost); received: time.monotonic() when the line was taken
+        # from the socket; cost: what it counts for against the bounds (_cost).
+        self.waiting: deque[tuple[Parsed | None, Any, float, int]] = deque()
+        self.waiting_bytes = 0
         self.commands = 0  # commands accepted on this connection and not yet answered
 
     @property
@@ -343,6 +371,7 @@ class ApiServer:
         self._jobs: queue.SimpleQueue[tuple[_Conn, Deferred] | None] = queue.SimpleQueue()
         self._commander: threading.Thread | None = None
         self.over_bound = 0  # commands answered with an error: too many in flight
+        self.waiting_bytes = 0  # what every connection's waiting requests count for (_cost)
         self._more: dict[int, _Conn] = {}  # connections with complete lines left for next turn
         self._batch = False  # in a connection's turn (server thread): replies sent at its end
         self._wake_r.setblocking(False)
@@ -541,11 +570,13 @@ class ApiServer:
                 self._more[id(conn)] = conn
                 return
             budget -= 1
-            line, x, received = conn.waiting.popleft()
-            if line is None:
+            parsed, x, received, cost = conn.waiting.popleft()
+            conn.waiting_bytes -= cost
+            self.waiting_bytes -= cost
+            if parsed is None:
                 self._send(conn, x)
             else:
-                self._answer(conn, line, x, received)
+                self._answer(conn, parsed, x, received)
         while not conn.closing:
             if budget == 0:
                 if b"\n" in conn.inbuf:
@@ -566,24 +597,25 @@ class ApiServer:
             if not line.strip():  # a blank line is no request: no reply, and no activity
                 continue
             counted = False
-            verb, rid = self._command_of(line)
+            parsed = parse_line(line)  # once: the answer uses it too
+            verb, rid = self._command_of(parsed)
             if verb is not None:
                 if conn.commands >= self.cfg.max_commands_in_flight:
-                    self._queue_or_send(conn, None, self._over_bound(conn, verb, rid), received)
+                    reply = self._over_bound(conn, verb, rid)
+                    self._queue_or_send(conn, None, reply, received, READY_REPLY_COST)
                     continue
                 conn.commands += 1
                 counted = True
             if conn.pending or conn.waiting:
-                self._queue_or_send(conn, line, counted, received)
+                self._queue_or_send(conn, parsed, counted, received, _cost(line))
             else:
-                self._answer(conn, line, counted, received)
+                self._answer(conn, parsed, counted, received)
 
-    def _command_of(self, line: bytes) -> tuple[str | None, Any]:
-        """``(verb, id)`` when the line is a command (a known verb that may wait for the loop),
-        else ``(None, None)``: its error or its answer comes in its turn."""
-        try:
-            req = parse_request(line)
-        except RequestError:
+    def _command_of(self, parsed: Parsed) -> tuple[str | None, Any]:
+        """``(verb, id)`` when the request is a command (a known verb that may wait for the
+        loop), else ``(None, None)``: its error or its answer comes in its turn."""
+        req, error = parsed
+        if error is not None:
             return None, None
         if not isinstance(req, dict) or not _speaks_version(req.get("v")):
             return None, None
@@ -606,24 +638,36 @@ class ApiServer:
             rid,
         )
 
-    def _queue_or_send(self, conn: _Conn, line: bytes | None, x: Any, received: float) -> None:
-        """Keep a line (or a reply ready, ``line`` None) in the connection's turn."""
+    def _queue_or_send(
+        self, conn: _Conn, parsed: Parsed | None, x: Any, received: float, cost: int
+    ) -> None:
+        """Keep a request (or a reply ready, ``parsed`` None) in the connection's turn, within
+        the bounds on what waits (else an error line, and this connection closes)."""
         if not (conn.pending or conn.waiting):
             self._send(conn, x)  # a reply ready, nothing ahead of it
             return
-        if len(conn.waiting) >= MAX_WAITING_LINES:
+        if conn.waiting_bytes + cost > MAX_WAITING_BYTES:
             self._refuse(
                 conn,
-                f"more than {MAX_WAITING_LINES} requests waiting on this connection (it does "
-                "not read its replies); closing",
+                f"more than {MAX_WAITING_BYTES} bytes of requests waiting on this connection "
+                f"({len(conn.waiting)} requests; it does not read its replies); closing",
             )
             return
-        conn.waiting.append((line, x, received))
+        if self.waiting_bytes + cost > MAX_WAITING_BYTES_TOTAL:
+            self._refuse(
+                conn,
+                f"the server holds {self.waiting_bytes} bytes of requests waiting on all "
+                f"connections (at most {MAX_WAITING_BYTES_TOTAL}); closing this one",
+            )
+            return
+        conn.waiting.append((parsed, x, received, cost))
+        conn.waiting_bytes += cost
+        self.waiting_bytes += cost
 
-    def _answer(self, conn: _Conn, line: bytes, counted: bool, received: float) -> None:
+    def _answer(self, conn: _Conn, parsed: Parsed, counted: bool, received: float) -> None:
         self.line_received_s = received
         try:
-            reply = self.handle_line(line, defer=True)
+            reply = self.handle_request(parsed, defer=True)
         finally:
             self.line_received_s = None
         if isinstance(reply, Deferred):
@@ -691,10 +735,16 @@ class ApiServer:
         """Parse, validate and answer one request line (never raises but to end the process).
         With ``defer``, a verb whose answer takes long returns its :class:`Deferred` (the
         server thread's way); otherwise its work is done here."""
+        return self.handle_request(parse_line(line), defer)
+
+    def handle_request(self, parsed: Parsed, defer: bool = False) -> Any:
+        """:meth:`handle_line` for a line already parsed (:func:`parse_line`)."""
         self.requests += 1
         rid = None
         try:
-            req = parse_request(line)
+            req, error = parsed
+            if error is not None:
+                raise error
             rid = req.get("id") if isinstance(req, dict) else None
             if not isinstance(req, dict):
                 raise RequestError(f"a request is a JSON object, got {type(req).__name__}")
@@ -791,7 +841,11 @@ class ApiServer:
             return
         with contextlib.suppress(KeyError, ValueError):
             self._sel.unregister(sock)
-        self.conns.pop(fd, None)
+        conn = self.conns.pop(fd, None)
+        if conn is not None:  # what waited on it is let go with it
+            self.waiting_bytes -= conn.waiting_bytes
+            conn.waiting_bytes = 0
+            conn.waiting.clear()
         sock.close()
 
     def _close(self, conn: _Conn) -> None:

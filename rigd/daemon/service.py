@@ -24,6 +24,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 from queue import SimpleQueue
 from types import FrameType
 from typing import Any, TextIO
@@ -199,14 +200,22 @@ class Daemon(Reloading, Supervision, Shutdown):
         log.info("stopped", reason=self._stop_signal or "shutdown request", ticks=0)
         return 0
 
-    def _setup_recorder(self, link: CoreLink) -> None:
+    def _close_abandoned_runs(self, state_dir: Path) -> None:
+        """The runs a dead daemon left open, closed; a folder that cannot be read or written
+        (a full disk, a file of another uid) is logged and the start goes on: the old runs'
+        record is not worth the new run."""
         cfg = self.cfg
-        if not (cfg.recorder.enabled and self.recording.path is not None):
+        try:
+            closed = close_abandoned_runs(state_dir, cfg.rig.valve.null_v, cfg.rig.period_s)
+        except OSError as exc:
+            self.log.error(
+                "runs_not_closed",
+                state_dir=str(state_dir),
+                error=f"{exc.strerror or exc} ({exc.filename or state_dir})",
+                message="the runs a dead daemon left open could not be closed; starting anyway",
+            )
             return
-
-        for folder in close_abandoned_runs(
-            self.recording.path, cfg.rig.valve.null_v, cfg.rig.period_s
-        ):
+        for folder in closed:
             self.log.warning(
                 "run_closed",
                 path=str(folder),
@@ -214,6 +223,13 @@ class Daemon(Reloading, Supervision, Shutdown):
                 message="the run's daemon died with it open; closed at this start, the row of "
                 "the null appended",
             )
+
+    def _setup_recorder(self, link: CoreLink) -> None:
+        cfg = self.cfg
+        if not (cfg.recorder.enabled and self.recording.path is not None):
+            return
+
+        self._close_abandoned_runs(self.recording.path)
 
         def control(on: bool) -> int | None:
             assert self.port is not None

@@ -3,6 +3,7 @@ against the core's own death or stop."""
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import threading
@@ -16,6 +17,7 @@ from rigd.config.load import Config
 from rigd.daemon.startup import RunOptions, core_spec
 from rigd.daemon.supervisor import CoreLink
 from rigd.loop.shm import H_HEARTBEAT_NS
+from rigd.loop.spec import CoreSpec
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 # Long enough that a core ticking on a loaded machine is never tripped by mistake; the tests
@@ -24,9 +26,15 @@ WATCHDOG_S = 0.5
 DEADLINE_S = 60.0
 
 
+def _spec(cfg: Config) -> CoreSpec:
+    # No SCHED_FIFO and no mlockall for tests (a shared machine, as tests/daemon/test_daemon.py).
+    cfg = dataclasses.replace(cfg, realtime=dataclasses.replace(cfg.realtime, enabled=False))
+    return core_spec(cfg, RunOptions(CONFIG_DIR, sim=True), cfg.sim.plant)
+
+
 @pytest.fixture
 def link(cfg: Config) -> Iterator[CoreLink]:
-    spec = core_spec(cfg, RunOptions(CONFIG_DIR, sim=True), cfg.sim.plant)
+    spec = _spec(cfg)
     link = CoreLink(spec, watchdog_s=WATCHDOG_S)
     end = time.monotonic() + DEADLINE_S
     while link.ch.header[H_HEARTBEAT_NS] <= 0:  # ticking
@@ -96,8 +104,7 @@ def test_the_core_holds_the_rig_lock_until_it_has_let_go_of_the_card(
     path = tmp_path / "rigd.sock.lock"
     lock = RigLock(path)
     lock.acquire()
-    spec = core_spec(cfg, RunOptions(CONFIG_DIR, sim=True), cfg.sim.plant)
-    link = CoreLink(spec, watchdog_s=WATCHDOG_S, lock_fd=lock.fileno())
+    link = CoreLink(_spec(cfg), watchdog_s=WATCHDOG_S, lock_fd=lock.fileno())
     try:
         # The supervisor's hold ends (as at its SIGKILL) while the core still has the card: a
         # second program must not take the lock and open the card beside it.

@@ -3,6 +3,7 @@ and status answers whatever the loop or another client is doing."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -197,3 +198,90 @@ def test_a_slow_record_does_not_hold_up_another_clients_command(
         (rec,) = replies(a, 1)
     assert stop["ok"], stop
     assert rec["ok"] and rec["id"] == "rec" and rec["segment"] == 0
+
+
+def _read_until_closed(sock: socket.socket) -> list[dict[str, Any]]:
+    """The reply lines until the server closes (with lines of ours unread, a reset)."""
+    got = []
+    f = sock.makefile("rb")
+    with contextlib.suppress(ConnectionResetError):
+        for line in f:
+            got.append(json.loads(line))
+    return got
+
+
+def test_a_connection_over_its_waiting_bytes_gets_an_error_and_the_others_are_served(
+    cfg: Config, tmp_path: Path
+) -> None:
+    from rigd.daemon import server as server_module
+
+    dcfg = DaemonConfig(max_clients_per_uid=64, reply_timeout_s=DEADLINE_S)
+    path = tmp_path / "w.sock"
+    # Status lines behind a command the stopped loop holds: each waits, and counts.
+    # About 1.4 times the bound (a status line counts for about 350 bytes), all in the socket's
+    # buffer at once.
+    n = server_module.MAX_WAITING_BYTES // 250
+    with Running(cfg, path, dcfg, run_loop=False) as r:
+        flood = raw(path)
+        flood.sendall(b'{"v": 1, "verb": "stop", "id": "first"}\n' + lines("status", n))
+        got = _read_until_closed(flood)
+        assert len(got) < n
+        assert (
+            not got[-1]["ok"]
+            and "bytes of requests waiting on this connection" in (got[-1]["error"])
+        )
+        with Client(path, timeout_s=DEADLINE_S) as other:
+            assert other.request("status")["ok"]  # the daemon carries on
+            wait_for("the flood's bytes let go", lambda: r.server.waiting_bytes == 0)
+
+
+def test_the_total_waiting_bytes_are_bounded_across_connections(
+    cfg: Config, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from rigd.daemon import server as server_module
+
+    cost = sum(server_module._cost(x) for x in lines("status", 100).splitlines())
+    monkeypatch.setattr(server_module, "MAX_WAITING_BYTES_TOTAL", cost * 3 // 2)
+    dcfg = DaemonConfig(max_clients_per_uid=64, reply_timeout_s=DEADLINE_S)
+    path = tmp_path / "t.sock"
+    with Running(cfg, path, dcfg, run_loop=False) as r:
+        a, b = raw(path), raw(path)
+        a.sendall(b'{"v": 1, "verb": "stop", "id": "first"}\n' + lines("status", 100))
+        wait_for("a's lines waiting", lambda: r.server.waiting_bytes == cost)
+        b.sendall(b'{"v": 1, "verb": "stop", "id": "first"}\n' + lines("status", 100))
+        got_b = _read_until_closed(b)
+        assert "requests waiting on all connections" in got_b[-1]["error"], got_b[-1]
+        r.thread.start()  # a's command is answered, then every line behind it, in order
+        got_a = replies(a, 101)
+    assert got_a[0]["id"] == "first" and got_a[0]["ok"]
+    assert [g["id"] for g in got_a[1:]] == list(range(100))
+    assert all(g["ok"] for g in got_a[1:])
+
+
+def test_each_line_is_parsed_once(
+    cfg: Config, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from rigd.daemon import server as server_module
+
+    parsed: list[bytes] = []
+    parse = server_module.parse_request
+
+    def counting(line: bytes) -> Any:
+        parsed.append(line)
+        return parse(line)
+
+    monkeypatch.setattr(server_module, "parse_request", counting)
+    dcfg = DaemonConfig(max_clients_per_uid=64, reply_timeout_s=DEADLINE_S)
+    path = tmp_path / "p.sock"
+    with Running(cfg, path, dcfg) as r:
+        s = raw(path)
+        s.sendall(
+            b'{"v": 1, "verb": "setpoint", "mm": 40, "id": 0}\n'
+            b'{"v": 1, "verb": "stop", "id": 1}\n'
+            b'{"v": 1, "verb": "status", "id": 2}\n'
+            b"not json\n"
+        )
+        got = replies(s, 4)
+        assert r.server.requests == 4
+    assert [g.get("id") for g in got] == [0, 1, 2, None]
+    assert len(parsed) == 4

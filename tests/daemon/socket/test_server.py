@@ -164,16 +164,16 @@ def test_every_parse_failure_is_answered_over_the_socket_and_the_server_goes_on(
 def test_a_broken_connection_ends_alone(cfg: Config, tmp_path: Path, tick_after: TickAfter) -> None:
     path = tmp_path / "s.sock"
     with Running(cfg, path, DaemonConfig()) as r:
-        handle = r.server.handle_line
+        handle = r.server.handle_request
         calls = []
 
-        def broken_once(line: bytes, defer: bool = False) -> Any:
-            calls.append(line)
+        def broken_once(parsed: Any, defer: bool = False) -> Any:
+            calls.append(parsed)
             if len(calls) == 1:
                 raise MemoryError("in the middle of a connection")
-            return handle(line, defer)
+            return handle(parsed, defer)
 
-        r.server.handle_line = broken_once  # type: ignore[method-assign]
+        r.server.handle_request = broken_once  # type: ignore[method-assign]
         with Client(path) as c, pytest.raises(DaemonUnreachableError, match="closed"):
             c.request("status")
         with Client(path) as c:

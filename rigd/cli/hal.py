@@ -71,6 +71,7 @@ def _pulse(
                 break
             if not rig.soft_min_mm <= loop.sample.position_mm <= rig.soft_max_mm:
                 stopped = " (stopped: outside the soft limits)"
+                loop.drive(0.0)  # this tick's command is the null, not the pulse held on
                 break
             loop.drive(direction * pulse_v)
     finally:
@@ -322,9 +323,18 @@ def _clocked(cfg: Config, report: Report) -> None:
     daq = dataclasses.replace(cfg.daq, pacing="hardware")
     rig = cfg.rig
     doc, problems = report.doc, report.problems
+
+    class EnableHeldLow(NidaqBackend):
+        """The daemon's backend whose enable line the loop's first good tick does not raise:
+        the clocked step cannot move the piston (air may be on)."""
+
+        def armed(self, ok: bool) -> None:
+            if not ok:
+                super().armed(False)
+
     # The daemon's own tasks, with the AO read back in the AI task: the step is seen at the pin
     # while the clocked tasks run, not after close (when only the on-demand null is left).
-    backend = NidaqBackend(daq, rig, readback_channel=daq.readback_channel())
+    backend = EnableHeldLow(daq, rig, readback_channel=daq.readback_channel())
 
     def run() -> None:
         doc["sample_rate_hz"] = backend.sample_rate_hz
@@ -356,10 +366,11 @@ def _clocked(cfg: Config, report: Report) -> None:
 
 
 def _clocked_ticks(backend: NidaqBackend, cfg: Config, report: Report, sample: Sample) -> None:
-    """``daq.check.clocked_s`` of hardware-timed ticks, the enable line low throughout: a third
-    at the null, a third at a clocked step of ``daq.check.pulse_v``, a third at the null; the AO
-    read back every tick. Problems: late ticks beyond ``max_late_ticks``, a step that never
-    reached the pin."""
+    """``daq.check.clocked_s`` of hardware-timed ticks through the daemon's loop and its
+    envelope (limits, NaN, pressures, the overrun rules), as ``--allow-motion``'s pulses, the
+    enable line low throughout: a third at the null, a third at a clocked step of
+    ``daq.check.pulse_v``, a third at the null; the AO read back every tick. Problems: a loop
+    fault, late ticks beyond ``max_late_ticks``, a step that never reached the pin."""
     null_v = cfg.rig.valve.null_v
     check = cfg.daq.check
     tol = check.readback_tolerance_v
@@ -367,29 +378,31 @@ def _clocked_ticks(backend: NidaqBackend, cfg: Config, report: Report, sample: S
     step_v = backend.clamp_valve(null_v + cfg.rig.valve.polarity * check.pulse_v)
     stepping = cfg.daq.valve_enable_line is not None  # the step only behind a low enable line
     first, last = n // 3, 2 * n // 3
-    late = missed = 0
+    missed = 0
     worst_s = 0.0
     done = 0
     step_seen: list[float] = []  # the read-back of the step's ticks
     null_seen = float("nan")
-    backend.start()
+    loop = _open_loop(backend, cfg.rig, cfg)
     try:
         for k in range(n):
-            if k:
-                lateness = backend.wait_next_tick()
-                worst_s = max(worst_s, lateness)
-                if backend.pacer.missed:
-                    late += 1
-                    missed += backend.pacer.missed
-            backend.read(sample)
+            if not loop.sense():
+                break
+            worst_s = max(worst_s, loop.lateness_s)
+            missed += loop.missed
             if first < k <= last and stepping:
                 step_seen.append(backend.readback_v)  # what the pin held at this tick's edge
             elif k > last:
                 null_seen = backend.readback_v
-            backend.write(step_v if stepping and first <= k < last else null_v)
+            loop.drive(check.pulse_v if stepping and first <= k < last else 0.0)
             done += 1
-    except BackendError as exc:
-        report.problems.append(f"tick {done + 1} of {n}: {exc}")
+    finally:
+        late = loop.late_ticks
+        loop.finish()  # the null; the enable line stays low
+    if loop.state == "fault":
+        report.problems.append(
+            f"tick {done + 1} of {n}: the loop stopped the check: {loop.fault_reason or 'fault'}"
+        )
     doc = report.doc
     reached = [v for v in step_seen if abs(v - step_v) <= tol]
     doc.update(

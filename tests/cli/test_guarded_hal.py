@@ -181,3 +181,45 @@ def test_with_a_charge_pump_the_pulses_tick_at_the_rigs_period(
     runs = [(v, len(list(g))) for v, g in groupby(v for _, v, _ in driver.writes)]
     # 0.2 s at the rig's 1 kHz: an edge of the pump every period keeps its monostable retriggered
     assert [r for r in runs if r[0] != 5.0] == [(5.5, 200), (4.5, 200)]
+
+
+def test_a_pulse_leaving_the_soft_limits_ends_its_tick_at_null(
+    driver: FakeDriver, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import rigd.cli.hal as hal_cli
+
+    ended: list[tuple[int, float]] = []  # each tick the loop ended: (tick, valve_v)
+    sensed: list[int] = []
+    make = hal_cli._open_loop
+
+    class Ends:
+        def push(self, loop: Any) -> None:
+            ended.append((loop.tick, loop.valve_v))
+
+    def counted(*args: Any) -> Any:
+        loop = make(*args)
+        loop.sinks.append(Ends())
+        sense = loop.sense
+
+        def counting_sense() -> bool:
+            sensed.append(loop.tick + 1)
+            return bool(sense())
+
+        loop.sense = counting_sense
+        return loop
+
+    monkeypatch.setattr(hal_cli, "_open_loop", counted)
+    write = driver._write_ao
+
+    def beyond_soft_max_after_five_pulse_writes(*args: Any) -> Any:
+        out = write(*args)
+        if [v for _, v, _ in driver.writes].count(5.5) == 5:
+            driver.ai_volts[0] = 301.0 / 30.48  # past soft_max_mm (299.8), inside the stroke
+        return out
+
+    driver.interp.write_analog_f64.side_effect = beyond_soft_max_after_five_pulse_writes
+    result = CliRunner().invoke(app, ["hal", "check", "--allow-motion"])
+    assert "(stopped: outside the soft limits)" in result.output, result.output
+    # Every tick the loop began it ended, the one that saw the piston outside with the null.
+    assert [t for t, _ in ended] == sensed
+    assert ended[:6] == [(1, 5.5), (2, 5.5), (3, 5.5), (4, 5.5), (5, 5.5), (6, 5.0)]

@@ -275,6 +275,28 @@ def test_hal_check_clocked_runs_the_hardware_timed_mode_and_proves_the_clocked_s
     assert driver.resets == [] and driver.held == {}
 
 
+def test_hal_check_clocked_ticks_through_the_loops_envelope(
+    driver: FakeDriver, realtime_asked: list[Any]
+) -> None:
+    write = driver._write_ao
+    at: list[int] = []
+
+    def nan_during_the_step(*args: Any) -> Any:
+        out = write(*args)
+        if not at and [v for _, v, _ in driver.writes].count(5.5) == 100:
+            at.append(len(driver.writes))
+            driver.ai_volts[0] = np.nan  # the position reading is lost mid-step
+        return out
+
+    driver.interp.write_analog_f64.side_effect = nan_during_the_step
+    result = CliRunner().invoke(app, ["hal", "check", "--clocked"])
+    assert result.exit_code == 1, result.output
+    assert "the loop stopped the check: " in result.output and "NaN" in result.output
+    values = [v for _, v, _ in driver.writes]
+    assert at and set(values[at[0] :]) == {5.0}  # the null at the next tick, and only it
+    assert {level for _, level in driver.do_writes} == {False}  # the enable line stayed low
+
+
 def test_hal_check_clocked_fails_when_the_clocked_values_never_reach_the_pin(
     driver: FakeDriver,
 ) -> None:

@@ -105,6 +105,11 @@ class Transfer:
     switch's transient is never stored in the integrator, so nothing is left to unwind at
     ``ki e``. Numbers only, no allocation: the loop calls :meth:`apply` every active tick while
     it fades.
+
+    Not the laws' ``reset(u0=...)``, though both make the first output the command held: that
+    one sets the integral to ``u0 - p - d - fss`` (closed-loop identification starts from it),
+    so the whole difference sits in the integrator and unwinds at ``ki e``; folding the two
+    would change either the switch or the identification.
     """
 
     __slots__ = (

@@ -4,7 +4,6 @@ verbs that open the card, and ``hal check``'s motion through the loop's envelope
 from __future__ import annotations
 
 import os
-import time
 from itertools import groupby
 from pathlib import Path
 from typing import Any
@@ -26,8 +25,10 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
 @pytest.fixture
 def driver(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> Any:
-    """The fake card; the default config the shipped one with the valve enable line wired and
-    the rig's cylinder given (identification on the rig needs it)."""
+    """The fake card; the default config the shipped one with the valve enable line wired, the
+    rig's cylinder given (identification on the rig needs it) and the overrun rules off (the
+    software-paced fake ticks on the wall clock: a loaded machine's late ticks are not what
+    these tests are about; the overrun case turns them on and stalls a tick by count)."""
     monkeypatch.setenv("RIGD_CONFIG", str(_rig_config(tmp_path_factory.mktemp("rig"))))
     with fake_driver() as d:
         _system(d)
@@ -39,12 +40,21 @@ def _lock() -> RigLock:
     return RigLock(lock_path(Path(os.environ["RIGD_SOCKET"])))
 
 
-def _rig_config(tmp_path: Path) -> Path:
+def _rig_config(tmp_path: Path, overrun_rules: bool = False) -> Path:
     d = _config(tmp_path)
     doc = yaml.safe_load((d / "identify.yaml").read_text())
     doc["identify"].update(bore_mm=50.0, rod_mm=20.0)
     (d / "identify.yaml").write_text(yaml.safe_dump(doc))
+    if not overrun_rules:
+        _overrun_rules_off(d)
     return d
+
+
+def _overrun_rules_off(d: Path) -> None:
+    daemon_yaml = d / "daemon.yaml"
+    doc = yaml.safe_load(daemon_yaml.read_text())
+    doc["daemon"]["overrun"] = {"max_consecutive": None, "budget_count": None, "max_stall_s": None}
+    daemon_yaml.write_text(yaml.safe_dump(doc))
 
 
 def _refusal(result: Any) -> str:
@@ -133,7 +143,24 @@ def _pressure(driver: FakeDriver) -> None:
 
 
 def _overrun(driver: FakeDriver) -> None:
-    time.sleep(0.3)  # the tick stalls 30 periods of 10 ms: beyond daemon.overrun.max_stall_s
+    # The next wait comes back 200 periods late (a count, not a sleep): a stall beyond
+    # daemon.overrun.max_stall_s (see _stall_by_count).
+    driver.stall_next_wait = True  # type: ignore[attr-defined]
+
+
+def _stall_by_count(driver: FakeDriver, monkeypatch: pytest.MonkeyPatch) -> None:
+    from hal.nidaq.backend import NidaqBackend
+
+    wait = NidaqBackend.wait_next_tick
+
+    def wait_next_tick(self: NidaqBackend) -> float:
+        lateness = wait(self)
+        if getattr(driver, "stall_next_wait", False):
+            driver.stall_next_wait = False  # type: ignore[attr-defined]
+            self.pacer.missed = 200
+        return lateness
+
+    monkeypatch.setattr(NidaqBackend, "wait_next_tick", wait_next_tick)
 
 
 FAULTS = {
@@ -145,8 +172,16 @@ FAULTS = {
 
 
 @pytest.mark.parametrize("fault", list(FAULTS))
-def test_a_fault_during_a_hal_check_pulse_ends_at_null(driver: FakeDriver, fault: str) -> None:
+def test_a_fault_during_a_hal_check_pulse_ends_at_null(
+    driver: FakeDriver,
+    fault: str,
+    monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+) -> None:
     inject, words = FAULTS[fault]
+    if fault == "overrun":  # the rules under test: on, with the stall given by count
+        monkeypatch.setenv("RIGD_CONFIG", str(_rig_config(tmp_path, overrun_rules=True)))
+        _stall_by_count(driver, monkeypatch)
     write = driver._write_ao
     at: list[int] = []
 
@@ -171,11 +206,7 @@ def test_with_a_charge_pump_the_pulses_tick_at_the_rigs_period(
     driver: FakeDriver, tmp_path: Path
 ) -> None:
     d = _config(tmp_path, valve_enable_pump=True)
-    # Wall-clock overruns depend on the machine's load, not on the code under test here.
-    daemon_yaml = d / "daemon.yaml"
-    doc = yaml.safe_load(daemon_yaml.read_text())
-    doc["daemon"]["overrun"] = {"max_consecutive": None, "budget_count": None, "max_stall_s": None}
-    daemon_yaml.write_text(yaml.safe_dump(doc))
+    _overrun_rules_off(d)  # wall-clock overruns depend on the machine's load
     result = CliRunner().invoke(app, ["hal", "check", "--allow-motion", "--config", str(d)])
     assert result.exit_code == 0, result.output
     runs = [(v, len(list(g))) for v, g in groupby(v for _, v, _ in driver.writes)]

@@ -40,6 +40,28 @@ def _runs(d: DaemonProcess) -> list[Path]:
     return sorted(p for p in (d.dir / "state" / "runs").iterdir() if p.is_dir())
 
 
+def _wait_driving_rows_on_disk(d: DaemonProcess) -> None:
+    """Until the run's CSV ends on a whole row that drives the valve (the writer flushed the
+    move's rows): what a record cut short by a death must keep."""
+    from rigd.daemon.recorder import CSV_NAME
+
+    def last_row_drives() -> bool:
+        runs = _runs(d) if (d.dir / "state" / "runs").is_dir() else []
+        csv = runs[-1] / CSV_NAME if runs else None
+        if csv is None or not csv.exists():
+            return False
+        lines = csv.read_text().split("\n")
+        if len(lines) < 3:  # the header, a whole row, what follows the last newline
+            return False
+        valve = lines[0].split(",").index("valve_v")
+        return float(lines[-2].split(",")[valve]) != 5.0
+
+    end = time.monotonic() + DEADLINE_S
+    while not last_row_drives():
+        assert time.monotonic() < end, f"no driving row on disk within {DEADLINE_S} s"
+        time.sleep(0.05)
+
+
 def _assert_ended_at_null(run: Path, reason: str) -> None:
     """The run's sidecar names how it ended; its last row is the valve at its null (5 V), one
     tick after the row before it, which drove the valve."""
@@ -168,7 +190,7 @@ def test_the_next_start_closes_the_run_of_a_supervisor_that_died(tmp_path: Path)
     core = d.status()["core"]["pid"]
     with Client(d.socket) as c:
         _start_moving(d, c)
-    time.sleep(1.5)  # past a flush: rows of the run on disk
+    _wait_driving_rows_on_disk(d)
     kill_supervisor(d, core)
     (run,) = _runs(d)
     assert not json.loads((run / "meta.json").read_text())["complete"]

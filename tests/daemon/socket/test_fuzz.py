@@ -21,7 +21,9 @@ from tests.daemon.socket.test_requests import Running
 
 TickAfter = Callable[[Client, int], int]
 
-DCFG = DaemonConfig(max_request_bytes=4096, reply_timeout_s=1.0)
+# The watcher connection stays idle while the examples run, which on a loaded machine takes
+# longer than the default request timeout (10 s): the idle timeout is not under test here.
+DCFG = DaemonConfig(max_request_bytes=4096, reply_timeout_s=1.0, request_timeout_s=600.0)
 # Every verb but shutdown (which would end the loop: asserted elsewhere), and some that are not.
 VERBS = ["status", "switch", "setpoint", "move", "sine", "stop", "reset", "reload", "sim", "record"]
 FIELDS = [

@@ -20,9 +20,9 @@ from rigd.loop.shm import H_HEARTBEAT_NS
 from rigd.loop.spec import CoreSpec
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
-# Long enough that a core ticking on a loaded machine is never tripped by mistake; the tests
-# wait for events, never for a time.
-WATCHDOG_S = 0.5
+# Long enough that a core ticking on a loaded machine is never tripped by mistake (the daemon's
+# own tests use 10 s for that reason); the tests wait for events, never for a time.
+WATCHDOG_S = 5.0
 DEADLINE_S = 60.0
 
 

@@ -17,7 +17,7 @@ from rigd.cli import app
 from rigd.daemon.startup import InstanceLock, StartError
 from rigd.platform.lock import RigLock, lock_path
 from tests._nidaq_fake import FakeDriver, fake_driver
-from tests.cli.test_nidaq_cli import _config, _system
+from tests.cli.test_nidaq_cli import _config, _system, inject_after_writes
 from tests.daemon.test_daemon import DaemonProcess
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
@@ -182,17 +182,7 @@ def test_a_fault_during_a_hal_check_pulse_ends_at_null(
     if fault == "overrun":  # the rules under test: on, with the stall given by count
         monkeypatch.setenv("RIGD_CONFIG", str(_rig_config(tmp_path, overrun_rules=True)))
         _stall_by_count(driver, monkeypatch)
-    write = driver._write_ao
-    at: list[int] = []
-
-    def fault_on_the_fifth_pulse_write(*args: Any) -> Any:
-        out = write(*args)
-        if not at and [v for _, v, _ in driver.writes].count(5.5) == 5:
-            at.append(len(driver.writes))
-            inject(driver)
-        return out
-
-    driver.interp.write_analog_f64.side_effect = fault_on_the_fifth_pulse_write
+    at = inject_after_writes(driver, 5.5, 5, inject)  # on the fifth pulse write
     result = CliRunner().invoke(app, ["hal", "check", "--allow-motion"])
     assert result.exit_code == 1, result.output
     assert "a valve pulse was stopped by a loop fault" in result.output
@@ -240,15 +230,11 @@ def test_a_pulse_leaving_the_soft_limits_ends_its_tick_at_null(
         return loop
 
     monkeypatch.setattr(hal_cli, "_open_loop", counted)
-    write = driver._write_ao
 
-    def beyond_soft_max_after_five_pulse_writes(*args: Any) -> Any:
-        out = write(*args)
-        if [v for _, v, _ in driver.writes].count(5.5) == 5:
-            driver.ai_volts[0] = 301.0 / 30.48  # past soft_max_mm (299.8), inside the stroke
-        return out
+    def beyond_soft_max(d: FakeDriver) -> None:
+        d.ai_volts[0] = 301.0 / 30.48  # past soft_max_mm (299.8), inside the stroke
 
-    driver.interp.write_analog_f64.side_effect = beyond_soft_max_after_five_pulse_writes
+    inject_after_writes(driver, 5.5, 5, beyond_soft_max)
     result = CliRunner().invoke(app, ["hal", "check", "--allow-motion"])
     assert "(stopped: outside the soft limits)" in result.output, result.output
     # Every tick the loop began it ended, the one that saw the piston outside with the null.

@@ -7,6 +7,7 @@ import json
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from itertools import groupby
 from pathlib import Path
 from typing import Any
@@ -275,20 +276,32 @@ def test_hal_check_clocked_runs_the_hardware_timed_mode_and_proves_the_clocked_s
     assert driver.resets == [] and driver.held == {}
 
 
-def test_hal_check_clocked_ticks_through_the_loops_envelope(
-    driver: FakeDriver, realtime_asked: list[Any]
-) -> None:
+def inject_after_writes(
+    driver: FakeDriver, value: float, count: int, inject: Callable[[FakeDriver], None]
+) -> list[int]:
+    """``inject(driver)`` once the AO has been written ``value`` ``count`` times; the list
+    returned gets the number of AO writes at that moment."""
     write = driver._write_ao
     at: list[int] = []
 
-    def nan_during_the_step(*args: Any) -> Any:
+    def injecting(*args: Any) -> Any:
         out = write(*args)
-        if not at and [v for _, v, _ in driver.writes].count(5.5) == 100:
+        if not at and [v for _, v, _ in driver.writes].count(value) == count:
             at.append(len(driver.writes))
-            driver.ai_volts[0] = np.nan  # the position reading is lost mid-step
+            inject(driver)
         return out
 
-    driver.interp.write_analog_f64.side_effect = nan_during_the_step
+    driver.interp.write_analog_f64.side_effect = injecting
+    return at
+
+
+def test_hal_check_clocked_ticks_through_the_loops_envelope(
+    driver: FakeDriver, realtime_asked: list[Any]
+) -> None:
+    def lose_the_position(d: FakeDriver) -> None:
+        d.ai_volts[0] = np.nan  # the position reading is lost mid-step
+
+    at = inject_after_writes(driver, 5.5, 100, lose_the_position)
     result = CliRunner().invoke(app, ["hal", "check", "--clocked"])
     assert result.exit_code == 1, result.output
     assert "the loop stopped the check: " in result.output and "NaN" in result.output

@@ -24,6 +24,7 @@ import os
 import signal
 import threading
 import time
+from pathlib import Path
 from queue import SimpleQueue
 from types import FrameType
 from typing import Any, TextIO
@@ -58,7 +59,7 @@ from rigd.loop.messages import Event
 from rigd.platform.lock import lock_path
 from rigd.platform.notify import Notifier
 from rigd.platform.rt import leave_realtime
-from rigd.protocol import default_socket_path
+from rigd.protocol import socket_path
 
 __all__ = ["Daemon", "RunOptions", "StartError", "run"]
 
@@ -85,7 +86,7 @@ class Daemon(Reloading, Supervision, Shutdown):
         self.recorder: Recorder | None = None
         self.stream: StreamHub | None = None
         self.recording = recording_place(cfg, opts.state_dir)
-        self.socket_path = opts.socket_path or default_socket_path(cfg.daemon.socket_path)
+        self.socket_path = socket_path(opts.socket_path, cfg.daemon.socket_path)
         self.lock = InstanceLock(lock_path(self.socket_path))
         self.api: ApiServer | None = None
         self.info: dict[str, Any] = {
@@ -160,6 +161,7 @@ class Daemon(Reloading, Supervision, Shutdown):
                 core_spec(self.cfg, self.opts, self.plant_kind),
                 watchdog_s,
                 watchdog_scheduler=watchdog_scheduler(self.cfg),
+                lock_fd=self.lock.fileno(),
             )
         except CoreStartError as exc:
             raise StartError(f"cannot open the backend: {exc}") from None
@@ -200,14 +202,22 @@ class Daemon(Reloading, Supervision, Shutdown):
         log.info("stopped", reason=self._stop_signal or "shutdown request", ticks=0)
         return 0
 
-    def _setup_recorder(self, link: CoreLink) -> None:
+    def _close_abandoned_runs(self, state_dir: Path) -> None:
+        """The runs a dead daemon left open, closed; a folder that cannot be read or written
+        (a full disk, a file of another uid) is logged and the start goes on: the old runs'
+        record is not worth the new run."""
         cfg = self.cfg
-        if not (cfg.recorder.enabled and self.recording.path is not None):
+        try:
+            closed = close_abandoned_runs(state_dir, cfg.rig.valve.null_v, cfg.rig.period_s)
+        except OSError as exc:
+            self.log.error(
+                "runs_not_closed",
+                state_dir=str(state_dir),
+                error=f"{exc.strerror or exc} ({exc.filename or state_dir})",
+                message="the runs a dead daemon left open could not be closed; starting anyway",
+            )
             return
-
-        for folder in close_abandoned_runs(
-            self.recording.path, cfg.rig.valve.null_v, cfg.rig.period_s
-        ):
+        for folder in closed:
             self.log.warning(
                 "run_closed",
                 path=str(folder),
@@ -215,6 +225,13 @@ class Daemon(Reloading, Supervision, Shutdown):
                 message="the run's daemon died with it open; closed at this start, the row of "
                 "the null appended",
             )
+
+    def _setup_recorder(self, link: CoreLink) -> None:
+        cfg = self.cfg
+        if not (cfg.recorder.enabled and self.recording.path is not None):
+            return
+
+        self._close_abandoned_runs(self.recording.path)
 
         def control(on: bool) -> int | None:
             assert self.port is not None

@@ -7,6 +7,7 @@ import json
 import shutil
 import subprocess
 import sys
+from collections.abc import Callable
 from itertools import groupby
 from pathlib import Path
 from typing import Any
@@ -273,6 +274,40 @@ def test_hal_check_clocked_runs_the_hardware_timed_mode_and_proves_the_clocked_s
     assert [t.hwtsp for t in ao_tasks] == [True, False]
     assert all(t.state == "cleared" for t in driver.tasks.values())
     assert driver.resets == [] and driver.held == {}
+
+
+def inject_after_writes(
+    driver: FakeDriver, value: float, count: int, inject: Callable[[FakeDriver], None]
+) -> list[int]:
+    """``inject(driver)`` once the AO has been written ``value`` ``count`` times; the list
+    returned gets the number of AO writes at that moment."""
+    write = driver._write_ao
+    at: list[int] = []
+
+    def injecting(*args: Any) -> Any:
+        out = write(*args)
+        if not at and [v for _, v, _ in driver.writes].count(value) == count:
+            at.append(len(driver.writes))
+            inject(driver)
+        return out
+
+    driver.interp.write_analog_f64.side_effect = injecting
+    return at
+
+
+def test_hal_check_clocked_ticks_through_the_loops_envelope(
+    driver: FakeDriver, realtime_asked: list[Any]
+) -> None:
+    def lose_the_position(d: FakeDriver) -> None:
+        d.ai_volts[0] = np.nan  # the position reading is lost mid-step
+
+    at = inject_after_writes(driver, 5.5, 100, lose_the_position)
+    result = CliRunner().invoke(app, ["hal", "check", "--clocked"])
+    assert result.exit_code == 1, result.output
+    assert "the loop stopped the check: " in result.output and "NaN" in result.output
+    values = [v for _, v, _ in driver.writes]
+    assert at and set(values[at[0] :]) == {5.0}  # the null at the next tick, and only it
+    assert {level for _, level in driver.do_writes} == {False}  # the enable line stayed low
 
 
 def test_hal_check_clocked_fails_when_the_clocked_values_never_reach_the_pin(

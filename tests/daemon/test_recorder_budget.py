@@ -291,10 +291,11 @@ def _tmpfs(where: Path, size: str) -> Any:
 def _fill(where: Path) -> Path:
     """Fill the filesystem until ENOSPC; the filler file is returned for deletion."""
     filler = where / "filler"
-    with filler.open("wb") as fh, contextlib.suppress(OSError):
+    # Unbuffered: a buffered file's close retries the failed flush and raises ENOSPC outside
+    # the suppress (the order the with statement's exits run in).
+    with filler.open("wb", buffering=0) as fh, contextlib.suppress(OSError):
         while True:
             fh.write(b"\0" * 65536)
-            fh.flush()
     return filler
 
 

@@ -10,10 +10,13 @@
     open loop from each segment's rest state (compiled), residuals on position and both
     pressures over all fit segments; scipy ``least_squares`` (trust region, bounded).
 
-Intervals: a bootstrap over segments (resampled within each kind, refitted from the optimum)
-and the Gauss-Newton interval of (c) with the residuals' lag-one correlation counted (fewer
-independent samples than ticks); the wider of the two is reported, so neither a flat cost
-nor a few segments makes it narrow. A parameter is ``resolved`` when that interval's half
+Intervals: a bootstrap over segments (resampled within each kind, start states drawn within
+their errors, refitted from the optimum; its percentiles and the normal interval of the
+refits' spread, which a few refits can place), the Gauss-Newton interval of (c) with the
+residuals' lag-one correlation counted (fewer independent samples than ticks) and the start
+states' measurement errors propagated (each replay starts from a measured state), and a slice
+through the cost; the union is reported, so neither a flat cost nor a few segments makes it
+narrow. A parameter is ``resolved`` when that interval's half
 width is within :data:`RESOLVED_REL` of its value and it stays off the search bounds; else its
 interval is the bound the data give.
 """
@@ -27,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.stats import t as student_t
 
 from hal.physics import FrictionParams
 from hal.rig import RigParams
@@ -257,10 +261,14 @@ def stage_friction(twin: Twin, exp: Experiment) -> tuple[float | None, float | N
     return mass, fc, fv
 
 
-def _gauss_newton(obj: _Objective, z: np.ndarray) -> tuple[np.ndarray | None, float]:
-    """Standard errors of the free z at ``z`` (inf where the Jacobian cannot tell), and the
-    cost rise that is significant at 95 % (one parameter: half the chi-square quantile, in the
-    cost's units, with the residuals' variance and correlation)."""
+def _gauss_newton(
+    obj: _Objective, z: np.ndarray, state_sd: np.ndarray | None = None
+) -> tuple[np.ndarray | None, np.ndarray | None, float]:
+    """Standard errors of the free z at ``z`` (inf where the Jacobian cannot tell): from the
+    sensor noise alone, and with the start states' errors counted too (``state_sd``: each
+    segment's start-state standard errors, :func:`_start_state_sd`); and the cost rise that is
+    significant at 95 % (one parameter: half the chi-square quantile, in the cost's units, with
+    the residuals' variance and correlation)."""
     f = obj.free
     r0 = obj(z[f])
     n_p = len(f)
@@ -285,9 +293,9 @@ def _gauss_newton(obj: _Objective, z: np.ndarray) -> tuple[np.ndarray | None, fl
     # A direction the data do not see has a zero singular value: its parameters get an
     # infinite variance (pinv would give them none, and call them exact).
     try:
-        _, sv, vt = np.linalg.svd(jac, full_matrices=False)
+        u, sv, vt = np.linalg.svd(jac, full_matrices=False)
     except np.linalg.LinAlgError:
-        return None, threshold
+        return None, None, threshold
     blind = sv <= 1e-8 * max(float(sv[0]), 1e-300)
     var = np.zeros(n_p)
     for k in range(n_p):
@@ -295,7 +303,33 @@ def _gauss_newton(obj: _Objective, z: np.ndarray) -> tuple[np.ndarray | None, fl
             var[np.abs(vt[k]) > 1e-6] = math.inf
         else:
             var += vt[k] ** 2 / sv[k] ** 2
-    return np.sqrt(var * s2 * inflate), threshold
+    var_noise = var * s2 * inflate
+    if state_sd is None:
+        return np.sqrt(var_noise), np.sqrt(var_noise), threshold
+    # Every replay starts from a state measured with noise (the mean of its first ticks), and
+    # that error is not noise in the residuals: it is one offset per segment that the replay
+    # carries through the whole segment (a chamber at null is closed, so a pressure read
+    # 0.1 kPa off stays 0.1 kPa off, and the leakage bends to explain it). Measured on the
+    # slow-valve round trip: 3-4x the noise's error for valve_b and the leakage, the truth 5-8
+    # noise-only standard errors away. Each start value moved by its standard error, the
+    # parameters' Gauss-Newton response (the delta method), summed over the independent ones.
+    keep = ~blind
+    pinv = (vt[keep].T / sv[keep]) @ u[:, keep].T
+    var_state = np.zeros(n_p)
+    data = obj.data
+    measured = data.states
+    try:
+        for s in range(data.segments):
+            for c in range(measured.shape[1]):
+                if state_sd[s, c] <= 0.0:
+                    continue
+                moved = measured.copy()
+                moved[s, c] += state_sd[s, c]
+                data.states = moved
+                var_state += (pinv @ (obj(z[f]) - r0)) ** 2
+    finally:
+        data.states = measured
+    return np.sqrt(var_noise), np.sqrt(var_noise + var_state), threshold
 
 
 def _slice(
@@ -489,13 +523,17 @@ def fit_physics(
     ticks += obj.ticks
     values = _from_z(z)
 
-    say(f"intervals: {boot} bootstrap refits over segments")
-    se, threshold = _gauss_newton(obj, z)
+    say("intervals: Gauss-Newton, the start states' errors propagated")
+    state_sd = _start_state_sd(data)
+    counted = (obj.evals, obj.ticks)
+    se_noise, se, threshold = _gauss_newton(obj, z, state_sd)
     say("intervals: a slice through each parameter")
     slices = [_slice(obj, z, i, lo, hi, threshold) for i in range(len(PARAMS))]
+    evals += obj.evals - counted[0]
+    ticks += obj.ticks - counted[1]
+    say(f"intervals: {boot} bootstrap refits over segments")
     rng = np.random.default_rng(seed)
     boots = []
-    state_sd = _start_state_sd(data)
     for _ in range(boot):
         idx = _stratified(data.kinds, rng)
         sub = data.subset(idx)
@@ -504,8 +542,8 @@ def fit_physics(
         # to the same terrace says nothing about the others.
         sub.states = sub.states + rng.standard_normal(sub.states.shape) * state_sd[idx]
         z_start = z.copy()
-        if se is not None:
-            jitter = np.where(np.isfinite(se), se, 0.0)
+        if se_noise is not None:
+            jitter = np.where(np.isfinite(se_noise), se_noise, 0.0)
             z_start = np.clip(z + rng.standard_normal(len(z)) * jitter, lo, hi)
         bobj = _Objective(twin, sub, free, z)
         boots.append(_solve(bobj, z_start, lo, hi, 20))
@@ -528,6 +566,18 @@ def fit_physics(
             else:
                 r_lo, r_hi = 2.0 * v - b_hi, 2.0 * v - b_lo
             b_lo, b_hi = min(b_lo, r_lo), max(b_hi, r_hi)
+            # A few refits cannot place a 2.5 % percentile (8 give about their min and max, a
+            # 78 % range): the normal bootstrap interval too, the estimate plus or minus
+            # Student's t of the refits' spread (in the search's coordinate), which they can.
+            n_b = bvals.shape[0]
+            if n_b >= 3:
+                col = np.log(bvals[:, i]) if p.log and np.all(bvals[:, i] > 0.0) else bvals[:, i]
+                half_t = float(student_t.ppf(0.975, n_b - 1)) * float(np.std(col, ddof=1))
+                if p.log and np.all(bvals[:, i] > 0.0) and v > 0.0:
+                    t_lo, t_hi = v * math.exp(-half_t), v * math.exp(half_t)
+                else:
+                    t_lo, t_hi = v - half_t, v + half_t
+                b_lo, b_hi = min(b_lo, t_lo), max(b_hi, t_hi)
             bt = (b_lo, b_hi)
             cand_lo, cand_hi = min(cand_lo, b_lo), max(cand_hi, b_hi)
         if se is not None and not math.isfinite(se[i]):

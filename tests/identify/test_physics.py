@@ -80,15 +80,23 @@ RECOVERY = {
 }
 
 
-def test_the_compiled_replay_steps_as_the_plant(cfg: Config) -> None:
+# The spool's true centre off the config's null (sim.pneumatic.true_null_v, absolute volts; what
+# `rigd calibrate null` measures): the replay must centre the spool where the plant does.
+TRUE_NULLS = [None, 5.03, 4.96]
+
+
+@pytest.mark.parametrize("true_null_v", TRUE_NULLS, ids=["at-null", "above", "below"])
+def test_the_compiled_replay_steps_as_the_plant(cfg: Config, true_null_v: float | None) -> None:
     if not compiled.available():
         pytest.skip("numba is not installed")
+    cfg = config_with(cfg, {"sim.pneumatic.true_null_v": true_null_v})
     plant = PneumaticPlant(cfg.sim.pneumatic, cfg.rig, cfg.friction)
     plant.reset(150.0)
     rng = np.random.default_rng(0)
-    valve = cfg.rig.valve.null_v + np.repeat(rng.uniform(-0.6, 0.6, 40), 25)
+    # Bits long and wide enough that the piston breaks away with every null tested.
+    valve = cfg.rig.valve.null_v + np.repeat(rng.uniform(-0.8, 0.8, 40), 40)
     state = np.array([(*plant.state()[:5], 1.0), (*plant.state()[:5], 1.0)])
-    starts = np.array([0, 600, len(valve)])
+    starts = np.array([0, 900, len(valve)])
     got = compiled.replay_pneumatic(plant, starts, state, valve)
     want = np.empty_like(got)
     for s in range(2):
@@ -98,6 +106,12 @@ def test_the_compiled_replay_steps_as_the_plant(cfg: Config) -> None:
             plant.step(float(valve[k]))
     assert np.array_equal(got, want)
     assert np.ptp(got[:, 0]) > 1.0  # it moved: the comparison covers sliding and sticking
+    if true_null_v is not None:
+        # The offset reaches the replay: the same command moves the piston elsewhere.
+        at_null = config_with(cfg, {"sim.pneumatic.true_null_v": None})
+        centred = PneumaticPlant(at_null.sim.pneumatic, cfg.rig, cfg.friction)
+        other = compiled.replay_pneumatic(centred, starts, state, valve)
+        assert np.max(np.abs(other[:, 0] - got[:, 0])) > 1.0
 
 
 def _fake_fit(values: dict[str, float], resolved: bool = True) -> PhysicsFit:
@@ -157,14 +171,11 @@ def test_the_round_trip_recovers_a_plant_it_was_not_told(
         got = fit.intervals[key].value
         assert abs(got - want[key]) <= tol * want[key], (key, got, want[key])
     for key, iv in fit.intervals.items():
-        if key in TOLERANCE:
-            continue
-        if iv.resolved:
-            # docs/identification.md: the intervals of resolved keys come out too narrow on
-            # these round trips (noise alone, not the start states' errors); the values hold.
+        # Every stated interval holds the truth, resolved or not (docs/identification.md: the
+        # coverage table), and the resolved ones are within their recovery tolerance too.
+        assert iv.lo <= want[key] <= iv.hi, (key, iv, want[key])
+        if iv.resolved and key not in TOLERANCE:
             assert abs(iv.value - want[key]) <= RECOVERY[key] * want[key], (key, iv, want[key])
-        else:
-            assert iv.lo <= want[key] <= iv.hi, (key, iv, want[key])
     for name, m in heldout_rms(twin, fit.values, exp).items():
         assert m["position_rms_mm"] < HELDOUT_RMS_MM, (name, m)
     # The twin with the plant's sensors (their noise reaches the law through its derivative).

@@ -585,6 +585,9 @@ def fit_physics(
         elif se is not None:
             zl, zh = z[i] - 1.96 * se[i], z[i] + 1.96 * se[i]
             if p.log:
+                # Within the search box (the interval is clipped to it below anyway): an error
+                # of a few hundred in log would overflow the exponential.
+                zl, zh = max(zl, float(lo[i])), min(zh, float(hi[i]))
                 g_lo, g_hi = math.exp(zl), math.exp(zh)
             elif p.key == "friction.fs_n":
                 g_lo, g_hi = v - 1.96 * se[i], v + 1.96 * se[i]

@@ -81,8 +81,10 @@ def exporter(
     addr = address or dcfg.metrics_address
     sock = socket_path(socket, dcfg.socket_path)
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
+    # Restored at the end: the command can run inside another program (a test, a notebook).
+    previous = {
+        sig: signal.signal(sig, lambda *_: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)
+    }
 
     def ready(bound: int) -> None:
         typer.echo(f"rigd exporter: http://{addr}:{bound}/metrics (daemon socket {sock})", err=True)
@@ -91,3 +93,6 @@ def exporter(
         serve(addr, port, sock, stop, ready)
     except OSError as exc:
         fail(f"cannot listen on {addr}:{port}: {exc.strerror or exc}", 1)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -3,6 +3,7 @@ own parser, `rigd exporter` over HTTP and `rigd status --format prometheus`."""
 
 from __future__ import annotations
 
+import signal
 import threading
 import time
 import urllib.request
@@ -218,6 +219,9 @@ def test_exporter_finds_the_socket_where_the_daemon_binds_it(
     monkeypatch.setattr(
         metrics_cli, "serve", lambda addr, port, sock, stop, ready: asked.append(sock)
     )
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
     res = CliRunner().invoke(app, ["exporter", "--port", "0"])
     assert res.exit_code == 0, res.output
     assert asked == [tmp_path / "rt" / "rigd.sock"]  # the runtime directory, as rigd run's
+    # Its signal handlers go with it (a later test in this process expects the defaults).
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before

@@ -183,6 +183,9 @@ class Run:
     path: Path
     rows: int
     dropped: int
+    # The law's stretch of an experiment's one recording starts at this tick (None: the run is
+    # a folder of its own, as freq, relay and calibrate record).
+    from_tick: int | None = None
 
 
 def _start_position(status: dict[str, Any], from_mm: float | None) -> float:
@@ -249,17 +252,69 @@ def _finish_run(sess: Session, name: str, controller: str) -> Run:
     return run
 
 
+def _mark(sess: Session, label: str, **meta: Any) -> dict[str, Any]:
+    """The experiment's recording goes on; its rows from the next tick on are ``label``'s."""
+    stretch: dict[str, Any] = sess.ask("record", mark=label, meta=meta)["stretch"]
+    return stretch
+
+
+def _open_experiment(sess: Session, label: str, **meta: Any) -> None:
+    """One recording for the whole experiment (a run folder, ``experiment`` in its meta): the
+    loop opens no run of its own while it lasts; each law and each approach is a stretch."""
+    _record(sess, True, label, layout="stretches", **meta)
+
+
+def _law(sess: Session, name: str, controller: str, **meta: Any) -> Run:
+    """Mark the stretch of one law's run (``kind: run``; the report measures it)."""
+    stretch = _mark(sess, name, kind="run", controller=controller, **meta)
+    return Run(name, controller, Path(), 0, 0, int(stretch["from_tick"]))
+
+
+def _approach(sess: Session, label: str, approach: str) -> None:
+    """Mark the stretch that takes the piston to the start (``kind: approach``: not measured)."""
+    _mark(sess, f"approach {label}", kind="approach", controller=approach)
+
+
+def _close_experiment(sess: Session, runs: list[Run]) -> None:
+    """``record off``, then each law's rows and drops (gaps in its ticks) from the one folder."""
+    import numpy as np
+
+    from rigd.analysis.report.runs import stretch_rows
+    from rigd.daemon.recorder import read_recording
+
+    r = _record(sess, False)
+    closed = r.get("closed") or {}
+    if not closed.get("path"):
+        fail(f"the experiment's recording was not closed: {closed}", EXIT_REFUSED)
+    if closed.get("error"):
+        fail(f"the experiment's recording failed: {closed['error']}", EXIT_REFUSED)
+    path = Path(closed["path"])
+    meta, cols = read_recording(path)
+    rows = {int(s["from_tick"]): m for s, m in stretch_rows(meta, cols["tick"])}
+    for run in runs:
+        mask = rows.get(run.from_tick if run.from_tick is not None else -1)
+        ticks = cols["tick"][mask] if mask is not None else np.zeros(0)
+        run.path, run.rows = path, int(ticks.size)
+        run.dropped = int(ticks[-1] - ticks[0] + 1 - ticks.size) if ticks.size else 0
+        sess.echo(f"{run.name}: {run.rows} rows, {run.dropped} dropped -> {path}")
+    sess.echo(
+        f"recording: {closed['rows_written']} rows, {closed['rows_dropped']} dropped, one folder "
+        f"({len(runs)} run(s) and their approaches) -> {path}"
+    )
+
+
 def measure_runs(runs: list[Run], notes: list[str] | None = None) -> list[MeasuredRun]:
     """The experiment's run folders measured by ``rigd report``'s own code (one definition of
-    every measure: the sine's window, the step's start), labelled as the report labels them."""
+    every measure: the sine's window, the step's start), labelled as the report labels them.
+    A folder several runs share (an experiment's) is read once: its stretches are the runs."""
     from rigd.analysis.report import RunError, label_runs, load_run
     from rigd.daemon.recorder import CSV_NAME, META_NAME
 
     measured: list[MeasuredRun] = []
     notes = [] if notes is None else notes
-    for run in runs:
+    for path in dict.fromkeys(run.path for run in runs):
         try:
-            measured.extend(load_run(run.path / CSV_NAME, run.path / META_NAME, notes))
+            measured.extend(load_run(path / CSV_NAME, path / META_NAME, notes))
         except RunError as exc:
             fail(str(exc), EXIT_REFUSED)
     label_runs(measured)
@@ -339,21 +394,17 @@ def _step_runs(
     settle: SettleOptions,
     runs: list[Run],
 ) -> None:
+    step = {"from_mm": start_mm, "to_mm": mm}
     for k in range(repeat):
         for name in names:
             label = name if repeat == 1 else f"{name} #{k + 1}"
+            _approach(sess, label, approach)
             _prepare(sess, name, approach, start_mm, settle, label)
-            _record(
-                sess,
-                True,
-                f"step {start_mm:g}->{mm:g} mm {label}",
-                experiment="step",
-                step={"from_mm": start_mm, "to_mm": mm},
-            )
+            runs.append(_law(sess, label, name, step=step))
             sess.ask("setpoint", mm=mm)
             t0 = float(sess.status()["t_s"])
             sess.wait_until(f"{label}: step", t0 + hold, mm)
-            runs.append(_finish_run(sess, label, name))
+            sess.bar()
 
 
 @experiment_app.command()
@@ -399,8 +450,15 @@ def step(
     )
     runs: list[Run] = []
     try:
+        _open_experiment(
+            sess,
+            f"experiment step {start_mm:g}->{mm:g} mm {','.join(names)}",
+            experiment="step",
+            step={"from_mm": start_mm, "to_mm": mm},
+        )
         with sess.run_bar(len(names) * repeat):
             _step_runs(sess, names, repeat, approach, start_mm, mm, hold, settle, runs)
+        _close_experiment(sess, runs)
     except KeyboardInterrupt:
         sess.abort()
     experiment = {
@@ -459,20 +517,22 @@ def sine(
     }
     runs: list[Run] = []
     try:
+        _open_experiment(
+            sess,
+            f"experiment sine {amplitude_mm:g} mm {freq_hz:g} Hz {','.join(names)}",
+            experiment="sine",
+            sine=sine_args,
+        )
         with sess.run_bar(len(names)):
             for name in names:
+                _approach(sess, name, approach)
                 _prepare(sess, name, approach, centre_mm, settle, name)
-                _record(
-                    sess,
-                    True,
-                    f"sine {amplitude_mm:g} mm {freq_hz:g} Hz {name}",
-                    experiment="sine",
-                    sine=sine_args,
-                )
+                runs.append(_law(sess, name, name, sine=sine_args))
                 sess.ask("sine", **sine_args)
                 t0 = float(sess.status()["t_s"])
                 sess.wait_until(f"{name}: sine", t0 + duration, centre_mm)
-                runs.append(_finish_run(sess, name, name))
+                sess.bar()
+        _close_experiment(sess, runs)
     except KeyboardInterrupt:
         sess.abort()
     experiment = {"kind": "sine", **sine_args, "controllers": names, "approach": approach}

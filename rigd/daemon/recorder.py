@@ -31,6 +31,7 @@ import json
 import math
 import os
 import platform
+import re
 import shutil
 import socket
 import threading
@@ -94,6 +95,7 @@ RUN_SHARE = 4  # a run goes on in a new folder once it holds 1/RUN_SHARE of the 
 # A full disk is over once this much is free again (a few minutes of rows at 1 kHz).
 ROOM_BYTES = 64 * MB
 _DISK_FULL = frozenset({errno.ENOSPC, errno.EDQUOT})
+_SAFE_NAME = re.compile(r"[a-z][a-z0-9+-]{0,31}")  # what a client's word may add to a folder name
 
 
 def resolve_state_dir(
@@ -173,6 +175,16 @@ def _folder_stamp(now: datetime) -> str:
     return now.strftime("%Y%m%dT%H%M%S.") + f"{now.microsecond // 1000:03d}Z"
 
 
+def _folder_name(info: Mapping[str, Any], controller: str) -> str:
+    """A run is named after its controller; an experiment recorded in one folder, its runs the
+    stretches (``layout: stretches`` in the ``record on`` meta), after the experiment."""
+    meta = info.get("meta") or {}
+    kind = meta.get("experiment")
+    if meta.get("layout") == "stretches" and isinstance(kind, str) and _SAFE_NAME.fullmatch(kind):
+        return f"experiment-{kind}"
+    return controller
+
+
 def make_run_folder(state_dir: Path, controller: str, now: datetime) -> Path:
     """``state_dir/<UTC time to the ms>_<controller>`` (``-2``, ``-3``... if taken)."""
     base = f"{_folder_stamp(now)}_{controller}"
@@ -232,6 +244,7 @@ class Recorder:
         writer_scheduler: RealtimeParams | None = None,
         ring: RowRing | None = None,
         control: Callable[[bool], int | None] | None = None,
+        marker: Callable[[], tuple[int, int] | None] | None = None,
         source: Any = None,
         fault_reason: Callable[[], str | None] | None = None,
     ) -> None:
@@ -259,6 +272,9 @@ class Recorder:
         self._acked = 0
         self._ack_count = 0
         self._last_state = "idle"
+        self._marker = marker
+        self._mark_asked = False  # in-process: a mark for the loop's next push
+        self._mark_at: tuple[int, int] | None = None
         # Consumer-owned (writer thread).
         self._file: _RunFile | None = None
         self._skip_seg = 0  # a segment whose folder could not be made: its rows are lost
@@ -312,6 +328,10 @@ class Recorder:
                 }
             self._acked = seg
             self._ack_count += 1
+        if self._mark_asked:  # this tick's row is the marked stretch's first
+            self._mark_asked = False
+            manual = producer.open and producer.manual
+            self._mark_at = (producer.segment if manual else 0, int(loop.tick))
         self._last_state = loop.state
         if loop.state == "fault" and producer.open:
             self._note_fault(producer.segment, getattr(loop, "fault_reason", None))
@@ -362,6 +382,40 @@ class Recorder:
                 return None
             time.sleep(0.001)
         return self._acked
+
+    def mark(self, label: str, meta: dict[str, Any] | None = None) -> dict[str, Any] | None:
+        """Start a *stretch* of the requested run now: its rows from the loop's next tick on,
+        until the next mark or the run's end, are ``label``'s (``meta``, JSON-able, e.g. the
+        stretch's ``kind`` and ``controller``, and a step's ``step``). The stretches go into the
+        run's ``meta.json`` (``stretches``: ``label``, ``from_tick``, then ``meta``), so one
+        folder holds an experiment's runs and the approaches between them, each labelled.
+        Returns the stretch as stored (with the run's ``segment``), or None when no run started
+        by ``record on`` is open (an automatic run has no owner to mark it)."""
+        at = self._loop_mark()
+        if at is None or not at[0]:
+            return None
+        seg, tick = at
+        stretch = {**(meta or {}), "label": label, "from_tick": tick}
+        with self._req_lock:
+            info = self._seg_info.setdefault(seg, {})
+            info["stretches"] = [*info.get("stretches", ()), stretch]  # a new list: the writer
+        return {**stretch, "segment": seg}
+
+    def _loop_mark(self, timeout_s: float = 2.0) -> tuple[int, int] | None:
+        """(the requested run open, 0 if none; the tick the mark falls on), asked of the loop
+        at a tick boundary, in order with the commands around it (a setpoint sent after the
+        mark is in the stretch); None if the loop did not answer."""
+        if self._producer is None:
+            return self._marker() if self._marker is not None else None
+        self._mark_at = None
+        self._mark_asked = True
+        deadline = time.monotonic() + timeout_s
+        while self._mark_at is None:
+            if time.monotonic() >= deadline:
+                self._mark_asked = False
+                return None
+            time.sleep(0.001)
+        return self._mark_at
 
     def wait_run(
         self, segment: int, closed: bool = False, timeout_s: float = 5.0
@@ -569,7 +623,7 @@ class Recorder:
         now = datetime.now(UTC)
         controller = self._controller_name(controller_code)
         try:
-            folder = make_run_folder(self.state_dir, controller, now)
+            folder = make_run_folder(self.state_dir, _folder_name(info, controller), now)
             fd = os.open(
                 folder / CSV_NAME, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_CLOEXEC, 0o644
             )
@@ -813,8 +867,10 @@ class Recorder:
             end_reason = f"continued (a part holds at most 1/{RUN_SHARE} of max_total_mb)"
         if final and f.error is not None:
             end_reason = f"error ({end_reason})" if end_reason else "error"
+        stretches = info.get("stretches")
         meta = {
             **f.meta,
+            **({"stretches": stretches} if stretches else {}),
             "rows_written": f.rows,
             "rows_dropped": self._seg_dropped(f.segment),
             "rows_lost": f.lost,

@@ -221,6 +221,13 @@ class Daemon(Reloading, Supervision, Shutdown):
             reply = self.port.ask("record", {"on": on}, cfg.daemon.reply_timeout_s)
             return None if reply is None or not reply.get("ok") else int(reply["segment"])
 
+        def marker() -> tuple[int, int] | None:
+            assert self.port is not None
+            reply = self.port.ask("record", {"on": True, "mark": True}, cfg.daemon.reply_timeout_s)
+            if reply is None or not reply.get("ok"):
+                return None
+            return int(reply["segment"]), int(reply["tick"])
+
         self.recorder = Recorder(
             cfg,
             state_dir=self.recording.path,
@@ -230,6 +237,7 @@ class Daemon(Reloading, Supervision, Shutdown):
             writer_scheduler=writer_scheduler(cfg),
             ring=link.rows,
             control=control,
+            marker=marker,
             source=CoreSource(link),
             fault_reason=self._fault_reason,
         )

@@ -321,6 +321,25 @@ def verb_record(recorder: Recorder, server: ApiServer, req: dict[str, Any]) -> R
     return reply
 
 
+def verb_record_mark(recorder: Recorder, req: dict[str, Any]) -> Reply:
+    """``{"verb": "record", "mark": "label", "meta": {...}}``: the requested run's rows from the
+    loop's next tick on are the stretch ``label`` (in its ``meta.json``'s ``stretches``), so one
+    run folder holds an experiment's laws and the approaches between them. Refused unless a
+    ``record on`` run is open."""
+    _only(req, "mark", "meta")
+    label = req["mark"]
+    if not isinstance(label, str) or not label:
+        raise RequestError(f"'mark' must be a non-empty string, got {label!r}")
+    meta = req.get("meta")
+    if meta is not None and not isinstance(meta, dict):
+        raise RequestError(f"'meta' must be an object, got {type(meta).__name__}")
+    stretch = recorder.mark(label, meta)
+    if stretch is None:
+        raise RequestError("'mark' needs a recording started by record on; none is open")
+    run = recorder.wait_run(int(stretch["segment"]), timeout_s=0.0)
+    return {"ok": True, "stretch": stretch, "path": run.get("path")}
+
+
 def install_record(
     server: ApiServer, recorder: Recorder | None, off_reason: str | None = None
 ) -> None:
@@ -331,6 +350,8 @@ def install_record(
     def handler(s: ApiServer, req: dict[str, Any]) -> Reply:
         if recorder is None:
             raise RequestError(f"recording is disabled in this daemon ({why})")
+        if "mark" in req:  # asks the loop for its tick: a command too
+            return Deferred(lambda: verb_record_mark(recorder, req), core=True)  # type: ignore[return-value]
         # It waits for the loop and for the run folder: a command, off the server's thread.
         return Deferred(lambda: verb_record(recorder, s, req), core=True)  # type: ignore[return-value]
 

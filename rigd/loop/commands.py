@@ -76,8 +76,8 @@ def encode(verb: str, args: Mapping[str, Any]) -> list[float]:
             float(codes.SIM_FAULTS.index(kind)) if kind in codes.SIM_FAULTS else -1.0,
             _f(args.get("kpa")),
         ]
-    if verb == "record":
-        return [_f(args.get("on"), 0.0)]
+    if verb == "record":  # on/off, or a mark (the open run's tick now, nothing changed)
+        return [_f(args.get("on"), 0.0), _f(args.get("mark"), 0.0)]
     return []
 
 

@@ -453,9 +453,15 @@ class CommandHandlers:
         return codes.R_NO_SINK, (), None
 
     def _cmd_record(self, args: Sequence[float], obj: Any) -> NumericReply:
-        """``record on``/``off`` (the core's recorder producer): the segment started."""
+        """``record on``/``off`` (the core's recorder producer): the segment started. A mark
+        (``args[1]``) changes nothing: the run requested by ``record on`` that is open (0: none)
+        and this tick, the first of the marked stretch (this tick's row is pushed after it)."""
         if self.rows is None:
             return codes.R_NO_VERB, (), None
+        if len(args) > 1 and args[1]:
+            rows = self.rows
+            open_seg = rows.segment if rows.open and rows.manual else 0
+            return codes.R_OK, (float(open_seg), float(self.tick)), None
         seg = self.rows.request(bool(args[0]), self.state == "active")
         self._emit(codes.E_RECORD, seg)
         return codes.R_OK, (float(seg),), None

@@ -287,6 +287,8 @@ def _ok(verb: str, args: Mapping[str, Any], v: list[float], text: str | None, ri
     if verb == "shutdown":
         return {"ok": True, "message": "shutting down"}
     if verb == "record":
+        if args.get("mark"):
+            return {"ok": True, "segment": int(v[0]), "tick": int(v[1])}
         return {"ok": True, "segment": int(v[0])}
     return {"ok": True}
 

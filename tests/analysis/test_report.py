@@ -536,3 +536,59 @@ def test_figures_in_every_format(tmp_path: Path) -> None:
         app, ["report", str(tmp_path / "runs"), "--plot", "x", "--format", "gif"]
     )
     assert bad.exit_code == 2 and "--format must be one of png, pdf, svg" in bad.output
+
+
+def test_an_experiment_in_one_recording_is_measured_stretch_by_stretch(tmp_path: Path) -> None:
+    # `rigd experiment step` records one folder: an approach (a profiled move to 40 mm, then
+    # idle), then each law's stretch (idle at rest, the step to 100 mm, the hold), marked by tick.
+    n = 300
+    t = np.arange(4 * n) * DT
+    tick = np.arange(4 * n, dtype=float) + 1000
+    sp = np.full(t.size, np.nan)
+    y = np.full(t.size, 40.0)
+    controller = np.zeros(t.size)
+    stretches: list[dict[str, Any]] = []
+    step = {"from_mm": 40.0, "to_mm": 100.0}
+    for k, (name, code) in enumerate((("pid", 0.0), ("tnpid", 2.0))):
+        a, law = 2 * k * n, (2 * k + 1) * n
+        sp[a : a + 100] = min_jerk(t[a : a + 100] - t[a], 60.0, 40.0, 0.8)  # the approach moves
+        sp[law + 20 : law + n] = 100.0  # idle at rest, then the law steps and holds
+        y[law + 20 : law + n] = 100.0 - 60.0 * np.exp(-(t[law + 20 : law + n] - t[law + 20]) / 0.1)
+        controller[law : law + n] = code
+        stretches += [
+            {"kind": "approach", "label": f"approach {name}", "controller": "pid",
+             "from_tick": int(tick[a])},
+            {"kind": "run", "label": name, "controller": name, "step": step,
+             "from_tick": int(tick[law])},
+        ]  # fmt: skip
+    meta = {
+        "experiment": "step",
+        "layout": "stretches",
+        "controller": "pid",
+        "step": step,
+        "controller_codes": {"0": "pid", "2": "tnpid"},
+        "stretches": stretches,
+    }
+    folder = tmp_path / "20261224T000000.000Z_experiment-step"
+    folder.mkdir()
+    write_recording(folder, t, sp, y, meta, tick=tick, controller=controller)
+    notes: list[str] = []
+    pid, tnpid = load_runs([folder], notes)
+    assert (pid.controller, tnpid.controller) == ("pid", "tnpid")
+    for run, law in ((pid, n), (tnpid, 3 * n)):
+        assert run.step is not None and run.step.source == "metadata"
+        assert run.step.t_step_s == pytest.approx(t[law + 20])  # the law's step, not the approach
+        assert (run.step.initial_mm, run.step.target_mm) == (40.0, 100.0)
+        assert run.group == "step 40 -> 100 mm" and run.segment is None
+    assert isinstance(pid.measures, StepMeasures) and pid.measures.sse_mm < 0.01
+    assert any("2 stretch(es) not measured" in x and "approach tnpid" in x for x in notes), notes
+    # The state directory: the experiment's folder is taken, an automatic run beside it is not.
+    other = tmp_path / "20261224T000100.000Z_pid"
+    other.mkdir()
+    write_recording(other, t[:n], np.full(n, 40.0), np.full(n, 40.0), {"controller": "pid"})
+    assert [r.controller for r in load_runs([tmp_path], notes)] == ["pid", "tnpid"]
+    # A stretch without its tick is a clear error.
+    meta["stretches"][1].pop("from_tick")
+    (folder / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="stretch 'pid' has no from_tick"):
+        load_runs([folder])

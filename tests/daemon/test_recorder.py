@@ -461,3 +461,56 @@ def _dead_pid() -> int:
     child = subprocess.Popen([sys.executable, "-c", "pass"])
     child.wait()
     return child.pid
+
+
+def _asked(loop: FakeLoop, rec: Recorder, ask: Any) -> Any:
+    """What ``ask`` (a recorder call from another thread) returns while the loop ticks on."""
+    result: list[Any] = []
+    asker = threading.Thread(target=lambda: result.append(ask()))
+    asker.start()
+    while asker.is_alive():  # the loop takes the request at its next push
+        loop.run(rec, 1)
+    asker.join()
+    return result[0]
+
+
+def test_marks_label_stretches_of_one_requested_run(cfg: Config, tmp_path: Path) -> None:
+    rec = _recorder(cfg, tmp_path)
+    loop = FakeLoop(cfg, "pid")
+    loop.state = "idle"
+    loop.run(rec, 10)
+    # No requested run open: a mark is refused, and nothing is recorded.
+    assert _asked(loop, rec, lambda: rec.mark("nothing")) is None
+    meta = {"experiment": "step", "layout": "stretches"}
+    assert _asked(loop, rec, lambda: rec.request(True, "exp", meta)) == 1
+    loop.run(rec, 20)
+    first = _asked(loop, rec, lambda: rec.mark("approach", {"kind": "approach"}))
+    loop.state = "active"  # the approach moves; stopping does not end the requested run
+    loop.run(rec, 30)
+    loop.state = "idle"
+    loop.run(rec, 10)
+    second = _asked(loop, rec, lambda: rec.mark("pid", {"kind": "run", "controller": "pid"}))
+    loop.state = "active"
+    loop.run(rec, 40)
+    assert _asked(loop, rec, lambda: rec.request(False)) == 2  # active: the loop's own run
+    loop.run(rec, 5)
+    assert rec.close("shutdown")
+
+    exp_folder, after = _runs(tmp_path)
+    assert exp_folder.name.endswith("Z_experiment-step") and after.name.endswith("Z_pid")
+    meta_out, cols = read_recording(exp_folder)
+    ticks = [int(t) for t in cols["tick"]]
+    assert first["segment"] == second["segment"] == 1
+    assert meta_out["stretches"] == [
+        {"kind": "approach", "label": "approach", "from_tick": first["from_tick"]},
+        {"kind": "run", "controller": "pid", "label": "pid", "from_tick": second["from_tick"]},
+    ]
+    assert meta_out["end_reason"] == "record off" and meta_out["complete"]
+    assert ticks == list(range(ticks[0], ticks[-1] + 1))  # one run: no tick missing, none split
+    # Each mark falls on the tick the loop took it at: the approach's first row is idle and the
+    # rows before the law's mark are the approach's.
+    assert ticks[0] < first["from_tick"] < second["from_tick"] < ticks[-1]
+    k = ticks.index(second["from_tick"])
+    last_active = max(j for j in range(k) if cols["state"][j] == 1)
+    assert k - last_active - 1 >= 10 and cols["state"][k] == 0 and cols["state"][-1] == 1
+    assert not read_recording(after)[0].get("stretches")

@@ -240,31 +240,70 @@ def test_record_and_the_step_experiment_on_the_sim(tmp_path: Path) -> None:
                 assert not reply["ok"] and message in reply["error"], (bad, reply)
         assert not d.status()["recording"]["recording"]
 
+        before = set(_runs(runs_dir))
         code, out = cli(
             d, "experiment", "step", "100", "--from", "40", "--hold", "2", "--controller", "all"
         )
         assert code == 0, out
         made = [line.split(" -> ", 1)[1] for line in out.splitlines() if " rows, " in line]
-        assert len(made) == 4
-        for name, folder in zip(CONTROLLER_NAMES, made, strict=True):
-            meta, cols = read_recording(Path(folder))
-            assert meta["label"] == f"step 40->100 mm {name}" and meta["controller"] == name
-            assert meta["experiment"] == "step"
-            assert meta["step"] == {"from_mm": 40.0, "to_mm": 100.0}
-            assert meta["rows_dropped"] == 0 and meta["complete"]
-            assert set(cols["controller"]) == {float(CONTROLLER_NAMES.index(name))}
-            assert cols["setpoint_mm"][-1] == 100.0 and abs(cols["position_mm"][-1] - 100) < 5
+        assert len(made) == 5 and len(set(made)) == 1  # four laws and the whole: one folder
+        # One folder for the experiment; the loop, left active at the end, records on in its
+        # own (the folder a later move goes into).
+        new = sorted(set(_runs(runs_dir)) - before)
+        assert Path(made[0]) == new[0] and len(new) == 2, new
+        assert new[0].name.endswith("Z_experiment-step")
+        assert not json.loads((new[1] / "meta.json").read_text()).get("experiment")
+        meta, cols = read_recording(new[0])
+        assert meta["experiment"] == "step" and meta["complete"]
+        assert meta["end_reason"] == "record off" and meta["rows_dropped"] == 0
+        assert meta["step"] == {"from_mm": 40.0, "to_mm": 100.0}
+        assert meta["rows_written"] == len(cols["tick"])
+        assert list(cols["tick"]) == list(range(int(cols["tick"][0]), int(cols["tick"][-1]) + 1))
+        stretches = meta["stretches"]
+        kinds = [(s["kind"], s["label"], s["controller"]) for s in stretches]
+        assert kinds == [
+            k for n in CONTROLLER_NAMES for k in (("approach", f"approach {n}", "pid"),
+                                                  ("run", n, n))
+        ]  # fmt: skip
+        ticks = [s["from_tick"] for s in stretches]
+        assert ticks == sorted(ticks) and ticks[0] >= cols["tick"][0]
+        for k, name in enumerate(CONTROLLER_NAMES):
+            s = stretches[2 * k + 1]
+            assert s["step"] == {"from_mm": 40.0, "to_mm": 100.0}
+            end = ticks[2 * k + 2] if 2 * k + 2 < len(ticks) else math.inf
+            law = (cols["tick"] >= s["from_tick"]) & (cols["tick"] < end)
+            # The law's stretch: at rest with the law selected, then the step, held to its end.
+            assert set(cols["controller"][law]) == {float(CONTROLLER_NAMES.index(name))}
+            sp = cols["setpoint_mm"][law]
+            assert math.isnan(sp[0]) and sp[-1] == 100.0
+            assert abs(cols["position_mm"][law][-1] - 100) < 5
+            approach = (cols["tick"] >= ticks[2 * k]) & (cols["tick"] < s["from_tick"])
+            moving = approach & (cols["state"] == 1)  # the approach law took it to the start
+            assert cols["controller"][moving][-1] == 0.0 and cols["setpoint_mm"][moving][-1] == 40
         for title in ("Steady state", "Transient", "Integral of absolute error", "Improvement"):
             assert title in out
         for name in CONTROLLER_NAMES:
             assert f"\n{name} " in out
-        assert len(_runs(runs_dir)) >= 5  # the approaches are recorded too (loop active)
-        # `rigd report` on the state directory takes the four step runs and gives the same tables.
+        # `rigd report` on the folder, and on the state directory (the experiments' folders
+        # only), gives the same tables.
+        tables = out[out.index("Steady state") :].split("\n\nloop left")[0]
+        assert "Improvement over pid" in tables
+        rep = CliRunner().invoke(app, ["report", str(new[0])])
+        assert rep.exit_code == 0, rep.output
+        assert "4 stretch(es) not measured" in rep.output and tables in rep.output
         rep = CliRunner().invoke(app, ["report", str(runs_dir)])
         assert rep.exit_code == 0, rep.output
         assert "outside an experiment left out" in rep.output
-        tables = out[out.index("Steady state") :].split("\n\nloop left")[0]
-        assert "Improvement over pid" in tables and tables in rep.output
+        assert tables in rep.output
+        # A move after it goes into the loop's own run, not the experiment's.
+        assert cli(d, "move", "60")[0] == 0
+        d.wait_for("the move", lambda s: not s["moving"])
+        assert sorted(set(_runs(runs_dir)) - before) == new
+        with Client(d.socket) as c:
+            reply = c.request("record", mark="x")
+            assert not reply["ok"] and "needs a recording started by record on" in reply["error"]
+            reply = c.request("record", mark=3)
+            assert not reply["ok"] and "'mark' must be a non-empty string" in reply["error"]
 
         code, out = cli(
             d,
@@ -299,7 +338,8 @@ def test_record_and_the_step_experiment_on_the_sim(tmp_path: Path) -> None:
         }  # fmt: skip
         (recorded,) = doc["recordings"]
         meta, cols = read_recording(Path(recorded["path"]))
-        assert recorded["rows"] == meta["rows_written"] == len(cols["t_s"])
+        (law,) = [s for s in meta["stretches"] if s["kind"] == "run"]
+        assert recorded["rows"] == int(sum(cols["tick"] >= law["from_tick"]))
         assert meta["experiment"] == "sine" and recorded["controller"] == "pid"
         (run,) = doc["runs"]
         assert run["kind"] == "tracking" and run["controller"] == "pid"

@@ -336,7 +336,8 @@ def load_run(
     notes: list[str] | None = None,
     resolution_mm: float | None = None,
 ) -> list[Run]:
-    """The run of one CSV: one Run, or one per segment if the controller was switched.
+    """The run of one CSV: one Run, or one per segment if the controller was switched, or one
+    per measured stretch of an experiment's recording (``stretches`` in its metadata).
 
     ``resolution_mm`` overrides the sensor step otherwise read off the recorded positions.
     """
@@ -348,9 +349,82 @@ def load_run(
     for col in ("t_s", "setpoint_mm", "position_mm"):
         if col not in trace.columns:
             raise RunError(f"{csv}: no {col} column (columns: {', '.join(trace.columns)})")
+    res = (
+        resolution_mm if resolution_mm is not None else position_resolution_mm(trace["position_mm"])
+    )
+    stretches = meta.get("stretches")
+    if isinstance(stretches, list) and stretches and "tick" in trace.columns:
+        return _stretch_runs(csv, meta_path, meta, trace, notes, res)
+    return _trace_runs(csv, meta_path, meta, trace, notes, res)
+
+
+def stretch_rows(
+    meta: dict[str, Any], ticks: np.ndarray
+) -> list[tuple[dict[str, Any], np.ndarray]]:
+    """Each stretch of a marked recording (``meta["stretches"]``: ``label``, ``from_tick``,
+    ``kind``...) with a mask of its rows: from its ``from_tick`` to the next stretch's."""
+    stretches = [s for s in meta.get("stretches") or () if isinstance(s, dict)]
+    where = f"{meta.get('label') or 'the recording'}"
+    starts = []
+    for s in stretches:
+        tick = s.get("from_tick")
+        if not isinstance(tick, int | float) or isinstance(tick, bool):
+            raise RunError(f"{where}: stretch {s.get('label')!r} has no from_tick, found {tick!r}")
+        starts.append(float(tick))
+    ends = [*starts[1:], math.inf]
+    return [
+        (s, (ticks >= a) & (ticks < b)) for s, a, b in zip(stretches, starts, ends, strict=True)
+    ]
+
+
+def _stretch_runs(
+    csv: Path,
+    meta_path: Path | None,
+    meta: dict[str, Any],
+    trace: Trace,
+    notes: list[str] | None,
+    res: float | None,
+) -> list[Run]:
+    """An experiment's one recording measured stretch by stretch: its ``kind: run`` stretches
+    (one law's step or sine each, from its mark to the next) are runs of their own, labelled
+    with the stretch's controller; the approaches between them are left out, and said."""
+    base = {k: v for k, v in meta.items() if k != "stretches"}
+    runs: list[Run] = []
+    skipped: list[str] = []
+    for stretch, mask in stretch_rows(meta, trace["tick"]):
+        label = str(stretch.get("label"))
+        if stretch.get("kind") != "run":
+            skipped.append(label)
+            continue
+        if not mask.any():
+            skipped.append(f"{label} (no rows)")
+            continue
+        part = Trace(trace.controller, trace.dt_s, {k: v[mask] for k, v in trace.columns.items()})
+        sub = {**base, **{k: v for k, v in stretch.items() if k not in ("from_tick", "kind")}}
+        try:
+            runs.extend(_trace_runs(csv, meta_path, sub, part, notes, res))
+        except IdleRunError as exc:
+            skipped.append(f"{label} ({exc})")
+    if notes is not None and skipped:
+        notes.append(
+            f"{csv}: {len(skipped)} stretch(es) not measured (the approaches between the runs): "
+            + "; ".join(skipped)
+        )
+    if not runs:
+        raise IdleRunError(f"{csv}: no stretch of the recording has a run to measure")
+    return runs
+
+
+def _trace_runs(
+    csv: Path,
+    meta_path: Path | None,
+    meta: dict[str, Any],
+    trace: Trace,
+    notes: list[str] | None,
+    res: float | None,
+) -> list[Run]:
     t, sp, y = trace["t_s"], trace["setpoint_mm"], trace["position_mm"]
     valve = trace.columns.get("valve_v")
-    res = resolution_mm if resolution_mm is not None else position_resolution_mm(y)
     # The recorder writes no setpoint (NaN) while the loop is idle, e.g. before an experiment's
     # step: the run is the active stretch.
     active = np.flatnonzero(np.isfinite(sp))

@@ -223,13 +223,15 @@ def test_an_experiments_command_that_expires_is_not_executed_and_ends_it(tmp_pat
         core = before["core"]["pid"]
         os.kill(core, signal.SIGSTOP)
         try:
-            exp = Experiment(d)  # its first command (switch to the approach law) waits
+            exp = Experiment(d)  # its first command (record on, its one recording) waits
             time.sleep(1.5)  # well past the 0.3 s deadline, the core still stopped
             assert exp.proc.poll() is None
         finally:
             os.kill(core, signal.SIGCONT)
         code, out = exp.result()
-        assert code == 1 and "expired, not executed" in _rigd_line(out), out
+        # The record verb's refusal of the expired command (rigd.daemon.verbs.verb_record).
+        line = _rigd_line(out)
+        assert code == 1 and "record: the loop did not take the request within 0.3 s" in line, out
         d.wait_for("ticking on", lambda st: st["tick"] > before["tick"] and st["core"]["ticking"])
         after = d.status()
         # Nothing the experiment asked ran: still idle, the valve at null.

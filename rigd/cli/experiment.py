@@ -237,13 +237,18 @@ def _record(sess: Session, on: bool, label: str | None = None, **meta: Any) -> d
     return sess.ask("record", **args)
 
 
-def _finish_run(sess: Session, name: str, controller: str) -> Run:
-    r = _record(sess, False)
-    closed = r.get("closed") or {}
+def _record_off(sess: Session, what: str) -> dict[str, Any]:
+    """``record off``: the run just closed, or fail naming ``what`` was recorded."""
+    closed: dict[str, Any] = _record(sess, False).get("closed") or {}
     if not closed.get("path"):
-        fail(f"{name}: the recording was not closed: {closed}", EXIT_REFUSED)
+        fail(f"{what}: the recording was not closed: {closed}", EXIT_REFUSED)
     if closed.get("error"):
-        fail(f"{name}: recording failed: {closed['error']}", EXIT_REFUSED)
+        fail(f"{what}: recording failed: {closed['error']}", EXIT_REFUSED)
+    return closed
+
+
+def _finish_run(sess: Session, name: str, controller: str) -> Run:
+    closed = _record_off(sess, name)
     run = Run(
         name, controller, Path(closed["path"]), closed["rows_written"], closed["rows_dropped"]
     )
@@ -282,12 +287,7 @@ def _close_experiment(sess: Session, runs: list[Run]) -> None:
     from rigd.analysis.report.runs import stretch_rows
     from rigd.daemon.recorder import read_recording
 
-    r = _record(sess, False)
-    closed = r.get("closed") or {}
-    if not closed.get("path"):
-        fail(f"the experiment's recording was not closed: {closed}", EXIT_REFUSED)
-    if closed.get("error"):
-        fail(f"the experiment's recording failed: {closed['error']}", EXIT_REFUSED)
+    closed = _record_off(sess, "the experiment")
     path = Path(closed["path"])
     meta, cols = read_recording(path)
     rows = {int(s["from_tick"]): m for s, m in stretch_rows(meta, cols["tick"])}

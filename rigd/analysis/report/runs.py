@@ -353,9 +353,20 @@ def load_run(
         resolution_mm if resolution_mm is not None else position_resolution_mm(trace["position_mm"])
     )
     stretches = meta.get("stretches")
-    if isinstance(stretches, list) and stretches and "tick" in trace.columns:
-        return _stretch_runs(csv, meta_path, meta, trace, notes, res)
-    return _trace_runs(csv, meta_path, meta, trace, notes, res)
+    if not (isinstance(stretches, list) and stretches and "tick" in trace.columns):
+        return _trace_runs(csv, meta_path, meta, trace, notes, res)
+    runs: list[Run] = []
+    idle: list[str] = []
+    for sub, part in _stretch_parts(csv, meta, trace, notes):
+        try:
+            runs.extend(_trace_runs(csv, meta_path, sub, part, notes, res))
+        except IdleRunError as exc:
+            idle.append(f"{sub.get('label')} ({exc})")
+    if notes is not None and idle:
+        notes.append(f"{csv}: stretch(es) with nothing to measure: " + "; ".join(idle))
+    if not runs:
+        raise IdleRunError(f"{csv}: no stretch of the recording has a run to measure")
+    return runs
 
 
 def stretch_rows(
@@ -377,42 +388,29 @@ def stretch_rows(
     ]
 
 
-def _stretch_runs(
-    csv: Path,
-    meta_path: Path | None,
-    meta: dict[str, Any],
-    trace: Trace,
-    notes: list[str] | None,
-    res: float | None,
-) -> list[Run]:
-    """An experiment's one recording measured stretch by stretch: its ``kind: run`` stretches
-    (one law's step or sine each, from its mark to the next) are runs of their own, labelled
-    with the stretch's controller; the approaches between them are left out, and said."""
+def _stretch_parts(
+    csv: Path, meta: dict[str, Any], trace: Trace, notes: list[str] | None
+) -> list[tuple[dict[str, Any], Trace]]:
+    """An experiment's one recording, stretch by stretch: its ``kind: run`` stretches (one law's
+    step or sine each, from its mark to the next), each with its own metadata (the stretch's
+    controller, step or sine over the run's); the approaches between them are left out, and said."""
     base = {k: v for k, v in meta.items() if k != "stretches"}
-    runs: list[Run] = []
+    parts: list[tuple[dict[str, Any], Trace]] = []
     skipped: list[str] = []
     for stretch, mask in stretch_rows(meta, trace["tick"]):
         label = str(stretch.get("label"))
-        if stretch.get("kind") != "run":
-            skipped.append(label)
-            continue
-        if not mask.any():
-            skipped.append(f"{label} (no rows)")
+        if stretch.get("kind") != "run" or not mask.any():
+            skipped.append(label if stretch.get("kind") != "run" else f"{label} (no rows)")
             continue
         part = Trace(trace.controller, trace.dt_s, {k: v[mask] for k, v in trace.columns.items()})
         sub = {**base, **{k: v for k, v in stretch.items() if k not in ("from_tick", "kind")}}
-        try:
-            runs.extend(_trace_runs(csv, meta_path, sub, part, notes, res))
-        except IdleRunError as exc:
-            skipped.append(f"{label} ({exc})")
+        parts.append((sub, part))
     if notes is not None and skipped:
         notes.append(
             f"{csv}: {len(skipped)} stretch(es) not measured (the approaches between the runs): "
             + "; ".join(skipped)
         )
-    if not runs:
-        raise IdleRunError(f"{csv}: no stretch of the recording has a run to measure")
-    return runs
+    return parts
 
 
 def _trace_runs(

@@ -301,6 +301,13 @@ def _close_experiment(sess: Session, runs: list[Run]) -> None:
         f"recording: {closed['rows_written']} rows, {closed['rows_dropped']} dropped, one folder "
         f"({len(runs)} run(s) and their approaches) -> {path}"
     )
+    if meta.get("continues_from"):  # the budget split the run: the parts before are not read
+        typer.echo(
+            f"warning: the recording reached its share of recorder.max_total_mb and went on in "
+            f"part {meta.get('part')}; only this last part is measured (the earlier parts begin "
+            f"at {meta['continues_from']})",
+            err=True,
+        )
 
 
 def measure_runs(runs: list[Run], notes: list[str] | None = None) -> list[MeasuredRun]:

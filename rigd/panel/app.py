@@ -187,7 +187,8 @@ class Panel:
                 return
             out_json.write_text(proc.stdout)
             doc = json.loads(proc.stdout)
-            paths = [r["path"] for r in doc.get("recordings", [])]
+            # The laws of one experiment share its one folder: report it once.
+            paths = list(dict.fromkeys(r["path"] for r in doc.get("recordings", [])))
             fig_dir = self.workdir / f"{kind}-figures"
             rep = subprocess.run(
                 [sys.executable, "-m", "rigd", "report", *paths, "--plot", str(fig_dir)],

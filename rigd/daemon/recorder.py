@@ -384,9 +384,10 @@ class Recorder:
         return self._acked
 
     def mark(self, label: str, meta: dict[str, Any] | None = None) -> dict[str, Any] | None:
-        """Start a *stretch* of the requested run now: its rows from the loop's next tick on,
-        until the next mark or the run's end, are ``label``'s (``meta``, JSON-able, e.g. the
-        stretch's ``kind`` and ``controller``, and a step's ``step``). The stretches go into the
+        """Start a *stretch* of the requested run now: its rows from the tick the loop takes the
+        mark at (a tick boundary), until the next mark or the run's end, are ``label``'s
+        (``meta``, JSON-able, e.g. the stretch's ``kind`` and ``controller``, and a step's
+        ``step``). The stretches go into the
         run's ``meta.json`` (``stretches``: ``label``, ``from_tick``, then ``meta``), so one
         folder holds an experiment's runs and the approaches between them, each labelled.
         Returns the stretch as stored (with the run's ``segment``), or None when no run started

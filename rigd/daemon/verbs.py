@@ -323,9 +323,9 @@ def verb_record(recorder: Recorder, server: ApiServer, req: dict[str, Any]) -> R
 
 def verb_record_mark(recorder: Recorder, req: dict[str, Any]) -> Reply:
     """``{"verb": "record", "mark": "label", "meta": {...}}``: the requested run's rows from the
-    loop's next tick on are the stretch ``label`` (in its ``meta.json``'s ``stretches``), so one
-    run folder holds an experiment's laws and the approaches between them. Refused unless a
-    ``record on`` run is open."""
+    tick the loop takes the mark at are the stretch ``label`` (its ``meta.json``'s
+    ``stretches``), so one run folder holds an experiment's laws and the approaches between
+    them. Refused unless a ``record on`` run is open."""
     _only(req, "mark", "meta")
     label = req["mark"]
     if not isinstance(label, str) or not label:

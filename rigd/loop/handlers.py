@@ -458,7 +458,7 @@ class CommandHandlers:
         and this tick, the first of the marked stretch (this tick's row is pushed after it)."""
         if self.rows is None:
             return codes.R_NO_VERB, (), None
-        if len(args) > 1 and args[1]:
+        if len(args) > 1 and args[1] == 1.0:
             rows = self.rows
             open_seg = rows.segment if rows.open and rows.manual else 0
             return codes.R_OK, (float(open_seg), float(self.tick)), None

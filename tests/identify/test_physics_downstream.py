@@ -128,7 +128,8 @@ def test_rigd_run_sim_takes_the_twin(cfg: Config, tmp_path: Path) -> None:
             d, "experiment", "step", "100", "--from", "40", "--hold", "2", "--controller", "pid"
         )
         assert code == 0, out
-        (folder,) = [line.split(" -> ", 1)[1] for line in out.splitlines() if " rows, " in line]
+        # The law's line and the recording's name the experiment's one folder.
+        (folder,) = {line.split(" -> ", 1)[1] for line in out.splitlines() if " rows, " in line}
         assert cli(d, "shutdown")[0] == 0
     finally:
         d.stop()

@@ -403,13 +403,18 @@ _MECH_BOX = {
     "friction.vs_mm_s": (math.log(0.02), math.log(20.0)),
 }
 GLOBAL_GENERATIONS = 30
+# IPOP: restarts with the population doubled each time (8, 16, 32 for five parameters).
+GLOBAL_RESTARTS = 2
 
 
 def _global_mechanics(
     obj: _Objective, z: np.ndarray, lo: np.ndarray, hi: np.ndarray, seed: int
 ) -> np.ndarray | None:
     """CMA-ES over the mass and friction, the valve held at ``z``'s: the cost's terraces stop
-    a local search, not a population. None without the ``cmaes`` package (the study extra)."""
+    a local search, not a population. One run of the default population can still settle on
+    a terrace (the slow valve at noise seed 12: Fc +17 %, every run's best at the local
+    search's point), so it restarts from the same mean with the population doubled (IPOP) and
+    keeps the best point of all. None without the ``cmaes`` package (the study extra)."""
     try:
         from cmaes import CMA
     except ImportError:
@@ -419,19 +424,30 @@ def _global_mechanics(
     box_lo = np.array([max(_MECH_BOX[k][0], lo[INDEX[k]]) for k in _MECH_BOX])
     box_hi = np.array([min(_MECH_BOX[k][1], hi[INDEX[k]]) for k in _MECH_BOX])
     u0 = np.clip((z[idx] - box_lo) / (box_hi - box_lo), 0.05, 0.95)
-    opt = CMA(mean=u0, sigma=0.25, bounds=np.array([[0.0, 1.0]] * len(idx)), seed=seed)
     best = (_cost(obj, z), z)
-    for _ in range(GLOBAL_GENERATIONS):
-        told = []
-        for _ in range(opt.population_size):
-            u = opt.ask()
-            zc = z.copy()
-            zc[idx] = box_lo + u * (box_hi - box_lo)
-            c = _cost(obj, zc)
-            told.append((u, c))
-            if c < best[0]:
-                best = (c, zc)
-        opt.tell(told)
+    population: int | None = None
+    for restart in range(GLOBAL_RESTARTS + 1):
+        opt = CMA(
+            mean=u0,
+            sigma=0.25,
+            bounds=np.array([[0.0, 1.0]] * len(idx)),
+            seed=seed + restart,
+            population_size=population,
+        )
+        population = 2 * opt.population_size
+        for _ in range(GLOBAL_GENERATIONS):
+            told = []
+            for _ in range(opt.population_size):
+                u = opt.ask()
+                zc = z.copy()
+                zc[idx] = box_lo + u * (box_hi - box_lo)
+                c = _cost(obj, zc)
+                told.append((u, c))
+                if c < best[0]:
+                    best = (c, zc)
+            opt.tell(told)
+            if opt.should_stop():
+                break
     return best[1]
 
 
@@ -498,9 +514,9 @@ def fit_physics(
     free = list(range(len(PARAMS)))
     obj = _Objective(twin, data, free, z)
     # Stick-slip makes the cost a landscape of terraces: a local search from one start can stop
-    # on a terrace at many times the noise floor. Three starts (the force balance's, and the two
-    # best of a coarse grid over the mass and Fc/Fs with Fs at the breakaway), each a coarse
-    # pass (wide difference steps see over the terraces) and a fine one; the lowest cost wins.
+    # on a terrace at many times the noise floor. Two starts (the stages' values after a local
+    # pass, and the best point of the restarted CMA-ES over the mechanics), each a coarse pass
+    # (wide difference steps see over the terraces) and a fine one; the lowest cost wins.
     z1 = _solve(obj, z, lo, hi, 100, diff_step=3e-2)
     z_global = _global_mechanics(obj, z1, lo, hi, seed)
     starts = [z1]

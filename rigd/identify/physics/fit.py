@@ -403,6 +403,7 @@ _MECH_BOX = {
     "friction.vs_mm_s": (math.log(0.02), math.log(20.0)),
 }
 GLOBAL_GENERATIONS = 30
+END_REL = 0.01
 # IPOP: restarts with the population doubled each time (8, 16, 32 for five parameters).
 GLOBAL_RESTARTS = 2
 
@@ -525,11 +526,13 @@ def fit_physics(
     else:
         starts.append(z_global)
     best: tuple[float, np.ndarray] | None = None
+    ends: list[tuple[float, np.ndarray]] = []
     for z_start in starts:
         zc = _solve(obj, z_start, lo, hi, 100, diff_step=3e-2)
         zc = _solve(obj, zc, lo, hi, 60, diff_step=1e-2)
         c = _cost(obj, zc)
         stages.setdefault("starts", {})[f"cost_{len(stages['starts'])}"] = c
+        ends.append((c, zc))
         if best is None or c < best[0]:
             best = (c, zc)
     assert best is not None
@@ -549,8 +552,15 @@ def fit_physics(
     ticks += obj.ticks - counted[1]
     say(f"intervals: {boot} bootstrap refits over segments")
     rng = np.random.default_rng(seed)
+    # The refits start in turn from every start's end that fits as well as the best (within
+    # END_REL of its cost): near the noise floor the terraces are fractions of a cost unit
+    # apart, several ends are equally good fits, and refits from one alone miss the others
+    # (the fast valve at seed 11: two ends 0.12 % apart in cost, their overlaps 0.9 % apart,
+    # each end's own interval +-0.6 %).
+    origins = [zc for c, zc in ends if c <= best[0] * (1.0 + END_REL)]
     boots = []
-    for _ in range(boot):
+    for b in range(boot):
+        z = origins[b % len(origins)]
         idx = _stratified(data.kinds, rng)
         sub = data.subset(idx)
         # Each replica's start states drawn within their own measurement error, and its refit
@@ -565,6 +575,7 @@ def fit_physics(
         boots.append(_solve(bobj, z_start, lo, hi, 20))
         evals += bobj.evals
         ticks += bobj.ticks
+    z = best[1]
     bvals = _z_interval(values, np.array(boots)) if boots else None
     v_res = velocity_resolution_mm_s(exp)
     intervals: dict[str, Interval] = {}

@@ -151,21 +151,32 @@ def test_a_bad_interval_line_names_the_line() -> None:
         parse_intervals("friction:\n  fc_n: 3\n", "twin.yaml")
 
 
-def _round_trip(cfg: Config, truth: dict[str, float]) -> tuple[Config, Any, PhysicsFit, Twin]:
-    plant_cfg = config_with(cfg, {**truth, **NOISE})
+def _round_trip(
+    cfg: Config, truth: dict[str, float], seed: int
+) -> tuple[Config, Any, PhysicsFit, Twin]:
+    plant_cfg = config_with(cfg, {**truth, **NOISE, "sim.sensors.seed": seed})
     exp = run_sim_experiment(plant_cfg, Design.short())
     fit = fit_physics(exp, cfg.sim.pneumatic, cfg.friction, cfg.rig, boot=8)
     return plant_cfg, exp, fit, Twin(cfg.sim.pneumatic, cfg.friction, cfg.rig)
 
 
+# (plant, sensor-noise seed): the slow valve twice, its fit having stopped on a terrace of the
+# cost at seed 12 before the global stage restarted (docs/identification.md, the coverage table).
+ROUND_TRIPS = [(TRUTHS[0], 11), (TRUTHS[1], 11), (TRUTHS[1], 12), (TRUTHS[2], 11)]
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("truth", TRUTHS, ids=["shipped", "slow-valve", "fast-valve"])
+@pytest.mark.parametrize(
+    ("truth", "seed"),
+    ROUND_TRIPS,
+    ids=["shipped-11", "slow-valve-11", "slow-valve-12", "fast-valve-11"],
+)
 def test_the_round_trip_recovers_a_plant_it_was_not_told(
-    cfg: Config, truth: dict[str, float]
+    cfg: Config, truth: dict[str, float], seed: int
 ) -> None:
     if not compiled.available():
         pytest.skip("numba is not installed: the fit would take too long")
-    plant_cfg, exp, fit, twin = _round_trip(cfg, truth)
+    plant_cfg, exp, fit, twin = _round_trip(cfg, truth, seed)
     want = dict(zip(KEYS, values_of(plant_cfg.sim.pneumatic, plant_cfg.friction), strict=True))
     for key, tol in TOLERANCE.items():
         got = fit.intervals[key].value

@@ -413,9 +413,9 @@ def _global_mechanics(
 ) -> np.ndarray | None:
     """CMA-ES over the mass and friction, the valve held at ``z``'s: the cost's terraces stop
     a local search, not a population. One run of the default population can still settle on
-    a terrace (the slow valve at noise seed 12: Fc +17 %, every run's best at the local
-    search's point), so it restarts from the same mean with the population doubled (IPOP) and
-    keeps the best point of all. None without the ``cmaes`` package (the study extra)."""
+    a terrace (the slow valve at noise seed 12: Fc +17 %, least squares from its best point
+    ending where the local start's did), so it restarts from the same mean with the population
+    doubled (IPOP) and keeps the best point of all. None without the ``cmaes`` package (the study extra)."""
     try:
         from cmaes import CMA
     except ImportError:

@@ -415,7 +415,8 @@ def _global_mechanics(
     a local search, not a population. One run of the default population can still settle on
     a terrace (the slow valve at noise seed 12: Fc +17 %, least squares from its best point
     ending where the local start's did), so it restarts from the same mean with the population
-    doubled (IPOP) and keeps the best point of all. None without the ``cmaes`` package (the study extra)."""
+    doubled (IPOP) and keeps the best point of all. None without the ``cmaes`` package (the
+    study extra)."""
     try:
         from cmaes import CMA
     except ImportError:

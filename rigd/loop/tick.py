@@ -176,6 +176,11 @@ class ControlLoop(CommandHandlers, RelayMode):
             codes.VERB_CODES["shutdown"]: self._cmd_shutdown,
             codes.VERB_CODES["record"]: self._cmd_record,
         }
+        # A command that gives the loop a new reference ends the relay (it owns the valve while
+        # it runs, around the setpoint): accepted, it takes effect, as a stop does.
+        self._ends_relay = frozenset(
+            codes.VERB_CODES[v] for v in ("setpoint", "move", "sine", "multisine")
+        )
         self._publish()
 
     # -- running --------------------------------------------------------------------------
@@ -492,9 +497,12 @@ class ControlLoop(CommandHandlers, RelayMode):
         if handler is None:
             return codes.R_NO_VERB, (float(verb),), None
         try:
-            return handler(args, obj)
+            reply = handler(args, obj)
         except Exception as exc:
             return codes.R_INTERNAL, (), repr(exc)
+        if self._relay_d and reply[0] == codes.R_OK and verb in self._ends_relay:
+            self._relay_off()
+        return reply
 
     # -- faults and overruns --------------------------------------------------------------
     def _fault(

@@ -115,6 +115,38 @@ def test_stop_ends_the_relay(cfg: Config) -> None:
     assert loop.valve_v == cfg.rig.valve.null_v and loop.relay_state()[0] == 0.0
 
 
+@pytest.mark.parametrize(
+    ("verb", "args"),
+    [
+        ("setpoint", {"mm": 160.0}),
+        ("move", {"mm": 160.0}),
+        ("sine", {"centre_mm": 150.0, "amplitude_mm": 2.0, "freq_hz": 0.1, "cycles": 1}),
+    ],
+)
+def test_a_new_reference_ends_the_relay_and_takes_effect(
+    cfg: Config, verb: str, args: dict[str, float]
+) -> None:
+    # Before, the setpoint was answered ok and became the relay's centre: the piston was then
+    # outside the relay's window and the next tick faulted.
+    loop = at_rest(cfg)
+    assert ask(loop, "relay", **ARGS)["ok"]
+    ticks(loop, 300)
+    r = ask(loop, verb, **args)
+    assert r["ok"], r
+    assert loop.relay_state()[0] == 0.0
+    ticks(loop, 3000)
+    assert loop.state == "active" and loop.fault_reason is None
+    assert abs(loop.sample.position_mm - loop.setpoint_mm) < 2.0
+
+
+def test_a_refused_reference_leaves_the_relay_running(cfg: Config) -> None:
+    loop = at_rest(cfg)
+    assert ask(loop, "relay", **ARGS)["ok"]
+    ticks(loop, 50)
+    assert not ask(loop, "setpoint", mm=1000.0)["ok"]
+    assert loop.relay_state()[0] == 1.0 and loop.state == "active"
+
+
 def test_the_following_error_check_stays_on_during_the_relay(cfg: Config) -> None:
     tight = dataclasses.replace(cfg.rig.following_error.for_plant("pneumatic"), static_mm=0.3)
     loop = at_rest(cfg)

@@ -85,21 +85,20 @@ def _hold(
 
 def overlay_text(est: Any, command: str, commit: str, configured_v: float, law: str) -> str:
     """The overlay: a header saying how the null was measured, then ``rig.valve.null_v``."""
-    import yaml
+    from rigd.config.overlay import overlay_text as write
 
     per = ", ".join(f"{p:g} mm {n:.4f} ± {b:.4f} V" for p, n, b in est.per_position)
     lines = [
-        "# The valve's null, measured by rigd calibrate null on the running daemon.",
-        f"# Command: {command}",
-        f"# rigd commit {commit}; held with {law}, {len(est.holds)} holds.",
-        f"# Null {est.null_v:.4f} V ± {est.band_v:.4f} V (the band: half the range of the holds'"
+        "The valve's null, measured by rigd calibrate null on the running daemon.",
+        f"Command: {command}",
+        f"rigd commit {commit}; held with {law}, {len(est.holds)} holds.",
+        f"Null {est.null_v:.4f} V ± {est.band_v:.4f} V (the band: half the range of the holds'"
         f" commands, at least the valve's dead band); the config had {configured_v:g} V.",
-        f"# Per position: {per}"
+        f"Per position: {per}"
         + ("; they differ beyond the band (one null is written)." if est.positions_differ else "."),
-        "# Use: rigd run --config THIS_FILE. Every fault, stop and exit then writes this null.",
+        "Use: rigd run --config THIS_FILE. Every fault, stop and exit then writes this null.",
     ]
-    body = yaml.safe_dump({"rig": {"valve": {"null_v": round(est.null_v, 4)}}}, sort_keys=False)
-    return "\n".join(lines) + "\n" + body
+    return write(lines, {"rig": {"valve": {"null_v": round(est.null_v, 4)}}})
 
 
 @calibrate_app.command("null")

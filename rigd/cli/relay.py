@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Annotated, Any
 
 import typer
-import yaml
 
 from rigd.cli.app import EXIT_REFUSED, EXIT_USAGE, fail
 from rigd.cli.experiment import (
@@ -70,9 +69,9 @@ def _wait_relay(sess: Session, label: str, timeout_s: float) -> dict[str, Any]:
 def overlay_text(plant: str, gains: dict[str, float], header: list[str]) -> str:
     """The overlay: ``controllers.by_plant.<plant>.pid`` (PID's gains and T-NPID's base gains:
     the four laws share the section), with a header saying what made it."""
-    tree = {"controllers": {"by_plant": {plant: {"pid": gains}}}}
-    body = yaml.safe_dump(tree, sort_keys=False, default_flow_style=False)
-    return "".join(f"# {line}\n" for line in header) + body
+    from rigd.config.overlay import overlay_text as write
+
+    return write(header, {"controllers": {"by_plant": {plant: {"pid": gains}}}})
 
 
 CHATTER_LIMIT_PER_S = 10.0

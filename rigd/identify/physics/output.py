@@ -18,8 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from rigd.config.overlay import overlay_text
 from rigd.identify.physics.fit import PhysicsFit
 
 _CI_LINE = re.compile(
@@ -43,17 +42,17 @@ def overlay_yaml(
     fit: PhysicsFit, records: list[str], command: str, commit: str, notes: list[str]
 ) -> str:
     lines = [
-        "# The twin: the pneumatic model's parameters fitted by `rigd identify physics`",
-        f"# (docs/identification.md). Command: {command}",
-        f"# Commit: {commit}",
-        f"# Records: {', '.join(records) if records else 'none'}",
-        "# 95 % intervals (low, high); unresolved: the data bound the key only this far:",
+        "The twin: the pneumatic model's parameters fitted by `rigd identify physics`",
+        f"(docs/identification.md). Command: {command}",
+        f"Commit: {commit}",
+        f"Records: {', '.join(records) if records else 'none'}",
+        "95 % intervals (low, high); unresolved: the data bound the key only this far:",
     ]
     for key, iv in fit.intervals.items():
         lines.append(
-            f"# ci95: {key} {iv.lo:.6g} {iv.hi:.6g} {'resolved' if iv.resolved else 'unresolved'}"
+            f"ci95: {key} {iv.lo:.6g} {iv.hi:.6g} {'resolved' if iv.resolved else 'unresolved'}"
         )
-    lines.extend(f"# note: {n}" for n in notes)
+    lines.extend(f"note: {n}" for n in notes)
     tree: dict[str, Any] = {}
     for key, iv in fit.intervals.items():
         parts = key.split(".")
@@ -61,8 +60,7 @@ def overlay_yaml(
         for p in parts[:-1]:
             node = node.setdefault(p, {})
         node[parts[-1]] = float(f"{iv.value:.6g}")
-    body = yaml.safe_dump(tree, sort_keys=False, default_flow_style=False)
-    return "\n".join(lines) + "\n" + body
+    return overlay_text(lines, tree)
 
 
 def parse_intervals(text: str, where: str) -> dict[str, KeyInterval]:

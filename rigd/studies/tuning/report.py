@@ -12,8 +12,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-import yaml
-
+from rigd.config.overlay import overlay_text as write_overlay
 from rigd.config.sections import plant_kind
 from rigd.studies.tuning.run import Evaluated, TuneResult, TuneSpec
 from rigd.studies.tuning.space import COMPENSATOR_FRICTION
@@ -83,36 +82,31 @@ def overlay_text(result: TuneResult, cfg: Any, command: str, commit: str) -> str
     kind = plant_kind(spec.plant)
     after, before = result.after["tuning"], result.before["tuning"]
     lines = [
-        f"# Tuned by rigd tune: {spec.controller} on the {spec.plant} plant "
+        f"Tuned by rigd tune: {spec.controller} on the {spec.plant} plant "
         f"(controllers.by_plant.{kind}).",
-        f"# Command: {command}",
-        f"# rigd commit {commit}; sampler {spec.sampler}, seed {spec.seed}, budget "
+        f"Command: {command}",
+        f"rigd commit {commit}; sampler {spec.sampler}, seed {spec.seed}, budget "
         f"{spec.trials} trials in batches of {spec.batch}; objective {spec.objective.text}.",
-        f"# Constraints: {spec.constraints.describe()}.",
-        f"# Tuning references: {' '.join(r.spec for r in spec.references)}",
-        f"# Objective {after.objective:.5g} (the config's values: {before.objective:.5g}).",
+        f"Constraints: {spec.constraints.describe()}.",
+        f"Tuning references: {' '.join(r.spec for r in spec.references)}",
+        f"Objective {after.objective:.5g} (the config's values: {before.objective:.5g}).",
     ]
     if "holdout" in result.after:
         ho_a, ho_b = result.after["holdout"], result.before["holdout"]
         lines.append(
-            f"# Held out: {' '.join(r.spec for r in spec.holdout)}: objective "
+            f"Held out: {' '.join(r.spec for r in spec.holdout)}: objective "
             f"{ho_a.objective:.5g} (the config's values: {ho_b.objective:.5g})."
         )
     if result.held_out is not None and result.held_out.rejected:
-        lines.append(f"# REJECTED by the held-out guard: {result.held_out.text()}.")
-        lines.append("# Not adopted: renamed tuned.yaml only by a decision (docs/tuning.md).")
+        lines.append(f"REJECTED by the held-out guard: {result.held_out.text()}.")
+        lines.append("Not adopted: renamed tuned.yaml only by a decision (docs/tuning.md).")
     if spec.plant not in ("identified", "pneumatic"):
-        lines.append(
-            f"# Tuned on the plant file {spec.plant}: run it with that plant's sim section."
-        )
+        lines.append(f"Tuned on the plant file {spec.plant}: run it with that plant's sim section.")
     lines.append(
-        "# Use: rigd run --config THIS_FILE (laid over the default config), rigd simulate "
+        "Use: rigd run --config THIS_FILE (laid over the default config), rigd simulate "
         "--config THIS_FILE, rigd check config THIS_FILE."
     )
-    body = yaml.safe_dump(
-        overlay_tree(cfg, spec, result.best), sort_keys=False, default_flow_style=False
-    )
-    return "\n".join(lines) + "\n" + body
+    return write_overlay(lines, overlay_tree(cfg, spec, result.best))
 
 
 # -- tables ---------------------------------------------------------------------------------

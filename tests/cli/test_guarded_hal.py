@@ -113,7 +113,14 @@ def test_the_verb_holds_the_lock_for_its_run_and_lets_it_go(driver: FakeDriver) 
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("argv", [["identify", "friction"], ["hal", "check", "--allow-motion"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["identify", "friction"],
+        ["hal", "check", "--allow-motion"],
+        ["hal", "check", "--clocked"],
+    ],
+)
 def test_a_running_daemon_refuses_the_verb_naming_its_pid(
     driver: FakeDriver, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, argv: list[str]
 ) -> None:
@@ -125,6 +132,26 @@ def test_a_running_daemon_refuses_the_verb_naming_its_pid(
         assert f"another rigd (pid {d.proc.pid}) drives this rig" in _refusal(result)
         assert driver.writes == []
         assert d.status()["state"] == "idle"  # the daemon drives on, untouched
+    finally:
+        d.stop()
+
+
+@pytest.mark.slow
+def test_a_running_daemon_refuses_identify_physics_naming_its_pid(
+    driver: FakeDriver, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The twin takes the rig's geometry from sim.pneumatic: an overlay that states it, so the
+    # verb goes as far as the card (and its lock).
+    overlay = tmp_path / "rig.yaml"
+    overlay.write_text("identify:\n  bore_mm: 38.1\n  rod_mm: 15.875\n", encoding="utf-8")
+    d = DaemonProcess(tmp_path / "daemon")
+    try:
+        monkeypatch.setenv("RIGD_SOCKET", str(d.socket))
+        result = CliRunner().invoke(app, ["identify", "physics", "--config", str(overlay)])
+        assert result.exit_code == 1, result.output
+        assert f"another rigd (pid {d.proc.pid}) drives this rig" in _refusal(result)
+        assert driver.writes == []
+        assert d.status()["state"] == "idle"
     finally:
         d.stop()
 
